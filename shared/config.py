@@ -1,0 +1,416 @@
+"""Scenario files: parsing and validation (documented in docs/CONFIG.md).
+
+`parse_scenario(data, source)` turns the already-read TOML table into a `Scenario`.  Every mistake is a
+`ConfigError` whose one-line message names the file, the key and the fix; unknown keys get the nearest
+known one suggested.  Reading the file is the caller's job: this module does no I/O.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from shared.agent import AgentConfig, Mission
+from shared.control.formation import FormationGains
+from shared.control.limit_cycle import Obstacle
+from shared.control.safety import SafetyParams
+from shared.control.tracking import (
+    CircleReference,
+    FigureEightReference,
+    LineReference,
+    TimedReference,
+    TrackingGains,
+)
+from shared.estimation import ESTIMATORS, EstimatorParams
+from shared.formations import BUILTIN_SHAPES, Formation, FormationError, builtin, from_offsets, from_paper
+from shared.geometry import Pose, RobotParams, rotate
+
+
+class ConfigError(ValueError):
+    """A scenario or config file that cannot be used; str() is the one-line message for the user."""
+
+    def __init__(self, source: str, key: str, problem: str, fix: str = "") -> None:
+        self.source, self.key, self.problem, self.fix = source, key, problem, fix
+        text = f"{source}: {key}: {problem}" if key else f"{source}: {problem}"
+        super().__init__(f"{text}; {fix}" if fix else text)
+
+
+@dataclass(frozen=True, slots=True)
+class SimOptions:
+    """Lockstep-simulator settings: duration, randomness and the imperfections it adds (section 7)."""
+
+    duration_s: float = 60.0
+    seed: int = 0
+    substeps: int = 3
+    position_sigma_m: float = 0.0
+    heading_sigma_rad: float = 0.0
+    latency_ticks: int = 0
+    wheel_gain_sigma: float = 0.0
+    wheel_noise_mps: float = 0.0
+    feedforward: str = "current"  # "current": parents' command of this tick (tree order); "previous": last tick's
+
+
+@dataclass(frozen=True, slots=True)
+class Scenario:
+    name: str
+    source: str
+    description: str
+    robots: tuple[tuple[int, Pose], ...]
+    mission: Mission
+    obstacles: tuple[Obstacle, ...]
+    agent: AgentConfig
+    estimator: str
+    estimator_params: EstimatorParams
+    sim: SimOptions = field(default_factory=SimOptions)
+
+    @property
+    def robot_ids(self) -> list[int]:
+        return [rid for rid, _ in self.robots]
+
+
+class _Table:
+    """One TOML table being read: typed getters with the key path for errors, and unknown-key checks."""
+
+    def __init__(self, data: Any, path: str, source: str) -> None:
+        if not isinstance(data, dict):
+            raise ConfigError(source, path, f"must be a table, got {type(data).__name__}", "write it as [" + path + "]")
+        self.data, self.path, self.source = data, path, source
+        self.used: set[str] = set()
+
+    def key(self, name: str) -> str:
+        return f"{self.path}.{name}" if self.path else name
+
+    def error(self, name: str, problem: str, fix: str = "") -> ConfigError:
+        return ConfigError(self.source, self.key(name), problem, fix)
+
+    def has(self, name: str) -> bool:
+        return name in self.data
+
+    def raw(self, name: str) -> Any:
+        self.used.add(name)
+        return self.data.get(name)
+
+    def number(self, name: str, default: float | None = None, *, low: float | None = None,
+               high: float | None = None, positive: bool = False) -> float:
+        value = self.raw(name)
+        if value is None:
+            if default is None:
+                raise self.error(name, "is required", "add it")
+            return default
+        return self._check_number(name, value, low, high, positive)
+
+    def _check_number(self, name: str, value: Any, low: float | None, high: float | None, positive: bool) -> float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise self.error(name, f"must be a number, got {value!r}", "write a number such as 0.1")
+        value = float(value)
+        if not math.isfinite(value):
+            raise self.error(name, f"must be finite, got {value}", "write a finite number")
+        if positive and value <= 0.0:
+            raise self.error(name, f"must be > 0, got {value:g}", "use a positive value")
+        if low is not None and value < low:
+            raise self.error(name, f"must be >= {low:g}, got {value:g}", f"use a value of at least {low:g}")
+        if high is not None and value > high:
+            raise self.error(name, f"must be <= {high:g}, got {value:g}", f"use a value of at most {high:g}")
+        return value
+
+    def integer(self, name: str, default: int | None = None, *, low: int | None = None) -> int:
+        value = self.raw(name)
+        if value is None:
+            if default is None:
+                raise self.error(name, "is required", "add it")
+            return default
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise self.error(name, f"must be an integer, got {value!r}", "write a whole number")
+        if low is not None and value < low:
+            raise self.error(name, f"must be >= {low}, got {value}", f"use at least {low}")
+        return value
+
+    def boolean(self, name: str, default: bool) -> bool:
+        value = self.raw(name)
+        if value is None:
+            return default
+        if not isinstance(value, bool):
+            raise self.error(name, f"must be true or false, got {value!r}", "write true or false")
+        return value
+
+    def text(self, name: str, default: str | None, choices: tuple[str, ...] | None = None) -> str:
+        value = self.raw(name)
+        if value is None:
+            if default is None:
+                raise self.error(name, "is required", "add it")
+            return default
+        if not isinstance(value, str):
+            raise self.error(name, f"must be a string, got {value!r}", 'write it in quotes, e.g. "name"')
+        if choices is not None and value not in choices:
+            near = difflib.get_close_matches(value, choices, n=1)
+            hint = f"did you mean {near[0]!r}?" if near else f"choose one of {', '.join(choices)}"
+            raise self.error(name, f"unknown value {value!r}", hint)
+        return value
+
+    def point(self, name: str, value: Any | None = None) -> tuple[float, float]:
+        value = self.raw(name) if value is None else value
+        if not (isinstance(value, list) and len(value) == 2):
+            raise self.error(name, f"must be a point [x, y] in metres, got {value!r}", "write e.g. [1.0, 2.0]")
+        return self._check_number(name, value[0], None, None, False), self._check_number(name, value[1], None, None, False)
+
+    def table(self, name: str) -> _Table:
+        value = self.raw(name)
+        return _Table({} if value is None else value, self.key(name), self.source)
+
+    def tables(self, name: str) -> list[_Table]:
+        value = self.raw(name)
+        if value is None:
+            return []
+        if not isinstance(value, list):
+            raise self.error(name, "must be an array of tables", f"write each entry as [[{self.key(name)}]]")
+        return [_Table(item, f"{self.key(name)}[{i}]", self.source) for i, item in enumerate(value)]
+
+    def done(self) -> None:
+        """Reject keys that nobody read, suggesting the nearest known key."""
+        for name in self.data:
+            if name not in self.used:
+                near = difflib.get_close_matches(name, sorted(self.used | set(self.known)), n=1, cutoff=0.5)
+                fix = f"did you mean {near[0]!r}?" if near else "remove it (see docs/CONFIG.md)"
+                raise self.error(name, "unknown key", fix)
+
+    known: tuple[str, ...] = ()
+
+
+def _expect(table: _Table, *names: str) -> _Table:
+    """Declare the keys a table may hold, so a misspelt optional key still gets a suggestion."""
+    table.known = names
+    return table
+
+
+def _robot_params(t: _Table) -> RobotParams:
+    _expect(t, "wheel_base_m", "max_wheel_speed_mps", "body_radius_m", "off_axis_m")
+    d = RobotParams()
+    params = RobotParams(
+        wheel_base_m=t.number("wheel_base_m", d.wheel_base_m, positive=True),
+        max_wheel_speed_mps=t.number("max_wheel_speed_mps", d.max_wheel_speed_mps, positive=True),
+        body_radius_m=t.number("body_radius_m", d.body_radius_m, positive=True),
+        off_axis_m=t.number("off_axis_m", d.off_axis_m, positive=True),
+    )
+    t.done()
+    return params
+
+
+def _formation(t: _Table, count: int, robot: RobotParams) -> tuple[Formation, bool]:
+    _expect(t, "shape", "spacing_m", "paper", "offsets", "parents", "links", "start_in_formation")
+    start_in_formation = t.boolean("start_in_formation", False)
+    given = [k for k in ("shape", "paper", "offsets") if t.has(k)]
+    if len(given) > 1:
+        raise t.error(given[1], f"conflicts with {t.key(given[0])}", "give exactly one of shape, paper, offsets")
+    min_spacing = 2.0 * robot.body_radius_m
+    d = robot.off_axis_m
+    try:
+        if t.has("paper"):
+            value = t.raw("paper")
+            if not (isinstance(value, list) and len(value) == 4):
+                raise t.error("paper", f"must be [l12_m, psi12_deg, l13_m, l23_m], got {value!r}", "give four numbers")
+            l12, psi12, l13, l23 = (t._check_number("paper", v, None, None, False) for v in value)
+            for label, length in (("l12", l12), ("l13", l13), ("l23", l23)):
+                if length <= 0.0:
+                    raise t.error("paper", f"{label} must be > 0, got {length:g}", "use positive link lengths")
+            formation = from_paper(l12, math.radians(psi12), l13, l23, d, min_spacing)
+        elif t.has("offsets"):
+            value = t.raw("offsets")
+            if not isinstance(value, list) or not value:
+                raise t.error("offsets", "must be a list of [x, y] slot offsets", "write e.g. [[0, 0], [-0.4, 0]]")
+            offsets = [t.point("offsets", v) for v in value]
+            parents = t.raw("parents")
+            formation = from_offsets("custom", offsets, parents, min_spacing, d)
+        else:
+            shape = t.text("shape", "triangle", BUILTIN_SHAPES)
+            spacing = t.number("spacing_m", 0.4, positive=True)
+            formation = builtin(shape, max(count, 1), spacing)
+            if spacing < min_spacing:
+                raise t.error("spacing_m", f"{spacing:g} m is less than two robot bodies ({min_spacing:g} m)",
+                              "spread the formation")
+        links = t.text("links", "default", ("default", "star", "chain"))
+        if links == "star":
+            formation = Formation(formation.name, formation.offsets, ((),) + ((0,),) * (formation.size - 1))
+        elif links == "chain":
+            formation = Formation(formation.name, formation.offsets, ((),) + tuple((j - 1,) for j in range(1, formation.size)))
+    except FormationError as exc:
+        raise ConfigError(t.source, t.path, str(exc)) from None
+    if formation.size < count:
+        raise t.error("offsets", f"has {formation.size} slots for {count} robots", "add slots or remove robots")
+    t.done()
+    return formation, start_in_formation
+
+
+def _path(t: _Table) -> TimedReference:
+    kind = t.text("kind", None, ("line", "circle", "figure_eight"))
+    if kind == "line":
+        _expect(t, "kind", "x", "y", "theta_deg", "speed_mps")
+        ref: TimedReference = LineReference(t.number("x"), t.number("y"), math.radians(t.number("theta_deg", 0.0)),
+                                            t.number("speed_mps", positive=True))
+    elif kind == "circle":
+        _expect(t, "kind", "cx", "cy", "radius_m", "speed_mps", "ccw", "phase_deg")
+        ref = CircleReference(t.number("cx"), t.number("cy"), t.number("radius_m", positive=True),
+                              t.number("speed_mps", positive=True), t.boolean("ccw", True),
+                              math.radians(t.number("phase_deg", 0.0)))
+    else:
+        _expect(t, "kind", "cx", "cy", "size_m", "speed_mps", "theta_deg")
+        ref = FigureEightReference(t.number("cx"), t.number("cy"), t.number("size_m", positive=True),
+                                   t.number("speed_mps", positive=True), math.radians(t.number("theta_deg", 0.0)))
+    t.done()
+    return ref
+
+
+def _mission(t: _Table, formation: Formation) -> Mission:
+    _expect(t, "goal", "waypoints", "cruise_speed_mps", "path")
+    if t.has("path") and (t.has("goal") or t.has("waypoints")):
+        raise t.error("path", "conflicts with goal/waypoints", "give either a path or a goal (with waypoints)")
+    path = _path(t.table("path")) if t.has("path") else None
+    route: list[tuple[float, float]] = []
+    if t.has("waypoints"):
+        value = t.raw("waypoints")
+        if not isinstance(value, list):
+            raise t.error("waypoints", "must be a list of [x, y] points", "write e.g. [[1, 1], [2, 1]]")
+        route = [t.point("waypoints", v) for v in value]
+        if not t.has("goal"):
+            raise t.error("goal", "is required with waypoints", "add the final goal")
+    if t.has("goal"):
+        route.append(t.point("goal"))
+    cruise = t.number("cruise_speed_mps", 0.1, positive=True)
+    t.done()
+    return Mission(formation=formation, route=tuple(route), path=path, cruise_speed_mps=cruise)
+
+
+def _control(t: _Table, robot: RobotParams) -> tuple[AgentConfig, str, EstimatorParams]:
+    tg, fg, sp, ep = TrackingGains(), FormationGains(), SafetyParams(), EstimatorParams()
+    _expect(t, "rate_hz", "k_x", "k_y", "k_theta", "k_l", "k_psi", "k_rho", "k_alpha", "k_beta",
+            "deceleration_mps2", "inflate_cycles", "safety_filter", "scale_free_field", "docking", "dock_at_goal",
+            "cbf_alpha",
+            "estimator")
+    rate = t.number("rate_hz", 30.0, low=1.0, high=1000.0)
+    k_alpha = t.number("k_alpha", fg.k_alpha, positive=True)
+    k_rho = t.number("k_rho", fg.k_rho, positive=True)
+    k_beta = t.number("k_beta", fg.k_beta, high=-1e-9)
+    if k_alpha <= k_rho:
+        raise t.error("k_alpha", f"must exceed k_rho ({k_rho:g}) for the docking law to be stable", "raise k_alpha")
+    config = AgentConfig(
+        robot=robot,
+        tracking=TrackingGains(t.number("k_x", tg.k_x, positive=True), t.number("k_y", tg.k_y, positive=True),
+                               t.number("k_theta", tg.k_theta, positive=True)),
+        formation=FormationGains(t.number("k_l", fg.k_l, positive=True), t.number("k_psi", fg.k_psi, positive=True),
+                                 k_rho, k_alpha, k_beta),
+        safety=SafetyParams(alpha=t.number("cbf_alpha", sp.alpha, positive=True)),
+        control_period_s=1.0 / rate,
+        deceleration_mps2=t.number("deceleration_mps2", 0.02, positive=True),
+        inflate_cycles=t.boolean("inflate_cycles", True),
+        safety_filter=t.boolean("safety_filter", True),
+        scale_free_field=t.boolean("scale_free_field", True),
+        docking=t.boolean("docking", True),
+        dock_at_goal=t.boolean("dock_at_goal", False),
+    )
+    estimator = t.text("estimator", "ekf", ESTIMATORS)
+    t.done()
+    return config, estimator, ep
+
+
+def _sim(t: _Table) -> SimOptions:
+    _expect(t, "duration_s", "seed", "substeps", "feedforward", "noise", "actuator")
+    noise = _expect(t.table("noise"), "position_sigma_m", "heading_sigma_deg", "latency_ticks")
+    actuator = _expect(t.table("actuator"), "wheel_gain_sigma", "wheel_noise_mps")
+    options = SimOptions(
+        duration_s=t.number("duration_s", 60.0, positive=True, high=36000.0),
+        seed=t.integer("seed", 0, low=0),
+        substeps=t.integer("substeps", 3, low=1),
+        position_sigma_m=noise.number("position_sigma_m", 0.0, low=0.0, high=1.0),
+        heading_sigma_rad=math.radians(noise.number("heading_sigma_deg", 0.0, low=0.0, high=90.0)),
+        latency_ticks=noise.integer("latency_ticks", 0, low=0),
+        wheel_gain_sigma=actuator.number("wheel_gain_sigma", 0.0, low=0.0, high=0.5),
+        wheel_noise_mps=actuator.number("wheel_noise_mps", 0.0, low=0.0, high=1.0),
+        feedforward=t.text("feedforward", "current", ("current", "previous")),
+    )
+    noise.done()
+    actuator.done()
+    t.done()
+    return options
+
+
+def _robots(entries: list[_Table]) -> list[tuple[int, Pose | None, _Table]]:
+    if not entries:
+        raise ConfigError(entries and entries[0].source or "", "robots", "no robots", "add [[robots]] entries")
+    out = []
+    seen: set[int] = set()
+    for t in entries:
+        _expect(t, "id", "x", "y", "theta_deg")
+        rid = t.integer("id", low=1)
+        if rid in seen:
+            raise t.error("id", f"robot id {rid} is used twice", "give every robot its own id")
+        seen.add(rid)
+        pose = None
+        if t.has("x") or t.has("y") or t.has("theta_deg"):
+            pose = Pose(t.number("x"), t.number("y"), math.radians(t.number("theta_deg", 0.0)))
+        t.done()
+        out.append((rid, pose, t))
+    return out
+
+
+def parse_scenario(data: dict[str, Any], source: str, default_name: str = "scenario") -> Scenario:
+    """Validate a scenario table read from `source` (used in every message)."""
+    top = _Table(data, "", source)
+    _expect(top, "name", "description", "robot", "robots", "formation", "mission", "obstacles", "control", "sim")
+    name = top.text("name", default_name)
+    description = top.text("description", "")
+    robot = _robot_params(top.table("robot"))
+    robot_entries = top.tables("robots")
+    if not robot_entries:
+        raise ConfigError(source, "robots", "no robots given", "add at least one [[robots]] entry with an id")
+    entries = _robots(robot_entries)
+    formation, start_in_formation = _formation(top.table("formation"), len(entries), robot)
+    mission = _mission(top.table("mission"), formation)
+    agent, estimator, estimator_params = _control(top.table("control"), robot)
+    sim = _sim(top.table("sim"))
+
+    obstacles = []
+    for t in top.tables("obstacles"):
+        _expect(t, "x", "y", "radius_m", "safety_radius_m", "robot_radius_m")
+        radius = t.number("radius_m", positive=True)
+        safety = t.number("safety_radius_m", positive=True)
+        if safety <= radius:
+            raise t.error("safety_radius_m", f"{safety:g} m must exceed the body radius_m {radius:g} m",
+                          "the safety circle (delta) encloses the obstacle")
+        obstacles.append(Obstacle(t.number("x"), t.number("y"), radius, safety,
+                                  t.number("robot_radius_m", robot.body_radius_m, positive=True)))
+        t.done()
+    top.done()
+
+    ordered = sorted(entries, key=lambda e: e[0])
+    leader_id, leader_pose, leader_table = ordered[0]
+    if leader_pose is None:
+        raise leader_table.error("x", "the leader (lowest id) needs a start pose", "add x, y and theta_deg")
+    robots: list[tuple[int, Pose]] = []
+    for slot, (rid, pose, t) in enumerate(ordered):
+        if pose is None:
+            if not start_in_formation:
+                raise t.error("x", f"robot {rid} has no start pose",
+                              "add x, y and theta_deg, or set formation.start_in_formation = true")
+            ox, oy = rotate(*formation.offsets[slot], leader_pose.theta)
+            pose = Pose(leader_pose.x + ox, leader_pose.y + oy, leader_pose.theta)
+        robots.append((rid, pose))
+    _check_start(source, robots, tuple(obstacles))
+    return Scenario(name, source, description, tuple(robots), mission, tuple(obstacles), agent, estimator,
+                    estimator_params, sim)
+
+
+def _check_start(source: str, robots: list[tuple[int, Pose]], obstacles: tuple[Obstacle, ...]) -> None:
+    for i, (rid, pose) in enumerate(robots):
+        for k, ob in enumerate(obstacles):
+            gap = math.hypot(pose.x - ob.x, pose.y - ob.y)
+            need = ob.radius_m + ob.robot_radius_m
+            if gap < need:
+                raise ConfigError(source, f"robots (id {rid})",
+                                  f"starts inside obstacles[{k}]: centre {gap:.3f} m from it, needs >= {need:.3f} m",
+                                  "move the robot or the obstacle")
+        for other, other_pose in robots[:i]:
+            # Overlapping bodies are allowed (the paper's own start poses overlap); one spot is not.
+            if pose.distance_to(other_pose) < 1e-3:
+                raise ConfigError(source, f"robots (id {rid})", f"starts at the same place as robot {other}",
+                                  "move one of them")

@@ -1,0 +1,117 @@
+"""Geometry, the unicycle model and wheel conversions (ALGORITHMS.md S-1 to S-4).
+
+Everything is SI: metres, seconds, radians. Scalars are plain floats because the control step works on
+one robot at a time and ``math`` on floats is several times faster than numpy on 2-vectors.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+TWO_PI = 2.0 * math.pi
+
+
+def wrap(angle: float) -> float:
+    """Wrap an angle to [-pi, pi). Every angle difference goes through here."""
+    return (angle + math.pi) % TWO_PI - math.pi
+
+
+@dataclass(frozen=True, slots=True)
+class Pose:
+    """A planar pose: centre C = (x, y) of the axle and heading theta (CCW from +x)."""
+
+    x: float
+    y: float
+    theta: float
+
+    def off_axis_point(self, d: float) -> tuple[float, float]:
+        """P = C + d e(theta), the point a follower controls (eq. 25)."""
+        return self.x + d * math.cos(self.theta), self.y + d * math.sin(self.theta)
+
+    def distance_to(self, other: Pose) -> float:
+        return math.hypot(self.x - other.x, self.y - other.y)
+
+
+@dataclass(frozen=True, slots=True)
+class RobotParams:
+    """Physical constants of one robot (defaults: a JetBot, ALGORITHMS.md section 0)."""
+
+    wheel_base_m: float = 0.12
+    """b: distance between the wheels (the paper's 2r)."""
+    max_wheel_speed_mps: float = 0.30
+    """V_max: rim speed limit of each wheel."""
+    body_radius_m: float = 0.08
+    """r_b: footprint radius, used for robot-robot collisions."""
+    off_axis_m: float = 0.08
+    """d: distance of the controlled point P ahead of the axle centre."""
+
+    def __post_init__(self) -> None:
+        for name in ("wheel_base_m", "max_wheel_speed_mps", "body_radius_m", "off_axis_m"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"RobotParams.{name} must be a positive finite number, got {value!r}")
+
+    @property
+    def max_turn_rate_rps(self) -> float:
+        """omega_max at v = 0."""
+        return 2.0 * self.max_wheel_speed_mps / self.wheel_base_m
+
+
+def unicycle_step(x: float, y: float, theta: float, v: float, omega: float, h: float) -> tuple[float, float, float]:
+    """Exact zero-order-hold solution of S-1 over a step h (S-4)."""
+    if abs(omega) < 1e-9:
+        mid = theta + 0.5 * omega * h
+        return x + v * h * math.cos(mid), y + v * h * math.sin(mid), wrap(theta + omega * h)
+    theta_next = theta + omega * h
+    radius = v / omega
+    return (
+        x + radius * (math.sin(theta_next) - math.sin(theta)),
+        y - radius * (math.cos(theta_next) - math.cos(theta)),
+        wrap(theta_next),
+    )
+
+
+def body_to_wheels(v: float, omega: float, wheel_base_m: float) -> tuple[float, float]:
+    """(v, omega) -> (V_L, V_R) rim speeds (S-2)."""
+    half = 0.5 * omega * wheel_base_m
+    return v - half, v + half
+
+
+def wheels_to_body(left_mps: float, right_mps: float, wheel_base_m: float) -> tuple[float, float]:
+    """(V_L, V_R) -> (v, omega) (S-2)."""
+    return 0.5 * (left_mps + right_mps), (right_mps - left_mps) / wheel_base_m
+
+
+def saturate(v: float, omega: float, params: RobotParams) -> tuple[float, float, bool]:
+    """Curvature-preserving saturation (S-3): scale (v, omega) by one factor so no wheel exceeds V_max.
+
+    Returns (v, omega, saturated). One common factor keeps the path curvature and the direction of the
+    off-axis point's velocity, so saturation slows a robot but never deflects it.
+    """
+    left, right = body_to_wheels(v, omega, params.wheel_base_m)
+    peak = max(abs(left), abs(right))
+    if peak <= params.max_wheel_speed_mps:
+        return v, omega, False
+    scale = params.max_wheel_speed_mps / peak
+    return v * scale, omega * scale, True
+
+
+def rotate(x: float, y: float, theta: float) -> tuple[float, float]:
+    """R(theta) (x, y)."""
+    c, s = math.cos(theta), math.sin(theta)
+    return c * x - s * y, s * x + c * y
+
+
+def point_segment_distance(
+    qx: float, qy: float, ax: float, ay: float, bx: float, by: float
+) -> tuple[float, float]:
+    """Distance from Q to the closed segment [A, B] and the segment parameter t in [0, 1] of the
+    closest point (S-10)."""
+    dx, dy = bx - ax, by - ay
+    length_sq = dx * dx + dy * dy
+    if length_sq <= 0.0:
+        return math.hypot(qx - ax, qy - ay), 0.0
+    t = ((qx - ax) * dx + (qy - ay) * dy) / length_sq
+    t = min(1.0, max(0.0, t))
+    return math.hypot(qx - (ax + t * dx), qy - (ay + t * dy)), t

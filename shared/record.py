@@ -1,0 +1,78 @@
+"""The in-memory record of one run: what metrics and reports are computed from.
+
+A lockstep simulation fills it directly; later, live runs and hardware recordings are converted into
+the same structure, so one piece of code judges all of them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+MODES: tuple[str, ...] = (
+    "idle",  # no mission or no slot
+    "stopped",  # mission says stop, or a watchdog stopped the motors
+    "hold",  # leader without a goal or path: stays where it is
+    "track",  # leader tracking a time-parameterised path
+    "goal",  # leader going to the goal, no obstacle active
+    "avoid",  # leader's reference is on a limit cycle
+    "arrived",  # leader's reference is parked at the goal
+    "formation",  # follower running its formation link
+    "docking",  # follower in the rest-pose law (static leader)
+)
+"""Every mode an agent step can report; records store the index into this tuple."""
+MODE_INDEX: dict[str, int] = {name: i for i, name in enumerate(MODES)}
+
+
+@dataclass(frozen=True, slots=True)
+class ObstacleInfo:
+    """One obstacle as a report draws it."""
+
+    x: float
+    y: float
+    radius_m: float  # r_o, the body
+    safety_radius_m: float  # delta, the safety circle about Q
+    robot_radius_m: float  # r_r used by the avoidance
+    cycle_radius_m: float  # r_v = r_r + r_o + delta (the paper's limit cycle, not inflated)
+
+
+@dataclass(frozen=True, slots=True)
+class LinkInfo:
+    """One formation link in slot terms: the follower in `slot` keeps it to its parent slot(s).
+
+    kind "lpsi": parents = (i,), desired = (l_d, psi_d).  kind "ll": parents = (i, j),
+    desired = (l_ik_d, l_jk_d).
+    """
+
+    slot: int
+    kind: str
+    parents: tuple[int, ...]
+    desired: tuple[float, float]
+
+
+@dataclass(slots=True)
+class RunRecord:
+    """Arrays of one run. K control ticks, N robots (columns in `robot_ids` order), F = K * substeps."""
+
+    scenario: str
+    robot_ids: list[int]
+    control_period_s: float
+    t: np.ndarray  # (K,) time of each control tick, s
+    pose: np.ndarray  # (K, N, 3) true pose at each tick
+    estimate: np.ndarray  # (K, N, 3) pose the robot's own filter believed at the tick
+    command: np.ndarray  # (K, N, 2) applied (v, omega) after saturation
+    saturated: np.ndarray  # (K, N) bool, S-3 scaled the command
+    mode: np.ndarray  # (K, N) int8 index into MODES
+    slot: np.ndarray  # (K, N) int16 formation slot of each robot (-1: none); slot 0 leads
+    reference: np.ndarray  # (K, 5) leader reference x, y, theta, v, omega (NaN when none)
+    fine_t: np.ndarray  # (F,) time of each plant sub-step
+    fine_pose: np.ndarray  # (F, N, 3) true pose at each plant sub-step
+    offsets: dict[int, tuple[float, float]]  # slot -> desired centre in the leader frame
+    links: list[LinkInfo]
+    obstacles: list[ObstacleInfo]
+    goal: tuple[float, float] | None
+    off_axis_m: float
+    body_radius_m: float
+    cycles: list[tuple[float, float, float]] = field(default_factory=list)  # leader's limit cycles (x, y, R)
+    path: np.ndarray | None = None  # (M, 2) the nominal path for time-parameterised references

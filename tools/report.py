@@ -1,0 +1,828 @@
+"""One-page PNG report of a run, in the style of the paper's Figs. 17-25.
+
+The page shows the floor-plane trajectories with obstacles and formation snapshots, the leader's
+tracking errors, the formation link outputs against their desired values, the per-robot mode timeline,
+obstacle clearance, inter-robot separation and a box of key metrics. The trajectory panel is the left
+column for square or tall runs and a band across the top for wide ones (see `build_figure`).
+
+Everything is drawn with the object-oriented matplotlib API on a private ``Figure`` (Agg canvas), so the
+module has no pyplot global state and is safe to call from worker threads or processes.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import pathlib
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import numpy as np
+from matplotlib.axes import Axes
+from matplotlib.collections import LineCollection
+from matplotlib.colors import BoundaryNorm, ListedColormap, to_rgb
+from matplotlib.figure import Figure
+from matplotlib.gridspec import GridSpec, SubplotSpec
+from matplotlib.lines import Line2D
+from matplotlib.patches import Circle, Patch
+from numpy.typing import NDArray
+
+from shared.record import MODES, LinkInfo, RunRecord
+
+logger = logging.getLogger(__name__)
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+FIGSIZE_IN: tuple[float, float] = (16.0, 10.0)
+DPI: int = 150
+N_SNAPSHOTS: int = 5
+
+# Robot colours avoid the reds/oranges/greys used for obstacles and references.
+ROBOT_COLOURS: tuple[str, ...] = (
+    "#1f77b4",  # blue
+    "#2ca02c",  # green
+    "#9467bd",  # purple
+    "#17becf",  # cyan
+    "#8c564b",  # brown
+    "#e377c2",  # pink
+    "#bcbd22",  # olive
+    "#393b79",  # navy
+    "#637939",  # moss
+    "#7b4173",  # plum
+)
+MODE_COLOURS: dict[str, str] = {
+    "idle": "#e0e0e0",
+    "stopped": "#404040",
+    "hold": "#9ecae1",
+    "track": "#3182bd",
+    "goal": "#31a354",
+    "avoid": "#fd8d3c",
+    "arrived": "#756bb1",
+    "formation": "#74c476",
+    "docking": "#e377c2",
+}
+OBSTACLE_BODY = "#7f7f7f"
+SAFETY_COLOUR = "#d62728"
+CYCLE_COLOUR = "#ff7f0e"
+LEADER_CYCLE_COLOUR = "#222222"
+REFERENCE_COLOUR = "0.55"
+PATH_COLOUR = "0.65"
+PANEL_TITLE_SIZE = 10
+LEGEND_SIZE = 7
+
+
+# --------------------------------------------------------------------------------------------------------
+# Derived series (vectorised over ticks)
+# --------------------------------------------------------------------------------------------------------
+
+
+def wrap_array(angle: FloatArray) -> FloatArray:
+    """Wrap angles to [-pi, pi) element-wise (NaN stays NaN)."""
+    return np.mod(angle + np.pi, 2.0 * np.pi) - np.pi
+
+
+def robot_colour(column: int) -> str:
+    """Colour of robot column `column`, the same in every panel."""
+    return ROBOT_COLOURS[column % len(ROBOT_COLOURS)]
+
+
+def _lighten(colour: str, amount: float = 0.45) -> tuple[float, float, float]:
+    """Mix `colour` with white; used for a link's second output."""
+    r, g, b = to_rgb(colour)
+    return (r + (1.0 - r) * amount, g + (1.0 - g) * amount, b + (1.0 - b) * amount)
+
+
+def slot_columns(slot: NDArray[np.integer[Any]], s: int) -> IntArray:
+    """Column of the robot holding slot `s` at each tick, -1 where nobody holds it. Shape (K,)."""
+    mask = np.asarray(slot) == s
+    has = mask.any(axis=1)
+    return np.where(has, mask.argmax(axis=1), -1).astype(np.int64)
+
+
+def gather_rows(values: FloatArray, columns: IntArray) -> FloatArray:
+    """values[k, columns[k], :] for each tick k, NaN where columns[k] == -1. Shape (K, D)."""
+    k_count = values.shape[0]
+    out = np.full((k_count, values.shape[2]), np.nan)
+    valid = columns >= 0
+    ticks = np.nonzero(valid)[0]
+    out[ticks] = values[ticks, columns[valid]]
+    return out
+
+
+def majority_column(columns: IntArray) -> int:
+    """The column that held a slot for the most ticks (-1 if nobody ever held it)."""
+    held = columns[columns >= 0]
+    if held.size == 0:
+        return -1
+    return int(np.bincount(held).argmax())
+
+
+def off_axis_points(pose: FloatArray, d: float) -> FloatArray:
+    """P = C + d (cos theta, sin theta) for poses (..., 3). Shape (..., 2)."""
+    return pose[..., 0:2] + d * np.stack((np.cos(pose[..., 2]), np.sin(pose[..., 2])), axis=-1)
+
+
+def link_outputs(record: RunRecord, link: LinkInfo) -> tuple[FloatArray, FloatArray]:
+    """Measured outputs of one link over time: (l, psi) for "lpsi", (l_ik, l_jk) for "ll". Each (K,)."""
+    pose = np.asarray(record.pose, dtype=float)
+    child = gather_rows(pose, slot_columns(record.slot, link.slot))
+    p_child = off_axis_points(child, record.off_axis_m)
+    parents = [gather_rows(pose, slot_columns(record.slot, p)) for p in link.parents]
+    if link.kind == "lpsi":
+        parent = parents[0]
+        rel = p_child - parent[:, 0:2]
+        dist = np.hypot(rel[:, 0], rel[:, 1])
+        psi = wrap_array(np.arctan2(rel[:, 1], rel[:, 0]) - parent[:, 2])
+        return dist, psi
+    if link.kind == "ll":
+        rel_i = p_child - parents[0][:, 0:2]
+        rel_j = p_child - parents[1][:, 0:2]
+        return np.hypot(rel_i[:, 0], rel_i[:, 1]), np.hypot(rel_j[:, 0], rel_j[:, 1])
+    raise ValueError(f"unknown link kind {link.kind!r}")
+
+
+def leader_pose(record: RunRecord) -> FloatArray:
+    """Pose of whichever robot holds slot 0 at each tick, NaN where none. Shape (K, 3)."""
+    return gather_rows(np.asarray(record.pose, dtype=float), slot_columns(record.slot, 0))
+
+
+def tracking_errors(record: RunRecord) -> FloatArray:
+    """Leader errors (x_r - x, y_r - y, wrap(theta_r - theta)). Shape (K, 3), NaN without a reference."""
+    ref = np.asarray(record.reference, dtype=float)[:, 0:3]
+    lead = leader_pose(record)
+    err = ref - lead
+    err[:, 2] = wrap_array(err[:, 2])
+    return err
+
+
+def obstacle_clearance(record: RunRecord) -> FloatArray | None:
+    """Min over obstacles of |C - Q| - (safety_radius + robot_radius). Shape (K, N); None if no obstacles."""
+    if not record.obstacles:
+        return None
+    centres = np.asarray(record.pose, dtype=float)[:, :, 0:2]  # (K, N, 2)
+    q = np.array([(o.x, o.y) for o in record.obstacles], dtype=float)  # (M, 2)
+    margin = np.array([o.safety_radius_m + o.robot_radius_m for o in record.obstacles], dtype=float)
+    diff = centres[:, :, None, :] - q[None, None, :, :]
+    dist = np.hypot(diff[..., 0], diff[..., 1]) - margin  # (K, N, M)
+    return np.min(dist, axis=2)
+
+
+def nearest_neighbour_distance(record: RunRecord) -> FloatArray | None:
+    """Distance from each robot's centre to the nearest other robot's centre. Shape (K, N); None if N < 2."""
+    centres = np.asarray(record.pose, dtype=float)[:, :, 0:2]
+    if centres.shape[1] < 2:
+        return None
+    diff = centres[:, :, None, :] - centres[:, None, :, :]
+    dist = np.hypot(diff[..., 0], diff[..., 1])
+    n = centres.shape[1]
+    dist[:, np.arange(n), np.arange(n)] = np.inf
+    dist[np.isnan(dist)] = np.inf  # an absent robot (NaN pose) is nobody's neighbour
+    out = np.min(dist, axis=2)
+    out[~np.isfinite(out)] = np.nan
+    return out
+
+
+def time_edges(t: FloatArray, period: float) -> FloatArray:
+    """Cell edges around tick times, for drawing bands. Shape (K + 1,)."""
+    if t.size == 1:
+        half = 0.5 * (period if period > 0 else 1.0)
+        return np.array([t[0] - half, t[0] + half])
+    mid = 0.5 * (t[:-1] + t[1:])
+    return np.concatenate(([t[0] - (mid[0] - t[0])], mid, [t[-1] + (t[-1] - mid[-1])]))
+
+
+# --------------------------------------------------------------------------------------------------------
+# Formatting helpers
+# --------------------------------------------------------------------------------------------------------
+
+
+def format_metric(key: str, value: object) -> str:
+    """Human-readable value of one metric: keys ending in _m are shown in millimetres."""
+    if value is None:
+        return "n/a"
+    if isinstance(value, bool | np.bool_):
+        return "yes" if value else "no"
+    if isinstance(value, int | np.integer):
+        return f"{int(value)}" if not key.endswith("_m") else f"{1000.0 * int(value):.1f} mm"
+    if isinstance(value, float | np.floating):
+        v = float(value)
+        if not math.isfinite(v):
+            return str(v)
+        if key.endswith("_m"):
+            return f"{1000.0 * v:.1f} mm"
+        if key.endswith("_s"):
+            return f"{v:.2f} s"
+        if key.endswith("_deg"):
+            return f"{v:.2f}°"
+        if key.endswith("_rad"):
+            return f"{v:.4f} rad ({math.degrees(v):.2f}°)"
+        return f"{v:.4g}"
+    text = str(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def metric_label(key: str) -> str:
+    """'min_safety_clearance_m' -> 'min safety clearance'."""
+    for suffix in ("_m", "_s", "_deg", "_rad"):
+        if key.endswith(suffix) and len(key) > len(suffix):
+            key = key[: -len(suffix)]
+            break
+    return key.replace("_", " ")
+
+
+def metrics_text(record: RunRecord, metrics: Mapping[str, object], max_lines: int = 16) -> str:
+    """The monospace text of the metrics box."""
+    t = np.asarray(record.t, dtype=float)
+    duration = float(t[-1] - t[0]) if t.size else 0.0
+    rows: list[tuple[str, str]] = [
+        ("robots", ", ".join(f"R{r}" for r in record.robot_ids)),
+        ("duration", f"{duration:.1f} s"),
+        ("control ticks", f"{t.size} @ {record.control_period_s * 1000:.0f} ms"),
+    ]
+    items = list(metrics.items())
+    shown = items[:max_lines]
+    rows += [(metric_label(str(k)), format_metric(str(k), v)) for k, v in shown]
+    if len(items) > len(shown):
+        rows.append(("...", f"{len(items) - len(shown)} more"))
+    width = max(len(name) for name, _ in rows)
+    return "\n".join(f"{name:<{width}}  {value}" for name, value in rows)
+
+
+def _text_panel(ax: Axes, title: str, message: str) -> None:
+    """An empty panel that only says why it is empty."""
+    ax.set_title(title, fontsize=PANEL_TITLE_SIZE, loc="left")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    for spine in ax.spines.values():
+        spine.set_color("0.85")
+    ax.text(0.5, 0.5, message, ha="center", va="center", transform=ax.transAxes, color="0.45", fontsize=10)
+
+
+def _time_axis(ax: Axes, t: FloatArray, title: str, ylabel: str, xlabel: bool = True) -> None:
+    """Common styling of a panel plotted against time."""
+    ax.set_title(title, fontsize=PANEL_TITLE_SIZE, loc="left")
+    ax.set_ylabel(ylabel)
+    if xlabel:
+        ax.set_xlabel("t (s)")
+    if t.size >= 2 and t[-1] > t[0]:
+        ax.set_xlim(float(t[0]), float(t[-1]))
+    ax.grid(True, alpha=0.3, linewidth=0.6)
+    ax.tick_params(labelsize=8)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Panels
+# --------------------------------------------------------------------------------------------------------
+
+
+def _snapshot_ticks(k_count: int, count: int = N_SNAPSHOTS) -> list[int]:
+    """~count evenly spaced tick indices, first and last included."""
+    return sorted({int(x) for x in np.rint(np.linspace(0, k_count - 1, min(count, k_count)))})
+
+
+def _trajectory_series(record: RunRecord) -> FloatArray:
+    """The densest pose series available for drawing paths: fine_pose if it is usable, else pose."""
+    fine = np.asarray(record.fine_pose, dtype=float)
+    pose = np.asarray(record.pose, dtype=float)
+    if fine.ndim == 3 and fine.shape[0] >= 2 and fine.shape[1:] == pose.shape[1:]:
+        return fine
+    return pose
+
+
+def _draw_trajectories(ax: Axes, record: RunRecord, leader_col: int, wide: bool = False) -> None:
+    """Panel 1: floor-plane paths, obstacles, cycles, goal, references and formation snapshots.
+
+    `wide` puts the legend to the right of the panel (wide layout) instead of below it.
+    """
+    pose = np.asarray(record.pose, dtype=float)
+    k_count, n_robots, _ = pose.shape
+    handles: list[Any] = []
+
+    # Obstacles: body, safety circle, limit cycle.
+    for o in record.obstacles:
+        ax.add_patch(
+            Circle((o.x, o.y), o.radius_m, facecolor=OBSTACLE_BODY, edgecolor="0.2", lw=0.8, zorder=2)
+        )
+        ax.add_patch(
+            Circle(
+                (o.x, o.y), o.safety_radius_m, fill=False, edgecolor=SAFETY_COLOUR, ls="--", lw=1.0, zorder=2
+            )
+        )
+        ax.add_patch(
+            Circle((o.x, o.y), o.cycle_radius_m, fill=False, edgecolor=CYCLE_COLOUR, ls=":", lw=1.3, zorder=2)
+        )
+    if record.obstacles:
+        handles += [
+            Patch(facecolor=OBSTACLE_BODY, edgecolor="0.2", label="obstacle"),
+            Line2D([], [], color=SAFETY_COLOUR, ls="--", lw=1.0, label="safety circle"),
+            Line2D([], [], color=CYCLE_COLOUR, ls=":", lw=1.3, label="limit cycle"),
+        ]
+    for cx, cy, radius in record.cycles:
+        ax.add_patch(
+            Circle(
+                (cx, cy),
+                radius,
+                fill=False,
+                edgecolor=LEADER_CYCLE_COLOUR,
+                ls="-.",
+                lw=0.7,
+                alpha=0.7,
+                zorder=2,
+            )
+        )
+    if record.cycles:
+        handles.append(
+            Line2D([], [], color=LEADER_CYCLE_COLOUR, ls="-.", lw=0.7, alpha=0.7, label="leader's cycle")
+        )
+
+    # Nominal path and the leader's reference.
+    if record.path is not None and np.size(record.path) >= 2:
+        path = np.asarray(record.path, dtype=float).reshape(-1, 2)
+        ax.plot(path[:, 0], path[:, 1], color=PATH_COLOUR, ls="--", lw=1.2, zorder=1)
+        handles.append(Line2D([], [], color=PATH_COLOUR, ls="--", lw=1.2, label="nominal path"))
+    ref = np.asarray(record.reference, dtype=float)
+    if ref.size and np.isfinite(ref[:, 0:2]).all(axis=1).any():
+        ax.plot(ref[:, 0], ref[:, 1], color=REFERENCE_COLOUR, lw=0.8, zorder=3)
+        handles.append(Line2D([], [], color=REFERENCE_COLOUR, lw=0.8, label="leader reference"))
+
+    # Robot paths with start and end markers.
+    series = _trajectory_series(record)
+    robot_handles: list[Any] = []
+    for n, rid in enumerate(record.robot_ids):
+        colour = robot_colour(n)
+        is_leader = n == leader_col
+        xy = series[:, n, 0:2]
+        ax.plot(xy[:, 0], xy[:, 1], color=colour, lw=2.0 if is_leader else 1.4, zorder=4)
+        label = f"R{rid} (leader)" if is_leader else f"R{rid}"
+        robot_handles.append(Line2D([], [], color=colour, lw=2.0 if is_leader else 1.4, label=label))
+        finite = np.nonzero(np.isfinite(pose[:, n, 0:2]).all(axis=1))[0]
+        if finite.size:
+            x0, y0 = pose[finite[0], n, 0:2]
+            x1, y1 = pose[finite[-1], n, 0:2]
+            ax.plot(x0, y0, marker="o", ms=7, mfc="white", mec=colour, mew=1.6, ls="none", zorder=6)
+            ax.plot(x1, y1, marker="s", ms=6, mfc=colour, mec="black", mew=0.6, ls="none", zorder=6)
+    handles = robot_handles + handles
+    handles += [
+        Line2D([], [], marker="o", ms=7, mfc="white", mec="0.3", mew=1.4, ls="none", label="start"),
+        Line2D([], [], marker="s", ms=6, mfc="0.5", mec="black", mew=0.6, ls="none", label="end"),
+    ]
+
+    if record.goal is not None:
+        ax.plot(*record.goal, marker="*", ms=18, mfc="gold", mec="black", mew=0.8, ls="none", zorder=7)
+        handles.append(
+            Line2D([], [], marker="*", ms=13, mfc="gold", mec="black", mew=0.8, ls="none", label="goal")
+        )
+
+    # Formation snapshots: robot bodies, headings, links and desired slot positions.
+    if n_robots and k_count:
+        _draw_snapshots(ax, record)
+        handles += [
+            Line2D(
+                [], [], marker="o", ms=8, mfc=(0.5, 0.5, 0.5, 0.25), mec="0.3", ls="none", label="snapshot"
+            ),
+        ]
+        if record.links:
+            handles.append(Line2D([], [], color="0.25", lw=0.8, label="formation link"))
+        if len(record.offsets) > 1:
+            handles.append(Line2D([], [], marker="x", ms=6, color="0.3", ls="none", label="desired slot"))
+
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.margins(0.06)
+    _ensure_min_span(ax, max(12.0 * record.body_radius_m, 0.5))
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title("Trajectories in the floor plane", fontsize=PANEL_TITLE_SIZE + 1, loc="left")
+    ax.grid(True, alpha=0.3, linewidth=0.6)
+    if wide:
+        ax.legend(
+            handles=handles,
+            loc="upper left",
+            bbox_to_anchor=(1.01, 1.0),
+            ncol=2 if len(handles) > 9 else 1,
+            fontsize=LEGEND_SIZE + 1,
+            frameon=False,
+            handlelength=2.2,
+            columnspacing=1.2,
+        )
+    else:
+        ax.legend(
+            handles=handles,
+            loc="upper center",
+            bbox_to_anchor=(0.5, -0.07),
+            ncol=min(5, max(1, len(handles))),
+            fontsize=LEGEND_SIZE + 1,
+            frameon=False,
+            handlelength=2.2,
+            columnspacing=1.4,
+        )
+
+
+def _ensure_min_span(ax: Axes, span: float) -> None:
+    """Grow the data limits about their centre to at least `span` metres each way (a static robot)."""
+    lim = ax.dataLim
+    if not (np.isfinite(lim.bounds).all() and lim.width >= 0 and lim.height >= 0):
+        return
+    cx, cy = 0.5 * (lim.x0 + lim.x1), 0.5 * (lim.y0 + lim.y1)
+    half_w, half_h = 0.5 * max(lim.width, span), 0.5 * max(lim.height, span)
+    ax.update_datalim([(cx - half_w, cy - half_h), (cx + half_w, cy + half_h)])
+    ax.autoscale_view()
+
+
+def _draw_snapshots(ax: Axes, record: RunRecord) -> None:
+    """Robots drawn as bodies with heading ticks at a few times, joined along the formation links."""
+    pose = np.asarray(record.pose, dtype=float)
+    slot = np.asarray(record.slot)
+    t = np.asarray(record.t, dtype=float)
+    r = float(record.body_radius_m) if record.body_radius_m > 0 else 0.05
+    ticks = _distinct_snapshots(pose, _snapshot_ticks(pose.shape[0]), r)
+    duration = float(t[-1] - t[0]) if t.size else 0.0
+    time_format = "{:.0f} s" if duration >= 20.0 else "{:.1f} s"
+    cols_by_slot = {s: slot_columns(slot, s) for s in _all_slots(record)}
+    origin = np.asarray(record.offsets.get(0, (0.0, 0.0)), dtype=float)
+    link_segments: list[tuple[tuple[float, float], tuple[float, float]]] = []
+    heading_segments: list[tuple[tuple[float, float], tuple[float, float]]] = []
+    heading_colours: list[str] = []
+    for k in ticks:
+        for n in range(pose.shape[1]):
+            x, y, th = pose[k, n]
+            if not (math.isfinite(x) and math.isfinite(y)):
+                continue
+            colour = robot_colour(n)
+            ax.add_patch(Circle((x, y), r, facecolor=colour, alpha=0.22, edgecolor="none", zorder=5))
+            ax.add_patch(Circle((x, y), r, fill=False, edgecolor=colour, lw=1.0, zorder=5))
+            if math.isfinite(th):
+                tip = (x + 1.7 * r * math.cos(th), y + 1.7 * r * math.sin(th))
+                heading_segments.append(((x, y), tip))
+                heading_colours.append(colour)
+        for link in record.links:
+            child = cols_by_slot.get(link.slot)
+            if child is None or child[k] < 0:
+                continue
+            c = pose[k, child[k], 0:2]
+            for p in link.parents:
+                parent = cols_by_slot.get(p)
+                if parent is None or parent[k] < 0:
+                    continue
+                q = pose[k, parent[k], 0:2]
+                link_segments.append(((float(c[0]), float(c[1])), (float(q[0]), float(q[1]))))
+        # Desired slot centres relative to the leader at this tick.
+        lead_cols = cols_by_slot.get(0)
+        if lead_cols is not None and lead_cols[k] >= 0 and len(record.offsets) > 1:
+            lx, ly, lth = pose[k, lead_cols[k]]
+            rot = np.array([[math.cos(lth), -math.sin(lth)], [math.sin(lth), math.cos(lth)]])
+            for s, off in record.offsets.items():
+                if s == 0:
+                    continue
+                col = cols_by_slot.get(s)
+                colour = robot_colour(int(col[k])) if col is not None and col[k] >= 0 else "0.3"
+                dx, dy = rot @ (np.asarray(off, dtype=float) - origin)
+                ax.plot(lx + dx, ly + dy, marker="x", ms=5, mew=1.0, color=colour, alpha=0.8, zorder=6)
+        lead = cols_by_slot.get(0)
+        if lead is not None and lead[k] >= 0:
+            lx, ly = pose[k, lead[k], 0:2]
+            ax.annotate(
+                time_format.format(t[k] - t[0]) if t.size else "",
+                (lx, ly + 1.8 * r),
+                xytext=(0, 2),
+                textcoords="offset points",
+                ha="center",
+                va="bottom",
+                fontsize=7,
+                color="0.3",
+                zorder=8,
+            )
+    if link_segments:
+        ax.add_collection(LineCollection(link_segments, colors="0.25", linewidths=0.8, alpha=0.8, zorder=5))
+    if heading_segments:
+        ax.add_collection(LineCollection(heading_segments, colors=heading_colours, linewidths=1.4, zorder=6))
+
+
+def _distinct_snapshots(pose: FloatArray, ticks: list[int], r: float) -> list[int]:
+    """Drop snapshot ticks at which no robot has moved (by r / 2 or 10 deg) since the last one kept."""
+    kept: list[int] = []
+    for k in ticks:
+        if kept:
+            last = pose[kept[-1]]
+            moved = np.hypot(pose[k, :, 0] - last[:, 0], pose[k, :, 1] - last[:, 1])
+            turned = np.abs(wrap_array(pose[k, :, 2] - last[:, 2]))
+            change = (moved > 0.5 * r) | (turned > math.radians(10.0))
+            # NaN comparisons are False; a robot appearing or vanishing counts as a change.
+            change |= np.isfinite(pose[k, :, 0]) != np.isfinite(last[:, 0])
+            if not change.any():
+                continue
+        kept.append(k)
+    return kept
+
+
+def _all_slots(record: RunRecord) -> set[int]:
+    """Every slot index the record mentions (held, offset or in a link)."""
+    slots = {int(s) for s in np.unique(np.asarray(record.slot)) if s >= 0}
+    slots |= set(record.offsets)
+    for link in record.links:
+        slots.add(link.slot)
+        slots.update(link.parents)
+    slots.add(0)
+    return slots
+
+
+def _draw_tracking(ax_xy: Axes, ax_th: Axes | None, record: RunRecord) -> None:
+    """Panel 2: the leader's tracking errors against its reference."""
+    t = np.asarray(record.t, dtype=float)
+    ref = np.asarray(record.reference, dtype=float)
+    has_ref = ref.size > 0 and np.isfinite(ref[:, 0:3]).all(axis=1).any()
+    if not has_ref:
+        _text_panel(ax_xy, "Leader tracking error", "no reference (static leader)")
+        if ax_th is not None:
+            ax_th.set_visible(False)
+        return
+    err = tracking_errors(record)
+    ax_xy.axhline(0.0, color="0.3", lw=0.7)
+    ax_xy.plot(t, err[:, 0], color="#1f77b4", lw=1.3, label="$e_x$")
+    ax_xy.plot(t, err[:, 1], color="#d62728", lw=1.3, label="$e_y$")
+    _time_axis(ax_xy, t, "Leader position error (reference − leader)", "position error (m)", xlabel=False)
+    ax_xy.legend(fontsize=LEGEND_SIZE, loc="best", ncol=2)
+    if ax_th is not None:
+        ax_th.axhline(0.0, color="0.3", lw=0.7)
+        ax_th.plot(t, np.degrees(err[:, 2]), color="#9467bd", lw=1.3, label=r"$e_\theta$")
+        _time_axis(ax_th, t, "Leader heading error", r"$e_\theta$ (deg)")
+        ax_th.legend(fontsize=LEGEND_SIZE, loc="best")
+
+
+def _link_label(record: RunRecord, link: LinkInfo, name: str, parent: int) -> str:
+    """'R2: l to S0' with the robot that held the link's slot the longest."""
+    col = majority_column(slot_columns(record.slot, link.slot))
+    who = f"R{record.robot_ids[col]}" if col >= 0 else f"S{link.slot}"
+    return f"{who}: {name} to S{parent}"
+
+
+def _draw_links(ax_l: Axes, ax_psi: Axes | None, record: RunRecord) -> None:
+    """Panel 3: each link's measured outputs with its desired values dashed in the same colour."""
+    t = np.asarray(record.t, dtype=float)
+    dist_handles: list[Any] = []
+    psi_handles: list[Any] = []
+    for link in record.links:
+        col = majority_column(slot_columns(record.slot, link.slot))
+        colour = robot_colour(col if col >= 0 else link.slot)
+        try:
+            first, second = link_outputs(record, link)
+        except (ValueError, IndexError) as exc:
+            logger.warning("skipping link %s in the report: %s", link, exc)
+            continue
+        ax_l.plot(t, first, color=colour, lw=1.4)
+        ax_l.axhline(link.desired[0], color=colour, ls="--", lw=1.0)
+        name = "l" if link.kind == "lpsi" else "$l_{ik}$"
+        dist_handles.append(
+            Line2D([], [], color=colour, lw=1.4, label=_link_label(record, link, name, link.parents[0]))
+        )
+        if link.kind == "lpsi":
+            if ax_psi is not None:
+                # Shown as psi_d + wrap(psi - psi_d) so a bearing near +-180 deg does not jump.
+                psi_d = float(link.desired[1])
+                ax_psi.plot(t, np.degrees(psi_d + wrap_array(second - psi_d)), color=colour, lw=1.4)
+                ax_psi.axhline(math.degrees(psi_d), color=colour, ls="--", lw=1.0)
+                psi_handles.append(
+                    Line2D(
+                        [], [], color=colour, lw=1.4, label=_link_label(record, link, "ψ", link.parents[0])
+                    )
+                )
+        else:
+            light = _lighten(colour)
+            ax_l.plot(t, second, color=light, lw=1.4)
+            ax_l.axhline(link.desired[1], color=light, ls="--", lw=1.0)
+            dist_handles.append(
+                Line2D(
+                    [], [], color=light, lw=1.4, label=_link_label(record, link, "$l_{jk}$", link.parents[1])
+                )
+            )
+    desired = Line2D([], [], color="0.3", ls="--", lw=1.0, label="desired")
+    _time_axis(ax_l, t, "Formation link distances |P − C|", "distance (m)", xlabel=False)
+    ax_l.legend(
+        handles=[*dist_handles, desired],
+        fontsize=LEGEND_SIZE,
+        loc="best",
+        ncol=2 if len(dist_handles) > 3 else 1,
+    )
+    if ax_psi is not None:
+        _time_axis(ax_psi, t, "Formation link bearings", "ψ (deg)")
+        ax_psi.legend(handles=[*psi_handles, desired], fontsize=LEGEND_SIZE, loc="best")
+
+
+def _draw_goal_distance(ax: Axes, record: RunRecord) -> None:
+    """Panel 3 for a single robot: the leader's distance to the goal, or a note."""
+    if record.goal is None:
+        _text_panel(ax, "Formation", "no formation links (single robot, no goal)")
+        return
+    t = np.asarray(record.t, dtype=float)
+    lead = leader_pose(record)
+    dist = np.hypot(lead[:, 0] - record.goal[0], lead[:, 1] - record.goal[1])
+    ax.plot(t, dist, color=robot_colour(max(majority_column(slot_columns(record.slot, 0)), 0)), lw=1.4)
+    ax.axhline(0.0, color="0.3", lw=0.7)
+    _time_axis(ax, t, "Leader distance to goal (no formation links)", "distance (m)")
+
+
+def _draw_modes(ax: Axes, record: RunRecord) -> None:
+    """Panel 4a: per-robot bands coloured by mode."""
+    t = np.asarray(record.t, dtype=float)
+    mode = np.clip(np.asarray(record.mode, dtype=np.int64), 0, len(MODES) - 1)  # (K, N)
+    n_robots = mode.shape[1]
+    cmap = ListedColormap([MODE_COLOURS.get(m, "#cccccc") for m in MODES])
+    norm = BoundaryNorm(np.arange(len(MODES) + 1) - 0.5, len(MODES))
+    x_edges = time_edges(t, record.control_period_s)
+    y_edges = np.arange(n_robots + 1) - 0.5
+    if n_robots:
+        ax.pcolormesh(x_edges, y_edges, mode.T, cmap=cmap, norm=norm, shading="flat", edgecolors="none")
+        for y in y_edges[1:-1]:
+            ax.axhline(y, color="white", lw=2.0)
+    ax.set_yticks(np.arange(n_robots))
+    ax.set_yticklabels([f"R{rid}" for rid in record.robot_ids])
+    for n, label in enumerate(ax.get_yticklabels()):
+        label.set_color(robot_colour(n))
+        label.set_fontweight("bold")
+    ax.set_ylim(n_robots - 0.5, -0.5)
+    ax.set_xlabel("t (s)")
+    ax.set_xlim(float(x_edges[0]), float(x_edges[-1]))
+    ax.tick_params(labelsize=8)
+    used = [MODES[i] for i in np.unique(mode)]
+    ax.legend(
+        handles=[Patch(facecolor=MODE_COLOURS.get(m, "#cccccc"), edgecolor="0.5", label=m) for m in used],
+        loc="lower center",
+        bbox_to_anchor=(0.5, 1.0),
+        ncol=min(len(used), 5),
+        fontsize=LEGEND_SIZE,
+        frameon=False,
+        handlelength=1.2,
+        columnspacing=1.0,
+        borderaxespad=0.2,
+    )
+    ax.set_title("Mode timeline", fontsize=PANEL_TITLE_SIZE, loc="left", pad=14 if len(used) <= 5 else 26)
+
+
+def _draw_clearance(ax: Axes, record: RunRecord) -> None:
+    """Panel 4b: min obstacle clearance per robot, zero = on the safety circle."""
+    clearance = obstacle_clearance(record)
+    if clearance is None:
+        _text_panel(ax, "Obstacle clearance", "no obstacles")
+        return
+    t = np.asarray(record.t, dtype=float)
+    for n, rid in enumerate(record.robot_ids):
+        ax.plot(t, clearance[:, n], color=robot_colour(n), lw=1.3, label=f"R{rid}")
+    ax.axhline(0.0, color=SAFETY_COLOUR, ls="--", lw=1.0, label="safety limit")
+    _time_axis(ax, t, r"Obstacle clearance  $|C-Q| - (\delta + r_r)$", "clearance (m)")
+    ax.legend(fontsize=LEGEND_SIZE, loc="best", ncol=2 if len(record.robot_ids) > 3 else 1)
+
+
+def _draw_separation(ax: Axes, record: RunRecord) -> None:
+    """Panel 4c: distance to the nearest other robot, with the body-contact distance."""
+    near = nearest_neighbour_distance(record)
+    if near is None:
+        _text_panel(ax, "Inter-robot separation", "single robot")
+        return
+    t = np.asarray(record.t, dtype=float)
+    for n, rid in enumerate(record.robot_ids):
+        ax.plot(t, near[:, n], color=robot_colour(n), lw=1.3, label=f"R{rid}")
+    ax.axhline(2.0 * record.body_radius_m, color="black", ls="--", lw=1.0, label="contact (2 r)")
+    ax.set_ylim(bottom=0.0)
+    _time_axis(ax, t, "Distance to the nearest other robot", "distance (m)")
+    ax.legend(fontsize=LEGEND_SIZE, loc="best", ncol=2 if len(record.robot_ids) > 3 else 1)
+
+
+def _draw_metrics(ax: Axes, record: RunRecord, metrics: Mapping[str, object]) -> None:
+    """Panel 5: the key metrics as a monospace text box."""
+    ax.axis("off")
+    ax.set_title("Key metrics", fontsize=PANEL_TITLE_SIZE, loc="left")
+    ax.text(
+        0.01,
+        0.93,
+        metrics_text(record, metrics),
+        transform=ax.transAxes,
+        ha="left",
+        va="top",
+        family="monospace",
+        fontsize=9.5,
+        bbox={"boxstyle": "round,pad=0.6", "facecolor": "#f7f7f7", "edgecolor": "0.75"},
+    )
+
+
+# --------------------------------------------------------------------------------------------------------
+# Public entry point
+# --------------------------------------------------------------------------------------------------------
+
+
+def floor_extent(record: RunRecord) -> tuple[float, float]:
+    """Width and height (m) of everything the trajectory panel draws, at least a few body radii each."""
+    xs: list[FloatArray] = []
+    ys: list[FloatArray] = []
+    xy = _trajectory_series(record)[:, :, 0:2].reshape(-1, 2)
+    xs.append(xy[:, 0])
+    ys.append(xy[:, 1])
+    for o in record.obstacles:
+        r = max(o.cycle_radius_m, o.safety_radius_m, o.radius_m)
+        xs.append(np.array([o.x - r, o.x + r]))
+        ys.append(np.array([o.y - r, o.y + r]))
+    for cx, cy, r in record.cycles:
+        xs.append(np.array([cx - r, cx + r]))
+        ys.append(np.array([cy - r, cy + r]))
+    if record.goal is not None:
+        xs.append(np.array([record.goal[0]]))
+        ys.append(np.array([record.goal[1]]))
+    if record.path is not None and np.size(record.path) >= 2:
+        path = np.asarray(record.path, dtype=float).reshape(-1, 2)
+        xs.append(path[:, 0])
+        ys.append(path[:, 1])
+    x = np.concatenate(xs)
+    y = np.concatenate(ys)
+    x = x[np.isfinite(x)]
+    y = y[np.isfinite(y)]
+    floor = 6.0 * max(float(record.body_radius_m), 0.01)
+    width = float(np.ptp(x)) if x.size else 0.0
+    height = float(np.ptp(y)) if y.size else 0.0
+    return max(width, floor), max(height, floor)
+
+
+WIDE_LAYOUT_ASPECT = 1.7
+"""Floor extents wider than this (width / height) get the trajectory panel across the top of the page."""
+
+
+def build_figure(record: RunRecord, metrics: Mapping[str, object]) -> Figure:
+    """Lay out every panel of the report on a fresh Figure (not yet saved).
+
+    Tall or square runs get the trajectory panel as the left column, with the time series in two columns
+    on the right; wide runs (a long straight pass) get it across the top with the time series below.
+    """
+    fig = Figure(figsize=FIGSIZE_IN, dpi=DPI, layout="constrained")
+    pose = np.asarray(record.pose, dtype=float)
+    leader_col = majority_column(slot_columns(record.slot, 0)) if pose.shape[0] else -1
+    width, height = floor_extent(record)
+    wide = width / height > WIDE_LAYOUT_ASPECT
+
+    ref = np.asarray(record.reference, dtype=float)
+    has_ref = bool(ref.size > 0 and np.isfinite(ref[:, 0:3]).all(axis=1).any())
+    has_psi = any(link.kind == "lpsi" for link in record.links)
+
+    # (tracking xy, tracking theta, link distances, link bearings, modes, clearance, separation, metrics)
+    cells: dict[str, SubplotSpec]
+    if wide:
+        gs: GridSpec = fig.add_gridspec(3, 4, height_ratios=[1.45, 1.0, 1.0])
+        traj = gs[0, :]
+        cells = {
+            "track": gs[1, 0] if has_ref else gs[1, 0:2],
+            "theta": gs[1, 1],
+            "links": gs[1, 2] if has_psi else gs[1, 2:4],
+            "psi": gs[1, 3],
+            "modes": gs[2, 0],
+            "clearance": gs[2, 1],
+            "separation": gs[2, 2],
+            "metrics": gs[2, 3],
+        }
+    else:
+        gs = fig.add_gridspec(4, 3, width_ratios=[1.55, 1.0, 1.0])
+        traj = gs[:, 0]
+        cells = {
+            "track": gs[0, 1] if has_ref else gs[0:2, 1],
+            "theta": gs[1, 1],
+            "links": gs[2, 1] if has_psi else gs[2:4, 1],
+            "psi": gs[3, 1],
+            "modes": gs[0, 2],
+            "clearance": gs[1, 2],
+            "separation": gs[2, 2],
+            "metrics": gs[3, 2],
+        }
+
+    _draw_trajectories(fig.add_subplot(traj), record, leader_col, wide=wide)
+    _draw_tracking(
+        fig.add_subplot(cells["track"]), fig.add_subplot(cells["theta"]) if has_ref else None, record
+    )
+    if record.links:
+        _draw_links(
+            fig.add_subplot(cells["links"]), fig.add_subplot(cells["psi"]) if has_psi else None, record
+        )
+    else:
+        _draw_goal_distance(fig.add_subplot(cells["links"]), record)
+    _draw_modes(fig.add_subplot(cells["modes"]), record)
+    _draw_clearance(fig.add_subplot(cells["clearance"]), record)
+    _draw_separation(fig.add_subplot(cells["separation"]), record)
+    _draw_metrics(fig.add_subplot(cells["metrics"]), record, metrics)
+
+    fig.suptitle(record.scenario, fontsize=15, fontweight="bold")
+    return fig
+
+
+def write_report(record: RunRecord, metrics: dict[str, Any], path: str | pathlib.Path) -> None:
+    """Render the one-page report of `record` with `metrics` and save it as a PNG at `path`.
+
+    `metrics` maps names to scalars (or None); names ending in ``_m`` are shown in millimetres.
+    The parent directory is created if needed.
+    """
+    out = pathlib.Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig = build_figure(record, metrics)
+    fig.savefig(out, dpi=DPI, format="png", facecolor="white")
+    logger.info("report written to %s", out)
+
+
+__all__: Sequence[str] = ["build_figure", "write_report"]

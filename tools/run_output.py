@@ -1,0 +1,43 @@
+"""Writing a run folder: metrics.json, details.json, trajectory.csv and report.png."""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+from shared.metrics import compute_metrics
+from shared.record import MODES, RunRecord
+
+log = logging.getLogger(__name__)
+
+
+def write_trajectory(record: RunRecord, path: Path) -> None:
+    """trajectory.csv: one row per tick and robot with the true pose and the applied command."""
+    with path.open("w", newline="", encoding="utf-8") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["t", "id", "x", "y", "theta", "v", "omega", "mode"])
+        for k, t in enumerate(record.t):
+            for col, rid in enumerate(record.robot_ids):
+                x, y, th = record.pose[k, col]
+                v, w = record.command[k, col]
+                writer.writerow(
+                    [f"{t:.4f}", rid, f"{x:.6f}", f"{y:.6f}", f"{th:.6f}", f"{v:.6f}", f"{w:.6f}",
+                     MODES[record.mode[k, col]]]
+                )
+
+
+def write_run(record: RunRecord, out_dir: Path, report: bool = True) -> dict[str, Any]:
+    """Write the run folder and return the metrics."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    metrics, details = compute_metrics(record)
+    (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n", encoding="utf-8")
+    (out_dir / "details.json").write_text(json.dumps(details, indent=2) + "\n", encoding="utf-8")
+    write_trajectory(record, out_dir / "trajectory.csv")
+    if report:
+        from tools.report import write_report
+
+        write_report(record, metrics, out_dir / "report.png")
+    return metrics

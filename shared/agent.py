@@ -191,8 +191,10 @@ def _robot_constraints(
     limit = min_distance + safety.robot_activation_m
     out = []
     others = view.nearby if view.nearby is not None else view.estimates.keys()
+    if in_formation:
+        others = [o for o in others if o not in roles.slot_of]
     for other_id in others:
-        if other_id == view.robot_id or (in_formation and other_id in roles.slot_of):
+        if other_id == view.robot_id:
             continue
         other = view.estimates.get(other_id)
         if other is None or abs(other.x - me.x) > limit or abs(other.y - me.y) > limit:
@@ -276,7 +278,6 @@ def _follower_step(
     memory: AgentMemory, view: AgentView, config: AgentConfig, me: Pose, roles: Roles, slot: int
 ) -> AgentOutput:
     common = {"role": "follower", "leader_id": roles.leader, "slot": slot}
-    memory = replace(memory, was_leader=False, mission_seq=view.mission.seq)
     link = memory.links[slot - 1]
     parent_ids = [roles.robot_in[p] for p in link.parents]
     parents = [view.estimates.get(pid) for pid in parent_ids]
@@ -304,15 +305,19 @@ def _follower_step(
             px, py = me.off_axis_point(d)
             tx, ty = cx + d * math.cos(leader.theta), cy + d * math.sin(leader.theta)
             docked = math.hypot(tx - px, ty - py) < DOCK_ENTER_M
-    memory = replace(memory, docking=docked, dock_hold=memory.dock_hold and docked)
-
+    hold = False
     if docked:
         gap, turn = math.hypot(cx - me.x, cy - me.y), abs(wrap(leader.theta - me.theta))
         if memory.dock_hold:
             hold = gap < DOCK_RESUME_M and turn < DOCK_RESUME_RAD
         else:
             hold = gap < DOCK_HOLD_M and turn < DOCK_HOLD_RAD
-        memory = replace(memory, dock_hold=hold)
+    if (memory.was_leader, memory.mission_seq, memory.docking, memory.dock_hold) != (
+        False, view.mission.seq, docked, hold
+    ):
+        memory = replace(memory, was_leader=False, mission_seq=view.mission.seq, docking=docked, dock_hold=hold)
+
+    if docked:
         v, omega = (0.0, 0.0) if hold else docking(me, cx, cy, leader.theta, gains)
         pdx, pdy = unicycle_to_point(v, omega, me.theta, d)
         mode = "docking"

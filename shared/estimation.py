@@ -264,3 +264,116 @@ def make_estimator(kind: str, params: EstimatorParams | None = None) -> PoseEsti
     if kind == "none":
         return RawPose(params)
     raise ValueError(f"unknown estimator {kind!r}; choose one of {', '.join(ESTIMATORS)}")
+
+
+# ---------------------------------------------------------------------------------------------------
+# Banks: one estimator per robot, updated together (the lockstep simulator's view of the camera)
+
+
+class EstimatorBank:
+    """Per-robot estimators behind one array interface: poses in, poses out, rows in robot order."""
+
+    def __init__(self, kind: str, count: int, params: EstimatorParams | None = None) -> None:
+        self.filters = [make_estimator(kind, params) for _ in range(count)]
+
+    def update(self, z: np.ndarray, t: float) -> None:
+        for f, row in zip(self.filters, z.tolist(), strict=True):
+            f.update(Pose(row[0], row[1], row[2]), t)
+
+    def command(self, t: float, v: list[float], omega: list[float]) -> None:
+        for f, cv, cw in zip(self.filters, v, omega, strict=True):
+            f.command(t, cv, cw)
+
+    def estimate(self, t: float) -> list[Pose]:
+        return [f.estimate(t) for f in self.filters]  # type: ignore[misc]
+
+    @property
+    def rejected(self) -> list[int]:
+        return [f.rejected for f in self.filters]
+
+
+class BatchCommandEkf(_Base):
+    """`CommandEkf` for N robots at once: the same equations (S-4 prediction, Joseph-form update,
+    wrapped innovation, chi^2 gating, reset after repeated rejections) vectorised over robots with numpy.
+    The tests hold it equal to N filterpy filters; the simulator uses it because it costs one set of
+    array operations per tick instead of N."""
+
+    def __init__(self, count: int, params: EstimatorParams | None = None) -> None:
+        super().__init__(params or EstimatorParams())
+        p = self.params
+        self.count = count
+        self.x = np.zeros((count, 3))
+        self.P = np.zeros((count, 3, 3))
+        self.R = np.diag([p.position_sigma_m**2, p.position_sigma_m**2, p.heading_sigma_rad**2])
+        self.rejections = np.zeros(count, dtype=int)  # per robot (the base's `rejected` stays unused)
+        self._streak = np.zeros(count, dtype=int)
+
+    def _propagate(self, x: np.ndarray, P: np.ndarray | None, t0: float, t1: float) -> np.ndarray:
+        px, py, th = x[:, 0].copy(), x[:, 1].copy(), x[:, 2].copy()
+        for dt, v, omega in self._pieces(t0, t1):
+            v, omega = np.asarray(v, dtype=float), np.asarray(omega, dtype=float)
+            if P is not None:
+                c, s = np.cos(th), np.sin(th)
+                jac = np.zeros((self.count, 3, 3))
+                jac[:, 0, 0] = jac[:, 1, 1] = jac[:, 2, 2] = 1.0
+                jac[:, 0, 2] = -v * dt * s
+                jac[:, 1, 2] = v * dt * c
+                qv, qw = dt * self.params.speed_sigma_mps**2, dt * self.params.turn_sigma_rps**2
+                process = np.zeros((self.count, 3, 3))
+                process[:, 0, 0], process[:, 0, 1], process[:, 1, 1] = c * c * qv, c * s * qv, s * s * qv
+                process[:, 1, 0] = process[:, 0, 1]
+                process[:, 2, 2] = qw
+                P[:] = jac @ P @ jac.transpose(0, 2, 1) + process
+            turning = np.abs(omega) >= 1e-9
+            safe = np.where(turning, omega, 1.0)
+            th_next = th + omega * dt
+            radius = v / safe
+            straight_mid = th + 0.5 * omega * dt
+            px = np.where(turning, px + radius * (np.sin(th_next) - np.sin(th)), px + v * dt * np.cos(straight_mid))
+            py = np.where(turning, py - radius * (np.cos(th_next) - np.cos(th)), py + v * dt * np.sin(straight_mid))
+            th = (th_next + np.pi) % (2.0 * np.pi) - np.pi
+        return np.stack([px, py, th], axis=1)
+
+    def update(self, z: np.ndarray, t: float) -> None:
+        """Fuse one camera pose per robot (rows in robot order), all captured at time t."""
+        if self.time_s is None:
+            self.x = z.astype(float).copy()
+            self.P = np.broadcast_to(self.R, (self.count, 3, 3)).copy()
+            self.time_s = t
+            return
+        if t < self.time_s:
+            self.rejections += 1
+            return
+        self.x = self._propagate(self.x, self.P, self.time_s, t)
+        self.time_s = t
+        y = z - self.x
+        y[:, 2] = (y[:, 2] + np.pi) % (2.0 * np.pi) - np.pi
+        S = self.P + self.R
+        distance_sq = np.einsum("ni,ni->n", y, np.linalg.solve(S, y[:, :, None])[:, :, 0])
+        reset = self._streak >= RESET_AFTER_REJECTIONS
+        accept = ~reset & (distance_sq <= GATE_CHI2_3DOF)
+        K = self.P @ np.linalg.inv(S)
+        I_KH = np.eye(3) - K
+        P_new = I_KH @ self.P @ I_KH.transpose(0, 2, 1) + K @ self.R @ K.transpose(0, 2, 1)
+        x_new = self.x + (K @ y[:, :, None])[:, :, 0]
+        x_new[:, 2] = (x_new[:, 2] + np.pi) % (2.0 * np.pi) - np.pi
+        self.x = np.where(accept[:, None], x_new, np.where(reset[:, None], z, self.x))
+        self.P = np.where(accept[:, None, None], P_new, np.where(reset[:, None, None], self.R, self.P))
+        self.rejections += ~accept & ~reset
+        self._streak = np.where(accept | reset, 0, self._streak + 1)
+
+    def command(self, t: float, v: list[float], omega: list[float]) -> None:  # type: ignore[override]
+        self._commands.append((t, v, omega))  # type: ignore[arg-type]
+
+    def estimate(self, t: float) -> list[Pose]:
+        if self.time_s is None:
+            return []
+        x = self._propagate(self.x, None, self.time_s, t) if t > self.time_s else self.x
+        return [Pose(a, b, c) for a, b, c in x.tolist()]
+
+
+def make_bank(kind: str, count: int, params: EstimatorParams | None = None) -> EstimatorBank | BatchCommandEkf:
+    """The estimators of `count` robots: vectorised for the EKF, one object per robot otherwise."""
+    if kind == "ekf":
+        return BatchCommandEkf(count, params)
+    return EstimatorBank(kind, count, params)

@@ -12,6 +12,7 @@ hold of robot k are identical; one estimator per robot stands for all of them (O
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -19,15 +20,16 @@ import numpy as np
 from shared.agent import AgentMemory, AgentView, agent_step
 from shared.control.limit_cycle import build_cycles
 from shared.config import Scenario
-from shared.estimation import make_estimator
+from shared.estimation import make_bank
 from shared.formations import assign_roles
 from shared.geometry import Pose, body_to_wheels, unicycle_step, wheels_to_body
 from shared.record import MODE_INDEX, LinkInfo, ObstacleInfo, RunRecord
 
 log = logging.getLogger(__name__)
 
-NEARBY_M = 0.6
-"""Robots closer than this (centre to centre) are handed to an agent as collision candidates."""
+NEARBY_M = 0.45
+"""Robots closer than this along x and y are handed to an agent as collision candidates: beyond the
+barrier's reach (2 r_b + margin + activation band = 0.33 m) with room for one tick of motion."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -68,92 +70,90 @@ def run(scenario: Scenario, seed: int | None = None) -> RunRecord:
         else Plant()
         for rid in ids
     }
-    estimators = {rid: make_estimator(scenario.estimator, scenario.estimator_params) for rid in ids}
+    bank = make_bank(scenario.estimator, n, scenario.estimator_params)
     memories = {rid: AgentMemory() for rid in ids}
     commands: dict[int, tuple[float, float]] = {rid: (0.0, 0.0) for rid in ids}
     history: list[dict[int, Pose]] = []  # truth at past ticks, for latency
 
-    t_arr = np.empty(ticks)
-    pose_arr = np.empty((ticks, n, 3))
-    est_arr = np.full((ticks, n, 3), np.nan)
-    cmd_arr = np.zeros((ticks, n, 2))
-    sat_arr = np.zeros((ticks, n), dtype=bool)
-    mode_arr = np.zeros((ticks, n), dtype=np.int8)
-    slot_arr = np.full((ticks, n), -1, dtype=np.int16)
-    ref_arr = np.full((ticks, 5), np.nan)
-    fine_t = np.empty(ticks * substeps)
-    fine_pose = np.empty((ticks * substeps, n, 3))
+    nan_ref = (math.nan,) * 5
+    pose_rows: list[list[tuple[float, float, float]]] = []
+    est_rows: list[list[tuple[float, float, float]]] = []
+    cmd_rows: list[list[tuple[float, float]]] = []
+    flag_rows: list[list[tuple[bool, int, int]]] = []  # (saturated, mode, slot)
+    ref_rows: list[tuple[float, ...]] = []
+    fine_rows: list[list[tuple[float, float, float]]] = []
     noisy = opts.position_sigma_m > 0.0 or opts.heading_sigma_rad > 0.0
+    noise_scale = np.array([opts.position_sigma_m, opts.position_sigma_m, opts.heading_sigma_rad])
     roles = assign_roles(live, mission.formation)
     order = sorted(range(n), key=lambda col: roles.slot_of.get(ids[col], n + col))
+    wheel_base = params.wheel_base_m
 
     for k in range(ticks):
         t = k * period
-        t_arr[k] = t
         history.append(dict(truth))
         if len(history) > opts.latency_ticks + 1:
             history.pop(0)
         measured = history[0]
         stamp = t - (len(history) - 1) * period
+        z = np.array([(p.x, p.y, p.theta) for p in (measured[rid] for rid in ids)])
         if noisy:
-            noise = rng.normal(0.0, 1.0, size=(n, 3))
-        for col, rid in enumerate(ids):
-            z = measured[rid]
-            if noisy:
-                z = Pose(
-                    z.x + opts.position_sigma_m * noise[col, 0],
-                    z.y + opts.position_sigma_m * noise[col, 1],
-                    z.theta + opts.heading_sigma_rad * noise[col, 2],
-                )
-            estimators[rid].update(z, stamp)
-        estimates = {rid: est for rid in ids if (est := estimators[rid].estimate(t)) is not None}
-
-        xy = np.array([[estimates[rid].x, estimates[rid].y] for rid in ids])
-        close = (np.abs(xy[:, None, :] - xy[None, :, :]).max(axis=2) < NEARBY_M) if n > 1 else None
+            z += rng.normal(0.0, 1.0, size=(n, 3)) * noise_scale
+            z[:, 2] = (z[:, 2] + np.pi) % (2.0 * np.pi) - np.pi
+        bank.update(z, stamp)
+        believed = bank.estimate(t)
+        estimates = dict(zip(ids, believed, strict=True))
+        if n > 1:
+            xy = np.array([(p.x, p.y) for p in believed])
+            close = np.abs(xy[:, None, :] - xy[None, :, :]).max(axis=2) < NEARBY_M
+            nearby_of = [[ids[j] for j in np.flatnonzero(row)] for row in close]
+        else:
+            nearby_of = [[]]
 
         # Leader first, then the followers in slot order (parents before children, section 4.6): with
         # "current" feed-forward a follower sees the command its parents broadcast this tick.
         new_commands = dict(commands)
         seen = new_commands if opts.feedforward == "current" else commands
+        flags: list[tuple[bool, int, int]] = [(False, 0, -1)] * n
+        reference = nan_ref
         for col in order:
             rid = ids[col]
-            nearby = [ids[j] for j in np.flatnonzero(close[col])] if close is not None else ()
-            view = AgentView(rid, t, estimates, seen, scenario.obstacles, mission, live, nearby)
+            view = AgentView(rid, t, estimates, seen, scenario.obstacles, mission, live, nearby_of[col])
             out = agent_step(memories[rid], view, config)
             memories[rid] = out.memory
             new_commands[rid] = (out.v, out.omega)
-            est = estimates[rid]
-            est_arr[k, col] = (est.x, est.y, est.theta)
-            cmd_arr[k, col] = (out.v, out.omega)
-            sat_arr[k, col] = out.saturated
-            mode_arr[k, col] = MODE_INDEX[out.mode]
-            slot_arr[k, col] = out.slot
+            flags[col] = (out.saturated, MODE_INDEX[out.mode], out.slot)
             if out.reference is not None:
                 r = out.reference
-                ref_arr[k] = (r.x, r.y, r.theta, r.v, r.omega)
+                reference = (r.x, r.y, r.theta, r.v, r.omega)
         commands = new_commands
-        for rid, (v, omega) in commands.items():
-            estimators[rid].command(t, v, omega)
+        cmd_row = [commands[rid] for rid in ids]
+        bank.command(t, [c[0] for c in cmd_row], [c[1] for c in cmd_row])
+        pose_rows.append([(p.x, p.y, p.theta) for p in (truth[rid] for rid in ids)])
+        est_rows.append([(p.x, p.y, p.theta) for p in believed])
+        cmd_rows.append(cmd_row)
+        flag_rows.append(flags)
+        ref_rows.append(reference)
 
-        for col, rid in enumerate(ids):
-            pose_arr[k, col] = (truth[rid].x, truth[rid].y, truth[rid].theta)
         # Plant: the wheels get the command, scaled by the actuator mismatch, held over the period.
-        for col, rid in enumerate(ids):
-            v, omega = commands[rid]
-            left, right = body_to_wheels(v, omega, params.wheel_base_m)
+        sub: list[list[tuple[float, float, float]]] = [[] for _ in range(substeps)]
+        for rid, (v, omega) in zip(ids, cmd_row, strict=True):
             plant = plants[rid]
+            left, right = body_to_wheels(v, omega, wheel_base)
             left, right = left * plant.left_gain, right * plant.right_gain
             if opts.wheel_noise_mps > 0.0:
                 left += rng.normal(0.0, opts.wheel_noise_mps)
                 right += rng.normal(0.0, opts.wheel_noise_mps)
-            v_true, omega_true = wheels_to_body(left, right, params.wheel_base_m)
-            x, y, th = truth[rid].x, truth[rid].y, truth[rid].theta
-            for s in range(substeps):
+            v_true, omega_true = wheels_to_body(left, right, wheel_base)
+            pose = truth[rid]
+            x, y, th = pose.x, pose.y, pose.theta
+            for step in sub:
                 x, y, th = unicycle_step(x, y, th, v_true, omega_true, h)
-                fine_pose[k * substeps + s, col] = (x, y, th)
+                step.append((x, y, th))
             truth[rid] = Pose(x, y, th)
-        fine_t[k * substeps : (k + 1) * substeps] = t + h * np.arange(1, substeps + 1)
+        fine_rows.extend(sub)
 
+    flags_arr = np.array(flag_rows, dtype=float).reshape(ticks, n, 3)
+    t_arr = np.arange(ticks) * period
     occupied = n
     formation = mission.formation
     radius = formation.radius_m(occupied) if config.inflate_cycles else 0.0
@@ -163,15 +163,15 @@ def run(scenario: Scenario, seed: int | None = None) -> RunRecord:
         robot_ids=list(ids),
         control_period_s=period,
         t=t_arr,
-        pose=pose_arr,
-        estimate=est_arr,
-        command=cmd_arr,
-        saturated=sat_arr,
-        mode=mode_arr,
-        slot=slot_arr,
-        reference=ref_arr,
-        fine_t=fine_t,
-        fine_pose=fine_pose,
+        pose=np.array(pose_rows).reshape(ticks, n, 3),
+        estimate=np.array(est_rows).reshape(ticks, n, 3),
+        command=np.array(cmd_rows).reshape(ticks, n, 2),
+        saturated=flags_arr[:, :, 0].astype(bool),
+        mode=flags_arr[:, :, 1].astype(np.int8),
+        slot=flags_arr[:, :, 2].astype(np.int16),
+        reference=np.array(ref_rows).reshape(ticks, 5),
+        fine_t=(np.arange(ticks * substeps) + 1) * h,
+        fine_pose=np.array(fine_rows).reshape(ticks * substeps, n, 3),
         offsets={s: formation.offsets[s] for s in range(min(occupied, formation.size))},
         links=[LinkInfo(link.slot, link.kind, link.parents, link.desired) for link in formation.links(occupied, params.off_axis_m)],
         obstacles=[

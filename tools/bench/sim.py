@@ -1,0 +1,48 @@
+"""`swarm bench sim`: lockstep-simulator speed for several swarm sizes, on one core.
+
+Each size flies a triangle formation past one obstacle to a goal at 30 Hz with 5 mm / 1 deg pose noise
+and the command-driven EKF (what a live peer runs).  The baseline in the same run is the same scenario
+with raw poses (no filter), which isolates the estimator's share of the cost.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from shared.config import Scenario, parse_scenario
+from tools.sim import run
+
+
+def bench_scenario(robots: int, seconds: float, estimator: str) -> Scenario:
+    data: dict[str, Any] = {
+        "name": f"bench_{robots}",
+        "robots": [{"id": 1, "x": 0.0, "y": 0.0, "theta_deg": 0.0}] + [{"id": i} for i in range(2, robots + 1)],
+        "formation": {"shape": "triangle", "spacing_m": 0.4, "start_in_formation": True},
+        "mission": {"goal": [30.0, 0.0], "cruise_speed_mps": 0.1},
+        "obstacles": [{"x": 1.5, "y": 0.6, "radius_m": 0.2, "safety_radius_m": 0.3, "robot_radius_m": 0.1}],
+        "control": {"estimator": estimator},
+        "sim": {"duration_s": seconds, "noise": {"position_sigma_m": 0.005, "heading_sigma_deg": 1.0}},
+    }
+    return parse_scenario(data, f"<bench {robots} robots>")
+
+
+def measure(robots: int, seconds: float, estimator: str) -> tuple[float, float]:
+    """(control ticks per wall second, real-time factor), timed on this process's CPU clock."""
+    scenario = bench_scenario(robots, seconds, estimator)
+    started = time.process_time()
+    record = run(scenario)
+    elapsed = time.process_time() - started
+    return len(record.t) / elapsed, seconds / elapsed
+
+
+def main(sizes: list[int], seconds: float) -> int:
+    print(f"lockstep simulator, 30 Hz control, 3 plant sub-steps, {seconds:g} simulated s per size, one core")
+    print(f"{'robots':>6} {'estimator':>9} {'ticks/s':>9} {'robot-steps/s':>14} {'x real time':>12} {'us/robot-step':>14}")
+    for n in sizes:
+        for estimator in ("ekf", "none"):
+            ticks_per_s, factor = measure(n, seconds, estimator)
+            per_robot_us = 1e6 / (ticks_per_s * n)
+            print(f"{n:6d} {estimator:>9} {ticks_per_s:9.0f} {ticks_per_s * n:14.0f} {factor:12.1f} {per_robot_us:14.1f}")
+    print("targets: >= 200x real time for 3 robots, >= 10x for 100 robots (ekf rows)")
+    return 0

@@ -25,7 +25,13 @@ from shared.control.formation import (
     unicycle_to_point,
 )
 from shared.control.limit_cycle import Cycle, Obstacle, build_cycles
-from shared.control.safety import HalfPlane, SafetyParams, filter_velocity, obstacle_constraint, robot_constraint
+from shared.control.safety import (
+    HalfPlane,
+    SafetyParams,
+    filter_velocity,
+    obstacle_constraint,
+    robot_constraint,
+)
 from shared.control.tracking import (
     GoalReferenceParams,
     GoalReferenceState,
@@ -173,7 +179,9 @@ def _obstacle_constraints(me: Pose, obstacles: tuple[Obstacle, ...], config: Age
     px, py = me.off_axis_point(d)
     out = []
     for ob in obstacles:
-        keep_out = max(ob.safety_radius_m, ob.radius_m) + ob.robot_radius_m + d + config.safety.obstacle_margin_m
+        keep_out = (
+            max(ob.safety_radius_m, ob.radius_m) + ob.robot_radius_m + d + config.safety.obstacle_margin_m
+        )
         c = obstacle_constraint(px, py, ob.x, ob.y, keep_out, config.safety.alpha)
         if c is not None:
             out.append(c)
@@ -215,7 +223,8 @@ def _holds_link(link: Link, parents: list[Pose], me: Pose, d: float) -> bool:
         return abs(length - link.desired[0]) < FORMED_M and abs(wrap(psi - link.desired[1])) < FORMED_RAD
     px, py = me.off_axis_point(d)
     return all(
-        abs(math.hypot(px - p.x, py - p.y) - want) < FORMED_M for p, want in zip(parents, link.desired, strict=True)
+        abs(math.hypot(px - p.x, py - p.y) - want) < FORMED_M
+        for p, want in zip(parents, link.desired, strict=True)
     )
 
 
@@ -239,11 +248,15 @@ def agent_step(memory: AgentMemory, view: AgentView, config: AgentConfig) -> Age
     return _follower_step(memory, view, config, me, roles, slot)
 
 
-def _leader_step(memory: AgentMemory, view: AgentView, config: AgentConfig, me: Pose, roles: Roles) -> AgentOutput:
+def _leader_step(
+    memory: AgentMemory, view: AgentView, config: AgentConfig, me: Pose, roles: Roles
+) -> AgentOutput:
     mission = view.mission
     common = {"role": "leader", "leader_id": roles.leader, "slot": 0}
     fresh = memory.mission_seq != mission.seq or not memory.was_leader
-    memory = replace(memory, mission_seq=mission.seq, was_leader=True, docking=False, parked=memory.parked and not fresh)
+    memory = replace(
+        memory, mission_seq=mission.seq, was_leader=True, docking=False, parked=memory.parked and not fresh
+    )
 
     if mission.path is not None:
         ref = mission.path.at(view.t - mission.start_time_s)
@@ -252,12 +265,18 @@ def _leader_step(memory: AgentMemory, view: AgentView, config: AgentConfig, me: 
         radius = mission.formation.radius_m(len(roles.slot_of)) if config.inflate_cycles else 0.0
         key = (view.obstacles, radius, mission.goal)
         if memory.cycles_key != key:
-            memory = replace(memory, cycles_key=key, cycles=build_cycles(view.obstacles, radius, mission.goal))
+            memory = replace(
+                memory, cycles_key=key, cycles=build_cycles(view.obstacles, radius, mission.goal)
+            )
         state = memory.reference
         if fresh or state is None:
             state = GoalReferenceState(me.x, me.y, me.theta)
-        params = GoalReferenceParams(mission.cruise_speed_mps, config.deceleration_mps2, config.scale_free_field)
-        ref, state, mode = goal_reference_step(state, mission.route, memory.cycles, params, config.control_period_s)
+        params = GoalReferenceParams(
+            mission.cruise_speed_mps, config.deceleration_mps2, config.scale_free_field
+        )
+        ref, state, mode = goal_reference_step(
+            state, mission.route, memory.cycles, params, config.control_period_s
+        )
         memory = replace(memory, reference=state)
     else:
         return _stop(memory, "hold", "", **common)
@@ -313,9 +332,14 @@ def _follower_step(
         else:
             hold = gap < DOCK_HOLD_M and turn < DOCK_HOLD_RAD
     if (memory.was_leader, memory.mission_seq, memory.docking, memory.dock_hold) != (
-        False, view.mission.seq, docked, hold
+        False,
+        view.mission.seq,
+        docked,
+        hold,
     ):
-        memory = replace(memory, was_leader=False, mission_seq=view.mission.seq, docking=docked, dock_hold=hold)
+        memory = replace(
+            memory, was_leader=False, mission_seq=view.mission.seq, docking=docked, dock_hold=hold
+        )
 
     if docked:
         v, omega = (0.0, 0.0) if hold else docking(me, cx, cy, leader.theta, gains)

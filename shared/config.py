@@ -49,7 +49,9 @@ class SimOptions:
     latency_ticks: int = 0
     wheel_gain_sigma: float = 0.0
     wheel_noise_mps: float = 0.0
-    feedforward: str = "current"  # "current": parents' command of this tick (tree order); "previous": last tick's
+    feedforward: str = (
+        "current"  # "current": parents' command of this tick (tree order); "previous": last tick's
+    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -75,7 +77,9 @@ class _Table:
 
     def __init__(self, data: Any, path: str, source: str) -> None:
         if not isinstance(data, dict):
-            raise ConfigError(source, path, f"must be a table, got {type(data).__name__}", "write it as [" + path + "]")
+            raise ConfigError(
+                source, path, f"must be a table, got {type(data).__name__}", "write it as [" + path + "]"
+            )
         self.data, self.path, self.source = data, path, source
         self.used: set[str] = set()
 
@@ -92,8 +96,15 @@ class _Table:
         self.used.add(name)
         return self.data.get(name)
 
-    def number(self, name: str, default: float | None = None, *, low: float | None = None,
-               high: float | None = None, positive: bool = False) -> float:
+    def number(
+        self,
+        name: str,
+        default: float | None = None,
+        *,
+        low: float | None = None,
+        high: float | None = None,
+        positive: bool = False,
+    ) -> float:
         value = self.raw(name)
         if value is None:
             if default is None:
@@ -101,7 +112,9 @@ class _Table:
             return default
         return self._check_number(name, value, low, high, positive)
 
-    def _check_number(self, name: str, value: Any, low: float | None, high: float | None, positive: bool) -> float:
+    def _check_number(
+        self, name: str, value: Any, low: float | None, high: float | None, positive: bool
+    ) -> float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise self.error(name, f"must be a number, got {value!r}", "write a number such as 0.1")
         value = float(value)
@@ -152,8 +165,12 @@ class _Table:
     def point(self, name: str, value: Any | None = None) -> tuple[float, float]:
         value = self.raw(name) if value is None else value
         if not (isinstance(value, list) and len(value) == 2):
-            raise self.error(name, f"must be a point [x, y] in metres, got {value!r}", "write e.g. [1.0, 2.0]")
-        return self._check_number(name, value[0], None, None, False), self._check_number(name, value[1], None, None, False)
+            raise self.error(
+                name, f"must be a point [x, y] in metres, got {value!r}", "write e.g. [1.0, 2.0]"
+            )
+        return self._check_number(name, value[0], None, None, False), self._check_number(
+            name, value[1], None, None, False
+        )
 
     def table(self, name: str) -> _Table:
         value = self.raw(name)
@@ -202,23 +219,31 @@ def _formation(t: _Table, count: int, robot: RobotParams) -> tuple[Formation, bo
     start_in_formation = t.boolean("start_in_formation", False)
     given = [k for k in ("shape", "paper", "offsets") if t.has(k)]
     if len(given) > 1:
-        raise t.error(given[1], f"conflicts with {t.key(given[0])}", "give exactly one of shape, paper, offsets")
+        raise t.error(
+            given[1], f"conflicts with {t.key(given[0])}", "give exactly one of shape, paper, offsets"
+        )
     min_spacing = 2.0 * robot.body_radius_m
     d = robot.off_axis_m
     try:
         if t.has("paper"):
             value = t.raw("paper")
             if not (isinstance(value, list) and len(value) == 4):
-                raise t.error("paper", f"must be [l12_m, psi12_deg, l13_m, l23_m], got {value!r}", "give four numbers")
+                raise t.error(
+                    "paper", f"must be [l12_m, psi12_deg, l13_m, l23_m], got {value!r}", "give four numbers"
+                )
             l12, psi12, l13, l23 = (t._check_number("paper", v, None, None, False) for v in value)
             for label, length in (("l12", l12), ("l13", l13), ("l23", l23)):
                 if length <= 0.0:
-                    raise t.error("paper", f"{label} must be > 0, got {length:g}", "use positive link lengths")
+                    raise t.error(
+                        "paper", f"{label} must be > 0, got {length:g}", "use positive link lengths"
+                    )
             formation = from_paper(l12, math.radians(psi12), l13, l23, d, min_spacing)
         elif t.has("offsets"):
             value = t.raw("offsets")
             if not isinstance(value, list) or not value:
-                raise t.error("offsets", "must be a list of [x, y] slot offsets", "write e.g. [[0, 0], [-0.4, 0]]")
+                raise t.error(
+                    "offsets", "must be a list of [x, y] slot offsets", "write e.g. [[0, 0], [-0.4, 0]]"
+                )
             offsets = [t.point("offsets", v) for v in value]
             parents = t.raw("parents")
             formation = from_offsets("custom", offsets, parents, min_spacing, d)
@@ -227,17 +252,24 @@ def _formation(t: _Table, count: int, robot: RobotParams) -> tuple[Formation, bo
             spacing = t.number("spacing_m", 0.4, positive=True)
             formation = builtin(shape, max(count, 1), spacing)
             if spacing < min_spacing:
-                raise t.error("spacing_m", f"{spacing:g} m is less than two robot bodies ({min_spacing:g} m)",
-                              "spread the formation")
+                raise t.error(
+                    "spacing_m",
+                    f"{spacing:g} m is less than two robot bodies ({min_spacing:g} m)",
+                    "spread the formation",
+                )
         links = t.text("links", "default", ("default", "star", "chain"))
         if links == "star":
             formation = Formation(formation.name, formation.offsets, ((),) + ((0,),) * (formation.size - 1))
         elif links == "chain":
-            formation = Formation(formation.name, formation.offsets, ((),) + tuple((j - 1,) for j in range(1, formation.size)))
+            formation = Formation(
+                formation.name, formation.offsets, ((),) + tuple((j - 1,) for j in range(1, formation.size))
+            )
     except FormationError as exc:
         raise ConfigError(t.source, t.path, str(exc)) from None
     if formation.size < count:
-        raise t.error("offsets", f"has {formation.size} slots for {count} robots", "add slots or remove robots")
+        raise t.error(
+            "offsets", f"has {formation.size} slots for {count} robots", "add slots or remove robots"
+        )
     t.done()
     return formation, start_in_formation
 
@@ -246,17 +278,31 @@ def _path(t: _Table) -> TimedReference:
     kind = t.text("kind", None, ("line", "circle", "figure_eight"))
     if kind == "line":
         _expect(t, "kind", "x", "y", "theta_deg", "speed_mps")
-        ref: TimedReference = LineReference(t.number("x"), t.number("y"), math.radians(t.number("theta_deg", 0.0)),
-                                            t.number("speed_mps", positive=True))
+        ref: TimedReference = LineReference(
+            t.number("x"),
+            t.number("y"),
+            math.radians(t.number("theta_deg", 0.0)),
+            t.number("speed_mps", positive=True),
+        )
     elif kind == "circle":
         _expect(t, "kind", "cx", "cy", "radius_m", "speed_mps", "ccw", "phase_deg")
-        ref = CircleReference(t.number("cx"), t.number("cy"), t.number("radius_m", positive=True),
-                              t.number("speed_mps", positive=True), t.boolean("ccw", True),
-                              math.radians(t.number("phase_deg", 0.0)))
+        ref = CircleReference(
+            t.number("cx"),
+            t.number("cy"),
+            t.number("radius_m", positive=True),
+            t.number("speed_mps", positive=True),
+            t.boolean("ccw", True),
+            math.radians(t.number("phase_deg", 0.0)),
+        )
     else:
         _expect(t, "kind", "cx", "cy", "size_m", "speed_mps", "theta_deg")
-        ref = FigureEightReference(t.number("cx"), t.number("cy"), t.number("size_m", positive=True),
-                                   t.number("speed_mps", positive=True), math.radians(t.number("theta_deg", 0.0)))
+        ref = FigureEightReference(
+            t.number("cx"),
+            t.number("cy"),
+            t.number("size_m", positive=True),
+            t.number("speed_mps", positive=True),
+            math.radians(t.number("theta_deg", 0.0)),
+        )
     t.done()
     return ref
 
@@ -264,7 +310,9 @@ def _path(t: _Table) -> TimedReference:
 def _mission(t: _Table, formation: Formation) -> Mission:
     _expect(t, "goal", "waypoints", "cruise_speed_mps", "path")
     if t.has("path") and (t.has("goal") or t.has("waypoints")):
-        raise t.error("path", "conflicts with goal/waypoints", "give either a path or a goal (with waypoints)")
+        raise t.error(
+            "path", "conflicts with goal/waypoints", "give either a path or a goal (with waypoints)"
+        )
     path = _path(t.table("path")) if t.has("path") else None
     route: list[tuple[float, float]] = []
     if t.has("waypoints"):
@@ -283,22 +331,48 @@ def _mission(t: _Table, formation: Formation) -> Mission:
 
 def _control(t: _Table, robot: RobotParams) -> tuple[AgentConfig, str, EstimatorParams]:
     tg, fg, sp, ep = TrackingGains(), FormationGains(), SafetyParams(), EstimatorParams()
-    _expect(t, "rate_hz", "k_x", "k_y", "k_theta", "k_l", "k_psi", "k_rho", "k_alpha", "k_beta",
-            "deceleration_mps2", "inflate_cycles", "safety_filter", "scale_free_field", "docking", "dock_at_goal",
-            "cbf_alpha",
-            "estimator")
+    _expect(
+        t,
+        "rate_hz",
+        "k_x",
+        "k_y",
+        "k_theta",
+        "k_l",
+        "k_psi",
+        "k_rho",
+        "k_alpha",
+        "k_beta",
+        "deceleration_mps2",
+        "inflate_cycles",
+        "safety_filter",
+        "scale_free_field",
+        "docking",
+        "dock_at_goal",
+        "cbf_alpha",
+        "estimator",
+    )
     rate = t.number("rate_hz", 30.0, low=1.0, high=1000.0)
     k_alpha = t.number("k_alpha", fg.k_alpha, positive=True)
     k_rho = t.number("k_rho", fg.k_rho, positive=True)
     k_beta = t.number("k_beta", fg.k_beta, high=-1e-9)
     if k_alpha <= k_rho:
-        raise t.error("k_alpha", f"must exceed k_rho ({k_rho:g}) for the docking law to be stable", "raise k_alpha")
+        raise t.error(
+            "k_alpha", f"must exceed k_rho ({k_rho:g}) for the docking law to be stable", "raise k_alpha"
+        )
     config = AgentConfig(
         robot=robot,
-        tracking=TrackingGains(t.number("k_x", tg.k_x, positive=True), t.number("k_y", tg.k_y, positive=True),
-                               t.number("k_theta", tg.k_theta, positive=True)),
-        formation=FormationGains(t.number("k_l", fg.k_l, positive=True), t.number("k_psi", fg.k_psi, positive=True),
-                                 k_rho, k_alpha, k_beta),
+        tracking=TrackingGains(
+            t.number("k_x", tg.k_x, positive=True),
+            t.number("k_y", tg.k_y, positive=True),
+            t.number("k_theta", tg.k_theta, positive=True),
+        ),
+        formation=FormationGains(
+            t.number("k_l", fg.k_l, positive=True),
+            t.number("k_psi", fg.k_psi, positive=True),
+            k_rho,
+            k_alpha,
+            k_beta,
+        ),
         safety=SafetyParams(alpha=t.number("cbf_alpha", sp.alpha, positive=True)),
         control_period_s=1.0 / rate,
         deceleration_mps2=t.number("deceleration_mps2", 0.02, positive=True),
@@ -336,7 +410,9 @@ def _sim(t: _Table) -> SimOptions:
 
 def _robots(entries: list[_Table]) -> list[tuple[int, Pose | None, _Table]]:
     if not entries:
-        raise ConfigError(entries and entries[0].source or "", "robots", "no robots", "add [[robots]] entries")
+        raise ConfigError(
+            (entries and entries[0].source) or "", "robots", "no robots", "add [[robots]] entries"
+        )
     out = []
     seen: set[int] = set()
     for t in entries:
@@ -356,7 +432,9 @@ def _robots(entries: list[_Table]) -> list[tuple[int, Pose | None, _Table]]:
 def parse_scenario(data: dict[str, Any], source: str, default_name: str = "scenario") -> Scenario:
     """Validate a scenario table read from `source` (used in every message)."""
     top = _Table(data, "", source)
-    _expect(top, "name", "description", "robot", "robots", "formation", "mission", "obstacles", "control", "sim")
+    _expect(
+        top, "name", "description", "robot", "robots", "formation", "mission", "obstacles", "control", "sim"
+    )
     name = top.text("name", default_name)
     description = top.text("description", "")
     robot = _robot_params(top.table("robot"))
@@ -375,29 +453,52 @@ def parse_scenario(data: dict[str, Any], source: str, default_name: str = "scena
         radius = t.number("radius_m", positive=True)
         safety = t.number("safety_radius_m", positive=True)
         if safety <= radius:
-            raise t.error("safety_radius_m", f"{safety:g} m must exceed the body radius_m {radius:g} m",
-                          "the safety circle (delta) encloses the obstacle")
-        obstacles.append(Obstacle(t.number("x"), t.number("y"), radius, safety,
-                                  t.number("robot_radius_m", robot.body_radius_m, positive=True)))
+            raise t.error(
+                "safety_radius_m",
+                f"{safety:g} m must exceed the body radius_m {radius:g} m",
+                "the safety circle (delta) encloses the obstacle",
+            )
+        obstacles.append(
+            Obstacle(
+                t.number("x"),
+                t.number("y"),
+                radius,
+                safety,
+                t.number("robot_radius_m", robot.body_radius_m, positive=True),
+            )
+        )
         t.done()
     top.done()
 
     ordered = sorted(entries, key=lambda e: e[0])
-    leader_id, leader_pose, leader_table = ordered[0]
+    _, leader_pose, leader_table = ordered[0]
     if leader_pose is None:
         raise leader_table.error("x", "the leader (lowest id) needs a start pose", "add x, y and theta_deg")
     robots: list[tuple[int, Pose]] = []
     for slot, (rid, pose, t) in enumerate(ordered):
         if pose is None:
             if not start_in_formation:
-                raise t.error("x", f"robot {rid} has no start pose",
-                              "add x, y and theta_deg, or set formation.start_in_formation = true")
+                raise t.error(
+                    "x",
+                    f"robot {rid} has no start pose",
+                    "add x, y and theta_deg, or set formation.start_in_formation = true",
+                )
             ox, oy = rotate(*formation.offsets[slot], leader_pose.theta)
             pose = Pose(leader_pose.x + ox, leader_pose.y + oy, leader_pose.theta)
         robots.append((rid, pose))
     _check_start(source, robots, tuple(obstacles))
-    return Scenario(name, source, description, tuple(robots), mission, tuple(obstacles), agent, estimator,
-                    estimator_params, sim)
+    return Scenario(
+        name,
+        source,
+        description,
+        tuple(robots),
+        mission,
+        tuple(obstacles),
+        agent,
+        estimator,
+        estimator_params,
+        sim,
+    )
 
 
 def _check_start(source: str, robots: list[tuple[int, Pose]], obstacles: tuple[Obstacle, ...]) -> None:
@@ -406,11 +507,18 @@ def _check_start(source: str, robots: list[tuple[int, Pose]], obstacles: tuple[O
             gap = math.hypot(pose.x - ob.x, pose.y - ob.y)
             need = ob.radius_m + ob.robot_radius_m
             if gap < need:
-                raise ConfigError(source, f"robots (id {rid})",
-                                  f"starts inside obstacles[{k}]: centre {gap:.3f} m from it, needs >= {need:.3f} m",
-                                  "move the robot or the obstacle")
+                raise ConfigError(
+                    source,
+                    f"robots (id {rid})",
+                    f"starts inside obstacles[{k}]: centre {gap:.3f} m from it, needs >= {need:.3f} m",
+                    "move the robot or the obstacle",
+                )
         for other, other_pose in robots[:i]:
             # Overlapping bodies are allowed (the paper's own start poses overlap); one spot is not.
             if pose.distance_to(other_pose) < 1e-3:
-                raise ConfigError(source, f"robots (id {rid})", f"starts at the same place as robot {other}",
-                                  "move one of them")
+                raise ConfigError(
+                    source,
+                    f"robots (id {rid})",
+                    f"starts at the same place as robot {other}",
+                    "move one of them",
+                )

@@ -109,7 +109,9 @@ class CommandEkf(_Base):
         px, py, th = float(x[0, 0]), float(x[1, 0]), float(x[2, 0])
         cov = self._ekf.P
         for dt, v, omega in self._pieces(self.time_s, t):  # type: ignore[arg-type]
-            jac = np.array([[1.0, 0.0, -v * dt * math.sin(th)], [0.0, 1.0, v * dt * math.cos(th)], [0.0, 0.0, 1.0]])
+            jac = np.array(
+                [[1.0, 0.0, -v * dt * math.sin(th)], [0.0, 1.0, v * dt * math.cos(th)], [0.0, 0.0, 1.0]]
+            )
             c, s = math.cos(th), math.sin(th)
             qv, qw = dt * self.params.speed_sigma_mps**2, dt * self.params.turn_sigma_rps**2
             process = np.array([[c * c * qv, c * s * qv, 0.0], [c * s * qv, s * s * qv, 0.0], [0.0, 0.0, qw]])
@@ -329,8 +331,12 @@ class BatchCommandEkf(_Base):
             th_next = th + omega * dt
             radius = v / safe
             straight_mid = th + 0.5 * omega * dt
-            px = np.where(turning, px + radius * (np.sin(th_next) - np.sin(th)), px + v * dt * np.cos(straight_mid))
-            py = np.where(turning, py - radius * (np.cos(th_next) - np.cos(th)), py + v * dt * np.sin(straight_mid))
+            px = np.where(
+                turning, px + radius * (np.sin(th_next) - np.sin(th)), px + v * dt * np.cos(straight_mid)
+            )
+            py = np.where(
+                turning, py - radius * (np.cos(th_next) - np.cos(th)), py + v * dt * np.sin(straight_mid)
+            )
             th = (th_next + np.pi) % (2.0 * np.pi) - np.pi
         return np.stack([px, py, th], axis=1)
 
@@ -372,7 +378,9 @@ class BatchCommandEkf(_Base):
         return [Pose(a, b, c) for a, b, c in x.tolist()]
 
 
-def make_bank(kind: str, count: int, params: EstimatorParams | None = None) -> EstimatorBank | BatchCommandEkf:
+def make_bank(
+    kind: str, count: int, params: EstimatorParams | None = None
+) -> EstimatorBank | BatchCommandEkf:
     """The estimators of `count` robots: vectorised for the EKF, one object per robot otherwise."""
     if kind == "ekf":
         return BatchCommandEkf(count, params)

@@ -132,7 +132,9 @@ def from_offsets(
     return Formation(name, tuple(offs), tree)
 
 
-def _check_ll(name: str, offsets: list[tuple[float, float]], slot: int, parents: tuple[int, ...], d: float) -> None:
+def _check_ll(
+    name: str, offsets: list[tuple[float, float]], slot: int, parents: tuple[int, ...], d: float
+) -> None:
     """l-l is only used where it is well conditioned (|sin| > 0.3 at the desired geometry)."""
     poses = [Pose(a, b, 0.0) for a, b in offsets]
     cond = ll_conditioning(poses[parents[0]], poses[parents[1]], poses[slot], d)

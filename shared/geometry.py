@@ -58,7 +58,9 @@ class RobotParams:
         return 2.0 * self.max_wheel_speed_mps / self.wheel_base_m
 
 
-def unicycle_step(x: float, y: float, theta: float, v: float, omega: float, h: float) -> tuple[float, float, float]:
+def unicycle_step(
+    x: float, y: float, theta: float, v: float, omega: float, h: float
+) -> tuple[float, float, float]:
     """Exact zero-order-hold solution of S-1 over a step h (S-4)."""
     if abs(omega) < 1e-9:
         mid = theta + 0.5 * omega * h

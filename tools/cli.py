@@ -1,6 +1,6 @@
 """`swarm`: the one command line of zenoh-swarm.
 
-    swarm sim SCENARIO [--out DIR] [--seed N]   lockstep simulation -> metrics.json, trajectory.csv, report.png
+    swarm sim SCENARIO [--out DIR] [--seed N]   lockstep run: metrics.json, trajectory.csv, report.png
     swarm demo [--out DIR]                      the paper's swarm obstacle case, with a short summary
     swarm bench sim [--robots 3 10 30 100]      simulator speed and real-time factor
     swarm scenarios                             list the bundled scenarios
@@ -34,8 +34,9 @@ def summary(metrics: dict) -> str:
         lines.append(f"  goal {reached}{when}, error {_fmt_mm(metrics['goal_error_m'])}")
     if metrics["formation_rms_error_m"] is not None:
         lines.append(
-            f"  formation RMS {_fmt_mm(metrics['formation_rms_error_m'])}, max "
-            f"{_fmt_mm(metrics['formation_max_error_m'])}, shape error {_fmt_mm(metrics['formation_shape_error_m'])}"
+            f"  formation RMS {_fmt_mm(metrics['formation_rms_error_m'])}, "
+            f"max {_fmt_mm(metrics['formation_max_error_m'])}, "
+            f"shape error {_fmt_mm(metrics['formation_shape_error_m'])}"
         )
     if metrics["min_safety_clearance_m"] is not None:
         lines.append(
@@ -44,7 +45,9 @@ def summary(metrics: dict) -> str:
         )
     if metrics["min_inter_robot_distance_m"] is not None:
         lines.append(f"  closest robots {_fmt_mm(metrics['min_inter_robot_distance_m'])} apart (centres)")
-    lines.append(f"  collisions {metrics['collisions']}, wheel saturation {metrics['wheel_saturation_fraction']:.1%}")
+    lines.append(
+        f"  collisions {metrics['collisions']}, wheel saturation {metrics['wheel_saturation_fraction']:.1%}"
+    )
     return "\n".join(lines)
 
 
@@ -120,7 +123,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING, format="%(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.WARNING, format="%(name)s: %(message)s"
+    )
     try:
         return int(args.func(args))
     except ConfigError as exc:

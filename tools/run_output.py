@@ -24,8 +24,16 @@ def write_trajectory(record: RunRecord, path: Path) -> None:
                 x, y, th = record.pose[k, col]
                 v, w = record.command[k, col]
                 writer.writerow(
-                    [f"{t:.4f}", rid, f"{x:.6f}", f"{y:.6f}", f"{th:.6f}", f"{v:.6f}", f"{w:.6f}",
-                     MODES[record.mode[k, col]]]
+                    [
+                        f"{t:.4f}",
+                        rid,
+                        f"{x:.6f}",
+                        f"{y:.6f}",
+                        f"{th:.6f}",
+                        f"{v:.6f}",
+                        f"{w:.6f}",
+                        MODES[record.mode[k, col]],
+                    ]
                 )
 
 

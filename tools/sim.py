@@ -18,8 +18,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from shared.agent import AgentMemory, AgentView, agent_step
-from shared.control.limit_cycle import build_cycles
 from shared.config import Scenario
+from shared.control.limit_cycle import build_cycles
 from shared.estimation import make_bank
 from shared.formations import assign_roles
 from shared.geometry import Pose, body_to_wheels, unicycle_step, wheels_to_body
@@ -55,7 +55,7 @@ def run(scenario: Scenario, seed: int | None = None) -> RunRecord:
     config = scenario.agent
     params = config.robot
     period = config.control_period_s
-    ticks = int(round(opts.duration_s / period)) + 1
+    ticks = round(opts.duration_s / period) + 1
     substeps = opts.substeps
     h = period / substeps
     ids = scenario.robot_ids
@@ -173,7 +173,10 @@ def run(scenario: Scenario, seed: int | None = None) -> RunRecord:
         fine_t=(np.arange(ticks * substeps) + 1) * h,
         fine_pose=np.array(fine_rows).reshape(ticks * substeps, n, 3),
         offsets={s: formation.offsets[s] for s in range(min(occupied, formation.size))},
-        links=[LinkInfo(link.slot, link.kind, link.parents, link.desired) for link in formation.links(occupied, params.off_axis_m)],
+        links=[
+            LinkInfo(link.slot, link.kind, link.parents, link.desired)
+            for link in formation.links(occupied, params.off_axis_m)
+        ],
         obstacles=[
             ObstacleInfo(o.x, o.y, o.radius_m, o.safety_radius_m, o.robot_radius_m, o.cycle_radius_m)
             for o in scenario.obstacles

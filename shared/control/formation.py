@@ -79,7 +79,9 @@ def ll_point_velocity(
         return 0.0, 0.0
     n1x, n1y, n2x, n2y = ax / la, ay / la, bx / lb, by / lb
     # Row i: n_i . P_dot = k_l (l^d - l) + n_i . C_i_dot, with C_i_dot = v_i e(theta_i).
-    b1 = gains.k_l * (l_first_desired - la) + first_v * (n1x * math.cos(first.theta) + n1y * math.sin(first.theta))
+    b1 = gains.k_l * (l_first_desired - la) + first_v * (
+        n1x * math.cos(first.theta) + n1y * math.sin(first.theta)
+    )
     b2 = gains.k_l * (l_second_desired - lb) + second_v * (
         n2x * math.cos(second.theta) + n2y * math.sin(second.theta)
     )
@@ -119,7 +121,7 @@ def unicycle_to_point(v: float, omega: float, theta: float, d: float) -> tuple[f
     return v * c - d * omega * s, v * s + d * omega * c
 
 
-DOCK_FINE_M = 0.01
+DOCK_FINE_M = 0.004
 """Below this distance the docking law stops steering at the target point (section 6, S-25 note)."""
 
 

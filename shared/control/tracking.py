@@ -41,7 +41,9 @@ def tracking_errors(x: float, y: float, theta: float, ref: ReferenceState) -> tu
     return c * dx + s * dy, -s * dx + c * dy, wrap(ref.theta - theta)
 
 
-def kanayama(x: float, y: float, theta: float, ref: ReferenceState, gains: TrackingGains) -> tuple[float, float]:
+def kanayama(
+    x: float, y: float, theta: float, ref: ReferenceState, gains: TrackingGains
+) -> tuple[float, float]:
     """S-8 (the paper's eq. 10, Kanayama et al. 1990): (v, omega) that drive the tracking error to zero."""
     e1, e2, e3 = tracking_errors(x, y, theta, ref)
     v = ref.v * math.cos(e3) + gains.k_x * e1
@@ -65,7 +67,11 @@ class LineReference:
     def at(self, t: float) -> ReferenceState:
         s = self.speed_mps * max(t, 0.0)
         return ReferenceState(
-            self.x + s * math.cos(self.theta), self.y + s * math.sin(self.theta), self.theta, self.speed_mps, 0.0
+            self.x + s * math.cos(self.theta),
+            self.y + s * math.sin(self.theta),
+            self.theta,
+            self.speed_mps,
+            0.0,
         )
 
 

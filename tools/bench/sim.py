@@ -17,7 +17,8 @@ from tools.sim import run
 def bench_scenario(robots: int, seconds: float, estimator: str) -> Scenario:
     data: dict[str, Any] = {
         "name": f"bench_{robots}",
-        "robots": [{"id": 1, "x": 0.0, "y": 0.0, "theta_deg": 0.0}] + [{"id": i} for i in range(2, robots + 1)],
+        "robots": [{"id": 1, "x": 0.0, "y": 0.0, "theta_deg": 0.0}]
+        + [{"id": i} for i in range(2, robots + 1)],
         "formation": {"shape": "triangle", "spacing_m": 0.4, "start_in_formation": True},
         "mission": {"goal": [30.0, 0.0], "cruise_speed_mps": 0.1},
         "obstacles": [{"x": 1.5, "y": 0.6, "radius_m": 0.2, "safety_radius_m": 0.3, "robot_radius_m": 0.1}],
@@ -38,11 +39,15 @@ def measure(robots: int, seconds: float, estimator: str) -> tuple[float, float]:
 
 def main(sizes: list[int], seconds: float) -> int:
     print(f"lockstep simulator, 30 Hz control, 3 plant sub-steps, {seconds:g} simulated s per size, one core")
-    print(f"{'robots':>6} {'estimator':>9} {'ticks/s':>9} {'robot-steps/s':>14} {'x real time':>12} {'us/robot-step':>14}")
+    print(
+        f"{'robots':>6} {'estimator':>9} {'ticks/s':>9} {'robot-steps/s':>14} {'x real time':>12} {'us/robot-step':>14}"
+    )
     for n in sizes:
         for estimator in ("ekf", "none"):
             ticks_per_s, factor = measure(n, seconds, estimator)
             per_robot_us = 1e6 / (ticks_per_s * n)
-            print(f"{n:6d} {estimator:>9} {ticks_per_s:9.0f} {ticks_per_s * n:14.0f} {factor:12.1f} {per_robot_us:14.1f}")
+            print(
+                f"{n:6d} {estimator:>9} {ticks_per_s:9.0f} {ticks_per_s * n:14.0f} {factor:12.1f} {per_robot_us:14.1f}"
+            )
     print("targets: >= 200x real time for 3 robots, >= 10x for 100 robots (ekf rows)")
     return 0

@@ -1,0 +1,249 @@
+"""Unit tests of the pure core against the spec's properties (ALGORITHMS.md S-1 to S-25)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from shared.control.formation import (
+    FormationGains,
+    ll_point_velocity,
+    lpsi_outputs,
+    lpsi_point_velocity,
+    point_to_unicycle,
+    unicycle_to_point,
+)
+from shared.control.limit_cycle import (
+    Cycle,
+    Obstacle,
+    build_cycles,
+    field,
+    field_turn_rate,
+    is_disturbing,
+    rotation_sign,
+)
+from shared.control.safety import HalfPlane, filter_velocity
+from shared.control.tracking import (
+    CircleReference,
+    FigureEightReference,
+    ReferenceState,
+    TrackingGains,
+    kanayama,
+)
+from shared.estimation import BatchCommandEkf, CommandEkf
+from shared.formations import FormationError, assign_roles, builtin, from_offsets, from_paper
+from shared.geometry import Pose, RobotParams, body_to_wheels, saturate, unicycle_step, wheels_to_body, wrap
+
+
+def test_wrap_maps_to_half_open_interval():
+    for a in np.linspace(-20, 20, 401):
+        w = wrap(float(a))
+        assert -math.pi <= w < math.pi
+        assert math.isclose(math.cos(w), math.cos(a), abs_tol=1e-12)
+    assert wrap(math.pi) == -math.pi
+
+
+def test_unicycle_step_is_exact_against_fine_rk4():
+    x, y, th, v, w, h = 0.3, -0.2, 1.1, 0.2, 1.7, 0.05
+
+    def rk4(state, dt):
+        def f(s):
+            return np.array([v * math.cos(s[2]), v * math.sin(s[2]), w])
+
+        k1 = f(state)
+        k2 = f(state + dt / 2 * k1)
+        k3 = f(state + dt / 2 * k2)
+        k4 = f(state + dt * k3)
+        return state + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+    s = np.array([x, y, th])
+    for _ in range(100):
+        s = rk4(s, h / 100)
+    exact = unicycle_step(x, y, th, v, w, h)
+    assert np.allclose(exact[:2], s[:2], atol=1e-12)
+    assert math.isclose(exact[2], wrap(s[2]), abs_tol=1e-12)
+
+
+def test_wheel_conversion_round_trips_and_saturation_keeps_curvature():
+    params = RobotParams()
+    left, right = body_to_wheels(0.25, 3.0, params.wheel_base_m)
+    assert np.allclose(wheels_to_body(left, right, params.wheel_base_m), (0.25, 3.0))
+    v, w, saturated = saturate(0.25, 3.0, params)
+    assert saturated
+    assert max(abs(c) for c in body_to_wheels(v, w, params.wheel_base_m)) == pytest.approx(0.30)
+    assert w / v == pytest.approx(3.0 / 0.25)
+    assert saturate(0.1, 0.5, params) == (0.1, 0.5, False)
+
+
+def test_kanayama_law_gives_the_reference_inputs_on_the_reference():
+    ref = ReferenceState(1.0, 2.0, 0.4, 0.05, 0.1)
+    assert kanayama(1.0, 2.0, 0.4, ref, TrackingGains()) == pytest.approx((0.05, 0.1))
+
+
+@pytest.mark.parametrize("reference", [CircleReference(0, 0, 0.5, 0.1), FigureEightReference(1, 1, 0.8, 0.1)])
+def test_timed_references_are_consistent_with_their_own_motion(reference):
+    dt = 1e-4
+    for t in (1.0, 5.0, 11.0):
+        a, b = reference.at(t), reference.at(t + dt)
+        assert (b.x - a.x) / dt == pytest.approx(a.v * math.cos(a.theta), abs=1e-3)
+        assert (b.y - a.y) / dt == pytest.approx(a.v * math.sin(a.theta), abs=1e-3)
+        assert wrap(b.theta - a.theta) / dt == pytest.approx(a.omega, abs=1e-3)
+
+
+def test_limit_cycle_field_circulates_with_the_sign_and_attracts_to_radius():
+    cycle = Cycle(0.0, 0.0, 1.0)
+    fx, fy = field(cycle, 1.0, 0.0, 1, scale_free=True)
+    assert fx == pytest.approx(0.0) and fy < 0.0  # clockwise at (R, 0)
+    fx, fy = field(cycle, 2.0, 0.0, -1, scale_free=True)
+    assert fx < 0.0  # outside: pulled in
+    fx, fy = field(cycle, 0.5, 0.0, -1, scale_free=True)
+    assert fx > 0.0  # inside: pushed out
+
+
+def test_field_turn_rate_matches_finite_differences():
+    cycle = Cycle(0.3, -0.2, 0.7)
+    px, py, speed = 1.2, 0.4, 0.1
+    for sign in (1, -1):
+        theta, omega, _ = field_turn_rate(cycle, px, py, sign, speed, scale_free=True)
+        dt = 1e-6
+        nx, ny = px + speed * dt * math.cos(theta), py + speed * dt * math.sin(theta)
+        theta2, _, _ = field_turn_rate(cycle, nx, ny, sign, speed, scale_free=True)
+        assert wrap(theta2 - theta) / dt == pytest.approx(omega, rel=1e-4)
+
+
+def test_disturbing_test_uses_the_segment_and_sign_rule_picks_the_side():
+    cycle = Cycle(2.0, -0.3, 0.5)
+    assert is_disturbing(cycle, 1.2, 0.0, 4.0, 0.0, active=False)[0]
+    assert not is_disturbing(cycle, 0.0, 0.0, 4.0, 0.0, active=False)[0]  # beyond k_act R: not yet
+    assert not is_disturbing(cycle, 2.6, 0.0, 6.0, 0.0, active=False)[0]  # obstacle behind the robot
+    assert rotation_sign(cycle, 0.0, 0.0, 4.0, 0.0, 0.0) == 1  # obstacle on the right -> clockwise
+    assert rotation_sign(Cycle(2.0, 0.3, 0.5), 0.0, 0.0, 4.0, 0.0, 0.0) == -1
+
+
+def test_overlapping_cycles_merge_and_a_goal_inside_shrinks_its_cycle():
+    obstacles = (Obstacle(0, 0, 0.2, 0.3, 0.1), Obstacle(0.9, 0, 0.2, 0.3, 0.1))
+    merged = build_cycles(obstacles, 0.0, None)
+    assert len(merged) == 1
+    for o in obstacles:
+        assert (
+            math.hypot(o.x - merged[0].x, o.y - merged[0].y) + o.cycle_radius_m <= merged[0].radius_m + 1e-12
+        )
+    shrunk = build_cycles((Obstacle(0, 0, 0.2, 0.5, 0.1),), 0.0, (0.5, 0.0))
+    assert shrunk[0].radius_m == pytest.approx(0.48)
+
+
+def test_lpsi_law_gives_the_commanded_output_rates():
+    gains, d = FormationGains(), 0.08
+    leader, follower = Pose(0.1, 0.2, 0.3), Pose(-0.3, -0.1, 1.0)
+    v1, w1, l_d, psi_d = 0.1, -0.4, 0.35, 2.5
+    pdx, pdy = lpsi_point_velocity(leader, v1, w1, follower, l_d, psi_d, gains, d)
+    v2, w2 = point_to_unicycle(pdx, pdy, follower.theta, d)
+    dt = 1e-6
+    l0, psi0 = lpsi_outputs(leader, follower, d)
+    leader2 = Pose(*unicycle_step(leader.x, leader.y, leader.theta, v1, w1, dt))
+    follower2 = Pose(*unicycle_step(follower.x, follower.y, follower.theta, v2, w2, dt))
+    l1, psi1 = lpsi_outputs(leader2, follower2, d)
+    assert (l1 - l0) / dt == pytest.approx(gains.k_l * (l_d - l0), rel=1e-4)
+    assert wrap(psi1 - psi0) / dt == pytest.approx(gains.k_psi * wrap(psi_d - psi0), rel=1e-4)
+
+
+def test_ll_law_gives_the_commanded_distance_rates():
+    gains, d = FormationGains(), 0.08
+    first, second, follower = Pose(0, 0, 0.2), Pose(-0.3, 0.25, 0.1), Pose(-0.35, -0.2, -0.3)
+    pdx, pdy = ll_point_velocity(first, 0.1, second, 0.08, follower, 0.4, 0.45, gains, d)
+    v, w = point_to_unicycle(pdx, pdy, follower.theta, d)
+    assert unicycle_to_point(v, w, follower.theta, d) == pytest.approx((pdx, pdy))
+    dt = 1e-6
+    p = follower.off_axis_point(d)
+    f2 = Pose(*unicycle_step(follower.x, follower.y, follower.theta, v, w, dt))
+    a2 = Pose(*unicycle_step(first.x, first.y, first.theta, 0.1, 0.0, dt))
+    b2 = Pose(*unicycle_step(second.x, second.y, second.theta, 0.08, 0.0, dt))
+    p2 = f2.off_axis_point(d)
+    la0, la1 = math.dist(p, (first.x, first.y)), math.dist(p2, (a2.x, a2.y))
+    lb0, lb1 = math.dist(p, (second.x, second.y)), math.dist(p2, (b2.x, b2.y))
+    assert (la1 - la0) / dt == pytest.approx(gains.k_l * (0.4 - la0), rel=1e-4)
+    assert (lb1 - lb0) / dt == pytest.approx(gains.k_l * (0.45 - lb0), rel=1e-4)
+
+
+def test_cbf_filter_solves_the_qp_exactly():
+    # One constraint: projection onto the half-plane.
+    assert filter_velocity(1.0, 0.0, [HalfPlane(-1.0, 0.0, -0.5)]) == pytest.approx((0.5, 0.0, True))
+    # Two constraints active at the optimum: their intersection.
+    ux, uy, active = filter_velocity(1.0, 1.0, [HalfPlane(-1.0, 0.0, -0.2), HalfPlane(0.0, -1.0, -0.3)])
+    assert active and (ux, uy) == pytest.approx((0.2, 0.3))
+    # Infeasible: stop.
+    assert filter_velocity(1.0, 0.0, [HalfPlane(1.0, 0.0, 1.0), HalfPlane(-1.0, 0.0, 1.0)]) == (
+        0.0,
+        0.0,
+        True,
+    )
+    # Feasible desired velocity passes untouched.
+    assert filter_velocity(0.1, 0.2, [HalfPlane(1.0, 0.0, -1.0)]) == (0.1, 0.2, False)
+
+
+def test_offsets_to_links_match_the_spec_examples():
+    line = builtin("line", 3, 0.4)
+    links = line.links(3, 0.08)
+    assert [round(link.desired[0], 3) for link in links] == [0.408, 0.408]
+    assert [round(math.degrees(link.desired[1]), 1) for link in links] == [-78.7, 78.7]
+    column = builtin("column", 3, 0.4).links(3, 0.08)
+    assert [round(link.desired[0], 2) for link in column] == [0.32, 0.72]
+    for shape in ("triangle", "line", "column", "wedge", "circle"):
+        for n in (1, 2, 5, 12):
+            assert builtin(shape, n).size == n
+
+
+def test_paper_notation_builds_a_consistent_triangle_and_rejects_impossible_ones():
+    d = 0.08
+    f = from_paper(0.3, 1.3 * math.pi, 0.3, 0.3, d)
+    links = {link.slot: link for link in f.links(3, d)}
+    assert links[1].kind == "lpsi" and links[1].desired == pytest.approx((0.3, wrap(1.3 * math.pi)))
+    assert links[2].kind == "ll" and links[2].desired == pytest.approx((0.3, 0.3))
+    with pytest.raises(FormationError, match="no triangle"):
+        from_paper(0.3, math.pi, 0.05, 0.05, d)
+    with pytest.raises(FormationError, match="closer than two robot bodies"):
+        from_offsets("tight", [(0, 0), (-0.1, 0)])
+
+
+def test_roles_lowest_live_id_leads_and_others_fill_slots_in_id_order():
+    roles = assign_roles({7, 3, 5}, builtin("triangle", 3))
+    assert roles.leader == 3 and roles.slot_of == {3: 0, 5: 1, 7: 2}
+    fewer = assign_roles({5, 7}, builtin("triangle", 3))
+    assert fewer.leader == 5
+
+
+def test_batch_ekf_equals_per_robot_filterpy_ekf():
+    rng = np.random.default_rng(1)
+    n, T = 4, 1 / 30
+    batch, singles = BatchCommandEkf(n), [CommandEkf() for _ in range(n)]
+    truth = rng.uniform(-1, 1, size=(n, 3))
+    for k in range(200):
+        t = k * T
+        z = truth + rng.normal(0, 1, size=(n, 3)) * (0.005, 0.005, 0.017)
+        if k == 120:
+            z[2, :2] += 0.5  # an outlier for robot 3, gated by both
+        batch.update(z, t)
+        for f, row in zip(singles, z, strict=True):
+            f.update(Pose(*row), t)
+        v, w = rng.uniform(0, 0.2, n), rng.uniform(-1, 1, n)
+        batch.command(t, v.tolist(), w.tolist())
+        for f, cv, cw in zip(singles, v, w, strict=True):
+            f.command(t, float(cv), float(cw))
+        for f, est in zip(singles, batch.estimate(t + 0.01), strict=True):
+            single = f.estimate(t + 0.01)
+            assert (est.x, est.y, est.theta) == pytest.approx((single.x, single.y, single.theta), abs=1e-10)
+        truth = np.array([unicycle_step(*row, cv, cw, T) for row, cv, cw in zip(truth, v, w, strict=True)])
+    assert batch.rejections.tolist() == [f.rejected for f in singles]
+    assert batch.rejections[2] >= 1
+
+
+def test_ekf_rejects_a_late_pose_and_resets_after_repeated_outliers():
+    ekf = CommandEkf()
+    assert ekf.update(Pose(0, 0, 0), 1.0)
+    assert not ekf.update(Pose(0, 0, 0), 0.5)
+    moved = Pose(2.0, 2.0, 0.0)
+    results = [ekf.update(moved, 1.0 + 0.033 * i) for i in range(1, 8)]
+    assert results[:5] == [False] * 5 and results[5] is True
+    assert ekf.estimate(1.3).x == pytest.approx(2.0)

@@ -39,15 +39,13 @@ def measure(robots: int, seconds: float, estimator: str) -> tuple[float, float]:
 
 def main(sizes: list[int], seconds: float) -> int:
     print(f"lockstep simulator, 30 Hz control, 3 plant sub-steps, {seconds:g} simulated s per size, one core")
-    print(
-        f"{'robots':>6} {'estimator':>9} {'ticks/s':>9} {'robot-steps/s':>14} {'x real time':>12} {'us/robot-step':>14}"
-    )
+    header = ("robots", "estimator", "ticks/s", "robot-steps/s", "x real time", "us/robot-step")
+    print("{:>6} {:>9} {:>9} {:>14} {:>12} {:>14}".format(*header))
     for n in sizes:
         for estimator in ("ekf", "none"):
             ticks_per_s, factor = measure(n, seconds, estimator)
             per_robot_us = 1e6 / (ticks_per_s * n)
-            print(
-                f"{n:6d} {estimator:>9} {ticks_per_s:9.0f} {ticks_per_s * n:14.0f} {factor:12.1f} {per_robot_us:14.1f}"
-            )
+            row = (n, estimator, ticks_per_s, ticks_per_s * n, factor, per_robot_us)
+            print("{:6d} {:>9} {:9.0f} {:14.0f} {:12.1f} {:14.1f}".format(*row))
     print("targets: >= 200x real time for 3 robots, >= 10x for 100 robots (ekf rows)")
     return 0

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import difflib
 import math
+import re
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -128,7 +129,9 @@ class _Table:
             raise self.error(name, f"must be <= {high:g}, got {value:g}", f"use a value of at most {high:g}")
         return value
 
-    def integer(self, name: str, default: int | None = None, *, low: int | None = None) -> int:
+    def integer(
+        self, name: str, default: int | None = None, *, low: int | None = None, high: int | None = None
+    ) -> int:
         value = self.raw(name)
         if value is None:
             if default is None:
@@ -138,6 +141,8 @@ class _Table:
             raise self.error(name, f"must be an integer, got {value!r}", "write a whole number")
         if low is not None and value < low:
             raise self.error(name, f"must be >= {low}, got {value}", f"use at least {low}")
+        if high is not None and value > high:
+            raise self.error(name, f"must be <= {high}, got {value}", f"use at most {high}")
         return value
 
     def boolean(self, name: str, default: bool) -> bool:
@@ -246,17 +251,23 @@ def _formation(t: _Table, count: int, robot: RobotParams) -> tuple[Formation, bo
                 )
             offsets = [t.point("offsets", v) for v in value]
             parents = t.raw("parents")
+            if parents is not None and not isinstance(parents, list):
+                raise t.error(
+                    "parents",
+                    f"must be a list with one entry per slot, got {parents!r}",
+                    "write e.g. [[], [0], [0, 1]]",
+                )
             formation = from_offsets("custom", offsets, parents, min_spacing, d)
         else:
             shape = t.text("shape", "triangle", BUILTIN_SHAPES)
             spacing = t.number("spacing_m", 0.4, positive=True)
-            formation = builtin(shape, max(count, 1), spacing)
             if spacing < min_spacing:
                 raise t.error(
                     "spacing_m",
                     f"{spacing:g} m is less than two robot bodies ({min_spacing:g} m)",
                     "spread the formation",
                 )
+            formation = builtin(shape, max(count, 1), spacing, min_spacing)
         links = t.text("links", "default", ("default", "star", "chain"))
         if links == "star":
             formation = Formation(formation.name, formation.offsets, ((),) + ((0,),) * (formation.size - 1))
@@ -394,10 +405,10 @@ def _sim(t: _Table) -> SimOptions:
     options = SimOptions(
         duration_s=t.number("duration_s", 60.0, positive=True, high=36000.0),
         seed=t.integer("seed", 0, low=0),
-        substeps=t.integer("substeps", 3, low=1),
+        substeps=t.integer("substeps", 3, low=1, high=100),
         position_sigma_m=noise.number("position_sigma_m", 0.0, low=0.0, high=1.0),
         heading_sigma_rad=math.radians(noise.number("heading_sigma_deg", 0.0, low=0.0, high=90.0)),
-        latency_ticks=noise.integer("latency_ticks", 0, low=0),
+        latency_ticks=noise.integer("latency_ticks", 0, low=0, high=300),
         wheel_gain_sigma=actuator.number("wheel_gain_sigma", 0.0, low=0.0, high=0.5),
         wheel_noise_mps=actuator.number("wheel_noise_mps", 0.0, low=0.0, high=1.0),
         feedforward=t.text("feedforward", "current", ("current", "previous")),
@@ -436,6 +447,8 @@ def parse_scenario(data: dict[str, Any], source: str, default_name: str = "scena
         top, "name", "description", "robot", "robots", "formation", "mission", "obstacles", "control", "sim"
     )
     name = top.text("name", default_name)
+    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", name):
+        raise top.error("name", f"{name!r} is not a plain name", "use letters, digits, '_', '-' and '.' only")
     description = top.text("description", "")
     robot = _robot_params(top.table("robot"))
     robot_entries = top.tables("robots")
@@ -444,6 +457,14 @@ def parse_scenario(data: dict[str, Any], source: str, default_name: str = "scena
     entries = _robots(robot_entries)
     formation, start_in_formation = _formation(top.table("formation"), len(entries), robot)
     mission = _mission(top.table("mission"), formation)
+    if mission.cruise_speed_mps > robot.max_wheel_speed_mps:
+        raise ConfigError(
+            source,
+            "mission.cruise_speed_mps",
+            f"{mission.cruise_speed_mps:g} m/s exceeds the wheel limit robot.max_wheel_speed_mps "
+            f"({robot.max_wheel_speed_mps:g} m/s)",
+            "lower the cruise speed",
+        )
     agent, estimator, estimator_params = _control(top.table("control"), robot)
     sim = _sim(top.table("sim"))
 

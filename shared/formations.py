@@ -118,7 +118,15 @@ def from_offsets(
     if parents is None:
         tree = _star(len(offs))
     else:
-        tree = tuple(tuple(int(p) for p in ps) for ps in parents)
+        entries = list(parents)
+        for slot, ps in enumerate(entries):
+            if not isinstance(ps, list | tuple) or any(
+                isinstance(p, bool) or not isinstance(p, int) for p in ps
+            ):
+                raise FormationError(
+                    f"formation {name!r}: parents of slot {slot} must be a list of slot numbers, got {ps!r}"
+                )
+        tree = tuple(tuple(ps) for ps in entries)
         if len(tree) != len(offs):
             raise FormationError(f"formation {name!r}: {len(tree)} parent entries for {len(offs)} slots")
         for slot, ps in enumerate(tree[1:], start=1):
@@ -145,7 +153,7 @@ def _check_ll(
         )
 
 
-def builtin(shape: str, count: int, spacing_m: float = 0.4) -> Formation:
+def builtin(shape: str, count: int, spacing_m: float = 0.4, min_spacing_m: float = 0.16) -> Formation:
     """Built-in shapes for any number of robots, `spacing_m` between neighbours."""
     if count < 1:
         raise FormationError("a formation needs at least one robot")
@@ -181,7 +189,7 @@ def builtin(shape: str, count: int, spacing_m: float = 0.4) -> Formation:
     else:
         raise FormationError(f"unknown formation shape {shape!r}; choose one of {', '.join(BUILTIN_SHAPES)}")
     offsets = [(round(a, 12) + 0.0, round(b, 12) + 0.0) for a, b in offsets]
-    return from_offsets(shape, offsets)
+    return from_offsets(shape, offsets, min_spacing_m=min_spacing_m)
 
 
 def from_paper(

@@ -343,11 +343,6 @@ def test_bundled_scenarios_are_found() -> None:
     assert "swarm_obstacle" in bundled_scenarios()
 
 
-# Known gaps in shared/config.py, kept as strict xfails: when one is fixed its test passes, pytest reports
-# XPASS(strict) as a failure, and the marker should be removed so the test guards the fix.
-
-
-@pytest.mark.xfail(strict=True, raises=TypeError, reason="formation.parents entries are not type-checked")
 def test_malformed_parents_is_a_config_error(tmp_path: Path) -> None:
     path = tmp_path / "parents.toml"
     path.write_text(custom_formation("offsets = [[0, 0], [-0.4, 0], [-0.8, 0]]\nparents = [[], 0, [1]]"))
@@ -355,19 +350,25 @@ def test_malformed_parents_is_a_config_error(tmp_path: Path) -> None:
         load_scenario(path)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=ConfigError,
-    reason="built-in shapes check spacing against 0.16 m, not 2 * robot.body_radius_m",
-)
 def test_small_robots_may_use_tight_builtin_spacing(tmp_path: Path) -> None:
     path = tmp_path / "small.toml"
     text = edit(HORIZONTAL, "spacing_m = 0.4", "spacing_m = 0.12") + "\n[robot]\nbody_radius_m = 0.05\n"
     path.write_text(text)
-    try:
-        scenario = load_scenario(path)
-    except ConfigError as exc:
-        if "closer than two robot bodies (0.160 m)" in str(exc):
-            raise  # the known gap
-        pytest.fail(f"unexpected error: {exc}")
+    scenario = load_scenario(path)
     assert scenario.mission.formation.offsets[1] == (0.0, -0.12)
+
+
+@pytest.mark.parametrize(
+    ("text", "key"),
+    [
+        ('name = "../../escape"\n' + SWARM, "name"),
+        (edit(SWARM, "cruise_speed_mps = 0.1", "cruise_speed_mps = 5.0"), "mission.cruise_speed_mps"),
+        (edit(SWARM, "duration_s = 60", "duration_s = 60\nsubsteps = 1000000"), "sim.substeps"),
+    ],
+)
+def test_unsafe_values_are_refused_with_the_key(tmp_path: Path, text: str, key: str) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError) as info:
+        load_scenario(path)
+    assert info.value.key == key

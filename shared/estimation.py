@@ -78,6 +78,21 @@ class _Base:
             pieces.append((t1 - start, v, omega))
         return pieces
 
+    def _reset(self, z: Pose, t: float) -> None:
+        raise NotImplementedError
+
+    def _admit(self, z: Pose, t: float) -> bool | None:
+        """The cases every filter handles alike: the first pose (or one after repeated rejections)
+        re-initialises, a pose older than the filter is rejected.  None: go on and fuse it."""
+        if self.time_s is None or self._consecutive_rejections >= RESET_AFTER_REJECTIONS:
+            self._reset(z, t)
+            self.accepted += 1
+            return True
+        if t < self.time_s:
+            self.rejected += 1
+            return False
+        return None
+
     def _gate(self, distance_sq: float, threshold: float) -> bool:
         """True when the innovation is plausible; repeated rejections force a reset."""
         if distance_sq <= threshold:
@@ -123,13 +138,9 @@ class CommandEkf(_Base):
 
     def update(self, z: Pose, t: float) -> bool:
         """Fuse a camera pose captured at time t.  False when it was rejected (late or an outlier)."""
-        if self.time_s is None or self._consecutive_rejections >= RESET_AFTER_REJECTIONS:
-            self._reset(z, t)
-            self.accepted += 1
-            return True
-        if t < self.time_s:
-            self.rejected += 1
-            return False
+        admitted = self._admit(z, t)
+        if admitted is not None:
+            return admitted
         self._predict(t)
         x = self._ekf.x
         innovation = np.array([[z.x - x[0, 0]], [z.y - x[1, 0]], [wrap(z.theta - x[2, 0])]])
@@ -200,13 +211,9 @@ class ConstantVelocityKf(_Base):
         self._consecutive_rejections = 0
 
     def update(self, z: Pose, t: float) -> bool:
-        if self.time_s is None or self._consecutive_rejections >= RESET_AFTER_REJECTIONS:
-            self._reset(z, t)
-            self.accepted += 1
-            return True
-        if t < self.time_s:
-            self.rejected += 1
-            return False
+        admitted = self._admit(z, t)
+        if admitted is not None:
+            return admitted
         dt = t - self.time_s
         if dt > 0.0:
             _cv_predict(self._pos, 2, dt)

@@ -101,6 +101,19 @@ def link_errors(record: RunRecord) -> tuple[list[np.ndarray], list[np.ndarray]]:
     return distances, bearings
 
 
+def _reflect(
+    point: tuple[float, float], a: tuple[float, float], b: tuple[float, float]
+) -> tuple[float, float]:
+    """Mirror image of `point` across the line through a and b."""
+    dx, dy = b[0] - a[0], b[1] - a[1]
+    norm_sq = dx * dx + dy * dy
+    if norm_sq == 0.0:
+        return point
+    t = ((point[0] - a[0]) * dx + (point[1] - a[1]) * dy) / norm_sq
+    fx, fy = a[0] + t * dx, a[1] + t * dy
+    return 2.0 * fx - point[0], 2.0 * fy - point[1]
+
+
 def compute_metrics(record: RunRecord) -> tuple[dict[str, Any], dict[str, Any]]:
     t = record.t
     n = len(record.robot_ids)
@@ -153,13 +166,24 @@ def compute_metrics(record: RunRecord) -> tuple[dict[str, Any], dict[str, Any]]:
         lead = final[leader_col[-1]]
         worst = 0.0
         spread = []
+        mirrored = {link.slot: link.parents for link in record.links if link.kind == "ll"}
         for slot, (a, b) in record.offsets.items():
             col = cols[-1, slot]
             if col < 0:
                 continue
-            cx = lead[0] + math.cos(lead[2]) * a - math.sin(lead[2]) * b
-            cy = lead[1] + math.sin(lead[2]) * a + math.cos(lead[2]) * b
-            worst = max(worst, math.hypot(final[col, 0] - cx, final[col, 1] - cy))
+            # An l-l link fixes two distances of P only: its slot is equally met with P mirrored across
+            # the line through the parents' centres (section 4.4), so the nearer of the two counts.
+            candidates = [(a, b)]
+            if slot in mirrored:
+                d = record.off_axis_m
+                pa, pb = _reflect((a + d, b), *(record.offsets[p] for p in mirrored[slot]))
+                candidates.append((pa - d, pb))
+            gaps = []
+            for ca, cb in candidates:
+                cx = lead[0] + math.cos(lead[2]) * ca - math.sin(lead[2]) * cb
+                cy = lead[1] + math.sin(lead[2]) * ca + math.cos(lead[2]) * cb
+                gaps.append(math.hypot(final[col, 0] - cx, final[col, 1] - cy))
+            worst = max(worst, min(gaps))
             spread.append(final[col, 2])
         metrics["formation_shape_error_m"] = worst
         headings = np.array(spread)

@@ -38,6 +38,8 @@ def test_swarm_triangle_track_forms_within_6s_and_holds_the_formation():
     assert m["formation_rms_error_m"] <= 0.0005
     assert m["goal_error_m"] <= 0.001
     assert m["reached_goal"] is True
+    # R3's l-l link settles on the mirror-image side it started on; the shape metric accepts either.
+    assert m["formation_shape_error_m"] <= 0.001
 
 
 def test_obstacle_single_rides_its_limit_cycle_outside_the_safety_circle():

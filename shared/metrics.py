@@ -218,9 +218,9 @@ def compute_metrics(record: RunRecord) -> tuple[dict[str, Any], dict[str, Any]]:
             )
         if record.cycles:
             own = np.full(len(record.fine_t), np.inf)
-            fine_leader = np.repeat(leader_col, len(record.fine_t) // max(len(t), 1))
-            fine_leader = np.pad(fine_leader, (0, len(record.fine_t) - len(fine_leader)), mode="edge")
-            lead_pose = fine[np.arange(len(record.fine_t)), np.maximum(fine_leader, 0)]
+            steps = np.arange(len(record.fine_t))
+            fine_leader = leader_col[steps * len(t) // len(steps)]  # the tick each sub-step belongs to
+            lead_pose = fine[steps, np.maximum(fine_leader, 0)]
             for cx, cy, radius in record.cycles:
                 own = np.minimum(own, np.hypot(lead_pose[:, 0] - cx, lead_pose[:, 1] - cy) - radius)
             details["leader_min_own_cycle_clearance_m"] = float(own.min())

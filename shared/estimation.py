@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter, KalmanFilter
 
-from shared.geometry import Pose, unicycle_step, wrap
+from shared.geometry import TWO_PI, Pose, unicycle_step, wrap
 
 ESTIMATORS = ("ekf", "cv", "none")
 GATE_CHI2_3DOF = 16.27  # 99.9 % of chi^2 with 3 degrees of freedom
@@ -285,8 +285,9 @@ class EstimatorBank:
     def __init__(self, kind: str, count: int, params: EstimatorParams | None = None) -> None:
         self.filters = [make_estimator(kind, params) for _ in range(count)]
 
-    def update(self, z: np.ndarray, t: float) -> None:
-        for f, row in zip(self.filters, z.tolist(), strict=True):
+    def update(self, z: np.ndarray | list[list[float]], t: float) -> None:
+        rows = z.tolist() if isinstance(z, np.ndarray) else z
+        for f, row in zip(self.filters, rows, strict=True):
             f.update(Pose(row[0], row[1], row[2]), t)
 
     def command(self, t: float, v: list[float], omega: list[float]) -> None:
@@ -302,78 +303,147 @@ class EstimatorBank:
 
 
 class BatchCommandEkf(_Base):
-    """`CommandEkf` for N robots at once: the same equations (S-4 prediction, Joseph-form update,
-    wrapped innovation, chi^2 gating, reset after repeated rejections) vectorised over robots with numpy.
-    The tests hold it equal to N filterpy filters; the simulator uses it because it costs one set of
-    array operations per tick instead of N."""
+    """`CommandEkf` for N robots at once: the same equations (S-4 prediction, wrapped innovation,
+    chi^2 gating, reset after repeated rejections) in closed form on plain floats.  The state of each
+    robot is three floats and the six distinct entries of its symmetric covariance; the 3x3 algebra is
+    written out (cofactor inverse of S, P+ = P - K P with K = P S^-1, which equals the Joseph form for
+    this optimal gain), which in CPython costs a few microseconds per robot, far less than numpy's
+    per-call overhead on 3x3 batches.  The tests hold it equal to N filterpy filters."""
 
     def __init__(self, count: int, params: EstimatorParams | None = None) -> None:
         super().__init__(params or EstimatorParams())
         p = self.params
         self.count = count
-        self.x = np.zeros((count, 3))
-        self.P = np.zeros((count, 3, 3))
-        self.R = np.diag([p.position_sigma_m**2, p.position_sigma_m**2, p.heading_sigma_rad**2])
-        self.rejections = np.zeros(count, dtype=int)  # per robot (the base's `rejected` stays unused)
-        self._streak = np.zeros(count, dtype=int)
+        self._r = (p.position_sigma_m**2, p.position_sigma_m**2, p.heading_sigma_rad**2)
+        self._x: list[tuple[float, float, float]] = []
+        self._cov: list[tuple[float, float, float, float, float, float]] = []  # P00 P01 P02 P11 P12 P22
+        self._rejections = [0] * count
+        self._streak = [0] * count
+        self._poses: list[Pose] | None = None  # estimate(time_s), built once per update
 
-    def _propagate(self, x: np.ndarray, P: np.ndarray | None, t0: float, t1: float) -> np.ndarray:
-        px, py, th = x[:, 0].copy(), x[:, 1].copy(), x[:, 2].copy()
-        for dt, v, omega in self._pieces(t0, t1):
-            v, omega = np.asarray(v, dtype=float), np.asarray(omega, dtype=float)
-            if P is not None:
-                c, s = np.cos(th), np.sin(th)
-                jac = np.zeros((self.count, 3, 3))
-                jac[:, 0, 0] = jac[:, 1, 1] = jac[:, 2, 2] = 1.0
-                jac[:, 0, 2] = -v * dt * s
-                jac[:, 1, 2] = v * dt * c
-                qv, qw = dt * self.params.speed_sigma_mps**2, dt * self.params.turn_sigma_rps**2
-                process = np.zeros((self.count, 3, 3))
-                process[:, 0, 0], process[:, 0, 1], process[:, 1, 1] = c * c * qv, c * s * qv, s * s * qv
-                process[:, 1, 0] = process[:, 0, 1]
-                process[:, 2, 2] = qw
-                P[:] = jac @ P @ jac.transpose(0, 2, 1) + process
-            turning = np.abs(omega) >= 1e-9
-            safe = np.where(turning, omega, 1.0)
-            th_next = th + omega * dt
-            radius = v / safe
-            straight_mid = th + 0.5 * omega * dt
-            px = np.where(
-                turning, px + radius * (np.sin(th_next) - np.sin(th)), px + v * dt * np.cos(straight_mid)
-            )
-            py = np.where(
-                turning, py - radius * (np.cos(th_next) - np.cos(th)), py + v * dt * np.sin(straight_mid)
-            )
-            th = (th_next + np.pi) % (2.0 * np.pi) - np.pi
-        return np.stack([px, py, th], axis=1)
+    @property
+    def rejections(self) -> np.ndarray:
+        """Gated-out or late poses per robot (the base's `rejected` stays unused)."""
+        return np.array(self._rejections, dtype=int)
 
-    def update(self, z: np.ndarray, t: float) -> None:
+    @property
+    def x(self) -> np.ndarray:
+        """Posterior means, one row [x, y, theta] per robot."""
+        return np.array(self._x, dtype=float).reshape(-1, 3)
+
+    @property
+    def P(self) -> np.ndarray:
+        """Posterior covariances, shape (count, 3, 3)."""
+        full = [((a, b, c), (b, d, e), (c, e, f)) for a, b, c, d, e, f in self._cov]
+        return np.array(full, dtype=float).reshape(-1, 3, 3)
+
+    def _reset_all(self, rows: list[list[float]], t: float) -> None:
+        r0, r1, r2 = self._r
+        self._x = [(a, b, c) for a, b, c in rows]
+        self._cov = [(r0, 0.0, 0.0, r1, 0.0, r2)] * self.count
+        self.time_s = t
+        self._poses = None
+
+    def update(self, z: np.ndarray | list[list[float]], t: float) -> None:
         """Fuse one camera pose per robot (rows in robot order), all captured at time t."""
+        rows = z.tolist() if isinstance(z, np.ndarray) else z
         if self.time_s is None:
-            self.x = z.astype(float).copy()
-            self.P = np.broadcast_to(self.R, (self.count, 3, 3)).copy()
-            self.time_s = t
+            self._reset_all(rows, t)
             return
         if t < self.time_s:
-            self.rejections += 1
+            self._rejections = [r + 1 for r in self._rejections]
             return
-        self.x = self._propagate(self.x, self.P, self.time_s, t)
+        pieces = self._pieces(self.time_s, t)
+        qv_rate, qw_rate = self.params.speed_sigma_mps**2, self.params.turn_sigma_rps**2
+        r0, r1, r2 = self._r
+        sin, cos, pi, two_pi = math.sin, math.cos, math.pi, TWO_PI
+        xs, covs, rejections, streak = self._x, self._cov, self._rejections, self._streak
+        new_x: list[tuple[float, float, float]] = []
+        new_cov: list[tuple[float, float, float, float, float, float]] = []
+        for i, (z0, z1, z2) in enumerate(rows):
+            if streak[i] >= RESET_AFTER_REJECTIONS:
+                new_x.append((z0, z1, z2))
+                new_cov.append((r0, 0.0, 0.0, r1, 0.0, r2))
+                streak[i] = 0
+                continue
+            px, py, th = xs[i]
+            p00, p01, p02, p11, p12, p22 = covs[i]
+            for dt, vs, ws in pieces:
+                v, omega = vs[i], ws[i]  # type: ignore[index]
+                c, s = cos(th), sin(th)
+                # P <- J P J^T + Q with J = I + a e0 e2^T + b e1 e2^T (S-4 linearised about theta).
+                a, b = -v * dt * s, v * dt * c
+                qv = dt * qv_rate
+                p00, p01, p11 = (
+                    p00 + 2.0 * a * p02 + a * a * p22 + c * c * qv,
+                    p01 + a * p12 + b * p02 + a * b * p22 + c * s * qv,
+                    p11 + 2.0 * b * p12 + b * b * p22 + s * s * qv,
+                )
+                p02, p12, p22 = p02 + a * p22, p12 + b * p22, p22 + dt * qw_rate
+                # The mean: exact zero-order hold (geometry.unicycle_step, inlined).
+                th_next = th + omega * dt
+                if abs(omega) < 1e-9:
+                    mid = th + 0.5 * omega * dt
+                    px, py = px + v * dt * cos(mid), py + v * dt * sin(mid)
+                else:
+                    radius = v / omega
+                    px, py = px + radius * (sin(th_next) - s), py - radius * (cos(th_next) - c)
+                th = (th_next + pi) % two_pi - pi
+            y0, y1, y2 = z0 - px, z1 - py, (z2 - th + pi) % two_pi - pi
+            s00, s11, s22 = p00 + r0, p11 + r1, p22 + r2
+            # S^-1 by cofactors (S is symmetric).
+            c00, c01, c02 = s11 * s22 - p12 * p12, p02 * p12 - p01 * s22, p01 * p12 - p02 * s11
+            c11, c12, c22 = s00 * s22 - p02 * p02, p01 * p02 - s00 * p12, s00 * s11 - p01 * p01
+            inv_det = 1.0 / (s00 * c00 + p01 * c01 + p02 * c02)
+            c00, c01, c02, c11, c12, c22 = (
+                c00 * inv_det,
+                c01 * inv_det,
+                c02 * inv_det,
+                c11 * inv_det,
+                c12 * inv_det,
+                c22 * inv_det,
+            )
+            w0 = c00 * y0 + c01 * y1 + c02 * y2
+            w1 = c01 * y0 + c11 * y1 + c12 * y2
+            w2 = c02 * y0 + c12 * y1 + c22 * y2
+            if y0 * w0 + y1 * w1 + y2 * w2 > GATE_CHI2_3DOF:
+                rejections[i] += 1
+                streak[i] += 1
+                new_x.append((px, py, th))
+                new_cov.append((p00, p01, p02, p11, p12, p22))
+                continue
+            streak[i] = 0
+            # K = P S^-1, x+ = x + K y = x + P w, P+ = P - K P.
+            k00 = p00 * c00 + p01 * c01 + p02 * c02
+            k01 = p00 * c01 + p01 * c11 + p02 * c12
+            k02 = p00 * c02 + p01 * c12 + p02 * c22
+            k10 = p01 * c00 + p11 * c01 + p12 * c02
+            k11 = p01 * c01 + p11 * c11 + p12 * c12
+            k12 = p01 * c02 + p11 * c12 + p12 * c22
+            k20 = p02 * c00 + p12 * c01 + p22 * c02
+            k21 = p02 * c01 + p12 * c11 + p22 * c12
+            k22 = p02 * c02 + p12 * c12 + p22 * c22
+            th += p02 * w0 + p12 * w1 + p22 * w2
+            new_x.append(
+                (
+                    px + p00 * w0 + p01 * w1 + p02 * w2,
+                    py + p01 * w0 + p11 * w1 + p12 * w2,
+                    (th + pi) % two_pi - pi,
+                )
+            )
+            new_cov.append(
+                (
+                    p00 - (k00 * p00 + k01 * p01 + k02 * p02),
+                    p01 - (k00 * p01 + k01 * p11 + k02 * p12),
+                    p02 - (k00 * p02 + k01 * p12 + k02 * p22),
+                    p11 - (k10 * p01 + k11 * p11 + k12 * p12),
+                    p12 - (k10 * p02 + k11 * p12 + k12 * p22),
+                    p22 - (k20 * p02 + k21 * p12 + k22 * p22),
+                )
+            )
+        self._x, self._cov = new_x, new_cov
         self.time_s = t
-        y = z - self.x
-        y[:, 2] = (y[:, 2] + np.pi) % (2.0 * np.pi) - np.pi
-        S = self.P + self.R
-        distance_sq = np.einsum("ni,ni->n", y, np.linalg.solve(S, y[:, :, None])[:, :, 0])
-        reset = self._streak >= RESET_AFTER_REJECTIONS
-        accept = ~reset & (distance_sq <= GATE_CHI2_3DOF)
-        K = self.P @ np.linalg.inv(S)
-        I_KH = np.eye(3) - K
-        P_new = I_KH @ self.P @ I_KH.transpose(0, 2, 1) + K @ self.R @ K.transpose(0, 2, 1)
-        x_new = self.x + (K @ y[:, :, None])[:, :, 0]
-        x_new[:, 2] = (x_new[:, 2] + np.pi) % (2.0 * np.pi) - np.pi
-        self.x = np.where(accept[:, None], x_new, np.where(reset[:, None], z, self.x))
-        self.P = np.where(accept[:, None, None], P_new, np.where(reset[:, None, None], self.R, self.P))
-        self.rejections += ~accept & ~reset
-        self._streak = np.where(accept | reset, 0, self._streak + 1)
+        self._poses = None
 
     def command(self, t: float, v: list[float], omega: list[float]) -> None:  # type: ignore[override]
         self._commands.append((t, v, omega))  # type: ignore[arg-type]
@@ -381,8 +451,17 @@ class BatchCommandEkf(_Base):
     def estimate(self, t: float) -> list[Pose]:
         if self.time_s is None:
             return []
-        x = self._propagate(self.x, None, self.time_s, t) if t > self.time_s else self.x
-        return [Pose(a, b, c) for a, b, c in x.tolist()]
+        if t <= self.time_s:
+            if self._poses is None:
+                self._poses = [Pose(a, b, c) for a, b, c in self._x]
+            return self._poses
+        pieces = self._pieces(self.time_s, t)
+        out = []
+        for i, (px, py, th) in enumerate(self._x):
+            for dt, vs, ws in pieces:
+                px, py, th = unicycle_step(px, py, th, vs[i], ws[i], dt)  # type: ignore[index]
+            out.append(Pose(px, py, th))
+        return out
 
 
 def make_bank(

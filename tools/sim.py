@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import deque
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -22,7 +23,7 @@ from shared.config import Scenario
 from shared.control.limit_cycle import build_cycles
 from shared.estimation import make_bank
 from shared.formations import assign_roles
-from shared.geometry import Pose, body_to_wheels, unicycle_step, wheels_to_body
+from shared.geometry import Pose
 from shared.record import MODE_INDEX, LinkInfo, ObstacleInfo, RunRecord
 
 log = logging.getLogger(__name__)
@@ -30,6 +31,8 @@ log = logging.getLogger(__name__)
 NEARBY_M = 0.45
 """Robots closer than this along x and y are handed to an agent as collision candidates: beyond the
 barrier's reach (2 r_b + margin + activation band = 0.33 m) with room for one tick of motion."""
+NEARBY_LOOP_MAX = 12
+"""Up to this many robots the nearby sets are found by a plain loop; beyond it numpy is cheaper."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -48,6 +51,30 @@ def _nominal_path(scenario: Scenario) -> np.ndarray | None:
     return np.array([[r.x, r.y] for r in (path.at(t) for t in times)])
 
 
+def _nearby(believed: list[Pose], ids: list[int], ids_arr: np.ndarray) -> list[list[int]]:
+    """Per robot (column order), the ids of the robots within NEARBY_M along x and y, itself included,
+    in column order."""
+    n = len(ids)
+    if n <= 1:
+        return [[]]
+    if n <= NEARBY_LOOP_MAX:
+        return [
+            [
+                ids[j]
+                for j, q in enumerate(believed)
+                if abs(q.x - p.x) < NEARBY_M and abs(q.y - p.y) < NEARBY_M
+            ]
+            for p in believed
+        ]
+    xs = np.array([p.x for p in believed])
+    ys = np.array([p.y for p in believed])
+    close = (np.abs(xs[:, None] - xs[None, :]) < NEARBY_M) & (np.abs(ys[:, None] - ys[None, :]) < NEARBY_M)
+    rows, cols = np.nonzero(close)
+    found = ids_arr[cols].tolist()
+    ends = np.cumsum(np.bincount(rows, minlength=n)).tolist()
+    return [found[a:b] for a, b in zip([0, *ends[:-1]], ends, strict=True)]
+
+
 def run(scenario: Scenario, seed: int | None = None) -> RunRecord:
     """Simulate `scenario` for its duration and return the record."""
     opts = scenario.sim if seed is None else replace(scenario.sim, seed=seed)
@@ -63,61 +90,66 @@ def run(scenario: Scenario, seed: int | None = None) -> RunRecord:
     mission = scenario.mission
     live = frozenset(ids)
 
-    truth = {rid: pose for rid, pose in scenario.robots}
+    start_pose = dict(scenario.robots)
+    truth = [start_pose[rid] for rid in ids]  # in column order; a new list every tick
     plants = {
         rid: Plant(1.0 + rng.normal(0.0, opts.wheel_gain_sigma), 1.0 + rng.normal(0.0, opts.wheel_gain_sigma))
         if opts.wheel_gain_sigma > 0.0
         else Plant()
         for rid in ids
     }
+    gains = [(plants[rid].left_gain, plants[rid].right_gain) for rid in ids]
     bank = make_bank(scenario.estimator, n, scenario.estimator_params)
     memories = {rid: AgentMemory() for rid in ids}
     commands: dict[int, tuple[float, float]] = {rid: (0.0, 0.0) for rid in ids}
-    history: list[dict[int, Pose]] = []  # truth at past ticks, for latency
+    history: deque[list[Pose]] = deque(maxlen=opts.latency_ticks + 1)  # truth at past ticks, for latency
 
     nan_ref = (math.nan,) * 5
-    pose_rows: list[list[tuple[float, float, float]]] = []
-    est_rows: list[list[tuple[float, float, float]]] = []
-    cmd_rows: list[list[tuple[float, float]]] = []
-    flag_rows: list[list[tuple[bool, int, int]]] = []  # (saturated, mode, slot)
-    ref_rows: list[tuple[float, ...]] = []
-    fine_rows: list[list[tuple[float, float, float]]] = []
+    # The record is kept in flat float lists (numpy converts those far faster than nested tuples).
+    est_flat: list[float] = []
+    cmd_flat: list[float] = []
+    flag_flat: list[float] = []  # (saturated, mode, slot) per robot
+    ref_flat: list[float] = []
+    fine_flat: list[float] = []  # per tick, robot, sub-step: x, y, theta
     noisy = opts.position_sigma_m > 0.0 or opts.heading_sigma_rad > 0.0
-    noise_scale = np.array([opts.position_sigma_m, opts.position_sigma_m, opts.heading_sigma_rad])
+    sigma_xy, sigma_th = opts.position_sigma_m, opts.heading_sigma_rad
     roles = assign_roles(live, mission.formation)
     order = sorted(range(n), key=lambda col: roles.slot_of.get(ids[col], n + col))
     wheel_base = params.wheel_base_m
+    wheel_noise = opts.wheel_noise_mps
+    current = opts.feedforward == "current"
+    obstacles = scenario.obstacles
+    ids_arr = np.array(ids)
+    pi, two_pi = math.pi, 2.0 * math.pi
+    cos, sin = math.cos, math.sin
 
     for k in range(ticks):
         t = k * period
-        history.append(dict(truth))
-        if len(history) > opts.latency_ticks + 1:
-            history.pop(0)
+        history.append(truth)
         measured = history[0]
         stamp = t - (len(history) - 1) * period
-        z = np.array([(p.x, p.y, p.theta) for p in (measured[rid] for rid in ids)])
         if noisy:
-            z += rng.normal(0.0, 1.0, size=(n, 3)) * noise_scale
-            z[:, 2] = (z[:, 2] + np.pi) % (2.0 * np.pi) - np.pi
+            noise = rng.normal(0.0, 1.0, size=(n, 3)).tolist()
+            z = [
+                [p.x + a * sigma_xy, p.y + b * sigma_xy, (p.theta + c * sigma_th + pi) % two_pi - pi]
+                for p, (a, b, c) in zip(measured, noise, strict=True)
+            ]
+        else:
+            z = [[p.x, p.y, p.theta] for p in measured]
         bank.update(z, stamp)
         believed = bank.estimate(t)
         estimates = dict(zip(ids, believed, strict=True))
-        if n > 1:
-            xy = np.array([(p.x, p.y) for p in believed])
-            close = np.abs(xy[:, None, :] - xy[None, :, :]).max(axis=2) < NEARBY_M
-            nearby_of = [[ids[j] for j in np.flatnonzero(row)] for row in close]
-        else:
-            nearby_of = [[]]
+        nearby_of = _nearby(believed, ids, ids_arr)
 
         # Leader first, then the followers in slot order (parents before children, section 4.6): with
         # "current" feed-forward a follower sees the command its parents broadcast this tick.
         new_commands = dict(commands)
-        seen = new_commands if opts.feedforward == "current" else commands
+        seen = new_commands if current else commands
         flags: list[tuple[bool, int, int]] = [(False, 0, -1)] * n
         reference = nan_ref
         for col in order:
             rid = ids[col]
-            view = AgentView(rid, t, estimates, seen, scenario.obstacles, mission, live, nearby_of[col])
+            view = AgentView(rid, t, estimates, seen, obstacles, mission, live, nearby_of[col])
             out = agent_step(memories[rid], view, config)
             memories[rid] = out.memory
             new_commands[rid] = (out.v, out.omega)
@@ -128,31 +160,52 @@ def run(scenario: Scenario, seed: int | None = None) -> RunRecord:
         commands = new_commands
         cmd_row = [commands[rid] for rid in ids]
         bank.command(t, [c[0] for c in cmd_row], [c[1] for c in cmd_row])
-        pose_rows.append([(p.x, p.y, p.theta) for p in (truth[rid] for rid in ids)])
-        est_rows.append([(p.x, p.y, p.theta) for p in believed])
-        cmd_rows.append(cmd_row)
-        flag_rows.append(flags)
-        ref_rows.append(reference)
+        for p in believed:
+            est_flat += (p.x, p.y, p.theta)
+        for c in cmd_row:
+            cmd_flat += c
+        for f in flags:
+            flag_flat += f
+        ref_flat += reference
 
-        # Plant: the wheels get the command, scaled by the actuator mismatch, held over the period.
-        sub: list[list[tuple[float, float, float]]] = [[] for _ in range(substeps)]
-        for rid, (v, omega) in zip(ids, cmd_row, strict=True):
-            plant = plants[rid]
-            left, right = body_to_wheels(v, omega, wheel_base)
-            left, right = left * plant.left_gain, right * plant.right_gain
-            if opts.wheel_noise_mps > 0.0:
-                left += rng.normal(0.0, opts.wheel_noise_mps)
-                right += rng.normal(0.0, opts.wheel_noise_mps)
-            v_true, omega_true = wheels_to_body(left, right, wheel_base)
-            pose = truth[rid]
+        # Plant: the wheels get the command, scaled by the actuator mismatch, held over the period, and
+        # integrated exactly (S-4, `unicycle_step` written out) over the sub-steps.
+        moved: list[Pose] = []
+        for pose, (v, omega), (left_gain, right_gain) in zip(truth, cmd_row, gains, strict=True):
+            half = 0.5 * omega * wheel_base
+            left, right = (v - half) * left_gain, (v + half) * right_gain
+            if wheel_noise > 0.0:
+                left += rng.normal(0.0, wheel_noise)
+                right += rng.normal(0.0, wheel_noise)
+            v_true, omega_true = 0.5 * (left + right), (right - left) / wheel_base
             x, y, th = pose.x, pose.y, pose.theta
-            for step in sub:
-                x, y, th = unicycle_step(x, y, th, v_true, omega_true, h)
-                step.append((x, y, th))
-            truth[rid] = Pose(x, y, th)
-        fine_rows.extend(sub)
+            turn = omega_true * h
+            if abs(omega_true) < 1e-9:
+                run_h, half_turn = v_true * h, 0.5 * omega_true * h
+                for _ in range(substeps):
+                    mid = th + half_turn
+                    x, y, th = x + run_h * cos(mid), y + run_h * sin(mid), (th + turn + pi) % two_pi - pi
+                    fine_flat += (x, y, th)
+            else:
+                radius = v_true / omega_true
+                for _ in range(substeps):
+                    th_next = th + turn
+                    x = x + radius * (sin(th_next) - sin(th))
+                    y = y - radius * (cos(th_next) - cos(th))
+                    th = (th_next + pi) % two_pi - pi
+                    fine_flat += (x, y, th)
+            moved.append(Pose(x, y, th))
+        truth = moved
 
-    flags_arr = np.array(flag_rows, dtype=float).reshape(ticks, n, 3)
+    fine = (
+        np.array(fine_flat)
+        .reshape(ticks, n, substeps, 3)
+        .transpose(0, 2, 1, 3)
+        .reshape(ticks * substeps, n, 3)
+    )
+    start = np.array([(p.x, p.y, p.theta) for p in (start_pose[rid] for rid in ids)]).reshape(1, n, 3)
+    pose = np.concatenate([start, fine[substeps - 1 :: substeps][:-1]])  # truth at each tick's start
+    flags_arr = np.array(flag_flat).reshape(ticks, n, 3)
     t_arr = np.arange(ticks) * period
     occupied = n
     formation = mission.formation
@@ -163,15 +216,15 @@ def run(scenario: Scenario, seed: int | None = None) -> RunRecord:
         robot_ids=list(ids),
         control_period_s=period,
         t=t_arr,
-        pose=np.array(pose_rows).reshape(ticks, n, 3),
-        estimate=np.array(est_rows).reshape(ticks, n, 3),
-        command=np.array(cmd_rows).reshape(ticks, n, 2),
+        pose=pose,
+        estimate=np.array(est_flat).reshape(ticks, n, 3),
+        command=np.array(cmd_flat).reshape(ticks, n, 2),
         saturated=flags_arr[:, :, 0].astype(bool),
         mode=flags_arr[:, :, 1].astype(np.int8),
         slot=flags_arr[:, :, 2].astype(np.int16),
-        reference=np.array(ref_rows).reshape(ticks, 5),
+        reference=np.array(ref_flat).reshape(ticks, 5),
         fine_t=(np.arange(ticks * substeps) + 1) * h,
-        fine_pose=np.array(fine_rows).reshape(ticks * substeps, n, 3),
+        fine_pose=fine,
         offsets={s: formation.offsets[s] for s in range(min(occupied, formation.size))},
         links=[
             LinkInfo(link.slot, link.kind, link.parents, link.desired)

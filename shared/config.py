@@ -543,3 +543,45 @@ def _check_start(source: str, robots: list[tuple[int, Pose]], obstacles: tuple[O
                     f"starts at the same place as robot {other}",
                     "move one of them",
                 )
+
+
+# ---------------------------------------------------------------------------------------------------
+# Robot config (`swarm peer --robot-config FILE`): one robot's body, control and motor settings
+
+
+@dataclass(frozen=True, slots=True)
+class MotorOptions:
+    """How wheel speeds become motor commands on hardware (JetBot: duty in [-1, 1], no encoders)."""
+
+    left_trim: float = 1.0  # duty per (m/s / max_wheel_speed_mps); corrects a weaker motor
+    right_trim: float = 1.0
+    max_duty: float = 1.0
+
+
+@dataclass(frozen=True, slots=True)
+class RobotConfig:
+    agent: AgentConfig
+    estimator: str
+    estimator_params: EstimatorParams
+    motors: MotorOptions = field(default_factory=MotorOptions)
+
+
+def parse_robot_config(data: dict[str, Any], source: str) -> RobotConfig:
+    """A robot file has the `[robot]` and `[control]` tables of a scenario plus `[motors]`."""
+    top = _expect(_Table(data, "", source), "robot", "control", "motors")
+    robot = _robot_params(top.table("robot"))
+    agent, estimator, estimator_params = _control(top.table("control"), robot)
+    m = _expect(top.table("motors"), "left_trim", "right_trim", "max_duty")
+    motors = MotorOptions(
+        m.number("left_trim", 1.0, low=0.1, high=10.0),
+        m.number("right_trim", 1.0, low=0.1, high=10.0),
+        m.number("max_duty", 1.0, low=0.05, high=1.0),
+    )
+    m.done()
+    top.done()
+    return RobotConfig(agent, estimator, estimator_params, motors)
+
+
+def robot_config_of(scenario: Scenario) -> RobotConfig:
+    """The robot config a scenario gives its robots (the launcher's peers use it)."""
+    return RobotConfig(scenario.agent, scenario.estimator, scenario.estimator_params)

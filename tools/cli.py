@@ -1,7 +1,11 @@
 """`swarm`: the one command line of zenoh-swarm.
 
     swarm sim SCENARIO [--out DIR] [--seed N]   lockstep run: metrics.json, trajectory.csv, report.png
-    swarm demo [--out DIR]                      the paper's swarm obstacle case, with a short summary
+    swarm demo [--out DIR]                      a live 3-robot swarm avoids an obstacle, with a summary
+    swarm launch SCENARIO [--port P]            any scenario live: world + one peer process per robot
+    swarm peer --id N --swarm NAME              one robot's program (on a Jetson, or in a launch)
+    swarm world SCENARIO --swarm NAME           the virtual floor: robots driven by their wheel commands
+    swarm router [--listen EP]                  a Zenoh router for sites bigger than a peer mesh
     swarm bench sim [--robots 3 10 30 100]      simulator speed and real-time factor
     swarm scenarios                             list the bundled scenarios
 
@@ -16,7 +20,10 @@ import sys
 import time
 from pathlib import Path
 
+from peers.motors import MotorError
+from peers.net import NetError
 from shared.config import ConfigError
+from tools.launch import LaunchError
 
 log = logging.getLogger("swarm")
 
@@ -69,13 +76,61 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_launch(args: argparse.Namespace) -> int:
+    from tools.launch import LaunchOptions, launch
+    from tools.scenarios import load_scenario, resolve
+
+    scenario = load_scenario(args.scenario)
+    out = Path(args.out) if args.out else Path("runs") / f"{scenario.name}_live"
+    options = LaunchOptions(
+        swarm=args.swarm, port=args.port, out_dir=out, duration_s=args.duration, report=not args.no_report
+    )
+    metrics = launch(scenario, str(resolve(args.scenario)), options)
+    if metrics:
+        print(summary(metrics))
+        print(f"  recording: {out / 'recording.mcap'}")
+        if not args.no_report:
+            print(f"  report: {out / 'report.png'}")
+    return 0
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
-    args.scenario = "swarm_obstacle"
-    args.seed = None
+    args.scenario = "swarm_obstacle_noisy"
+    args.swarm = "demo"
+    args.duration = None
     args.no_report = False
     args.out = args.out or "runs/demo"
-    print("zenoh-swarm demo: three robots in a triangle avoid an obstacle (lockstep simulation)")
-    return _cmd_sim(args)
+    print(
+        "zenoh-swarm demo: three robots, each its own process on a Zenoh peer mesh, hold a triangle and "
+        "avoid an obstacle\n(virtual world with 5 mm / 1 deg camera noise at 30 Hz; Ctrl-C stops it)"
+    )
+    return _cmd_launch(args)
+
+
+def _cmd_peer(args: argparse.Namespace) -> int:
+    from peers.main import run_peer
+
+    return run_peer(args)
+
+
+def _cmd_world(args: argparse.Namespace) -> int:
+    from tools.world import run_world
+
+    return run_world(args)
+
+
+def _cmd_router(args: argparse.Namespace) -> int:
+    from peers.net import net_options, open_session, stop_on_signals
+
+    stop = stop_on_signals()
+    opts = net_options(args).with_defaults(listen=("tcp/127.0.0.1:7447",))
+    session = open_session(opts)
+    print(f"zenoh router listening on {', '.join(opts.listen)}", flush=True)
+    try:
+        stop.wait()
+    finally:
+        session.close()
+    return 0
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
@@ -105,9 +160,45 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--no-report", action="store_true", help="skip report.png (faster)")
     sim.set_defaults(func=_cmd_sim)
 
-    demo = sub.add_parser("demo", help="the paper's swarm obstacle case, with a summary")
+    demo = sub.add_parser("demo", help="a live 3-peer swarm on the paper's obstacle case, with a summary")
     demo.add_argument("--out", help="run folder (default runs/demo)")
+    demo.add_argument("--port", type=int, default=7447, help="first of the loopback ports it uses (N + 2)")
     demo.set_defaults(func=_cmd_demo)
+
+    launch = sub.add_parser("launch", help="run a scenario live: the world and one peer process per robot")
+    launch.add_argument("scenario", help="a scenario file or the name of a bundled one")
+    launch.add_argument("--swarm", default="demo", help="swarm name (the key prefix swarm/NAME)")
+    launch.add_argument("--port", type=int, default=7447, help="first of the loopback ports it uses (N + 2)")
+    launch.add_argument("--out", help="run folder (default runs/NAME_live)")
+    launch.add_argument("--duration", type=float, help="longest run, s (default: the scenario's)")
+    launch.add_argument("--no-report", action="store_true", help="record only")
+    launch.set_defaults(func=_cmd_launch)
+
+    from peers.main import add_peer_args
+    from peers.net import add_net_args
+
+    peer = sub.add_parser("peer", help="one robot's program")
+    add_peer_args(peer)
+    peer.set_defaults(func=_cmd_peer)
+
+    world = sub.add_parser("world", help="the virtual world: integrates robots from their wheel commands")
+    world.add_argument("scenario", help="a scenario file or the name of a bundled one")
+    world.add_argument("--swarm", default="demo", help="swarm name")
+    world.add_argument("--physics-hz", type=float, default=200.0, help="integration rate (>= 100)")
+    world.add_argument(
+        "--camera",
+        choices=("truth", "none"),
+        default="truth",
+        help="truth: publish noisy poses itself; none: leave poses to `swarm camera`",
+    )
+    world.add_argument("--seed", type=int, help="override the scenario's seed")
+    world.add_argument("--duration", type=float, help="stop after this many seconds")
+    add_net_args(world)
+    world.set_defaults(func=_cmd_world)
+
+    router = sub.add_parser("router", help="a Zenoh router (robots then use --mode client)")
+    add_net_args(router, mode="router")
+    router.set_defaults(func=_cmd_router)
 
     bench = sub.add_parser("bench", help="benchmarks")
     bench_sub = bench.add_subparsers(dest="bench", required=True)
@@ -128,7 +219,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     try:
         return int(args.func(args))
-    except ConfigError as exc:
+    except (ConfigError, NetError, MotorError, LaunchError) as exc:
         print(f"swarm: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -1,0 +1,121 @@
+"""Zenoh sessions for every swarm program: one set of options (--zenoh-config, --listen, --connect,
+--mode) and one way to open a session with safe defaults (ZENOH-NOTES.md: explicit listen endpoints,
+multicast scouting off, gossip on, a 1 s lease)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+import zenoh
+
+log = logging.getLogger(__name__)
+
+ZENOH_CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs" / "zenoh"
+DEFAULT_PORT = 7447
+MODES = ("peer", "client", "router")
+
+
+class NetError(RuntimeError):
+    """A Zenoh configuration or connection problem, with the fix in the message."""
+
+
+@dataclass(frozen=True, slots=True)
+class NetOptions:
+    mode: str = "peer"
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    config_file: Path | None = None
+
+    def with_defaults(self, listen: tuple[str, ...] = (), connect: tuple[str, ...] = ()) -> NetOptions:
+        """Fill in endpoints the user did not give (a launcher hands out ports this way)."""
+        return NetOptions(self.mode, self.listen or listen, self.connect or connect, self.config_file)
+
+
+def add_net_args(parser: argparse.ArgumentParser, mode: str = "peer") -> None:
+    group = parser.add_argument_group("zenoh")
+    group.add_argument(
+        "--zenoh-config",
+        type=Path,
+        help=f"a Zenoh JSON5 config (default: configs/zenoh/{mode}.json5); --listen/--connect override it",
+    )
+    group.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="endpoint to listen on, e.g. tcp/127.0.0.1:7448 (repeatable)",
+    )
+    group.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="endpoint of a seed peer or router, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    group.add_argument("--mode", dest="zenoh_mode", choices=MODES, default=mode, help="Zenoh session mode")
+
+
+def net_options(args: argparse.Namespace) -> NetOptions:
+    return NetOptions(args.zenoh_mode, tuple(args.listen), tuple(args.connect), args.zenoh_config)
+
+
+def build_config(opts: NetOptions) -> zenoh.Config:
+    """The Zenoh config of `opts`: the file (or the bundled one for the mode), then the overrides."""
+    path = opts.config_file or ZENOH_CONFIG_DIR / f"{opts.mode}.json5"
+    try:
+        conf = zenoh.Config.from_json5(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise NetError(f"{path}: cannot read the Zenoh config ({exc.strerror})") from None
+    except zenoh.ZError as exc:
+        raise NetError(f"{path}: not a valid Zenoh config: {exc}") from None
+    overrides = {"mode": json.dumps(opts.mode)}
+    if opts.listen:
+        overrides["listen/endpoints"] = json.dumps(list(opts.listen))
+    if opts.connect:
+        overrides["connect/endpoints"] = json.dumps(list(opts.connect))
+    if opts.mode == "client":
+        overrides["listen/endpoints"] = "[]"
+    for key, value in overrides.items():
+        try:
+            conf.insert_json5(key, value)
+        except zenoh.ZError as exc:
+            raise NetError(f"{path}: cannot set {key} = {value}: {exc}") from None
+    if json.loads(conf.get_json("scouting/multicast/enabled")) is not False:
+        log.warning("%s: multicast scouting is on; parallel swarms on this network will merge", path)
+    return conf
+
+
+def open_session(opts: NetOptions) -> zenoh.Session:
+    conf = build_config(opts)
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        where = ", ".join(opts.connect or opts.listen) or "the configured endpoints"
+        raise NetError(
+            f"cannot open a Zenoh {opts.mode} session on {where}: {exc} "
+            "(is the port free? is the router running?)"
+        ) from None
+
+
+def local_endpoint(port: int) -> str:
+    return f"tcp/127.0.0.1:{port}"
+
+
+def stop_on_signals() -> threading.Event:
+    """An Event set by SIGINT or SIGTERM.  The main loop watches it and then closes its session: a
+    process with Zenoh callbacks that never calls `close()` hangs at exit (ZENOH-NOTES.md)."""
+    stop = threading.Event()
+
+    def handler(signum: int, _frame: object) -> None:
+        log.info("%s: stopping", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return stop

@@ -1,0 +1,443 @@
+"""`swarm peer`: one robot's program, the Zenoh shell around `shared.agent.agent_step`.
+
+Threads: Zenoh callbacks only decode, validate and store the newest value (under one lock), and the
+robot's own pose wakes the control thread.  The control thread filters, decides and drives:
+
+1. new poses go into the estimators of the robots this one needs (itself, its leader and formation
+   parents, robots near enough to matter); the commands other robots broadcast in their states drive
+   the EKF predictions;
+2. watchdogs: an estop, a stale own pose (> 0.3 s), no mission, a stale leader (> 0.5 s) stop the
+   motors; any exception in the step stops them too, and the peer carries on when it is safe again;
+3. `agent_step` on the estimates predicted to now; wheels out to the motors and the state on Zenoh.
+
+Roles come from the liveliness tokens: the lowest live id leads, the others fill the slots in id
+order.  No process is in charge; a late joiner asks the others for the current mission and estop.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+
+from peers.health import RateMeter, Rejections
+from peers.motors import Motors
+from shared.agent import AgentMemory, AgentOutput, AgentView, Mission, agent_step
+from shared.config import RobotConfig
+from shared.control.limit_cycle import Obstacle
+from shared.estimation import make_estimator
+from shared.formations import assign_roles
+from shared.geometry import Pose, body_to_wheels
+from shared.protocol import (
+    EstopMsg,
+    Keys,
+    MissionMsg,
+    ObstaclesMsg,
+    PoseMsg,
+    ProtocolError,
+    StateMsg,
+    WheelsMsg,
+    decode,
+    decode_robot,
+)
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, slots=True)
+class PeerOptions:
+    robot_id: int
+    swarm: str
+    config: RobotConfig
+    pose_timeout_s: float = 0.3
+    leader_timeout_s: float = 0.5
+    nearby_m: float = 0.45  # robots closer than this (along x and y) get a filter and a barrier
+    query_timeout_s: float = 0.5
+
+
+@dataclass(slots=True)
+class _Stop:
+    mode: str
+    reason: str
+
+
+class Peer:
+    def __init__(self, session: zenoh.Session, options: PeerOptions, motors: Motors) -> None:
+        self.session = session
+        self.options = options
+        self.motors = motors
+        self.keys = Keys(options.swarm)
+        self.me = options.robot_id
+        self.agent_config = options.config.agent
+        self.period_s = self.agent_config.control_period_s
+        self.rejections = Rejections(log)
+
+        # Written by callbacks, read by the control thread: guarded by _lock.
+        self._lock = threading.Lock()
+        self._new_poses: dict[int, PoseMsg] = {}
+        self._states: dict[int, StateMsg] = {}
+        self._state_rx: dict[int, float] = {}  # monotonic receive time
+        self._live: set[int] = {self.me}
+        self._mission_msg: MissionMsg | None = None
+        self._estop: EstopMsg | None = None
+        self._obstacles: tuple[Obstacle, ...] = ()
+        self.wake = threading.Event()
+        self.pose_rate = RateMeter()
+        self.state_rate = RateMeter()
+
+        # Control thread only.
+        self._estimators: dict[int, Any] = {}
+        self._fed_state_t: dict[int, float] = {}
+        self._memory = AgentMemory()
+        self._mission: Mission | None = None
+        self._mission_seq = -1
+        self._own_pose_t: float | None = None  # capture time of the newest own pose
+        self._command = (0.0, 0.0)
+        self.steps = self.overruns = self.errors = 0
+        self._declared: list[Any] = []
+        self.last_output: AgentOutput | None = None
+
+    # ----------------------------------------------------------------------------------------------
+    # Zenoh side
+
+    def start(self) -> None:
+        k, s = self.keys, self.session
+        self._publishers = {
+            "state": s.declare_publisher(k.state(self.me), express=True),
+            "wheels": s.declare_publisher(k.wheels(self.me), express=True),
+        }
+        self._declared += [
+            s.declare_subscriber(k.all_robots("pose"), self._on_pose),
+            s.declare_subscriber(k.all_robots("state"), self._on_state),
+            s.declare_subscriber(k.mission, self._on_mission),
+            s.declare_subscriber(k.estop, self._on_estop),
+            s.declare_subscriber(k.obstacles, self._on_obstacles),
+            s.liveliness().declare_subscriber(k.all_alive, self._on_alive, history=True),
+            s.declare_queryable(k.mission, self._serve_mission),
+            s.declare_queryable(k.estop, self._serve_estop),
+            s.declare_queryable(k.obstacles, self._serve_obstacles),
+        ]
+        # Late joiner: the others (or the launcher) hold the current mission, estop and obstacles.
+        for key, handler in (
+            (k.mission, self._on_mission),
+            (k.estop, self._on_estop),
+            (k.obstacles, self._on_obstacles),
+        ):
+            for reply in s.get(key, timeout=self.options.query_timeout_s):
+                if reply.ok is not None:
+                    handler(reply.ok)
+        self._token = s.liveliness().declare_token(k.alive(self.me))
+        log.info("robot %d up on swarm %r", self.me, self.options.swarm)
+
+    def close(self) -> None:
+        for entity in self._declared:
+            entity.undeclare()
+        self._declared.clear()
+
+    def _decode(self, sample: zenoh.Sample) -> tuple[str, int | None, Any] | None:
+        key = str(sample.key_expr)
+        found = self.keys.topic_of(key)
+        if found is None:
+            self.rejections.reject("unknown", key, "not a key of this swarm")
+            return None
+        topic, robot_id = found
+        try:
+            payload = sample.payload.to_bytes()
+            message = decode(topic, payload) if robot_id is None else decode_robot(topic, payload, robot_id)
+        except ProtocolError as exc:
+            self.rejections.reject(topic, key, str(exc))
+            return None
+        return topic, robot_id, message
+
+    def _on_pose(self, sample: zenoh.Sample) -> None:
+        got = self._decode(sample)
+        if got is None:
+            return
+        _, robot_id, message = got
+        with self._lock:
+            previous = self._new_poses.get(robot_id)  # type: ignore[arg-type]
+            if previous is None or message.t >= previous.t:
+                self._new_poses[robot_id] = message  # type: ignore[index]
+        if robot_id == self.me:
+            self.pose_rate.tick()
+            self.wake.set()
+
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        got = self._decode(sample)
+        if got is None or got[1] == self.me:
+            return
+        _, robot_id, message = got
+        with self._lock:
+            self._states[robot_id] = message  # type: ignore[index]
+            self._state_rx[robot_id] = time.monotonic()  # type: ignore[index]
+
+    def _on_mission(self, sample: zenoh.Sample) -> None:
+        got = self._decode(sample)
+        if got is None:
+            return
+        message: MissionMsg = got[2]
+        with self._lock:
+            if self._mission_msg is None or message.seq > self._mission_msg.seq:
+                self._mission_msg = message
+        self.wake.set()
+
+    def _on_estop(self, sample: zenoh.Sample) -> None:
+        got = self._decode(sample)
+        if got is None:
+            return
+        with self._lock:
+            current = self._estop
+            if current is None or got[2].t >= current.t:
+                self._estop = got[2]
+        self.wake.set()
+
+    def _on_obstacles(self, sample: zenoh.Sample) -> None:
+        got = self._decode(sample)
+        if got is not None:
+            obstacles = got[2].to_obstacles()
+            with self._lock:
+                self._obstacles = obstacles
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        found = self.keys.topic_of(str(sample.key_expr))
+        if found is None or found[0] != "alive" or found[1] is None:
+            return
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._live.add(found[1])
+            elif found[1] != self.me:
+                self._live.discard(found[1])
+                self._states.pop(found[1], None)
+        self.wake.set()
+
+    def _serve(self, query: zenoh.Query, message: Any) -> None:
+        if message is not None:
+            query.reply(str(query.key_expr), message.encode())
+
+    def _serve_mission(self, query: zenoh.Query) -> None:
+        with self._lock:
+            message = self._mission_msg
+        self._serve(query, message)
+
+    def _serve_estop(self, query: zenoh.Query) -> None:
+        with self._lock:
+            message = self._estop
+        self._serve(query, message)
+
+    def _serve_obstacles(self, query: zenoh.Query) -> None:
+        with self._lock:
+            obstacles = self._obstacles
+        if obstacles:
+            self._serve(query, ObstaclesMsg.of(time.time(), obstacles))
+
+    @property
+    def live_ids(self) -> frozenset[int]:
+        with self._lock:
+            return frozenset(self._live)
+
+    # ----------------------------------------------------------------------------------------------
+    # Control thread
+
+    def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
+        """The control loop until `stop` is set (or `duration_s` passes); motors stop on the way out."""
+        deadline = None if duration_s is None else time.monotonic() + duration_s
+        try:
+            while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+                clocked = self.wake.wait(self.period_s)
+                self.wake.clear()
+                started = time.perf_counter()
+                try:
+                    self.tick(time.time(), clocked)
+                except Exception as exc:
+                    self.errors += 1
+                    log.exception("robot %d: control step failed; motors stopped", self.me)
+                    self._apply(time.time(), None, _Stop("stopped", f"exception: {type(exc).__name__}"))
+                if time.perf_counter() - started > self.period_s:
+                    self.overruns += 1
+        finally:
+            self.shutdown("shutdown")
+
+    def shutdown(self, reason: str) -> None:
+        """Zero the wheels (and say so on Zenoh) before the session goes."""
+        try:
+            self.motors.stop()
+        finally:
+            self._command = (0.0, 0.0)
+            if self.motors.publishes_wheels:
+                self._publishers["wheels"].put(WheelsMsg(self.me, time.time(), 0.0, 0.0, reason).encode())
+
+    def tick(self, now: float, clocked: bool) -> None:
+        with self._lock:
+            poses, self._new_poses = self._new_poses, {}
+            states = dict(self._states)
+            state_rx = dict(self._state_rx)
+            live = frozenset(self._live)
+            mission_msg = self._mission_msg
+            estop = self._estop
+            obstacles = self._obstacles
+        if mission_msg is not None and mission_msg.seq != self._mission_seq:
+            self._mission, self._mission_seq = mission_msg.to_mission(), mission_msg.seq
+            log.info("robot %d: mission %d (%s)", self.me, mission_msg.seq, self._mission.formation.name)
+        own = poses.get(self.me)
+        if own is not None:
+            self._own_pose_t = own.t if self._own_pose_t is None else max(self._own_pose_t, own.t)
+        needed = self._needed(live, poses)
+        self._feed(poses, states, needed)
+
+        stop = self._watchdog(now, live, state_rx, estop)
+        if stop is not None:
+            self._apply(now, None, stop)
+            return
+        if not clocked or own is None:
+            return  # between camera frames: keep the command, which the next frame renews
+        estimates = {rid: p for rid in needed if (p := self._estimate(rid, now)) is not None}
+        assert self._mission is not None
+        view = AgentView(
+            self.me,
+            now,
+            estimates,
+            {rid: (s.v, s.omega) for rid, s in states.items()},
+            obstacles,
+            self._mission,
+            live,
+            [rid for rid in estimates if rid != self.me],
+        )
+        out = agent_step(self._memory, view, self.agent_config)
+        self._memory = out.memory
+        self.last_output = out
+        self._apply(now, out, None)
+
+    def _needed(self, live: frozenset[int], poses: dict[int, PoseMsg]) -> set[int]:
+        """Robots this one filters: itself, its leader and formation parents, and close robots."""
+        needed = {self.me}
+        mission = self._mission
+        if mission is not None:
+            roles = assign_roles(live, mission.formation)
+            if roles.leader is not None:
+                needed.add(roles.leader)
+            slot = roles.slot_of.get(self.me, -1)
+            if slot > 0:
+                parents = mission.formation.parents[slot]
+                needed.update(roles.robot_in[p] for p in parents if p in roles.robot_in)
+        me = self._estimate(self.me, None)
+        if me is not None:
+            reach = self.options.nearby_m
+            for rid, est in self._estimators.items():
+                p = est.estimate(est.time_s) if est.initialised else None
+                if p is not None and abs(p.x - me.x) < reach and abs(p.y - me.y) < reach:
+                    needed.add(rid)
+            for rid, msg in poses.items():
+                if abs(msg.x - me.x) < reach and abs(msg.y - me.y) < reach:
+                    needed.add(rid)
+        return needed
+
+    def _feed(self, poses: dict[int, PoseMsg], states: dict[int, StateMsg], needed: set[int]) -> None:
+        config = self.options.config
+        for rid in list(self._estimators):
+            if rid not in needed:
+                del self._estimators[rid]
+                self._fed_state_t.pop(rid, None)
+        for rid in needed:
+            est = self._estimators.get(rid)
+            if est is None:
+                est = self._estimators[rid] = make_estimator(config.estimator, config.estimator_params)
+            state = states.get(rid)
+            if state is not None and state.t > self._fed_state_t.get(rid, -math.inf):
+                est.command(state.t, state.v, state.omega)
+                self._fed_state_t[rid] = state.t
+            msg = poses.get(rid)
+            if msg is not None:
+                est.update(msg.pose, msg.t)
+
+    def _estimate(self, rid: int, now: float | None) -> Pose | None:
+        est = self._estimators.get(rid)
+        if est is None or not est.initialised:
+            return None
+        return est.estimate(est.time_s if now is None else max(now, est.time_s))
+
+    def _watchdog(
+        self, now: float, live: frozenset[int], state_rx: dict[int, float], estop: EstopMsg | None
+    ) -> _Stop | None:
+        if estop is not None and estop.active:
+            return _Stop("stopped", f"estop ({estop.source})")
+        if self._own_pose_t is None:
+            return _Stop("stopped", "no pose of my own yet")
+        if now - self._own_pose_t > self.options.pose_timeout_s:
+            return _Stop("stopped", f"own pose stale ({now - self._own_pose_t:.2f} s)")
+        if self._mission is None:
+            return _Stop("idle", "no mission")
+        leader = assign_roles(live, self._mission.formation).leader
+        if leader is not None and leader != self.me:
+            seen = state_rx.get(leader)
+            if seen is None or time.monotonic() - seen > self.options.leader_timeout_s:
+                return _Stop("stopped", f"leader {leader} state stale")
+        return None
+
+    def _stale(self, now: float, state_rx: dict[int, float]) -> list[str]:
+        out = []
+        if self._own_pose_t is None or now - self._own_pose_t > self.options.pose_timeout_s:
+            out.append("own pose")
+        mono = time.monotonic()
+        out += [f"state {rid}" for rid, seen in sorted(state_rx.items()) if mono - seen > 1.0]
+        return out[:16]
+
+    def _apply(self, now: float, out: AgentOutput | None, stop: _Stop | None) -> None:
+        """Drive the motors with the step's command (zero when stopped) and publish wheels and state."""
+        if out is None:
+            v = omega = 0.0
+            self.motors.stop()
+        else:
+            v, omega = out.v, out.omega
+        left, right = body_to_wheels(v, omega, self.agent_config.robot.wheel_base_m)
+        if out is not None:
+            self.motors.drive(left, right)
+        self._command = (v, omega)
+        self.steps += 1
+        reason = stop.reason if stop is not None else (out.reason if out is not None else "")
+        if self.motors.publishes_wheels:
+            self._publishers["wheels"].put(WheelsMsg(self.me, now, left, right, reason).encode())
+        own_est = self._estimators.get(self.me)
+        if own_est is not None:
+            own_est.command(now, v, omega)
+        me = self._estimate(self.me, now)
+        if me is None:
+            return  # nothing to report until the first pose
+        with self._lock:
+            state_rx = dict(self._state_rx)
+        ref = out.reference if out is not None else None
+        state = StateMsg(
+            id=self.me,
+            t=now,
+            pose_t=self._own_pose_t or now,
+            x=me.x,
+            y=me.y,
+            theta=me.theta,
+            v=v,
+            omega=omega,
+            mode=stop.mode if stop is not None else out.mode,  # type: ignore[union-attr]
+            role=out.role if out is not None else "none",
+            leader=out.leader_id if out is not None else None,
+            slot=out.slot if out is not None else -1,
+            mission_seq=self._mission_seq,
+            saturated=bool(out.saturated) if out is not None else False,
+            safety=bool(out.safety_active) if out is not None else False,
+            reason=reason,
+            reference=None if ref is None else (ref.x, ref.y, ref.theta, ref.v, ref.omega),
+            health={
+                "pose_age_s": None if self._own_pose_t is None else max(0.0, now - self._own_pose_t),
+                "pose_hz": self.pose_rate.rate(),
+                "state_hz": self.state_rate.rate(),
+                "steps": self.steps,
+                "rejected": self.rejections.total,
+                "overruns": self.overruns,
+                "errors": self.errors,
+                "stale": tuple(self._stale(now, state_rx)),
+            },
+        )
+        self._publishers["state"].put(state.encode())
+        self.state_rate.tick()

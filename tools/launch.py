@@ -1,0 +1,312 @@
+"""`swarm launch SCENARIO`: a live swarm on this machine, every robot its own process.
+
+The launcher opens the seed session of a loopback peer mesh (it prints the endpoint so outside tools can
+connect), starts the virtual world and one `swarm peer` per robot, waits until every robot's liveliness
+token is up, and publishes the scenario's mission (it also answers mission queries, like every peer).
+It records every ``swarm/<name>/**`` sample to ``recording.mcap`` and, at the end, writes the same
+metrics.json and report.png as `swarm sim`, computed from that recording.
+
+The run ends when the leader has been parked at the goal for `settle_s`, at the scenario's duration,
+or on Ctrl-C; the children get SIGTERM (then SIGKILL if they hang) by their PIDs.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import zenoh
+
+from peers.net import NetOptions, local_endpoint, open_session
+from shared.config import Scenario
+from shared.protocol import Keys, MissionMsg, ProtocolError, StateMsg, decode
+
+log = logging.getLogger(__name__)
+
+STARTUP_TIMEOUT_S = 20.0
+SETTLE_S = 3.0
+
+
+class LaunchError(RuntimeError):
+    pass
+
+
+@dataclass(slots=True)
+class Watch:
+    """What the launcher sees of the run, for the progress line and the end condition."""
+
+    states: dict[int, StateMsg] = field(default_factory=dict)
+    live: set[int] = field(default_factory=set)
+    arrived_since: float | None = None
+
+
+class _Tap:
+    """Every swarm sample goes to a queue in the callback; a writer thread records it."""
+
+    def __init__(self, recorder: object) -> None:
+        self.recorder = recorder
+        self.queue: deque[tuple[str, bytes, int]] = deque()
+        self.event = threading.Event()
+        self.done = threading.Event()
+        self.thread = threading.Thread(target=self._drain, name="recorder", daemon=True)
+        self.thread.start()
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        self.queue.append((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+        self.event.set()
+
+    def _drain(self) -> None:
+        while True:
+            self.event.wait(0.2)
+            self.event.clear()
+            while self.queue:
+                self.recorder.write(*self.queue.popleft())  # type: ignore[attr-defined]
+            if self.done.is_set() and not self.queue:
+                return
+
+    def close(self) -> None:
+        self.done.set()
+        self.event.set()
+        self.thread.join(5.0)
+
+
+def _child_env() -> dict[str, str]:
+    env = dict(os.environ)
+    root = str(Path(__file__).resolve().parent.parent)
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    return env
+
+
+def _spawn(argv: list[str], log_path: Path) -> subprocess.Popen[bytes]:
+    handle = log_path.open("wb")
+    try:
+        return subprocess.Popen(
+            [sys.executable, "-m", "tools.cli", *argv],
+            stdout=handle,
+            stderr=subprocess.STDOUT,
+            env=_child_env(),
+            start_new_session=True,  # Ctrl-C in the terminal reaches the launcher only; it stops them
+        )
+    finally:
+        handle.close()
+
+
+def stop_children(children: dict[str, subprocess.Popen[bytes]], timeout_s: float = 3.0) -> dict[str, int]:
+    """SIGTERM every child we started (by PID), then SIGKILL those still running after the timeout."""
+    for proc in children.values():
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + timeout_s
+    codes = {}
+    for name, proc in children.items():
+        try:
+            codes[name] = proc.wait(max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            log.warning("%s (pid %d) ignored SIGTERM; killing it", name, proc.pid)
+            proc.kill()
+            codes[name] = proc.wait()
+    return codes
+
+
+@dataclass(frozen=True, slots=True)
+class LaunchOptions:
+    swarm: str = "demo"
+    port: int = 7447
+    out_dir: Path = Path("runs/launch")
+    duration_s: float | None = None  # default: the scenario's duration
+    settle_s: float = SETTLE_S
+    progress: bool = True
+    report: bool = True
+    extra_peer_args: tuple[str, ...] = ()
+
+
+def launch(scenario: Scenario, scenario_path: str, options: LaunchOptions) -> dict:
+    """Run the scenario live and return the metrics computed from its recording."""
+    from tools.recording import Recorder
+    from tools.run_output import write_report_from_recording
+
+    out = options.out_dir
+    out.mkdir(parents=True, exist_ok=True)
+    keys = Keys(options.swarm)
+    seed = local_endpoint(options.port)
+    ids = scenario.robot_ids
+    duration = options.duration_s if options.duration_s is not None else scenario.sim.duration_s
+    common = ["--swarm", options.swarm, "--connect", seed]
+    session = open_session(NetOptions("peer", listen=(seed,)))
+    print(
+        f"zenoh endpoint: {seed}  (swarm {options.swarm!r}; e.g. zenoh --mode client --connect {seed} "
+        f"--cfg scouting/multicast/enabled:false subscribe -k 'swarm/**' --decoder msgpack)",
+        flush=True,
+    )
+    metadata = {
+        "scenario": scenario.name,
+        "source": "launch",
+        "swarm": options.swarm,
+        "control_period_s": repr(scenario.agent.control_period_s),
+        "off_axis_m": repr(scenario.agent.robot.off_axis_m),
+        "body_radius_m": repr(scenario.agent.robot.body_radius_m),
+        "wheel_base_m": repr(scenario.agent.robot.wheel_base_m),
+        "inflate_cycles": "true" if scenario.agent.inflate_cycles else "false",
+    }
+    recording = out / "recording.mcap"
+    recorder = Recorder(recording, metadata)
+    tap = _Tap(recorder)
+    watch = Watch()
+    lock = threading.Lock()
+    declared: list[object] = [session.declare_subscriber(keys.everything, tap)]
+
+    def on_state(sample: zenoh.Sample) -> None:
+        found = keys.topic_of(str(sample.key_expr))
+        try:
+            msg = decode("state", sample.payload.to_bytes())
+        except ProtocolError:
+            return
+        if found is not None:
+            with lock:
+                watch.states[found[1]] = msg  # type: ignore[index]
+
+    def on_alive(sample: zenoh.Sample) -> None:
+        found = keys.topic_of(str(sample.key_expr))
+        if found is not None and found[1] is not None:
+            with lock:
+                (watch.live.add if sample.kind == zenoh.SampleKind.PUT else watch.live.discard)(found[1])
+
+    mission_msg: list[MissionMsg] = []
+
+    def serve_mission(query: zenoh.Query) -> None:
+        if mission_msg:
+            query.reply(keys.mission, mission_msg[0].encode())
+
+    declared += [
+        session.declare_subscriber(keys.all_robots("state"), on_state),
+        session.liveliness().declare_subscriber(keys.all_alive, on_alive, history=True),
+        session.declare_queryable(keys.mission, serve_mission),
+    ]
+    children: dict[str, subprocess.Popen[bytes]] = {}
+    stopped_by_user = False
+    try:
+        children["world"] = _spawn(
+            ["world", scenario_path, *common, "--listen", local_endpoint(options.port + 1)], out / "world.log"
+        )
+        for i, rid in enumerate(ids):
+            children[f"peer {rid}"] = _spawn(
+                [
+                    "peer",
+                    "--id",
+                    str(rid),
+                    "--scenario",
+                    scenario_path,
+                    *common,
+                    "--listen",
+                    local_endpoint(options.port + 2 + i),
+                    *options.extra_peer_args,
+                ],
+                out / f"peer_{rid}.log",
+            )
+        _wait_alive(watch, lock, set(ids), children)
+        start = time.time()
+        mission = replace(scenario.mission, seq=1, start_time_s=start)
+        mission_msg.append(MissionMsg.of(mission, start))
+        session.put(keys.mission, mission_msg[0].encode())
+        print(f"{len(ids)} peers and the world are up; mission published (logs in {out}/)", flush=True)
+        _watch_run(watch, lock, ids, mission.goal, duration, options, children)
+    except KeyboardInterrupt:
+        stopped_by_user = True
+        print("\ninterrupted: stopping the swarm", flush=True)
+    finally:
+        codes = stop_children(children)
+        for entity in declared:
+            entity.undeclare()  # type: ignore[attr-defined]
+        tap.close()
+        recorder.close()
+        session.close()
+    bad = {name: code for name, code in codes.items() if code not in (0, -signal.SIGTERM)}
+    if bad:
+        log.warning("children exited badly: %s (see the logs in %s)", bad, out)
+    if stopped_by_user or not options.report:
+        return {}
+    return write_report_from_recording(recording, out)
+
+
+def _wait_alive(
+    watch: Watch, lock: threading.Lock, ids: set[int], children: dict[str, subprocess.Popen[bytes]]
+) -> None:
+    deadline = time.monotonic() + STARTUP_TIMEOUT_S
+    while time.monotonic() < deadline:
+        with lock:
+            if ids <= watch.live:
+                return
+        for name, proc in children.items():
+            if proc.poll() is not None:
+                raise LaunchError(f"{name} exited with code {proc.returncode} during start-up; see its log")
+        time.sleep(0.05)
+    with lock:
+        missing = sorted(ids - watch.live)
+    raise LaunchError(f"robots {missing} did not come up within {STARTUP_TIMEOUT_S:.0f} s; see their logs")
+
+
+def _watch_run(
+    watch: Watch,
+    lock: threading.Lock,
+    ids: list[int],
+    goal: tuple[float, float] | None,
+    duration: float,
+    options: LaunchOptions,
+    children: dict[str, subprocess.Popen[bytes]],
+) -> None:
+    start = time.monotonic()
+    next_print = start
+    tty = sys.stdout.isatty()
+    while (elapsed := time.monotonic() - start) < duration:
+        with lock:
+            states = dict(watch.states)
+            alive = len(watch.live & set(ids))
+        leader = next((s for s in states.values() if s.role == "leader"), None)
+        if leader is not None and leader.mode == "arrived":
+            watch.arrived_since = watch.arrived_since or time.monotonic()
+            if time.monotonic() - watch.arrived_since >= options.settle_s:
+                break
+        else:
+            watch.arrived_since = None
+        if options.progress and time.monotonic() >= next_print:
+            print(
+                _progress(elapsed, duration, states, alive, len(ids), goal, leader),
+                end="\r" if tty else "\n",
+                flush=True,
+            )
+            next_print += 1.0 if tty else 5.0
+        dead = [name for name, proc in children.items() if proc.poll() is not None]
+        if dead:
+            log.warning("%s exited early; stopping the run", ", ".join(dead))
+            break
+        time.sleep(0.05)
+    if options.progress and tty:
+        print()
+
+
+def _progress(
+    elapsed: float,
+    duration: float,
+    states: dict[int, StateMsg],
+    alive: int,
+    count: int,
+    goal: tuple[float, float] | None,
+    leader: StateMsg | None,
+) -> str:
+    parts = [f"  t {elapsed:5.1f}/{duration:.0f} s", f"{alive}/{count} robots alive"]
+    if leader is not None:
+        parts.append(f"leader {leader.id} {leader.mode}")
+        if goal is not None:
+            parts.append(f"{((goal[0] - leader.x) ** 2 + (goal[1] - leader.y) ** 2) ** 0.5:.2f} m to goal")
+    stopped = [s.id for s in states.values() if s.reason and s.mode == "stopped"]
+    if stopped:
+        parts.append(f"stopped: {stopped}")
+    return ", ".join(parts) + "   "

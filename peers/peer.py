@@ -45,6 +45,7 @@ from shared.protocol import (
     decode,
     decode_robot,
 )
+from shared.strays import stray_obstacles
 
 log = logging.getLogger(__name__)
 
@@ -58,6 +59,7 @@ class PeerOptions:
     leader_timeout_s: float = 0.5
     nearby_m: float = 0.45  # robots closer than this (along x and y) get a filter and a barrier
     query_timeout_s: float = 0.5
+    seen_timeout_s: float = 1.0  # a pose this old no longer makes a stray robot an obstacle
 
 
 @dataclass(slots=True)
@@ -93,6 +95,8 @@ class Peer:
         # Control thread only.
         self._estimators: dict[int, Any] = {}
         self._fed_state_t: dict[int, float] = {}
+        self._at_rest: set[int] = set()  # robots without a token, predicted with a zero command
+        self._seen: dict[int, PoseMsg] = {}  # newest pose of every robot the camera reports
         self._memory = AgentMemory()
         self._mission: Mission | None = None
         self._mission_seq = -1
@@ -283,11 +287,12 @@ class Peer:
         if mission_msg is not None and mission_msg.seq != self._mission_seq:
             self._mission, self._mission_seq = mission_msg.to_mission(), mission_msg.seq
             log.info("robot %d: mission %d (%s)", self.me, mission_msg.seq, self._mission.formation.name)
+        self._seen.update(poses)
         own = poses.get(self.me)
         if own is not None:
             self._own_pose_t = own.t if self._own_pose_t is None else max(self._own_pose_t, own.t)
         needed = self._needed(live, poses)
-        self._feed(poses, states, needed)
+        self._feed(now, poses, states, needed, live)
 
         stop = self._watchdog(now, live, state_rx, estop)
         if stop is not None:
@@ -297,12 +302,16 @@ class Peer:
             return  # between camera frames: keep the command, which the next frame renews
         estimates = {rid: p for rid in needed if (p := self._estimate(rid, now)) is not None}
         assert self._mission is not None
+        recent = {
+            rid: msg.pose for rid, msg in self._seen.items() if now - msg.t < self.options.seen_timeout_s
+        }
+        strays = stray_obstacles(recent, live, self.agent_config.robot)
         view = AgentView(
             self.me,
             now,
             estimates,
-            {rid: (s.v, s.omega) for rid, s in states.items()},
-            obstacles,
+            {rid: (s.v, s.omega) for rid, s in states.items() if rid in live},
+            obstacles + strays,
             self._mission,
             live,
             [rid for rid in estimates if rid != self.me],
@@ -336,7 +345,14 @@ class Peer:
                     needed.add(rid)
         return needed
 
-    def _feed(self, poses: dict[int, PoseMsg], states: dict[int, StateMsg], needed: set[int]) -> None:
+    def _feed(
+        self,
+        now: float,
+        poses: dict[int, PoseMsg],
+        states: dict[int, StateMsg],
+        needed: set[int],
+        live: frozenset[int],
+    ) -> None:
         config = self.options.config
         for rid in list(self._estimators):
             if rid not in needed:
@@ -347,9 +363,17 @@ class Peer:
             if est is None:
                 est = self._estimators[rid] = make_estimator(config.estimator, config.estimator_params)
             state = states.get(rid)
-            if state is not None and state.t > self._fed_state_t.get(rid, -math.inf):
-                est.command(state.t, state.v, state.omega)
-                self._fed_state_t[rid] = state.t
+            if rid != self.me and rid not in live:
+                if rid not in self._at_rest:  # gone: its motor driver halts it, so predict it at rest
+                    est.command(now, 0.0, 0.0)
+                    self._at_rest.add(rid)
+                broadcast = None
+            else:
+                self._at_rest.discard(rid)
+                broadcast = state
+            if broadcast is not None and broadcast.t > self._fed_state_t.get(rid, -math.inf):
+                est.command(broadcast.t, broadcast.v, broadcast.omega)
+                self._fed_state_t[rid] = broadcast.t
             msg = poses.get(rid)
             if msg is not None:
                 est.update(msg.pose, msg.t)

@@ -1,0 +1,247 @@
+"""The live runtime: real peer and world processes on a loopback Zenoh mesh (issue 3's tests)."""
+
+from __future__ import annotations
+
+import math
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import msgpack
+import pytest
+from rig import ROOT, Rig
+
+from shared.protocol import SCHEMA_VERSION
+from tools.scenarios import load_scenario
+
+SHORT = """
+name = "short"
+description = "three robots in a triangle drive 1.2 m to a goal on an empty floor"
+[sim]
+duration_s = 40
+[[robots]]
+id = 1
+x = 1.0
+y = 1.0
+theta_deg = 0
+[[robots]]
+id = 2
+[[robots]]
+id = 3
+[formation]
+shape = "triangle"
+spacing_m = 0.3
+start_in_formation = true
+[mission]
+goal = [2.2, 1.0]
+cruise_speed_mps = 0.1
+"""
+
+
+@pytest.fixture
+def short_scenario(tmp_path: Path) -> tuple[object, str]:
+    path = tmp_path / "short.toml"
+    path.write_text(SHORT)
+    return load_scenario(path), str(path)
+
+
+@pytest.fixture
+def rig(tmp_path: Path, port_block: int, short_scenario):
+    scenario, path = short_scenario
+    r = Rig(tmp_path, port_block, scenario, path)
+    yield r
+    r.close()
+
+
+def _leader_gap(rig: Rig, rid: int, goal: tuple[float, float]) -> float:
+    truth = rig.latest_truth().get(rid)
+    return math.inf if truth is None else math.hypot(truth.x - goal[0], truth.y - goal[1])
+
+
+def test_sigkill_leader_a_new_leader_carries_on_to_the_goal(rig: Rig) -> None:
+    rig.start_all()
+    rig.publish_mission()
+    goal = rig.scenario.mission.goal
+    rig.wait_for(
+        lambda: rig.latest_states().get(1) is not None and rig.latest_states()[1].mode == "goal",
+        10,
+        "leader 1 driving",
+    )
+    time.sleep(3.0)
+    killed = time.monotonic()
+    rig.signal("peer 1", signal.SIGKILL)
+    rig.forget("peer 1")
+
+    def new_leader_driving() -> bool:
+        with rig.lock:
+            return any(
+                s.rx > killed and s.msg.id == 2 and s.msg.role == "leader" and s.msg.mode in ("goal", "avoid")
+                for s in rig.states
+            )
+
+    took = rig.wait_for(new_leader_driving, 3.0, "robot 2 leading") - killed
+    assert took < 1.0, f"robot 2 took {took:.2f} s to lead after the leader was killed"
+    rig.wait_for(lambda: rig.latest_states()[2].mode == "arrived", 45.0, "the new leader to arrive")
+    assert _leader_gap(rig, 2, goal) < 0.01
+    assert rig.latest_states()[3].role == "follower" and rig.latest_states()[3].leader == 2
+    # The dead robot stays on the floor: the others went around it, and never touched each other.
+    gap = rig.min_truth_gap()
+    assert gap >= 2 * rig.scenario.agent.robot.body_radius_m, f"robots came {gap:.3f} m apart"
+
+
+def test_sigstop_follower_is_seen_gone_within_1_5_s(rig: Rig) -> None:
+    rig.start_all()
+    rig.publish_mission()
+    rig.wait_for(lambda: len(rig.latest_states()) == 3, 10, "three states")
+    frozen = time.monotonic()
+    rig.signal("peer 3", signal.SIGSTOP)
+    rig.wait_for(lambda: 3 not in rig.live(), 3.0, "robot 3's token to drop")
+    gone = time.monotonic() - frozen
+    assert gone <= 1.5, f"a frozen peer was seen gone after {gone:.2f} s"
+    # The others see it too: the leader's state no longer counts it (robot 2 keeps its slot 1).
+    rig.wait_for(
+        lambda: rig.latest_states()[2].slot == 1 and rig.latest_states()[2].mode == "formation",
+        2,
+        "robot 2 in formation",
+    )
+
+
+def test_sigterm_peer_sends_zero_wheels_and_exits_within_half_a_second(rig: Rig) -> None:
+    rig.start_all()
+    rig.publish_mission()
+    rig.wait_for(
+        lambda: (w := rig.last_wheels(2)) is not None and abs(w.left) + abs(w.right) > 0.01,
+        10,
+        "robot 2 driving",
+    )
+    sent = time.monotonic()
+    rig.signal("peer 2", signal.SIGTERM)
+    code = rig.procs["peer 2"].wait(2.0)
+    took = time.monotonic() - sent
+    rig.forget("peer 2")
+    assert code == 0
+    assert took <= 0.5, f"peer took {took:.2f} s to exit after SIGTERM"
+    last = rig.last_wheels(2)
+    assert last is not None and last.left == 0.0 and last.right == 0.0 and last.reason == "shutdown"
+
+
+def test_estop_stops_every_wheel_until_cleared(rig: Rig) -> None:
+    rig.start_all()
+    rig.publish_mission()
+    rig.wait_for(
+        lambda: all(
+            (w := rig.last_wheels(r)) is not None and abs(w.left) + abs(w.right) > 0.01 for r in (1, 2, 3)
+        ),
+        10,
+        "all driving",
+    )
+    pressed = time.monotonic()
+    rig.estop(True)
+    rig.wait_for(
+        lambda: all(
+            (w := rig.last_wheels(r)) is not None and w.left == w.right == 0.0 and "estop" in w.reason
+            for r in (1, 2, 3)
+        ),
+        1.0,
+        "every wheel at zero",
+    )
+    assert time.monotonic() - pressed < 0.5
+    time.sleep(0.5)
+    assert all(rig.last_wheels(r).left == 0.0 for r in (1, 2, 3)), "a robot moved during the estop"
+    # A late joiner learns of the estop from the others, and holds still too.
+    rig.signal("peer 3", signal.SIGTERM)
+    rig.procs["peer 3"].wait(2.0)
+    rig.forget("peer 3")
+    rig.start_peer(3)
+    rig.wait_for(
+        lambda: (s := rig.latest_states().get(3)) is not None and "estop" in s.reason and s.mission_seq == 1,
+        10,
+        "the late joiner to know mission and estop",
+    )
+    rig.estop(False)
+    rig.wait_for(
+        lambda: all(abs(rig.last_wheels(r).left) + abs(rig.last_wheels(r).right) > 0.01 for r in (1, 2, 3)),
+        3.0,
+        "driving again",
+    )
+
+
+def test_hostile_publisher_is_counted_and_changes_nothing(rig: Rig) -> None:
+    rig.start_all()
+    rig.publish_mission()
+    rig.wait_for(lambda: len(rig.latest_states()) == 3, 10, "three states")
+    k = rig.keys
+    good_pose = {
+        "ver": SCHEMA_VERSION,
+        "id": 2,
+        "t": time.time(),
+        "frame": 1,
+        "x": 1.0,
+        "y": 1.0,
+        "theta": 0.0,
+    }
+    garbage: list[bytes] = [
+        b"\xc1\xff not msgpack",
+        msgpack.packb([1, 2, 3]),
+        msgpack.packb({**good_pose, "x": float("nan")}),
+        msgpack.packb({**good_pose, "theta": float("inf")}),
+        msgpack.packb({**good_pose, "ver": SCHEMA_VERSION + 1}),
+        msgpack.packb({**good_pose, "x": "one"}),
+        msgpack.packb({**good_pose, "id": 3}),  # on robot 2's key
+        msgpack.packb({"ver": SCHEMA_VERSION}),
+        b"",
+        b"\x00" * 70_000,
+    ]
+    keys = [k.pose(1), k.pose(2), k.state(1), k.state(2), k.mission, k.estop, k.obstacles, k.wheels(1)]
+    sent = 0
+    for _ in range(5):
+        for key in keys:
+            for payload in garbage:
+                rig.session.put(key, payload)
+                sent += 1
+    time.sleep(1.0)
+    states = rig.latest_states()
+    for rid in (1, 2, 3):
+        proc = rig.procs[f"peer {rid}"]
+        assert proc.poll() is None, f"peer {rid} died: {rig.log(f'peer {rid}')[-2000:]}"
+        health = states[rid].health
+        # Every peer subscribes to pose, state, mission, estop and obstacles: 5 of the 8 keys.
+        assert health["rejected"] >= 5 * 5 * len(garbage), (rid, health)
+        assert health["errors"] == 0
+        assert states[rid].mission_seq == 1
+        assert states[rid].mode in ("goal", "formation", "avoid"), states[rid]
+    assert rig.procs["world"].poll() is None
+    # The rejections are logged, but rate-limited: a few lines, not one per message.
+    lines = [line for line in rig.log("peer 2").splitlines() if "dropped a message" in line]
+    assert 1 <= len(lines) <= 20
+
+
+def test_zenoh_cli_prints_a_live_state_with_our_codec(rig: Rig) -> None:
+    rig.start_all()
+    rig.publish_mission()
+    rig.wait_for(lambda: len(rig.latest_states()) == 3, 10, "three states")
+    zenoh_cli = Path(ROOT / ".venv" / "bin" / "zenoh")
+    cmd = [
+        str(zenoh_cli) if zenoh_cli.exists() else "zenoh",
+        "--mode",
+        "client",
+        "--connect",
+        rig.seed,
+        "--cfg",
+        "scouting/multicast/enabled:false",
+        "subscribe",
+        "-k",
+        rig.keys.state(2),
+        "--decoder",
+        "msgpack",
+    ]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        out, err = proc.communicate(timeout=4.0)
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=5.0)
+    lines = [line for line in out.splitlines() if '"mode"' in line]
+    assert lines, f"no decoded state printed; stdout={out[-500:]!r} stderr={err[-1500:]!r}"
+    assert '"id":2' in lines[0] and '"role":"follower"' in lines[0]

@@ -7,6 +7,7 @@
     swarm world SCENARIO --swarm NAME           the virtual floor: robots driven by their wheel commands
     swarm router [--listen EP]                  a Zenoh router for sites bigger than a peer mesh
     swarm bench sim [--robots 3 10 30 100]      simulator speed and real-time factor
+    swarm bench latency | scale [OPTIONS]       pose-to-state latency; peers per core, mesh and router
     swarm scenarios                             list the bundled scenarios
 
 Errors in scenario files print one line naming the file, the key and the fix, and exit with code 2.
@@ -139,6 +140,13 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return bench_sim(args.robots, args.seconds)
 
 
+def _cmd_bench_live(args: argparse.Namespace) -> int:
+    """The live benches parse their own options (`swarm bench latency --help`)."""
+    import importlib
+
+    return int(importlib.import_module(f"tools.bench.{args.bench}").main(args.options))
+
+
 def _cmd_scenarios(_: argparse.Namespace) -> int:
     from tools.scenarios import bundled_scenarios, load_scenario
 
@@ -206,6 +214,12 @@ def build_parser() -> argparse.ArgumentParser:
     bench_sim.add_argument("--robots", type=int, nargs="+", default=[3, 10, 30, 100])
     bench_sim.add_argument("--seconds", type=float, default=20.0, help="simulated seconds per size")
     bench_sim.set_defaults(func=_cmd_bench)
+    for name, text in (
+        ("latency", "pose put to state put through a real peer, against the raw Zenoh round trip"),
+        ("scale", "CPU per peer, delivery and overruns for swarms in a mesh and behind a router"),
+    ):
+        live = bench_sub.add_parser(name, help=text, add_help=False)
+        live.set_defaults(func=_cmd_bench_live)
 
     scenarios = sub.add_parser("scenarios", help="list the bundled scenarios")
     scenarios.set_defaults(func=_cmd_scenarios)
@@ -213,7 +227,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args, extra = parser.parse_known_args(argv)
+    if args.func is _cmd_bench_live:
+        args.options = extra
+    elif extra:
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.WARNING, format="%(name)s: %(message)s"
     )

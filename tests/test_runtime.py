@@ -245,3 +245,75 @@ def test_zenoh_cli_prints_a_live_state_with_our_codec(rig: Rig) -> None:
     lines = [line for line in out.splitlines() if '"mode"' in line]
     assert lines, f"no decoded state printed; stdout={out[-500:]!r} stderr={err[-1500:]!r}"
     assert '"id":2' in lines[0] and '"role":"follower"' in lines[0]
+
+
+def test_a_stale_pose_stops_the_motors_and_they_resume_with_the_camera(rig: Rig) -> None:
+    rig.start_all()
+    rig.publish_mission()
+    rig.wait_for(
+        lambda: all((w := rig.last_wheels(r)) is not None and abs(w.left) > 0.01 for r in (1, 2, 3)),
+        10,
+        "all driving",
+    )
+    frozen = time.monotonic()
+    rig.signal("world", signal.SIGSTOP)  # the camera (and the floor) freeze
+    try:
+        stopped = rig.wait_for(
+            lambda: all(
+                "own pose stale" in (rig.last_wheels(r).reason or "") and rig.last_wheels(r).left == 0.0
+                for r in (1, 2, 3)
+            ),
+            2.0,
+            "every robot stopped for a stale pose",
+        )
+        assert 0.3 <= stopped - frozen <= 0.5, f"stopped {stopped - frozen:.2f} s after the last pose"
+    finally:
+        rig.signal("world", signal.SIGCONT)
+    rig.wait_for(lambda: all(abs(rig.last_wheels(r).left) > 0.01 for r in (1, 2, 3)), 3.0, "driving again")
+
+
+def test_followers_stop_when_the_leader_falls_silent_then_follow_the_next_leader(rig: Rig) -> None:
+    rig.start_all()
+    rig.publish_mission()
+    rig.wait_for(
+        lambda: all((w := rig.last_wheels(r)) is not None and abs(w.left) > 0.01 for r in (2, 3)),
+        10,
+        "followers driving",
+    )
+    frozen = time.monotonic()
+    rig.signal("peer 1", signal.SIGSTOP)  # frozen: still alive for its lease, but silent
+    stopped = rig.wait_for(
+        lambda: all("leader 1 state stale" in rig.last_wheels(r).reason for r in (2, 3)),
+        2.0,
+        "followers stopped",
+    )
+    assert stopped - frozen <= 0.6, f"followers stopped {stopped - frozen:.2f} s after the leader froze"
+    # Once the lease drops robot 1's token, robot 2 leads the same mission.
+    rig.wait_for(
+        lambda: (s := rig.latest_states()[2]).role == "leader" and s.mode in ("goal", "avoid"),
+        3.0,
+        "robot 2 leading",
+    )
+    rig.wait_for(
+        lambda: rig.latest_states()[3].leader == 2 and rig.latest_states()[3].mode == "formation",
+        2.0,
+        "robot 3 following 2",
+    )
+
+
+def test_the_world_halts_a_robot_whose_wheel_commands_stop(rig: Rig) -> None:
+    rig.start_all()
+    rig.publish_mission()
+    rig.wait_for(
+        lambda: all((w := rig.last_wheels(r)) is not None and abs(w.left) > 0.01 for r in (1, 2, 3)),
+        10,
+        "all driving",
+    )
+    rig.signal("peer 3", signal.SIGKILL)  # no zero command: the motor driver's timeout must stop it
+    rig.forget("peer 3")
+    time.sleep(0.5)
+    before = rig.latest_truth()[3]
+    time.sleep(1.0)
+    after = rig.latest_truth()[3]
+    assert after.t > before.t
+    assert math.hypot(after.x - before.x, after.y - before.y) < 1e-6

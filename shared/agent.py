@@ -18,20 +18,13 @@ from dataclasses import dataclass, field, replace
 from shared.control.formation import (
     FormationGains,
     docking,
-    ll_point_velocity,
+    ll_law,
+    lpsi_law,
     lpsi_outputs,
-    lpsi_point_velocity,
     point_to_unicycle,
-    unicycle_to_point,
 )
 from shared.control.limit_cycle import Cycle, Obstacle, build_cycles
-from shared.control.safety import (
-    HalfPlane,
-    SafetyParams,
-    filter_velocity,
-    obstacle_constraint,
-    robot_constraint,
-)
+from shared.control.safety import Plane, SafetyParams, solve_planes
 from shared.control.tracking import (
     GoalReferenceParams,
     GoalReferenceState,
@@ -42,7 +35,7 @@ from shared.control.tracking import (
     kanayama,
 )
 from shared.formations import Formation, Link, Roles, assign_roles
-from shared.geometry import Pose, RobotParams, rotate, saturate, wrap
+from shared.geometry import Pose, RobotParams, rotate, saturate, slot_init, wrap
 
 STATIC_SPEED_MPS = 1e-3
 STATIC_TURN_RPS = 1e-2
@@ -94,6 +87,7 @@ class AgentConfig:
     dock_at_goal: bool = False  # S-25 also once the leader has parked at its goal
 
 
+@slot_init
 @dataclass(frozen=True, slots=True)
 class AgentView:
     """What the robot knows at time t.  `nearby` limits the robots checked for collisions (None: all
@@ -109,6 +103,7 @@ class AgentView:
     nearby: Collection[int] | None = None
 
 
+@slot_init
 @dataclass(frozen=True, slots=True)
 class AgentMemory:
     """What the agent carries from one tick to the next (returned, never mutated)."""
@@ -126,6 +121,7 @@ class AgentMemory:
     cycles: tuple[Cycle, ...] = ()
 
 
+@slot_init
 @dataclass(frozen=True, slots=True)
 class AgentOutput:
     v: float
@@ -155,64 +151,56 @@ def _roles(memory: AgentMemory, view: AgentView, d: float) -> AgentMemory:
     return replace(memory, roles_key=(view.live_ids, formation), roles=roles, links=links)
 
 
-def _finish(
-    v: float,
-    omega: float,
-    me: Pose,
-    constraints: list[HalfPlane],
-    params: RobotParams,
-) -> tuple[float, float, bool, bool]:
-    """Safety filter on P (S-24), then curvature-preserving saturation (S-3)."""
-    active = False
-    if constraints:
-        d = params.off_axis_m
-        pdx, pdy = unicycle_to_point(v, omega, me.theta, d)
-        fx, fy, active = filter_velocity(pdx, pdy, constraints)
-        if active:
-            v, omega = point_to_unicycle(fx, fy, me.theta, d)
-    v, omega, saturated = saturate(v, omega, params)
-    return v, omega, saturated, active
-
-
-def _obstacle_constraints(me: Pose, obstacles: tuple[Obstacle, ...], config: AgentConfig) -> list[HalfPlane]:
-    d = config.robot.off_axis_m
-    px, py = me.off_axis_point(d)
+def _obstacle_planes(
+    px: float, py: float, obstacles: tuple[Obstacle, ...], d: float, safety: SafetyParams
+) -> list[Plane]:
+    """S-24 obstacle barriers on P = (px, py), as `obstacle_constraint` builds them."""
     out = []
+    margin, alpha = safety.obstacle_margin_m, safety.alpha
     for ob in obstacles:
-        keep_out = (
-            max(ob.safety_radius_m, ob.radius_m) + ob.robot_radius_m + d + config.safety.obstacle_margin_m
-        )
-        c = obstacle_constraint(px, py, ob.x, ob.y, keep_out, config.safety.alpha)
-        if c is not None:
-            out.append(c)
+        keep_out = max(ob.safety_radius_m, ob.radius_m) + ob.robot_radius_m + d + margin
+        dx, dy = px - ob.x, py - ob.y
+        dist = math.hypot(dx, dy)
+        if dist >= 1e-9:
+            out.append((dx / dist, dy / dist, -alpha * (dist - keep_out)))
     return out
 
 
-def _robot_constraints(
-    me: Pose, view: AgentView, config: AgentConfig, roles: Roles, in_formation: bool
-) -> list[HalfPlane]:
-    """S-24 robot barriers.  A follower that holds its slot trusts the formation geometry (the config
-    check keeps slots two bodies apart) and guards only against robots without a slot; out of formation
-    (forming up, displaced, docking from afar) it guards against everyone."""
+def _robot_planes(
+    me: Pose, ex: float, ey: float, view: AgentView, config: AgentConfig, roles: Roles, in_formation: bool
+) -> list[Plane]:
+    """S-24 robot barriers (`robot_constraint`), e = (cos theta, sin theta) of `me`.  A follower that
+    holds its slot trusts the formation geometry (the config check keeps slots two bodies apart) and
+    guards only against robots without a slot; out of formation (forming up, displaced, docking from
+    afar) it guards against everyone."""
+    others = view.nearby if view.nearby is not None else view.estimates.keys()
+    if in_formation:
+        slot_of = roles.slot_of
+        others = [o for o in others if o not in slot_of]
+        if not others:
+            return []
     safety = config.safety
     min_distance = 2.0 * config.robot.body_radius_m + safety.robot_margin_m
     limit = min_distance + safety.robot_activation_m
+    alpha = safety.alpha
+    estimates, commands = view.estimates, view.commands
+    x, y, me_id = me.x, me.y, view.robot_id
     out = []
-    others = view.nearby if view.nearby is not None else view.estimates.keys()
-    if in_formation:
-        others = [o for o in others if o not in roles.slot_of]
     for other_id in others:
-        if other_id == view.robot_id:
+        if other_id == me_id:
             continue
-        other = view.estimates.get(other_id)
-        if other is None or abs(other.x - me.x) > limit or abs(other.y - me.y) > limit:
+        other = estimates.get(other_id)
+        if other is None or abs(other.x - x) > limit or abs(other.y - y) > limit:
             continue
-        if math.hypot(other.x - me.x, other.y - me.y) >= limit:
+        dx, dy = x - other.x, y - other.y
+        dist = math.hypot(dx, dy)
+        if dist >= limit or dist < 1e-9:
             continue
-        other_v = view.commands.get(other_id, (0.0, 0.0))[0]
-        c = robot_constraint(me, other, other_v, min_distance, safety.alpha)
-        if c is not None:
-            out.append(c)
+        other_v = commands.get(other_id, _STILL)[0]
+        nx, ny = dx / dist, dy / dist
+        along = nx * ex + ny * ey
+        other_along = other_v * (nx * math.cos(other.theta) + ny * math.sin(other.theta))
+        out.append((along * ex, along * ey, -alpha * (dist - min_distance) + other_along))
     return out
 
 
@@ -238,25 +226,75 @@ def agent_step(memory: AgentMemory, view: AgentView, config: AgentConfig) -> Age
     roles = memory.roles
     assert roles is not None
     slot = roles.slot_of.get(view.robot_id, -1)
-    common = {"leader_id": roles.leader, "slot": slot}
     if slot < 0:
-        return _stop(replace(memory, was_leader=False), "idle", "no formation slot for me", **common)
+        return _stop(
+            replace(memory, was_leader=False),
+            "idle",
+            "no formation slot for me",
+            leader_id=roles.leader,
+            slot=slot,
+        )
     if not mission.running:
-        return _stop(replace(memory, was_leader=slot == 0), "stopped", "mission stopped", **common)
+        return _stop(
+            replace(memory, was_leader=slot == 0),
+            "stopped",
+            "mission stopped",
+            leader_id=roles.leader,
+            slot=slot,
+        )
     if slot == 0:
         return _leader_step(memory, view, config, me, roles)
     return _follower_step(memory, view, config, me, roles, slot)
+
+
+_STILL = (0.0, 0.0)
+_params_cache: dict[tuple[float, float, bool], GoalReferenceParams] = {}
+
+
+def _reference_params(mission: Mission, config: AgentConfig) -> GoalReferenceParams:
+    key = (mission.cruise_speed_mps, config.deceleration_mps2, config.scale_free_field)
+    params = _params_cache.get(key)
+    if params is None:
+        if len(_params_cache) > 64:
+            _params_cache.clear()
+        params = _params_cache[key] = GoalReferenceParams(*key)
+    return params
 
 
 def _leader_step(
     memory: AgentMemory, view: AgentView, config: AgentConfig, me: Pose, roles: Roles
 ) -> AgentOutput:
     mission = view.mission
-    common = {"role": "leader", "leader_id": roles.leader, "slot": 0}
     fresh = memory.mission_seq != mission.seq or not memory.was_leader
-    memory = replace(
-        memory, mission_seq=mission.seq, was_leader=True, docking=False, parked=memory.parked and not fresh
-    )
+    parked = memory.parked and not fresh
+    state = memory.reference
+    cycles_key, cycles = memory.cycles_key, memory.cycles
+
+    def remember() -> AgentMemory:
+        """The memory with this tick's leader fields (the same object when nothing changed)."""
+        m = memory
+        if (
+            m.mission_seq == mission.seq
+            and m.was_leader
+            and m.reference is state
+            and not m.docking
+            and m.parked == parked
+            and m.cycles_key is cycles_key
+        ):
+            return m
+        return AgentMemory(
+            mission.seq,
+            True,
+            state,
+            False,
+            m.dock_hold,
+            parked,
+            m.roles_key,
+            m.roles,
+            m.links,
+            cycles_key,
+            cycles,
+        )
 
     if mission.path is not None:
         ref = mission.path.at(view.t - mission.start_time_s)
@@ -264,64 +302,91 @@ def _leader_step(
     elif mission.route:
         radius = mission.formation.radius_m(len(roles.slot_of)) if config.inflate_cycles else 0.0
         key = (view.obstacles, radius, mission.goal)
-        if memory.cycles_key != key:
-            memory = replace(
-                memory, cycles_key=key, cycles=build_cycles(view.obstacles, radius, mission.goal)
-            )
-        state = memory.reference
+        if cycles_key != key:
+            cycles_key, cycles = key, build_cycles(view.obstacles, radius, mission.goal)
         if fresh or state is None:
             state = GoalReferenceState(me.x, me.y, me.theta)
-        params = GoalReferenceParams(
-            mission.cruise_speed_mps, config.deceleration_mps2, config.scale_free_field
-        )
         ref, state, mode = goal_reference_step(
-            state, mission.route, memory.cycles, params, config.control_period_s
+            state, mission.route, cycles, _reference_params(mission, config), config.control_period_s
         )
-        memory = replace(memory, reference=state)
     else:
-        return _stop(memory, "hold", "", **common)
+        return _stop(remember(), "hold", "", role="leader", leader_id=roles.leader, slot=0)
 
     if mode == "arrived" and mission.goal is not None:
         gap = math.hypot(mission.goal[0] - me.x, mission.goal[1] - me.y)
-        parked = gap < (PARK_LEAVE_M if memory.parked else PARK_M)
-        memory = replace(memory, parked=parked)
+        parked = gap < (PARK_LEAVE_M if parked else PARK_M)
         if parked:
-            return _stop(memory, "arrived", "", reference=ref, **common)
+            return _stop(
+                remember(), "arrived", "", reference=ref, role="leader", leader_id=roles.leader, slot=0
+            )
     v, omega = kanayama(me.x, me.y, me.theta, ref, config.tracking)
-    constraints = _obstacle_constraints(me, view.obstacles, config) if config.safety_filter else []
-    v, omega, saturated, active = _finish(v, omega, me, constraints, config.robot)
-    return AgentOutput(v, omega, mode, saturated, memory, reference=ref, safety_active=active, **common)
+    active = False
+    if config.safety_filter and view.obstacles:
+        # Safety filter on P (S-24), then curvature-preserving saturation (S-3).
+        d = config.robot.off_axis_m
+        c, s = math.cos(me.theta), math.sin(me.theta)
+        planes = _obstacle_planes(me.x + d * c, me.y + d * s, view.obstacles, d, config.safety)
+        if planes:
+            pdx, pdy = v * c - d * omega * s, v * s + d * omega * c
+            fx, fy, active = solve_planes(pdx, pdy, planes)
+            if active:
+                v, omega = point_to_unicycle(fx, fy, me.theta, d)
+    v, omega, saturated = saturate(v, omega, config.robot)
+    return AgentOutput(
+        v,
+        omega,
+        mode,
+        saturated,
+        remember(),
+        role="leader",
+        leader_id=roles.leader,
+        slot=0,
+        reference=ref,
+        safety_active=active,
+    )
 
 
 def _follower_step(
     memory: AgentMemory, view: AgentView, config: AgentConfig, me: Pose, roles: Roles, slot: int
 ) -> AgentOutput:
-    common = {"role": "follower", "leader_id": roles.leader, "slot": slot}
     link = memory.links[slot - 1]
-    parent_ids = [roles.robot_in[p] for p in link.parents]
-    parents = [view.estimates.get(pid) for pid in parent_ids]
-    leader = view.estimates.get(roles.robot_in[0])
-    if leader is None or any(p is None for p in parents):
-        return _stop(replace(memory, docking=False), "stopped", "no pose of my formation parent", **common)
+    robot_in = roles.robot_in
+    estimates, commands = view.estimates, view.commands
+    parent_ids = [robot_in[p] for p in link.parents]
+    parents = [estimates.get(pid) for pid in parent_ids]
+    leader_id = robot_in[0]
+    leader = estimates.get(leader_id)
+    if leader is None or None in parents:
+        return _stop(
+            replace(memory, docking=False),
+            "stopped",
+            "no pose of my formation parent",
+            role="follower",
+            leader_id=roles.leader,
+            slot=slot,
+        )
     d = config.robot.off_axis_m
     gains = config.formation
-    leader_v, leader_omega = view.commands.get(roles.robot_in[0], (0.0, 0.0))
+    leader_v, leader_omega = commands.get(leader_id, _STILL)
+    mission = view.mission
+    theta = me.theta
+    c, s = math.cos(theta), math.sin(theta)
+    px, py = me.x + d * c, me.y + d * s  # P = me.off_axis_point(d)
 
     docked = False
-    holding_mission = view.mission.path is None and not view.mission.route
+    holding_mission = mission.path is None and not mission.route
     if (
         config.docking
         and (holding_mission or config.dock_at_goal)
         and abs(leader_v) < STATIC_SPEED_MPS
         and abs(leader_omega) < STATIC_TURN_RPS
     ):
-        ox, oy = view.mission.formation.offsets[slot]
+        ox, oy = mission.formation.offsets[slot]
         rx, ry = rotate(ox, oy, leader.theta)
         cx, cy = leader.x + rx, leader.y + ry
         if memory.docking:
             docked = math.hypot(cx - me.x, cy - me.y) < DOCK_EXIT_M
         else:
-            px, py = me.off_axis_point(d)
             tx, ty = cx + d * math.cos(leader.theta), cy + d * math.sin(leader.theta)
             docked = math.hypot(tx - px, ty - py) < DOCK_ENTER_M
     hold = False
@@ -331,42 +396,52 @@ def _follower_step(
             hold = gap < DOCK_RESUME_M and turn < DOCK_RESUME_RAD
         else:
             hold = gap < DOCK_HOLD_M and turn < DOCK_HOLD_RAD
-    if (memory.was_leader, memory.mission_seq, memory.docking, memory.dock_hold) != (
-        False,
-        view.mission.seq,
-        docked,
-        hold,
+    if (
+        memory.was_leader
+        or memory.mission_seq != mission.seq
+        or memory.docking != docked
+        or memory.dock_hold != hold
     ):
-        memory = replace(
-            memory, was_leader=False, mission_seq=view.mission.seq, docking=docked, dock_hold=hold
-        )
+        memory = replace(memory, was_leader=False, mission_seq=mission.seq, docking=docked, dock_hold=hold)
 
+    want = link.desired
     if docked:
         v, omega = (0.0, 0.0) if hold else docking(me, cx, cy, leader.theta, gains)
-        pdx, pdy = unicycle_to_point(v, omega, me.theta, d)
+        pdx, pdy = v * c - d * omega * s, v * s + d * omega * c  # unicycle_to_point
         mode = "docking"
+        in_formation = config.safety_filter and _holds_link(link, parents, me, d)  # type: ignore[arg-type]
     elif link.kind == "lpsi":
         parent = parents[0]
         assert parent is not None
-        pv, pw = view.commands.get(parent_ids[0], (0.0, 0.0))
-        pdx, pdy = lpsi_point_velocity(parent, pv, pw, me, link.desired[0], link.desired[1], gains, d)
+        pv, pw = commands.get(parent_ids[0], _STILL)
+        pdx, pdy, length, psi = lpsi_law(parent, pv, pw, px, py, want[0], want[1], gains)
         mode = "formation"
+        in_formation = abs(length - want[0]) < FORMED_M and abs(wrap(psi - want[1])) < FORMED_RAD
     else:
         first, second = parents
         assert first is not None and second is not None
-        v1 = view.commands.get(parent_ids[0], (0.0, 0.0))[0]
-        v2 = view.commands.get(parent_ids[1], (0.0, 0.0))[0]
-        pdx, pdy = ll_point_velocity(first, v1, second, v2, me, link.desired[0], link.desired[1], gains, d)
+        v1 = commands.get(parent_ids[0], _STILL)[0]
+        v2 = commands.get(parent_ids[1], _STILL)[0]
+        pdx, pdy, la, lb = ll_law(first, v1, second, v2, px, py, want[0], want[1], gains)
         mode = "formation"
+        in_formation = abs(la - want[0]) < FORMED_M and abs(lb - want[1]) < FORMED_M
 
     active = False
     if config.safety_filter:
-        in_formation = _holds_link(link, parents, me, d)  # type: ignore[arg-type]
-        constraints = _obstacle_constraints(me, view.obstacles, config) + _robot_constraints(
-            me, view, config, roles, in_formation
-        )
-        if constraints:
-            pdx, pdy, active = filter_velocity(pdx, pdy, constraints)
-    v, omega = point_to_unicycle(pdx, pdy, me.theta, d)
+        planes = _obstacle_planes(px, py, view.obstacles, d, config.safety)
+        planes += _robot_planes(me, c, s, view, config, roles, in_formation)
+        if planes:
+            pdx, pdy, active = solve_planes(pdx, pdy, planes)
+    v, omega = c * pdx + s * pdy, (-s * pdx + c * pdy) / d  # point_to_unicycle
     v, omega, saturated = saturate(v, omega, config.robot)
-    return AgentOutput(v, omega, mode, saturated, memory, safety_active=active, **common)
+    return AgentOutput(
+        v,
+        omega,
+        mode,
+        saturated,
+        memory,
+        role="follower",
+        leader_id=roles.leader,
+        slot=slot,
+        safety_active=active,
+    )

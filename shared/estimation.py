@@ -302,64 +302,97 @@ class EstimatorBank:
         return [f.rejected for f in self.filters]
 
 
+VECTOR_MIN_ROBOTS = 24
+"""From this many robots `BatchCommandEkf` runs on numpy arrays; below it plain floats are cheaper."""
+
+_Cov = tuple[float, float, float, float, float, float]  # P00 P01 P02 P11 P12 P22 of a symmetric 3x3
+
+
 class BatchCommandEkf(_Base):
     """`CommandEkf` for N robots at once: the same equations (S-4 prediction, wrapped innovation,
-    chi^2 gating, reset after repeated rejections) in closed form on plain floats.  The state of each
-    robot is three floats and the six distinct entries of its symmetric covariance; the 3x3 algebra is
-    written out (cofactor inverse of S, P+ = P - K P with K = P S^-1, which equals the Joseph form for
-    this optimal gain), which in CPython costs a few microseconds per robot, far less than numpy's
-    per-call overhead on 3x3 batches.  The tests hold it equal to N filterpy filters."""
+    chi^2 gating, reset after repeated rejections) with the 3x3 algebra written out in closed form.
+
+    Each robot's state is three floats and the six distinct entries of its symmetric covariance;
+    S^-1 is the cofactor inverse and P+ = P - K P with K = P S^-1 (the Joseph form's value for this
+    optimal gain).  A small swarm runs the formulas on plain floats (a few microseconds per robot, far
+    below numpy's per-call overhead); from VECTOR_MIN_ROBOTS robots the same formulas run once per tick
+    on numpy arrays over all robots.  The tests hold both paths equal to N filterpy filters."""
 
     def __init__(self, count: int, params: EstimatorParams | None = None) -> None:
         super().__init__(params or EstimatorParams())
         p = self.params
         self.count = count
+        self.vectorised = count >= VECTOR_MIN_ROBOTS
         self._r = (p.position_sigma_m**2, p.position_sigma_m**2, p.heading_sigma_rad**2)
+        # Float path: one tuple per robot.  Array path: rows of a (3, count) and a (6, count) array.
         self._x: list[tuple[float, float, float]] = []
-        self._cov: list[tuple[float, float, float, float, float, float]] = []  # P00 P01 P02 P11 P12 P22
+        self._cov: list[_Cov] = []
+        self._xa = np.zeros((3, count))
+        self._ca = np.zeros((6, count))
         self._rejections = [0] * count
         self._streak = [0] * count
+        self._streak_a = np.zeros(count, dtype=int)
+        self._rejections_a = np.zeros(count, dtype=int)
         self._poses: list[Pose] | None = None  # estimate(time_s), built once per update
 
     @property
     def rejections(self) -> np.ndarray:
         """Gated-out or late poses per robot (the base's `rejected` stays unused)."""
+        if self.vectorised:
+            return self._rejections_a.copy()
         return np.array(self._rejections, dtype=int)
 
     @property
     def x(self) -> np.ndarray:
         """Posterior means, one row [x, y, theta] per robot."""
+        if self.vectorised:
+            return self._xa.T.copy()
         return np.array(self._x, dtype=float).reshape(-1, 3)
 
     @property
     def P(self) -> np.ndarray:
         """Posterior covariances, shape (count, 3, 3)."""
+        if self.vectorised:
+            a, b, c, d, e, f = self._ca
+            return np.stack([np.stack([a, b, c], 1), np.stack([b, d, e], 1), np.stack([c, e, f], 1)], 1)
         full = [((a, b, c), (b, d, e), (c, e, f)) for a, b, c, d, e, f in self._cov]
         return np.array(full, dtype=float).reshape(-1, 3, 3)
 
-    def _reset_all(self, rows: list[list[float]], t: float) -> None:
-        r0, r1, r2 = self._r
-        self._x = [(a, b, c) for a, b, c in rows]
-        self._cov = [(r0, 0.0, 0.0, r1, 0.0, r2)] * self.count
+    def update(self, z: np.ndarray | list[list[float]], t: float) -> None:
+        """Fuse one camera pose per robot (rows in robot order), all captured at time t."""
+        if self.time_s is None:
+            r0, r1, r2 = self._r
+            if self.vectorised:
+                self._xa = np.array(z, dtype=float).reshape(self.count, 3).T.copy()
+                self._ca = np.array([[r0], [0.0], [0.0], [r1], [0.0], [r2]]).repeat(self.count, axis=1)
+            else:
+                self._x = [(a, b, c) for a, b, c in (z.tolist() if isinstance(z, np.ndarray) else z)]
+                self._cov = [(r0, 0.0, 0.0, r1, 0.0, r2)] * self.count
+            self.time_s = t
+            self._poses = None
+            return
+        if t < self.time_s:
+            if self.vectorised:
+                self._rejections_a += 1
+            else:
+                self._rejections = [r + 1 for r in self._rejections]
+            return
+        pieces = self._pieces(self.time_s, t)
+        if self.vectorised:
+            self._fuse_arrays(np.asarray(z, dtype=float), pieces)
+        else:
+            self._fuse_floats(z.tolist() if isinstance(z, np.ndarray) else z, pieces)
         self.time_s = t
         self._poses = None
 
-    def update(self, z: np.ndarray | list[list[float]], t: float) -> None:
-        """Fuse one camera pose per robot (rows in robot order), all captured at time t."""
-        rows = z.tolist() if isinstance(z, np.ndarray) else z
-        if self.time_s is None:
-            self._reset_all(rows, t)
-            return
-        if t < self.time_s:
-            self._rejections = [r + 1 for r in self._rejections]
-            return
-        pieces = self._pieces(self.time_s, t)
+    def _fuse_floats(self, rows: list[list[float]], pieces: list[tuple[float, float, float]]) -> None:
         qv_rate, qw_rate = self.params.speed_sigma_mps**2, self.params.turn_sigma_rps**2
         r0, r1, r2 = self._r
         sin, cos, pi, two_pi = math.sin, math.cos, math.pi, TWO_PI
+        rr00, rr01, rr02, rr11, rr12, rr22 = r0 * r0, r0 * r1, r0 * r2, r1 * r1, r1 * r2, r2 * r2
         xs, covs, rejections, streak = self._x, self._cov, self._rejections, self._streak
         new_x: list[tuple[float, float, float]] = []
-        new_cov: list[tuple[float, float, float, float, float, float]] = []
+        new_cov: list[_Cov] = []
         for i, (z0, z1, z2) in enumerate(rows):
             if streak[i] >= RESET_AFTER_REJECTIONS:
                 new_x.append((z0, z1, z2))
@@ -390,22 +423,14 @@ class BatchCommandEkf(_Base):
                     px, py = px + radius * (sin(th_next) - s), py - radius * (cos(th_next) - c)
                 th = (th_next + pi) % two_pi - pi
             y0, y1, y2 = z0 - px, z1 - py, (z2 - th + pi) % two_pi - pi
+            # S = P + R; its inverse by cofactors, C / det (S is symmetric).
             s00, s11, s22 = p00 + r0, p11 + r1, p22 + r2
-            # S^-1 by cofactors (S is symmetric).
             c00, c01, c02 = s11 * s22 - p12 * p12, p02 * p12 - p01 * s22, p01 * p12 - p02 * s11
             c11, c12, c22 = s00 * s22 - p02 * p02, p01 * p02 - s00 * p12, s00 * s11 - p01 * p01
             inv_det = 1.0 / (s00 * c00 + p01 * c01 + p02 * c02)
-            c00, c01, c02, c11, c12, c22 = (
-                c00 * inv_det,
-                c01 * inv_det,
-                c02 * inv_det,
-                c11 * inv_det,
-                c12 * inv_det,
-                c22 * inv_det,
-            )
-            w0 = c00 * y0 + c01 * y1 + c02 * y2
-            w1 = c01 * y0 + c11 * y1 + c12 * y2
-            w2 = c02 * y0 + c12 * y1 + c22 * y2
+            w0 = (c00 * y0 + c01 * y1 + c02 * y2) * inv_det  # w = S^-1 y
+            w1 = (c01 * y0 + c11 * y1 + c12 * y2) * inv_det
+            w2 = (c02 * y0 + c12 * y1 + c22 * y2) * inv_det
             if y0 * w0 + y1 * w1 + y2 * w2 > GATE_CHI2_3DOF:
                 rejections[i] += 1
                 streak[i] += 1
@@ -413,16 +438,7 @@ class BatchCommandEkf(_Base):
                 new_cov.append((p00, p01, p02, p11, p12, p22))
                 continue
             streak[i] = 0
-            # K = P S^-1, x+ = x + K y = x + P w, P+ = P - K P.
-            k00 = p00 * c00 + p01 * c01 + p02 * c02
-            k01 = p00 * c01 + p01 * c11 + p02 * c12
-            k02 = p00 * c02 + p01 * c12 + p02 * c22
-            k10 = p01 * c00 + p11 * c01 + p12 * c02
-            k11 = p01 * c01 + p11 * c11 + p12 * c12
-            k12 = p01 * c02 + p11 * c12 + p12 * c22
-            k20 = p02 * c00 + p12 * c01 + p22 * c02
-            k21 = p02 * c01 + p12 * c11 + p22 * c12
-            k22 = p02 * c02 + p12 * c12 + p22 * c22
+            # K = P S^-1: x+ = x + K y = x + P w, and (H = I) P+ = (I - K) P = R - R S^-1 R.
             th += p02 * w0 + p12 * w1 + p22 * w2
             new_x.append(
                 (
@@ -433,17 +449,80 @@ class BatchCommandEkf(_Base):
             )
             new_cov.append(
                 (
-                    p00 - (k00 * p00 + k01 * p01 + k02 * p02),
-                    p01 - (k00 * p01 + k01 * p11 + k02 * p12),
-                    p02 - (k00 * p02 + k01 * p12 + k02 * p22),
-                    p11 - (k10 * p01 + k11 * p11 + k12 * p12),
-                    p12 - (k10 * p02 + k11 * p12 + k12 * p22),
-                    p22 - (k20 * p02 + k21 * p12 + k22 * p22),
+                    r0 - rr00 * c00 * inv_det,
+                    -rr01 * c01 * inv_det,
+                    -rr02 * c02 * inv_det,
+                    r1 - rr11 * c11 * inv_det,
+                    -rr12 * c12 * inv_det,
+                    r2 - rr22 * c22 * inv_det,
                 )
             )
         self._x, self._cov = new_x, new_cov
-        self.time_s = t
-        self._poses = None
+
+    def _fuse_arrays(self, z: np.ndarray, pieces: list[tuple[float, float, float]]) -> None:
+        """`_fuse_floats` on arrays over all robots (the same formulas, line for line)."""
+        qv_rate, qw_rate = self.params.speed_sigma_mps**2, self.params.turn_sigma_rps**2
+        r0, r1, r2 = self._r
+        sin, cos, pi, two_pi = np.sin, np.cos, np.pi, TWO_PI
+        px, py, th = self._xa
+        p00, p01, p02, p11, p12, p22 = self._ca
+        for dt, vs, ws in pieces:
+            v, omega = np.asarray(vs, dtype=float), np.asarray(ws, dtype=float)
+            c, s = cos(th), sin(th)
+            a, b = -v * dt * s, v * dt * c
+            qv = dt * qv_rate
+            p00, p01, p11 = (
+                p00 + 2.0 * a * p02 + a * a * p22 + c * c * qv,
+                p01 + a * p12 + b * p02 + a * b * p22 + c * s * qv,
+                p11 + 2.0 * b * p12 + b * b * p22 + s * s * qv,
+            )
+            p02, p12, p22 = p02 + a * p22, p12 + b * p22, p22 + dt * qw_rate
+            th_next = th + omega * dt
+            straight = np.abs(omega) < 1e-9
+            if straight.any():
+                mid = th + 0.5 * omega * dt
+                radius = v / np.where(straight, 1.0, omega)
+                px = np.where(straight, px + v * dt * cos(mid), px + radius * (sin(th_next) - s))
+                py = np.where(straight, py + v * dt * sin(mid), py - radius * (cos(th_next) - c))
+            else:
+                radius = v / omega
+                px, py = px + radius * (sin(th_next) - s), py - radius * (cos(th_next) - c)
+            th = (th_next + pi) % two_pi - pi
+        z0, z1, z2 = z[:, 0], z[:, 1], z[:, 2]
+        y0, y1, y2 = z0 - px, z1 - py, (z2 - th + pi) % two_pi - pi
+        s00, s11, s22 = p00 + r0, p11 + r1, p22 + r2
+        c00, c01, c02 = s11 * s22 - p12 * p12, p02 * p12 - p01 * s22, p01 * p12 - p02 * s11
+        c11, c12, c22 = s00 * s22 - p02 * p02, p01 * p02 - s00 * p12, s00 * s11 - p01 * p01
+        inv_det = 1.0 / (s00 * c00 + p01 * c01 + p02 * c02)
+        w0 = (c00 * y0 + c01 * y1 + c02 * y2) * inv_det
+        w1 = (c01 * y0 + c11 * y1 + c12 * y2) * inv_det
+        w2 = (c02 * y0 + c12 * y1 + c22 * y2) * inv_det
+        fused_th = th + (p02 * w0 + p12 * w1 + p22 * w2)
+        fused_x = np.stack(
+            [
+                px + p00 * w0 + p01 * w1 + p02 * w2,
+                py + p01 * w0 + p11 * w1 + p12 * w2,
+                (fused_th + pi) % two_pi - pi,
+            ]
+        )
+        rr = np.array([[r0 * r0], [r0 * r1], [r0 * r2], [r1 * r1], [r1 * r2], [r2 * r2]])
+        fused_cov = (
+            np.array([[r0], [0.0], [0.0], [r1], [0.0], [r2]])
+            - rr * np.stack([c00, c01, c02, c11, c12, c22]) * inv_det
+        )
+        predicted_x = np.stack([px, py, th])
+        predicted_cov = np.stack([p00, p01, p02, p11, p12, p22])
+        reset = self._streak_a >= RESET_AFTER_REJECTIONS
+        accept = ~reset & (y0 * w0 + y1 * w1 + y2 * w2 <= GATE_CHI2_3DOF)
+        if reset.any():
+            reset_cov = np.array([[r0], [0.0], [0.0], [r1], [0.0], [r2]])
+            predicted_x = np.where(reset, z.T, predicted_x)
+            predicted_cov = np.where(reset, reset_cov, predicted_cov)
+        self._xa = np.where(accept, fused_x, predicted_x)
+        self._ca = np.where(accept, fused_cov, predicted_cov)
+        rejected = ~accept & ~reset
+        self._rejections_a += rejected
+        self._streak_a = np.where(rejected, self._streak_a + 1, 0)
 
     def command(self, t: float, v: list[float], omega: list[float]) -> None:  # type: ignore[override]
         self._commands.append((t, v, omega))  # type: ignore[arg-type]
@@ -451,13 +530,15 @@ class BatchCommandEkf(_Base):
     def estimate(self, t: float) -> list[Pose]:
         if self.time_s is None:
             return []
+        if t <= self.time_s and self._poses is not None:
+            return self._poses
+        means = self._xa.T.tolist() if self.vectorised else self._x
         if t <= self.time_s:
-            if self._poses is None:
-                self._poses = [Pose(a, b, c) for a, b, c in self._x]
+            self._poses = [Pose(a, b, c) for a, b, c in means]
             return self._poses
         pieces = self._pieces(self.time_s, t)
         out = []
-        for i, (px, py, th) in enumerate(self._x):
+        for i, (px, py, th) in enumerate(means):
             for dt, vs, ws in pieces:
                 px, py, th = unicycle_step(px, py, th, vs[i], ws[i], dt)  # type: ignore[index]
             out.append(Pose(px, py, th))

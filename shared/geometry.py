@@ -6,10 +6,49 @@ one robot at a time and ``math`` on floats is several times faster than numpy on
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
+from typing import TypeVar
 
 TWO_PI = 2.0 * math.pi
+
+_T = TypeVar("_T")
+
+
+def slot_init(cls: type[_T]) -> type[_T]:
+    """Give a frozen, slotted dataclass a cheaper ``__init__``: the one dataclasses generates stores every
+    field with ``object.__setattr__`` (to get past the frozen ``__setattr__``); this one calls the slot
+    descriptors directly.  Same parameters, defaults and behaviour (the class stays frozen and works with
+    ``dataclasses.replace``), about half the cost; it matters for the small value types the control step
+    and the simulator build several times per robot and tick.  Apply it above ``@dataclass``."""
+    params = getattr(cls, "__dataclass_params__", None)
+    if params is None or not params.frozen or "__slots__" not in cls.__dict__:
+        raise TypeError(f"{cls.__name__}: slot_init needs a frozen dataclass with slots")
+    if hasattr(cls, "__post_init__"):
+        raise TypeError(f"{cls.__name__}: slot_init does not run __post_init__")
+    names: dict[str, object] = {}
+    args, body = [], []
+    for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+        if not f.init or f.kw_only or f.default_factory is not dataclasses.MISSING:
+            raise TypeError(f"{cls.__name__}.{f.name}: slot_init handles plain positional fields only")
+        names[f"set_{f.name}"] = getattr(cls, f.name).__set__
+        if f.default is dataclasses.MISSING:
+            args.append(f.name)
+        else:
+            names[f"default_{f.name}"] = f.default
+            args.append(f"{f.name}=default_{f.name}")
+        body.append(f"        set_{f.name}(self, {f.name})")
+    source = f"def make({', '.join(names)}):\n    def __init__(self, {', '.join(args)}):\n"
+    source += "\n".join(body or ["        pass"]) + "\n    return __init__\n"
+    scope: dict[str, object] = {}
+    exec(source, {}, scope)  # generated from the field names, as dataclasses itself does
+    init = scope["make"](**names)  # type: ignore[operator]
+    init.__qualname__ = f"{cls.__qualname__}.__init__"
+    init.__annotations__ = dict(cls.__init__.__annotations__)  # type: ignore[misc]
+    init.__doc__ = cls.__init__.__doc__  # type: ignore[misc]
+    cls.__init__ = init  # type: ignore[misc]
+    return cls
 
 
 def wrap(angle: float) -> float:
@@ -17,6 +56,7 @@ def wrap(angle: float) -> float:
     return (angle + math.pi) % TWO_PI - math.pi
 
 
+@slot_init
 @dataclass(frozen=True, slots=True)
 class Pose:
     """A planar pose: centre C = (x, y) of the axle and heading theta (CCW from +x)."""

@@ -247,3 +247,59 @@ def test_ekf_rejects_a_late_pose_and_resets_after_repeated_outliers():
     results = [ekf.update(moved, 1.0 + 0.033 * i) for i in range(1, 8)]
     assert results[:5] == [False] * 5 and results[5] is True
     assert ekf.estimate(1.3).x == pytest.approx(2.0)
+
+
+@pytest.mark.parametrize("n", [5, 30])
+def test_batch_ekf_float_and_array_paths_equal_filterpy_through_resets_and_late_poses(n):
+    from shared.estimation import VECTOR_MIN_ROBOTS
+
+    rng = np.random.default_rng(7)
+    T = 1 / 30
+    batch, singles = BatchCommandEkf(n), [CommandEkf() for _ in range(n)]
+    assert batch.vectorised == (n >= VECTOR_MIN_ROBOTS)
+    truth = rng.uniform(-1, 1, size=(n, 3))
+    for k in range(150):
+        t = k * T
+        z = truth + rng.normal(0, 1, size=(n, 3)) * (0.005, 0.005, 0.017)
+        if k >= 50:
+            z[1, :2] += 0.5  # robot 2 moved by hand: gated five times, then both filters reset
+        batch.update(z, t)
+        for f, row in zip(singles, z, strict=True):
+            f.update(Pose(*row), t)
+        if k == 80:  # a pose older than the filters: rejected by all
+            batch.update(z, t - T)
+            for f, row in zip(singles, z, strict=True):
+                f.update(Pose(*row), t - T)
+        v, w = rng.uniform(0, 0.2, n), rng.uniform(-1, 1, n)
+        w[::3] = 0.0  # some robots drive straight (the omega ~ 0 branch)
+        batch.command(t, v.tolist(), w.tolist())
+        for f, cv, cw in zip(singles, v, w, strict=True):
+            f.command(t, float(cv), float(cw))
+        for when in (t, t + 0.01):
+            for f, est in zip(singles, batch.estimate(when), strict=True):
+                single = f.estimate(when)
+                assert (est.x, est.y, est.theta) == pytest.approx(
+                    (single.x, single.y, single.theta), abs=1e-10
+                )
+        for i, f in enumerate(singles):
+            assert batch.P[i] == pytest.approx(f._ekf.P, rel=1e-9, abs=1e-15)
+        truth = np.array([unicycle_step(*row, cv, cw, T) for row, cv, cw in zip(truth, v, w, strict=True)])
+    assert batch.rejections.tolist() == [f.rejected for f in singles]
+    assert batch.rejections[1] >= 6
+
+
+def test_slot_init_keeps_the_dataclass_behaviour():
+    import dataclasses
+    import inspect
+
+    from shared.agent import AgentMemory
+
+    assert str(inspect.signature(Pose)) == "(x: 'float', y: 'float', theta: 'float') -> None"
+    p = Pose(1.0, 2.0, theta=3.0)
+    assert p == Pose(1.0, 2.0, 3.0) and hash(p) == hash(Pose(1.0, 2.0, 3.0))
+    assert dataclasses.replace(p, theta=0.5) == Pose(1.0, 2.0, 0.5)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        p.x = 0.0  # type: ignore[misc]
+    with pytest.raises(TypeError):
+        Pose(1.0, 2.0)  # type: ignore[call-arg]
+    assert AgentMemory() == AgentMemory(-1, False, None, False, False, False, None, None, (), None, ())

@@ -46,14 +46,36 @@ def lpsi_point_velocity(
 ) -> tuple[float, float]:
     """S-20: desired P_j velocity of the l-psi law.  Closed loop: l_dot = k_l (l^d - l),
     psi_dot = k_psi (psi^d - psi)."""
-    length, psi = lpsi_outputs(leader, follower, d)
-    bearing = leader.theta + psi
+    px, py = follower.off_axis_point(d)
+    pdx, pdy, _, _ = lpsi_law(leader, leader_v, leader_omega, px, py, l_desired, psi_desired, gains)
+    return pdx, pdy
+
+
+def lpsi_law(
+    leader: Pose,
+    leader_v: float,
+    leader_omega: float,
+    px: float,
+    py: float,
+    l_desired: float,
+    psi_desired: float,
+    gains: FormationGains,
+) -> tuple[float, float, float, float]:
+    """`lpsi_point_velocity` for a follower whose off-axis point P_j = (px, py) is already known.
+    Returns (P_j velocity x, y, l_ij, psi_ij): the agent step reuses the outputs."""
+    dx, dy = px - leader.x, py - leader.y
+    length = math.hypot(dx, dy)
+    leader_theta = leader.theta
+    psi = wrap(math.atan2(dy, dx) - leader_theta)
+    bearing = leader_theta + psi
     cb, sb = math.cos(bearing), math.sin(bearing)
     radial = gains.k_l * (l_desired - length)
     tangential = length * (leader_omega + gains.k_psi * wrap(psi_desired - psi))
     return (
-        leader_v * math.cos(leader.theta) + radial * cb - tangential * sb,
-        leader_v * math.sin(leader.theta) + radial * sb + tangential * cb,
+        leader_v * math.cos(leader_theta) + radial * cb - tangential * sb,
+        leader_v * math.sin(leader_theta) + radial * sb + tangential * cb,
+        length,
+        psi,
     )
 
 
@@ -72,11 +94,30 @@ def ll_point_velocity(
 
     Singular when C_i, C_j and P_k are collinear; there it uses damped least squares."""
     px, py = follower.off_axis_point(d)
+    pdx, pdy, _, _ = ll_law(
+        first, first_v, second, second_v, px, py, l_first_desired, l_second_desired, gains
+    )
+    return pdx, pdy
+
+
+def ll_law(
+    first: Pose,
+    first_v: float,
+    second: Pose,
+    second_v: float,
+    px: float,
+    py: float,
+    l_first_desired: float,
+    l_second_desired: float,
+    gains: FormationGains,
+) -> tuple[float, float, float, float]:
+    """`ll_point_velocity` for a follower whose off-axis point P_k = (px, py) is already known.
+    Returns (P_k velocity x, y, |P_k - C_i|, |P_k - C_j|)."""
     ax, ay = px - first.x, py - first.y
     bx, by = px - second.x, py - second.y
     la, lb = math.hypot(ax, ay), math.hypot(bx, by)
     if la < 1e-9 or lb < 1e-9:
-        return 0.0, 0.0
+        return 0.0, 0.0, la, lb
     n1x, n1y, n2x, n2y = ax / la, ay / la, bx / lb, by / lb
     # Row i: n_i . P_dot = k_l (l^d - l) + n_i . C_i_dot, with C_i_dot = v_i e(theta_i).
     b1 = gains.k_l * (l_first_desired - la) + first_v * (
@@ -87,7 +128,7 @@ def ll_point_velocity(
     )
     det = n1x * n2y - n1y * n2x
     if abs(det) >= LL_DAMPING:
-        return (b1 * n2y - b2 * n1y) / det, (-b1 * n2x + b2 * n1x) / det
+        return (b1 * n2y - b2 * n1y) / det, (-b1 * n2x + b2 * n1x) / det, la, lb
     # P_dot = A^T (A A^T + lambda^2 I)^-1 b with lambda^2 = 0.1^2 - det^2.
     lam = LL_DAMPING * LL_DAMPING - det * det
     dot = n1x * n2x + n1y * n2y
@@ -95,7 +136,7 @@ def ll_point_velocity(
     mdet = m11 * m22 - m12 * m12
     y1 = (m22 * b1 - m12 * b2) / mdet
     y2 = (-m12 * b1 + m11 * b2) / mdet
-    return n1x * y1 + n2x * y2, n1y * y1 + n2y * y2
+    return n1x * y1 + n2x * y2, n1y * y1 + n2y * y2, la, lb
 
 
 def ll_conditioning(first: Pose, second: Pose, follower: Pose, d: float) -> float:

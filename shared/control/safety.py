@@ -66,39 +66,45 @@ def robot_constraint(
     return HalfPlane(along * ex, along * ey, -alpha * (dist - min_distance_m) + other_along)
 
 
-def _project(ux: float, uy: float, c: HalfPlane) -> tuple[float, float] | None:
-    norm_sq = c.ax * c.ax + c.ay * c.ay
-    if norm_sq < 1e-18:
-        return None
-    shift = (c.b - c.ax * ux - c.ay * uy) / norm_sq
-    return ux + shift * c.ax, uy + shift * c.ay
+Plane = tuple[float, float, float]
+"""(a_x, a_y, b) of a `HalfPlane`: the agent step builds its constraints as plain tuples."""
 
 
-def _intersect(c1: HalfPlane, c2: HalfPlane) -> tuple[float, float] | None:
-    det = c1.ax * c2.ay - c1.ay * c2.ax
-    if abs(det) < 1e-12:
-        return None
-    return (c1.b * c2.ay - c2.b * c1.ay) / det, (c1.ax * c2.b - c2.ax * c1.b) / det
-
-
-def _feasible(ux: float, uy: float, constraints: list[HalfPlane]) -> bool:
-    return all(c.slack(ux, uy) >= -FEASIBILITY_TOL for c in constraints)
+def _feasible(ux: float, uy: float, planes: list[Plane]) -> bool:
+    for ax, ay, b in planes:  # noqa: SIM110 - a plain loop is cheaper than all() over a generator
+        if not ax * ux + ay * uy - b >= -FEASIBILITY_TOL:  # NaN slack is infeasible
+            return False
+    return True
 
 
 def filter_velocity(ux: float, uy: float, constraints: list[HalfPlane]) -> tuple[float, float, bool]:
     """Solve the QP exactly.  Returns (u_x, u_y, modified); (0, 0, True) when infeasible."""
-    if _feasible(ux, uy, constraints):
+    return solve_planes(ux, uy, [(c.ax, c.ay, c.b) for c in constraints])
+
+
+def solve_planes(ux: float, uy: float, planes: list[Plane]) -> tuple[float, float, bool]:
+    """`filter_velocity` on constraints given as (a_x, a_y, b) tuples."""
+    if _feasible(ux, uy, planes):
         return ux, uy, False
     best: tuple[float, float] | None = None
     best_cost = math.inf
-    candidates: list[tuple[float, float] | None] = [_project(ux, uy, c) for c in constraints]
-    candidates += [_intersect(a, b) for a, b in combinations(constraints, 2)]
-    for candidate in candidates:
-        if candidate is None:
+    # Candidates: the projection on each constraint line, then the corner of each pair of lines.
+    candidates: list[tuple[float, float]] = []
+    for ax, ay, b in planes:
+        norm_sq = ax * ax + ay * ay
+        if norm_sq < 1e-18:
             continue
-        cost = (candidate[0] - ux) ** 2 + (candidate[1] - uy) ** 2
-        if cost < best_cost and _feasible(candidate[0], candidate[1], constraints):
-            best, best_cost = candidate, cost
+        shift = (b - ax * ux - ay * uy) / norm_sq
+        candidates.append((ux + shift * ax, uy + shift * ay))
+    for (ax1, ay1, b1), (ax2, ay2, b2) in combinations(planes, 2):
+        det = ax1 * ay2 - ay1 * ax2
+        if abs(det) < 1e-12:
+            continue
+        candidates.append(((b1 * ay2 - b2 * ay1) / det, (ax1 * b2 - ax2 * b1) / det))
+    for cx, cy in candidates:
+        cost = (cx - ux) ** 2 + (cy - uy) ** 2
+        if cost < best_cost and _feasible(cx, cy, planes):
+            best, best_cost = (cx, cy), cost
     if best is None:
         return 0.0, 0.0, True
     return best[0], best[1], True

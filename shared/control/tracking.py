@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass, replace
 
 from shared.control.limit_cycle import Cycle, field, field_turn_rate, is_disturbing, rotation_sign
-from shared.geometry import wrap
+from shared.geometry import slot_init, wrap
 
 
 @dataclass(frozen=True, slots=True)
@@ -23,6 +23,7 @@ class TrackingGains:
     k_theta: float = 2.0 * math.sqrt(60.0)
 
 
+@slot_init
 @dataclass(frozen=True, slots=True)
 class ReferenceState:
     """Where the leader should be now, and how the reference moves (S-5)."""
@@ -135,6 +136,7 @@ TimedReference = LineReference | CircleReference | FigureEightReference
 # Goal and waypoint reference with limit-cycle avoidance
 
 
+@slot_init
 @dataclass(frozen=True, slots=True)
 class GoalReferenceState:
     """The moving reference point p_r of S-9 `goal`, and the avoidance decision it carries."""

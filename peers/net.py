@@ -9,7 +9,7 @@ import json
 import logging
 import signal
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import zenoh
@@ -27,14 +27,15 @@ class NetError(RuntimeError):
 
 @dataclass(frozen=True, slots=True)
 class NetOptions:
-    mode: str = "peer"
+    mode: str | None = None  # None: as the config file says
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
     config_file: Path | None = None
+    bundled: str = "peer"  # the bundled config used without a file and without --mode
 
     def with_defaults(self, listen: tuple[str, ...] = (), connect: tuple[str, ...] = ()) -> NetOptions:
         """Fill in endpoints the user did not give (a launcher hands out ports this way)."""
-        return NetOptions(self.mode, self.listen or listen, self.connect or connect, self.config_file)
+        return replace(self, listen=self.listen or listen, connect=self.connect or connect)
 
 
 def add_net_args(parser: argparse.ArgumentParser, mode: str = "peer") -> None:
@@ -58,34 +59,43 @@ def add_net_args(parser: argparse.ArgumentParser, mode: str = "peer") -> None:
         metavar="ENDPOINT",
         help="endpoint of a seed peer or router, e.g. tcp/127.0.0.1:7447 (repeatable)",
     )
-    group.add_argument("--mode", dest="zenoh_mode", choices=MODES, default=mode, help="Zenoh session mode")
+    group.add_argument(
+        "--mode",
+        dest="zenoh_mode",
+        choices=MODES,
+        help=f"Zenoh session mode (default: the config's, else {mode})",
+    )
+    parser.set_defaults(zenoh_bundled=mode)
 
 
 def net_options(args: argparse.Namespace) -> NetOptions:
-    return NetOptions(args.zenoh_mode, tuple(args.listen), tuple(args.connect), args.zenoh_config)
+    return NetOptions(
+        args.zenoh_mode, tuple(args.listen), tuple(args.connect), args.zenoh_config, args.zenoh_bundled
+    )
 
 
 def build_config(opts: NetOptions) -> zenoh.Config:
     """The Zenoh config of `opts`: the file (or the bundled one for the mode), then the overrides."""
-    path = opts.config_file or ZENOH_CONFIG_DIR / f"{opts.mode}.json5"
+    path = opts.config_file or ZENOH_CONFIG_DIR / f"{opts.mode or opts.bundled}.json5"
     try:
         conf = zenoh.Config.from_json5(path.read_text(encoding="utf-8"))
     except OSError as exc:
         raise NetError(f"{path}: cannot read the Zenoh config ({exc.strerror})") from None
     except zenoh.ZError as exc:
         raise NetError(f"{path}: not a valid Zenoh config: {exc}") from None
-    overrides = {"mode": json.dumps(opts.mode)}
+    overrides = {} if opts.mode is None else {"mode": json.dumps(opts.mode)}
     if opts.listen:
         overrides["listen/endpoints"] = json.dumps(list(opts.listen))
     if opts.connect:
         overrides["connect/endpoints"] = json.dumps(list(opts.connect))
-    if opts.mode == "client":
-        overrides["listen/endpoints"] = "[]"
     for key, value in overrides.items():
         try:
             conf.insert_json5(key, value)
         except zenoh.ZError as exc:
             raise NetError(f"{path}: cannot set {key} = {value}: {exc}") from None
+    mode = json.loads(conf.get_json("mode"))
+    if mode == "client" and not opts.listen:
+        conf.insert_json5("listen/endpoints", "[]")  # a client dials out only
     if json.loads(conf.get_json("scouting/multicast/enabled")) is not False:
         log.warning("%s: multicast scouting is on; parallel swarms on this network will merge", path)
     return conf
@@ -98,7 +108,7 @@ def open_session(opts: NetOptions) -> zenoh.Session:
     except zenoh.ZError as exc:
         where = ", ".join(opts.connect or opts.listen) or "the configured endpoints"
         raise NetError(
-            f"cannot open a Zenoh {opts.mode} session on {where}: {exc} "
+            f"cannot open a Zenoh {opts.mode or 'configured'} session on {where}: {exc} "
             "(is the port free? is the router running?)"
         ) from None
 

@@ -127,12 +127,16 @@ class Peer:
             s.declare_queryable(k.obstacles, self._serve_obstacles),
         ]
         # Late joiner: the others (or the launcher) hold the current mission, estop and obstacles.
+        # Every peer answers, so ask for all the replies (no consolidation): the highest seq wins.
         for key, handler in (
             (k.mission, self._on_mission),
             (k.estop, self._on_estop),
             (k.obstacles, self._on_obstacles),
         ):
-            for reply in s.get(key, timeout=self.options.query_timeout_s):
+            replies = s.get(
+                key, timeout=self.options.query_timeout_s, consolidation=zenoh.ConsolidationMode.NONE
+            )
+            for reply in replies:
                 if reply.ok is not None:
                     handler(reply.ok)
         self._token = s.liveliness().declare_token(k.alive(self.me))
@@ -217,27 +221,26 @@ class Peer:
             elif found[1] != self.me:
                 self._live.discard(found[1])
                 self._states.pop(found[1], None)
+                self._state_rx.pop(found[1], None)
         self.wake.set()
-
-    def _serve(self, query: zenoh.Query, message: Any) -> None:
-        if message is not None:
-            query.reply(str(query.key_expr), message.encode())
 
     def _serve_mission(self, query: zenoh.Query) -> None:
         with self._lock:
             message = self._mission_msg
-        self._serve(query, message)
+        if message is not None:
+            query.reply(self.keys.mission, message.encode())
 
     def _serve_estop(self, query: zenoh.Query) -> None:
         with self._lock:
             message = self._estop
-        self._serve(query, message)
+        if message is not None:
+            query.reply(self.keys.estop, message.encode())
 
     def _serve_obstacles(self, query: zenoh.Query) -> None:
         with self._lock:
             obstacles = self._obstacles
         if obstacles:
-            self._serve(query, ObstaclesMsg.of(time.time(), obstacles))
+            query.reply(self.keys.obstacles, ObstaclesMsg.of(time.time(), obstacles).encode())
 
     @property
     def live_ids(self) -> frozenset[int]:

@@ -122,7 +122,7 @@ def _parse_id(text: str) -> int | None:
     if not text.isdigit() or len(text) > 5:
         return None
     value = int(text)
-    return value if value <= MAX_ROBOT_ID else None
+    return value if 1 <= value <= MAX_ROBOT_ID else None
 
 
 def topic_of_key(key: str) -> tuple[str, str, int | None] | None:
@@ -282,7 +282,7 @@ class Map:
 COORD = Num(-MAX_COORD_M, MAX_COORD_M)
 ANGLE = Num(-4.0 * math.pi, 4.0 * math.pi)
 TIME = Num(0.0, 1e11)
-ROBOT_ID = Int(0, MAX_ROBOT_ID)
+ROBOT_ID = Int(1, MAX_ROBOT_ID)
 POINT = Array(COORD, 2, 2)
 
 

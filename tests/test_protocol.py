@@ -125,6 +125,7 @@ def _pose(**changes: object) -> bytes:
         (_pose(theta="north"), "pose.theta: expected a number"),
         (_pose(id=True), "pose.id: expected an integer"),
         (_pose(id=-1), "pose.id"),
+        (_pose(id=0), "pose.id"),
         (_pose(frame=1.5), "pose.frame"),
         (msgpack.packb({"ver": SCHEMA_VERSION, "id": 2}), "pose.t: missing"),
         (b"\x00" * 70_000, "exceeds"),

@@ -81,12 +81,14 @@ def test_sigkill_leader_a_new_leader_carries_on_to_the_goal(rig: Rig) -> None:
             )
 
     took = rig.wait_for(new_leader_driving, 3.0, "robot 2 leading") - killed
+    print(f"new leader driving {took * 1000:.0f} ms after SIGKILL")
     assert took < 1.0, f"robot 2 took {took:.2f} s to lead after the leader was killed"
     rig.wait_for(lambda: rig.latest_states()[2].mode == "arrived", 45.0, "the new leader to arrive")
     assert _leader_gap(rig, 2, goal) < 0.01
     assert rig.latest_states()[3].role == "follower" and rig.latest_states()[3].leader == 2
     # The dead robot stays on the floor: the others went around it, and never touched each other.
     gap = rig.min_truth_gap()
+    print(f"closest robots {gap * 1000:.0f} mm apart; goal error {_leader_gap(rig, 2, goal) * 1000:.1f} mm")
     assert gap >= 2 * rig.scenario.agent.robot.body_radius_m, f"robots came {gap:.3f} m apart"
 
 
@@ -98,6 +100,7 @@ def test_sigstop_follower_is_seen_gone_within_1_5_s(rig: Rig) -> None:
     rig.signal("peer 3", signal.SIGSTOP)
     rig.wait_for(lambda: 3 not in rig.live(), 3.0, "robot 3's token to drop")
     gone = time.monotonic() - frozen
+    print(f"frozen peer seen gone after {gone * 1000:.0f} ms")
     assert gone <= 1.5, f"a frozen peer was seen gone after {gone:.2f} s"
     # The others see it too: the leader's state no longer counts it (robot 2 keeps its slot 1).
     rig.wait_for(
@@ -121,6 +124,7 @@ def test_sigterm_peer_sends_zero_wheels_and_exits_within_half_a_second(rig: Rig)
     took = time.monotonic() - sent
     rig.forget("peer 2")
     assert code == 0
+    print(f"peer exited {took * 1000:.0f} ms after SIGTERM")
     assert took <= 0.5, f"peer took {took:.2f} s to exit after SIGTERM"
     last = rig.last_wheels(2)
     assert last is not None and last.left == 0.0 and last.right == 0.0 and last.reason == "shutdown"
@@ -146,6 +150,7 @@ def test_estop_stops_every_wheel_until_cleared(rig: Rig) -> None:
         1.0,
         "every wheel at zero",
     )
+    print(f"every wheel at zero {(time.monotonic() - pressed) * 1000:.0f} ms after the estop")
     assert time.monotonic() - pressed < 0.5
     time.sleep(0.5)
     assert all(rig.last_wheels(r).left == 0.0 for r in (1, 2, 3)), "a robot moved during the estop"
@@ -266,6 +271,7 @@ def test_a_stale_pose_stops_the_motors_and_they_resume_with_the_camera(rig: Rig)
             2.0,
             "every robot stopped for a stale pose",
         )
+        print(f"stopped {(stopped - frozen) * 1000:.0f} ms after the camera froze")
         assert 0.3 <= stopped - frozen <= 0.5, f"stopped {stopped - frozen:.2f} s after the last pose"
     finally:
         rig.signal("world", signal.SIGCONT)
@@ -287,6 +293,7 @@ def test_followers_stop_when_the_leader_falls_silent_then_follow_the_next_leader
         2.0,
         "followers stopped",
     )
+    print(f"followers stopped {(stopped - frozen) * 1000:.0f} ms after the leader froze")
     assert stopped - frozen <= 0.6, f"followers stopped {stopped - frozen:.2f} s after the leader froze"
     # Once the lease drops robot 1's token, robot 2 leads the same mission.
     rig.wait_for(

@@ -125,7 +125,7 @@ class World:
         return ObstaclesMsg.of(time.time(), self.scenario.obstacles)
 
     def _serve_obstacles(self, query: zenoh.Query) -> None:
-        query.reply(str(query.key_expr), self._obstacles_msg().encode())
+        query.reply(self.keys.obstacles, self._obstacles_msg().encode())
 
     def _on_wheels(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)

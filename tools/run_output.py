@@ -1,4 +1,9 @@
-"""Writing a run folder: metrics.json, details.json, trajectory.csv and report.png."""
+"""Writing a run folder: metrics.json, details.json, trajectory.csv, report.png and recording.mcap.
+
+A lockstep run writes its folder from the record it has in memory, and its recording beside it; a live
+or hardware run has only the recording, and `write_report_from_recording` writes the same folder from
+it (ARCHITECTURE.md, "Recording is the common currency").
+"""
 
 from __future__ import annotations
 
@@ -6,12 +11,18 @@ import csv
 import json
 import logging
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from shared.metrics import compute_metrics
 from shared.record import MODES, RunRecord
+from tools.recording import record_from_recording, write_sim_recording
+
+if TYPE_CHECKING:
+    from shared.config import Scenario
 
 log = logging.getLogger(__name__)
+
+RECORDING_NAME = "recording.mcap"
 
 
 def write_trajectory(record: RunRecord, path: Path) -> None:
@@ -37,8 +48,25 @@ def write_trajectory(record: RunRecord, path: Path) -> None:
                 )
 
 
-def write_run(record: RunRecord, out_dir: Path, report: bool = True) -> dict[str, Any]:
-    """Write the run folder and return the metrics."""
+def write_run(
+    record: RunRecord, out_dir: Path, report: bool = True, scenario: Scenario | None = None
+) -> dict[str, Any]:
+    """Write the run folder and return the metrics; given the scenario of a lockstep record, also
+    ``recording.mcap``, the file a live run of it would have left."""
+    metrics = _write_folder(record, out_dir, report)
+    if scenario is not None:
+        write_sim_recording(record, scenario, out_dir / RECORDING_NAME)
+    return metrics
+
+
+def write_report_from_recording(mcap_path: Path, out_dir: Path, report: bool = True) -> dict[str, Any]:
+    """Write the run folder of a recording (live, lockstep or hardware) and return the metrics.
+
+    Raises tools.recording.RecordingError for a file that is not a usable recording."""
+    return _write_folder(record_from_recording(mcap_path), Path(out_dir), report)
+
+
+def _write_folder(record: RunRecord, out_dir: Path, report: bool) -> dict[str, Any]:
     out_dir.mkdir(parents=True, exist_ok=True)
     metrics, details = compute_metrics(record)
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n", encoding="utf-8")

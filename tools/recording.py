@@ -1,0 +1,679 @@
+"""Recordings: every swarm sample in an MCAP file, and the `RunRecord` a report is computed from.
+
+A recording has one channel per Zenoh key (``swarm/demo/robot/2/state``), JSON messages and one JSON
+schema per topic, so common robotics viewers open it as it is.  Live runs record what they hear on
+Zenoh, the lockstep simulator converts its record into the same file (`write_sim_recording`), and
+`record_from_recording` turns either back into a `RunRecord`: one report judges both.
+
+A recorder can die at any moment (Ctrl-C, SIGKILL, a crash), so it finishes the open chunk and hands
+the file to the OS every `FLUSH_PERIOD_S`; the reader then recovers every complete chunk of a file that
+never got its summary.  (It does not fsync: a power cut can lose what the OS had not yet written.)
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import logging
+import math
+import threading
+from collections import defaultdict
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from types import TracebackType
+from typing import TYPE_CHECKING, Any, NamedTuple
+
+import numpy as np
+from mcap.records import Channel, Metadata
+from mcap.records import Message as McapMessage
+from mcap.stream_reader import StreamReader
+from mcap.writer import Writer
+
+from shared.agent import Mission
+from shared.control.limit_cycle import build_cycles
+from shared.geometry import RobotParams
+from shared.metrics import wrap_array
+from shared.protocol import (
+    MESSAGES,
+    Keys,
+    Message,
+    MissionMsg,
+    ObstaclesMsg,
+    ProtocolError,
+    StateMsg,
+    TruthMsg,
+    topic_of_key,
+    unpack,
+)
+from shared.record import MODE_INDEX, MODES, LinkInfo, ObstacleInfo, RunRecord
+
+if TYPE_CHECKING:  # shared.config pulls in the estimators (filterpy, scipy): seconds a recorder need not wait
+    from shared.config import Scenario
+
+log = logging.getLogger(__name__)
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+METADATA_NAME = "zenoh-swarm"
+MESSAGE_ENCODING = "json"
+SCHEMA_ENCODING = "jsonschema"
+LIBRARY = "zenoh-swarm"
+FLUSH_PERIOD_S = 0.5
+"""How often the open chunk goes to the file: at most this much (plus one write) is lost to a kill."""
+SIM_EPOCH_S = 1.7e9
+"""Lockstep time 0 in a recording: wire times are seconds since the Unix epoch and must be positive."""
+STALE_S = 0.5
+"""A robot whose newest state is older than this holds no slot (the peers' own leader-stale limit)."""
+EDGE_S = 1e-4
+"""Slack when comparing frame times that went through different sums (far below a 30 Hz frame)."""
+NOMINAL_PATH_SAMPLES = 400
+_JSON = json.JSONEncoder(separators=(",", ":"), allow_nan=False)
+
+
+class RecordingError(ValueError):
+    """A file that is not a usable recording; str() is the one-line message for the user."""
+
+
+class Sample(NamedTuple):
+    """One recorded message: its Zenoh key, the validated message and when the recorder got it."""
+
+    key: str
+    message: Message
+    log_time_ns: int
+
+
+@functools.lru_cache(maxsize=4096)
+def _resolve(key: str) -> tuple[type[Message], int | None]:
+    """The message type and robot id of a swarm data key (cached: a swarm has a few hundred keys)."""
+    found = topic_of_key(key)
+    if found is None:
+        raise ProtocolError(f"{key!r} is not a zenoh-swarm key")
+    _, topic, robot_id = found
+    kind = MESSAGES.get(topic)
+    if kind is None:
+        raise ProtocolError(f"{key}: no message is defined for topic {topic!r}")
+    return kind, robot_id
+
+
+def _message_of(key: Any, data: Any) -> Message:
+    """Validate wire data (an unpacked msgpack or JSON map) as the message of `key`.
+
+    The checks of `shared.protocol.decode_robot`, for data that is already unpacked: the recorder gets
+    msgpack, the reader JSON, in-process producers a message object."""
+    if not isinstance(key, str):
+        raise ProtocolError(f"key {key!r} is not a string")
+    kind, robot_id = _resolve(key)
+    try:
+        message = kind.from_wire(data)
+    except ProtocolError:
+        raise
+    except (TypeError, ValueError) as exc:  # a cross-field check in a constructor
+        raise ProtocolError(f"{kind.TOPIC}: {exc}") from None
+    if robot_id is not None and getattr(message, "id", robot_id) != robot_id:
+        raise ProtocolError(f"{kind.TOPIC}.id: {message.id} arrived on the key of robot {robot_id}")  # type: ignore[attr-defined]
+    return message
+
+
+def _ns(seconds: float) -> int:
+    return round(seconds * 1e9)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Writing
+
+
+class Recorder:
+    """Writes swarm samples to an MCAP file; safe to call from several Zenoh callback threads.
+
+    Samples that fail validation (bad msgpack, a wrong field, a key that is not a swarm data key, a
+    sample after `close`) are dropped and counted in `rejected`: a recorder must never take down the
+    process that feeds it.  A background thread flushes every `FLUSH_PERIOD_S`, so a killed process
+    leaves a file that is readable up to its last flush.
+    """
+
+    def __init__(self, path: str | Path, metadata: dict[str, str]) -> None:
+        bad = [k for k, v in metadata.items() if not (isinstance(k, str) and isinstance(v, str))]
+        if bad:
+            raise TypeError(f"recording metadata must map strings to strings; not so for {bad!r}")
+        if not hasattr(Writer, "flush"):
+            raise RuntimeError("recordings need an mcap package with Writer.flush (1.6 has it); upgrade mcap")
+        self.path = Path(path)
+        self.written = 0
+        self.rejected = 0
+        self._lock = threading.RLock()
+        self._closed = False
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._file = self.path.open("wb")
+        self._writer = Writer(self._file)
+        self._writer.start(profile="", library=LIBRARY)
+        self._writer.add_metadata(METADATA_NAME, dict(metadata))
+        self._writer.flush()
+        self._stop = threading.Event()
+        self._flusher = threading.Thread(target=self._flush_loop, name="recorder-flush", daemon=True)
+        self._flusher.start()
+
+    def write(self, key: str, payload: bytes, log_time_ns: int) -> bool:
+        """Record one Zenoh sample (msgpack payload) received at `log_time_ns`; False if rejected."""
+        try:
+            message = _message_of(key, unpack(payload))
+        except (ProtocolError, TypeError) as exc:  # TypeError: a payload that is not bytes at all
+            return self._reject(key, exc)
+        return self._append(key, message, message.to_wire(), log_time_ns)
+
+    def write_message(self, key: str, message: Message, log_time_ns: int) -> bool:
+        """Record a message produced in this process; it is validated like a received one."""
+        wire = message.to_wire()
+        try:
+            checked = _message_of(key, wire)
+        except ProtocolError as exc:
+            return self._reject(key, exc)
+        if type(checked) is not type(message):
+            return self._reject(key, f"a {type(message).__name__} on a {checked.TOPIC} key")
+        return self._append(key, checked, wire, log_time_ns)
+
+    def flush(self) -> None:
+        """Finish the open chunk and hand everything so far to the OS (the timer does this too)."""
+        with self._lock:
+            if not self._closed:
+                self._writer.flush()
+
+    def close(self) -> None:
+        """Write the summary and index and close the file; later samples are rejected."""
+        self._stop.set()
+        self._flusher.join()
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            try:
+                self._writer.finish()
+            finally:
+                self._file.close()
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(
+        self, kind: type[BaseException] | None, value: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    def _reject(self, key: object, problem: object) -> bool:
+        with self._lock:
+            self.rejected += 1
+        log.debug("recording: dropped a sample on %r: %s", key, problem)
+        return False
+
+    def _append(self, key: str, message: Message, wire: dict[str, Any], log_time_ns: int) -> bool:
+        if isinstance(log_time_ns, bool) or not isinstance(log_time_ns, int) or not 0 <= log_time_ns < 2**63:
+            return self._reject(key, f"log time {log_time_ns!r} is not a non-negative integer (ns)")
+        data = _JSON.encode(wire).encode()
+        stamp = getattr(message, "t", None)
+        publish_ns = _ns(stamp) if isinstance(stamp, float) else log_time_ns
+        with self._lock:
+            if self._closed:
+                return self._reject(key, "the recorder is closed")
+            channel = self._channel(key, message.TOPIC)
+            self._writer.add_message(channel, log_time_ns, data, publish_ns)
+            self.written += 1
+        return True
+
+    def _channel(self, key: str, topic: str) -> int:
+        """The channel of `key`, registered on first use with its topic's shared schema."""
+        channel = self._channels.get(key)
+        if channel is None:
+            schema = self._schemas.get(topic)
+            if schema is None:
+                text = json.dumps(MESSAGES[topic].json_schema()).encode()
+                schema = self._writer.register_schema(f"zenoh_swarm.{topic}", SCHEMA_ENCODING, text)
+                self._schemas[topic] = schema
+            channel = self._writer.register_channel(key, MESSAGE_ENCODING, schema)
+            self._channels[key] = channel
+        return channel
+
+    def _flush_loop(self) -> None:
+        while not self._stop.wait(FLUSH_PERIOD_S):
+            self.flush()
+
+
+def recording_metadata(scenario: Scenario, swarm: str, source: str) -> dict[str, str]:
+    """What `record_from_recording` needs beyond the messages, from the scenario that was run."""
+    robot = scenario.agent.robot
+    return {
+        "scenario": scenario.name,
+        "source": source,
+        "swarm": swarm,
+        "control_period_s": repr(scenario.agent.control_period_s),
+        "off_axis_m": repr(robot.off_axis_m),
+        "body_radius_m": repr(robot.body_radius_m),
+        "wheel_base_m": repr(robot.wheel_base_m),
+        "inflate_cycles": "true" if scenario.agent.inflate_cycles else "false",
+    }
+
+
+def write_sim_recording(record: RunRecord, scenario: Scenario, path: str | Path, swarm: str = "sim") -> Path:
+    """The recording a live run of this lockstep record would have left.
+
+    Lockstep time 0 is `SIM_EPOCH_S`.  The mission and obstacles come first, then the true start poses,
+    then per tick one state per robot (the sim's tick is its camera frame: t = pose_t = tick time) and
+    the truth at each plant sub-step of that tick.  The lockstep record does not keep the safety flag or
+    a stop reason; states carry false and ''."""
+    path = Path(path)
+    keys = Keys(swarm)
+    t0 = SIM_EPOCH_S
+    mission = replace(scenario.mission, start_time_s=t0 + scenario.mission.start_time_s)
+    ids = record.robot_ids
+    ticks = (t0 + record.t).tolist()
+    fine_t = (t0 + record.fine_t).tolist()
+    fine_pose = record.fine_pose.tolist()
+    bounds = np.searchsorted(record.fine_t, record.t[1:] + EDGE_S, side="right").tolist()
+    states = _SimStates(record, mission.seq, scenario.sim.latency_ticks * record.control_period_s)
+    with Recorder(path, recording_metadata(scenario, swarm, "lockstep")) as recorder:
+
+        def put(key: str, message: Message, t: float) -> None:
+            if not recorder.write_message(key, message, _ns(t)):
+                raise ValueError(f"lockstep record of {record.scenario}: invalid {key} at t = {t - t0:.3f} s")
+
+        def put_truth(t: float, poses: list[list[float]]) -> None:
+            for rid, (x, y, theta) in zip(ids, poses, strict=True):
+                put(keys.truth(rid), TruthMsg(rid, t, x, y, _wrap(theta)), t)
+
+        put(keys.mission, MissionMsg.of(mission, t0), t0)
+        put(keys.obstacles, ObstaclesMsg.of(t0, scenario.obstacles), t0)
+        put_truth(ticks[0], record.pose[0].tolist())
+        for k, (t, start, end) in enumerate(zip(ticks, [0, *bounds], [*bounds, len(fine_t)], strict=True)):
+            for col, rid in enumerate(ids):
+                put(keys.state(rid), states.at(k, col, t), t)
+            for i in range(start, end):
+                put_truth(fine_t[i], fine_pose[i])
+    return path
+
+
+def _wrap(theta: float) -> float:
+    """The heading in [-pi, pi], untouched (to the bit) when it already is."""
+    return theta if -math.pi <= theta <= math.pi else (theta + math.pi) % (2.0 * math.pi) - math.pi
+
+
+class _SimStates:
+    """The StateMsg each robot of a lockstep record would have published at each tick."""
+
+    def __init__(self, record: RunRecord, seq: int, latency_s: float) -> None:
+        self.ids = record.robot_ids
+        self.estimate = record.estimate.tolist()
+        self.command = record.command.tolist()
+        self.saturated = record.saturated.tolist()
+        self.mode = record.mode.tolist()
+        self.slot = record.slot.tolist()
+        finite = np.isfinite(record.reference).all(axis=1)
+        self.reference = [
+            tuple(r) if ok else None for r, ok in zip(record.reference.tolist(), finite, strict=True)
+        ]
+        self.leader = [row.index(0) if 0 in row else None for row in self.slot]
+        self.seq = seq
+        self.latency_s = latency_s
+        self.rate = 1.0 / record.control_period_s
+
+    def at(self, k: int, col: int, t: float) -> StateMsg:
+        slot = self.slot[k][col]
+        x, y, theta = self.estimate[k][col]
+        v, omega = self.command[k][col]
+        leader = self.leader[k]
+        return StateMsg(
+            id=self.ids[col],
+            t=t,
+            pose_t=t,
+            x=x,
+            y=y,
+            theta=_wrap(theta),
+            v=v,
+            omega=omega,
+            mode=MODES[self.mode[k][col]],
+            role="leader" if slot == 0 else "follower" if slot > 0 else "none",
+            leader=None if leader is None else self.ids[leader],
+            slot=slot,
+            mission_seq=self.seq,
+            saturated=self.saturated[k][col],
+            safety=False,
+            reason="",
+            reference=self.reference[k] if slot == 0 else None,
+            health={
+                "pose_age_s": self.latency_s,
+                "pose_hz": self.rate,
+                "state_hz": self.rate,
+                "steps": k + 1,
+                "rejected": 0,
+                "overruns": 0,
+                "errors": 0,
+                "stale": (),
+            },
+        )
+
+
+# ---------------------------------------------------------------------------------------------------
+# Reading
+
+
+def _check_mcap(path: Path) -> None:
+    try:
+        with path.open("rb") as handle:
+            head = handle.read(len(MCAP_MAGIC))
+    except OSError as exc:
+        raise RecordingError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+    if head != MCAP_MAGIC:
+        raise RecordingError(f"{path}: not an MCAP file")
+
+
+def _is_swarm(channel: Channel) -> bool:
+    if channel.message_encoding != MESSAGE_ENCODING:
+        return False
+    try:
+        _resolve(channel.topic)
+    except ProtocolError:
+        return False
+    return True
+
+
+def read_recording(path: str | Path) -> Iterator[Sample]:
+    """Every valid swarm message of a recording as (key, message, log_time_ns), in log-time order.
+
+    The file is read front to back, so one without a summary (the recorder was killed) yields every
+    message up to its last complete chunk.  The messages are held in memory as raw bytes and decoded
+    as they are yielded.  Raises RecordingError for a file that is not MCAP (at once) or that has no
+    swarm channels (when iterated)."""
+    path = Path(path)
+    _check_mcap(path)
+    return _samples(path)
+
+
+def _samples(path: Path) -> Iterator[Sample]:
+    skipped = 0
+    for channel, record in _scan(path):
+        try:
+            message = _message_of(channel.topic, json.loads(record.data))
+        except ValueError:  # ProtocolError, bad JSON or bad UTF-8: some other writer's data
+            skipped += 1
+            continue
+        yield Sample(channel.topic, message, record.log_time)
+    if skipped:
+        log.warning("%s: skipped %d invalid messages on swarm channels", path, skipped)
+
+
+def _scan(path: Path) -> list[tuple[Channel, McapMessage]]:
+    """The messages on swarm channels up to where the data ends or breaks off, sorted by log time.
+
+    A recorder writes in arrival order, so the stable sort has little to do."""
+    channels: dict[int, Channel] = {}
+    found: list[tuple[int, int, Channel, McapMessage]] = []
+    with path.open("rb") as stream:
+        try:
+            for record in StreamReader(stream, validate_crcs=True).records:
+                if isinstance(record, Channel):
+                    channels[record.id] = record
+                elif isinstance(record, McapMessage) and record.channel_id in channels:
+                    channel = channels[record.channel_id]
+                    if _is_swarm(channel):
+                        found.append((record.log_time, len(found), channel, record))
+        except Exception as exc:  # the cut-off end of a killed recording, in any of its forms
+            log.info("%s: read up to byte %d, then %s", path, stream.tell(), type(exc).__name__)
+    if not any(_is_swarm(c) for c in channels.values()):
+        raise RecordingError(f"{path}: has no zenoh-swarm channels (JSON messages on swarm/<name>/... keys)")
+    found.sort(key=lambda item: item[:2])
+    return [(channel, record) for _, _, channel, record in found]
+
+
+def read_metadata(path: str | Path) -> dict[str, str]:
+    """The recording's "zenoh-swarm" metadata ({} when it has none)."""
+    path = Path(path)
+    _check_mcap(path)
+    with path.open("rb") as stream:
+        try:
+            for record in StreamReader(stream, emit_chunks=True).records:
+                if isinstance(record, Metadata) and record.name == METADATA_NAME:
+                    return dict(record.metadata)
+        except Exception:  # cut off before any metadata
+            log.debug("%s: ended before its metadata", path)
+    return {}
+
+
+# ---------------------------------------------------------------------------------------------------
+# Recording -> RunRecord
+
+
+@dataclass(frozen=True, slots=True)
+class _Settings:
+    """What the metadata says about the run, with defaults for recordings that do not say."""
+
+    scenario: str
+    control_period_s: float
+    off_axis_m: float
+    body_radius_m: float
+    inflate_cycles: bool
+
+
+def _settings(meta: dict[str, str], path: Path) -> _Settings:
+    robot = RobotParams()
+
+    def number(name: str, default: float) -> float:
+        text = meta.get(name)
+        if text is None:
+            return default
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        if not (math.isfinite(value) and value > 0.0):
+            raise RecordingError(f"{path}: metadata {name} = {text!r} is not a positive number")
+        return value
+
+    inflate = meta.get("inflate_cycles", "true")
+    if inflate not in ("true", "false"):
+        raise RecordingError(f"{path}: metadata inflate_cycles = {inflate!r} must be 'true' or 'false'")
+    return _Settings(
+        scenario=meta.get("scenario", path.stem),
+        control_period_s=number("control_period_s", 1.0 / 30.0),
+        off_axis_m=number("off_axis_m", robot.off_axis_m),
+        body_radius_m=number("body_radius_m", robot.body_radius_m),
+        inflate_cycles=inflate == "true",
+    )
+
+
+@dataclass(slots=True)
+class _Swarm:
+    """The messages of one swarm that a RunRecord is built from."""
+
+    states: dict[int, list[StateMsg]] = field(default_factory=lambda: defaultdict(list))
+    truth: dict[int, list[TruthMsg]] = field(default_factory=lambda: defaultdict(list))
+    mission: MissionMsg | None = None
+    obstacles: ObstaclesMsg | None = None
+
+
+def _collect(samples: Iterable[Sample], swarm: str | None, path: Path) -> _Swarm:
+    """Sort the messages by swarm and pick the swarm of the run: the metadata's, or the only one."""
+    swarms: dict[str, _Swarm] = defaultdict(_Swarm)
+    for key, message, _ in samples:
+        into = swarms[key.split("/")[1]]
+        if isinstance(message, StateMsg):
+            into.states[message.id].append(message)
+        elif isinstance(message, TruthMsg):
+            into.truth[message.id].append(message)
+        elif isinstance(message, MissionMsg):
+            if into.mission is None or message.seq >= into.mission.seq:  # the highest seq wins
+                into.mission = message
+        elif isinstance(message, ObstaclesMsg):
+            into.obstacles = message
+    if swarm is None:
+        if len(swarms) > 1:
+            raise RecordingError(
+                f"{path}: holds swarms {', '.join(sorted(swarms))} and its metadata names none; "
+                "record one swarm per file"
+            )
+        swarm = next(iter(swarms), "")
+    found = swarms.get(swarm)
+    if found is None or not found.states:
+        raise RecordingError(f"{path}: has no robot states (swarm/{swarm}/robot/<id>/state) to build a run")
+    return found
+
+
+def _tick_rows(states: dict[int, list[StateMsg]], ids: list[int]) -> list[tuple[float, list[StateMsg]]]:
+    """(frame time, each robot's state) per control tick.
+
+    A tick is one camera frame: the states whose pose_t is that frame's capture time.  The run starts at
+    the first frame by which every robot has published; afterwards a robot missing from a frame repeats
+    its newest state (`_columns` retires it from its slot once that is older than STALE_S)."""
+    frames: dict[float, dict[int, StateMsg]] = defaultdict(dict)
+    for rid in ids:
+        for state in states[rid]:
+            frames[state.pose_t][rid] = state  # two states on one frame: the later one
+    newest: dict[int, StateMsg] = {}
+    rows = []
+    for pose_t in sorted(frames):
+        newest.update(frames[pose_t])
+        if len(newest) == len(ids):
+            rows.append((pose_t, [newest[rid] for rid in ids]))
+    return rows
+
+
+@dataclass(frozen=True, slots=True)
+class _Columns:
+    estimate: np.ndarray
+    command: np.ndarray
+    saturated: np.ndarray
+    mode: np.ndarray
+    slot: np.ndarray
+    reference: np.ndarray
+
+
+def _columns(rows: list[tuple[float, list[StateMsg]]]) -> _Columns:
+    """Per-tick arrays from the states; a stale robot (see STALE_S) is idle, stopped and slot-less."""
+    estimate = np.array([[(s.x, s.y, s.theta) for s in row] for _, row in rows])
+    command = np.array([[(s.v, s.omega) for s in row] for _, row in rows])
+    saturated = np.array([[s.saturated for s in row] for _, row in rows], dtype=bool)
+    mode = np.array([[MODE_INDEX[s.mode] for s in row] for _, row in rows], dtype=np.int8)
+    slot = np.array([[s.slot for s in row] for _, row in rows], dtype=np.int16)
+    age = np.array([[t - s.pose_t for s in row] for t, row in rows])
+    stale = age > STALE_S
+    command[stale] = 0.0
+    saturated[stale] = False
+    mode[stale] = MODE_INDEX["idle"]
+    slot[stale] = -1
+    reference = np.full((len(rows), 5), np.nan)
+    for k, (_, row) in enumerate(rows):
+        for col, state in enumerate(row):
+            if slot[k, col] == 0 and state.reference is not None:
+                reference[k] = state.reference
+    return _Columns(estimate, command, saturated, mode, slot, reference)
+
+
+def _series(times: np.ndarray, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One pose per distinct time, sorted, heading unwrapped so that it interpolates."""
+    order = np.argsort(times, kind="stable")
+    times, poses = times[order], poses[order].copy()
+    times, first = np.unique(times, return_index=True)
+    poses = poses[first]
+    poses[:, 2] = np.unwrap(poses[:, 2])
+    return times, poses
+
+
+def _interp(at: np.ndarray, series: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    times, poses = series
+    out = np.stack([np.interp(at, times, poses[:, c]) for c in range(3)], axis=-1)
+    heading = out[:, 2]
+    out[:, 2] = np.where(np.abs(heading) <= np.pi, heading, wrap_array(heading))
+    return out
+
+
+def _poses(
+    swarm: _Swarm, ids: list[int], ticks: np.ndarray, estimate: np.ndarray, period: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(pose at each tick, fine times, fine poses), from the truth where the recording has it.
+
+    Truth is interpolated at the ticks (exact when it was sampled on the frames, as the world does).
+    The fine samples are the truth samples after the first tick up to one period past the last (the
+    lockstep record's sub-steps: the plant states that the commands produced).  A robot without truth
+    (hardware) contributes its own estimate; with no truth at all the ticks are the fine samples."""
+    series = {}
+    for col, rid in enumerate(ids):
+        msgs = swarm.truth.get(rid)
+        if msgs:
+            raw = np.array([(m.t, m.x, m.y, m.theta) for m in msgs])
+            series[rid] = _series(raw[:, 0], raw[:, 1:])
+        else:
+            series[rid] = _series(ticks, estimate[:, col])
+    pose = estimate.copy()
+    for col, rid in enumerate(ids):
+        if swarm.truth.get(rid):
+            pose[:, col] = _interp(ticks, series[rid])
+    truth_ids = [rid for rid in ids if swarm.truth.get(rid)]
+    fine_t = np.unique(np.concatenate([series[rid][0] for rid in truth_ids])) if truth_ids else ticks[:0]
+    fine_t = fine_t[(fine_t > ticks[0] + EDGE_S) & (fine_t <= ticks[-1] + period + EDGE_S)]
+    if fine_t.size == 0:
+        return pose, ticks, pose.copy()
+    return pose, fine_t, np.stack([_interp(fine_t, series[rid]) for rid in ids], axis=1)
+
+
+def _nominal_path(mission: Mission, start: float, end: float) -> np.ndarray | None:
+    """The path the leader was asked to follow over the run (epoch times, relative to the start)."""
+    if mission.path is None:
+        return None
+    times = np.linspace(start - mission.start_time_s, end - mission.start_time_s, NOMINAL_PATH_SAMPLES)
+    return np.array([[r.x, r.y] for r in (mission.path.at(t) for t in times)])
+
+
+def record_from_recording(path: str | Path) -> RunRecord:
+    """The RunRecord of a recording (live, lockstep or hardware), for metrics and reports.
+
+    Times start at 0 at the first tick (see `_tick_rows` for what a tick is).  The formation, route and
+    path are those of the mission with the highest seq, the obstacles the newest obstacles message; a
+    recording without them gets no formation links, goal or obstacles."""
+    path = Path(path)
+    meta = read_metadata(path)
+    settings = _settings(meta, path)
+    swarm = _collect(read_recording(path), meta.get("swarm"), path)
+    ids = sorted(swarm.states)
+    rows = _tick_rows(swarm.states, ids)
+    ticks = np.array([t for t, _ in rows])
+    cols = _columns(rows)
+    pose, fine_t, fine_pose = _poses(swarm, ids, ticks, cols.estimate, settings.control_period_s)
+    obstacles = swarm.obstacles.to_obstacles() if swarm.obstacles is not None else ()
+    mission = swarm.mission.to_mission() if swarm.mission is not None else None
+    occupied = len(ids)
+    offsets: dict[int, tuple[float, float]] = {}
+    links: list[LinkInfo] = []
+    cycles: list[tuple[float, float, float]] = []
+    if mission is not None:
+        formation = mission.formation
+        offsets = {s: formation.offsets[s] for s in range(min(occupied, formation.size))}
+        links = [
+            LinkInfo(link.slot, link.kind, link.parents, link.desired)
+            for link in formation.links(occupied, settings.off_axis_m)
+        ]
+        if mission.route:
+            radius = formation.radius_m(occupied) if settings.inflate_cycles else 0.0
+            cycles = [(c.x, c.y, c.radius_m) for c in build_cycles(obstacles, radius, mission.goal)]
+    return RunRecord(
+        scenario=settings.scenario,
+        robot_ids=ids,
+        control_period_s=settings.control_period_s,
+        t=ticks - ticks[0],
+        pose=pose,
+        estimate=cols.estimate,
+        command=cols.command,
+        saturated=cols.saturated,
+        mode=cols.mode,
+        slot=cols.slot,
+        reference=cols.reference,
+        fine_t=fine_t - ticks[0],
+        fine_pose=fine_pose,
+        offsets=offsets,
+        links=links,
+        obstacles=[
+            ObstacleInfo(o.x, o.y, o.radius_m, o.safety_radius_m, o.robot_radius_m, o.cycle_radius_m)
+            for o in obstacles
+        ],
+        goal=mission.goal if mission is not None else None,
+        off_axis_m=settings.off_axis_m,
+        body_radius_m=settings.body_radius_m,
+        cycles=cycles,
+        path=_nominal_path(mission, ticks[0], ticks[-1]) if mission is not None else None,
+    )

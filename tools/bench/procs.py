@@ -1,0 +1,255 @@
+"""Helpers shared by the live benchmarks (`latency`, `scale`): start swarm programs as child
+processes, stop exactly those by PID, and read their CPU use from /proc.
+
+CPU is read from ``/proc/PID/stat`` (utime + stime, all threads of the process) at the start and the
+end of a measurement window; the difference over the wall time is the share of one core.  Per-thread
+figures (``/proc/PID/task/TID``) split a Zenoh process into its Python main thread, the Python threads
+that run the subscriber callbacks, and the Rust runtime threads of the session (named ``rx-N``,
+``tx-N``, ``net-N``, ``app-N``, ``acc-N``).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager, suppress
+from dataclasses import dataclass, field
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent.parent
+CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
+CORES = os.cpu_count() or 1
+
+
+class BenchError(RuntimeError):
+    """A benchmark could not run (a child died, a robot never came up); the text says which."""
+
+
+def child_env() -> dict[str, str]:
+    """The environment of a child: ours, with the project root first on PYTHONPATH."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    return env
+
+
+@dataclass
+class Children:
+    """The processes one benchmark started, by name.  `stop` ends only these, by PID.
+
+    Use it as a context manager (``with Children(log_dir) as kids:``): the children are stopped on the
+    way out whatever happens, Ctrl-C included."""
+
+    log_dir: Path
+    procs: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
+
+    def __enter__(self) -> Children:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.stop()
+
+    def spawn(self, name: str, argv: list[str], module: str = "tools.cli") -> subprocess.Popen[bytes]:
+        """Start ``python -m MODULE ARGV...`` with its output in ``LOG_DIR/NAME.log``."""
+        if name in self.procs:
+            raise ValueError(f"a child named {name!r} is already running")
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        with self.log_path(name).open("wb") as handle:
+            proc = subprocess.Popen(
+                [sys.executable, "-m", module, *argv],
+                stdout=handle,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                env=child_env(),
+                cwd=ROOT,
+                start_new_session=True,  # Ctrl-C reaches the bench only; it stops the children itself
+            )
+        self.procs[name] = proc
+        return proc
+
+    def log_path(self, name: str) -> Path:
+        return self.log_dir / f"{name.replace(' ', '_')}.log"
+
+    def pid(self, name: str) -> int:
+        return self.procs[name].pid
+
+    def check(self) -> None:
+        """Raise BenchError if any child has exited, quoting the end of its log."""
+        for name, proc in self.procs.items():
+            if proc.poll() is not None:
+                tail = self.log_tail(name)
+                raise BenchError(f"{name} (pid {proc.pid}) exited with code {proc.returncode}:\n{tail}")
+
+    def log_tail(self, name: str, lines: int = 8) -> str:
+        try:
+            text = self.log_path(name).read_text(encoding="utf-8", errors="replace")
+        except OSError:
+            return "(no log)"
+        return "\n".join("    " + line for line in text.splitlines()[-lines:]) or "    (empty log)"
+
+    def stop(self, timeout_s: float = 5.0) -> dict[str, int]:
+        """SIGTERM every child still running, then SIGKILL those that outlast `timeout_s`.
+
+        Returns each child's exit code.  Only the PIDs this object started are signalled."""
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                with suppress(ProcessLookupError):
+                    proc.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + timeout_s
+        codes: dict[str, int] = {}
+        for name, proc in self.procs.items():
+            try:
+                codes[name] = proc.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                codes[name] = proc.wait()
+        self.procs.clear()
+        return codes
+
+
+# ---------------------------------------------------------------------------------------------------
+# CPU accounting from /proc
+
+
+def _stat_ticks(path: str) -> int:
+    """utime + stime (clock ticks) from a /proc stat file; the comm field may hold spaces."""
+    with open(path, encoding="ascii", errors="replace") as handle:
+        text = handle.read()
+    rest = text[text.rindex(")") + 2 :].split()
+    return int(rest[11]) + int(rest[12])  # fields 14 and 15 of proc(5); rest[0] is field 3
+
+
+def cpu_seconds(pid: int) -> float:
+    """CPU time (user + system, every thread) a process has used so far."""
+    return _stat_ticks(f"/proc/{pid}/stat") / CLOCK_TICKS
+
+
+def thread_kind(pid: int, tid: int, comm: str) -> str:
+    """Which part of a swarm process a thread is: the Python main thread (a peer's control loop),
+    other Python threads (Zenoh callbacks), or the Rust runtime of the Zenoh session."""
+    if tid == pid:
+        return "main"
+    if comm.startswith("python"):
+        return "callbacks"
+    return "zenoh"
+
+
+def thread_seconds(pid: int) -> dict[str, float]:
+    """CPU seconds so far by thread kind (see `thread_kind`); threads that ended are not counted."""
+    out: dict[str, float] = {}
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return out
+    for name in tids:
+        try:
+            with open(f"/proc/{pid}/task/{name}/comm", encoding="ascii", errors="replace") as handle:
+                comm = handle.read().strip()
+            ticks = _stat_ticks(f"/proc/{pid}/task/{name}/stat")
+        except (OSError, ValueError):
+            continue
+        kind = thread_kind(pid, int(name), comm)
+        out[kind] = out.get(kind, 0.0) + ticks / CLOCK_TICKS
+    return out
+
+
+def machine_ticks() -> tuple[int, int]:
+    """(busy, total) clock ticks of the whole machine since boot, from /proc/stat."""
+    with open("/proc/stat", encoding="ascii") as handle:
+        values = [int(v) for v in handle.readline().split()[1:]]
+    idle = values[3] + (values[4] if len(values) > 4 else 0)  # idle + iowait
+    total = sum(values[:8])  # user nice system idle iowait irq softirq steal
+    return total - idle, total
+
+
+@dataclass
+class CpuWindow:
+    """CPU use of some processes (and of the whole machine) between `start` and `stop`."""
+
+    pids: dict[str, int]
+    threads: bool = False
+    _cpu0: dict[str, float] = field(default_factory=dict)
+    _threads0: dict[str, dict[str, float]] = field(default_factory=dict)
+    _machine0: tuple[int, int] = (0, 0)
+    _wall0: float = 0.0
+    wall_s: float = 0.0
+    percent: dict[str, float] = field(default_factory=dict)
+    """% of one core per process over the window."""
+    thread_percent: dict[str, dict[str, float]] = field(default_factory=dict)
+    """% of one core per process and thread kind."""
+    machine_percent: float = 0.0
+    """Busy share of all cores over the window (100 % = every core busy), whoever used them."""
+
+    def start(self) -> None:
+        self._wall0 = time.monotonic()
+        self._machine0 = machine_ticks()
+        self._cpu0 = {name: cpu_seconds(pid) for name, pid in self.pids.items()}
+        if self.threads:
+            self._threads0 = {name: thread_seconds(pid) for name, pid in self.pids.items()}
+
+    def stop(self) -> None:
+        cpu1 = {name: cpu_seconds(pid) for name, pid in self.pids.items()}
+        threads1 = {name: thread_seconds(pid) for name, pid in self.pids.items()} if self.threads else {}
+        busy1, total1 = machine_ticks()
+        self.wall_s = time.monotonic() - self._wall0
+        self.percent = {n: 100.0 * (cpu1[n] - self._cpu0[n]) / self.wall_s for n in self.pids}
+        for name, now in threads1.items():
+            before = self._threads0.get(name, {})
+            self.thread_percent[name] = {
+                kind: 100.0 * (secs - before.get(kind, 0.0)) / self.wall_s for kind, secs in now.items()
+            }
+        busy0, total0 = self._machine0
+        self.machine_percent = 100.0 * (busy1 - busy0) / max(1, total1 - total0)
+
+
+@contextmanager
+def interrupt_on_sigterm() -> Iterator[None]:
+    """Turn SIGTERM into KeyboardInterrupt inside the block, so that a bench stopped by a signal still
+    runs its `finally` clauses and stops its children (they run in their own sessions and would not
+    get the signal).  Only in the main thread; elsewhere it does nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(_signum: int, _frame: object) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+@contextmanager
+def measuring(pids: dict[str, int], threads: bool = False) -> Iterator[CpuWindow]:
+    """``with measuring(pids) as cpu: ...``; `cpu` holds the figures after the block."""
+    window = CpuWindow(pids, threads)
+    window.start()
+    yield window
+    window.stop()
+
+
+# ---------------------------------------------------------------------------------------------------
+# Statistics
+
+
+def percentile(values: Iterable[float], q: float) -> float:
+    """The q-th percentile (0-100) with linear interpolation; nan for no values."""
+    data = sorted(values)
+    if not data:
+        return float("nan")
+    pos = (len(data) - 1) * q / 100.0
+    lo = int(pos)
+    hi = min(lo + 1, len(data) - 1)
+    return data[lo] + (data[hi] - data[lo]) * (pos - lo)
+
+
+def check_port_block(first: int, count: int) -> None:
+    """Listen ports must stay below the ephemeral range (ZENOH-NOTES.md: collisions at 40 processes)."""
+    if first < 1024 or first + count > 32768:
+        raise BenchError(f"ports {first}..{first + count - 1} must lie in 1024..32767; choose another --port")

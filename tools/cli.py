@@ -69,11 +69,12 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     record = run(scenario, seed=args.seed)
     elapsed = time.perf_counter() - started
-    metrics = write_run(record, out, report=not args.no_report)
+    metrics = write_run(record, out, report=not args.no_report, scenario=scenario)
     print(summary(metrics))
     print(f"  simulated {metrics['duration_s']:.0f} s in {elapsed:.1f} s; results in {out}/")
     if not args.no_report:
         print(f"  report: {out / 'report.png'}")
+    print(f"  recording: {out / 'recording.mcap'}")
     return 0
 
 

@@ -130,7 +130,7 @@ class LaunchOptions:
 
 def launch(scenario: Scenario, scenario_path: str, options: LaunchOptions) -> dict:
     """Run the scenario live and return the metrics computed from its recording."""
-    from tools.recording import Recorder
+    from tools.recording import Recorder, recording_metadata
     from tools.run_output import write_report_from_recording
 
     out = options.out_dir
@@ -146,16 +146,7 @@ def launch(scenario: Scenario, scenario_path: str, options: LaunchOptions) -> di
         f"--cfg scouting/multicast/enabled:false subscribe -k 'swarm/**' --decoder msgpack)",
         flush=True,
     )
-    metadata = {
-        "scenario": scenario.name,
-        "source": "launch",
-        "swarm": options.swarm,
-        "control_period_s": repr(scenario.agent.control_period_s),
-        "off_axis_m": repr(scenario.agent.robot.off_axis_m),
-        "body_radius_m": repr(scenario.agent.robot.body_radius_m),
-        "wheel_base_m": repr(scenario.agent.robot.wheel_base_m),
-        "inflate_cycles": "true" if scenario.agent.inflate_cycles else "false",
-    }
+    metadata = recording_metadata(scenario, options.swarm, "launch")
     recording = out / "recording.mcap"
     recorder = Recorder(recording, metadata)
     tap = _Tap(recorder)

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import zenoh
 
-from peers.net import NetOptions, local_endpoint, open_session
+from peers.net import NetError, NetOptions, local_endpoint, open_session
 from shared.config import Scenario
 from shared.protocol import EstopMsg, Keys, MissionMsg, ProtocolError, StateMsg, TruthMsg, WheelsMsg, decode
 
@@ -31,7 +31,13 @@ class Seen:
 
 class Rig:
     def __init__(
-        self, tmp_path: Path, port: int, scenario: Scenario, scenario_path: str, swarm: str = "t"
+        self,
+        tmp_path: Path,
+        port: int,
+        scenario: Scenario,
+        scenario_path: str,
+        swarm: str = "t",
+        router: bool = False,
     ) -> None:
         self.tmp = tmp_path
         self.port = port
@@ -45,7 +51,12 @@ class Rig:
         self.wheels: list[Seen] = []
         self.truth: list[Seen] = []
         self.alive_events: list[tuple[float, str, int]] = []
-        self.session = open_session(NetOptions("peer", listen=(self.seed,)))
+        self.router = router
+        if router:  # everything, this observer too, is a client of one `swarm router` process
+            self._spawn("router", ["router", "--listen", self.seed])
+            self.session = self._open_client()
+        else:
+            self.session = open_session(NetOptions("peer", listen=(self.seed,)))
         k = self.keys
         self._subs = [
             self.session.declare_subscriber(k.all_robots("state"), self._collect("state", self.states)),
@@ -53,6 +64,21 @@ class Rig:
             self.session.declare_subscriber(k.all_robots("truth"), self._collect("truth", self.truth)),
             self.session.liveliness().declare_subscriber(k.all_alive, self._on_alive, history=True),
         ]
+
+    def _open_client(self) -> zenoh.Session:
+        deadline = time.monotonic() + 10.0
+        while True:
+            try:
+                return open_session(NetOptions("client", connect=(self.seed,)))
+            except NetError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.1)
+
+    def _net(self, offset: int) -> list[str]:
+        if self.router:
+            return ["--mode", "client", "--connect", self.seed]
+        return ["--listen", local_endpoint(self.port + offset), "--connect", self.seed]
 
     def _collect(self, topic: str, into: list[Seen]) -> Callable[[zenoh.Sample], None]:
         def callback(sample: zenoh.Sample) -> None:
@@ -95,10 +121,7 @@ class Rig:
                 self.scenario_path,
                 "--swarm",
                 self.keys.swarm,
-                "--listen",
-                local_endpoint(self.port + 1),
-                "--connect",
-                self.seed,
+                *self._net(1),
             ],
         )
 
@@ -113,10 +136,7 @@ class Rig:
                 self.keys.swarm,
                 "--scenario",
                 self.scenario_path,
-                "--listen",
-                local_endpoint(self.port + 1 + rid),
-                "--connect",
-                self.seed,
+                *self._net(1 + rid),
                 *extra,
             ],
         )

@@ -324,3 +324,23 @@ def test_the_world_halts_a_robot_whose_wheel_commands_stop(rig: Rig) -> None:
     after = rig.latest_truth()[3]
     assert after.t > before.t
     assert math.hypot(after.x - before.x, after.y - before.y) < 1e-6
+
+
+def test_the_swarm_runs_behind_a_router_with_clients(tmp_path: Path, port_block: int, short_scenario) -> None:
+    scenario, path = short_scenario
+    rig = Rig(tmp_path, port_block, scenario, path, router=True)
+    try:
+        rig.start_all()
+        rig.publish_mission()
+        rig.wait_for(
+            lambda: (
+                (s := rig.latest_states()).keys() == {1, 2, 3}
+                and s[1].mode == "goal"
+                and all(s[r].mode == "formation" for r in (2, 3))
+            ),
+            10,
+            "leader driving, followers in formation, through the router",
+        )
+    finally:
+        codes = rig.close()
+    assert codes["router"] == 0

@@ -158,7 +158,8 @@ def _obstacle_planes(
     out = []
     margin, alpha = safety.obstacle_margin_m, safety.alpha
     for ob in obstacles:
-        keep_out = max(ob.safety_radius_m, ob.radius_m) + ob.robot_radius_m + d + margin
+        safety_radius, radius = ob.safety_radius_m, ob.radius_m
+        keep_out = (radius if radius > safety_radius else safety_radius) + ob.robot_radius_m + d + margin
         dx, dy = px - ob.x, py - ob.y
         dist = math.hypot(dx, dy)
         if dist >= 1e-9:
@@ -176,8 +177,11 @@ def _robot_planes(
     others = view.nearby if view.nearby is not None else view.estimates.keys()
     if in_formation:
         slot_of = roles.slot_of
-        others = [o for o in others if o not in slot_of]
-        if not others:
+        for o in others:
+            if o not in slot_of:
+                others = [o for o in others if o not in slot_of]
+                break
+        else:
             return []
     safety = config.safety
     min_distance = 2.0 * config.robot.body_radius_m + safety.robot_margin_m
@@ -222,7 +226,13 @@ def agent_step(memory: AgentMemory, view: AgentView, config: AgentConfig) -> Age
     me = view.estimates.get(view.robot_id)
     if me is None:
         return _stop(memory, "stopped", "no pose of my own")
-    memory = _roles(memory, view, config.robot.off_axis_m)
+    key = memory.roles_key
+    if (
+        key is None
+        or key[1] is not mission.formation
+        or (key[0] is not view.live_ids and key[0] != view.live_ids)
+    ):
+        memory = _roles(memory, view, config.robot.off_axis_m)
     roles = memory.roles
     assert roles is not None
     slot = roles.slot_of.get(view.robot_id, -1)
@@ -259,6 +269,19 @@ def _reference_params(mission: Mission, config: AgentConfig) -> GoalReferencePar
             _params_cache.clear()
         params = _params_cache[key] = GoalReferenceParams(*key)
     return params
+
+
+_last_radius: tuple[Formation | None, int, float] = (None, -1, 0.0)
+
+
+def _formation_radius(formation: Formation, slots: int) -> float:
+    """`formation.radius_m(slots)`, remembered for the last formation asked (a max over all slots)."""
+    global _last_radius
+    known, count, radius = _last_radius  # one tuple, so a concurrent caller never sees a torn entry
+    if known is not formation or count != slots:
+        radius = formation.radius_m(slots)
+        _last_radius = (formation, slots, radius)
+    return radius
 
 
 def _leader_step(
@@ -300,7 +323,7 @@ def _leader_step(
         ref = mission.path.at(view.t - mission.start_time_s)
         mode = "track"
     elif mission.route:
-        radius = mission.formation.radius_m(len(roles.slot_of)) if config.inflate_cycles else 0.0
+        radius = _formation_radius(mission.formation, len(roles.slot_of)) if config.inflate_cycles else 0.0
         key = (view.obstacles, radius, mission.goal)
         if cycles_key != key:
             cycles_key, cycles = key, build_cycles(view.obstacles, radius, mission.goal)
@@ -352,11 +375,15 @@ def _follower_step(
     link = memory.links[slot - 1]
     robot_in = roles.robot_in
     estimates, commands = view.estimates, view.commands
-    parent_ids = [robot_in[p] for p in link.parents]
-    parents = [estimates.get(pid) for pid in parent_ids]
+    if len(link.parents) == 1:  # l-psi (no comprehensions: they cost a call each)
+        parent_ids = [robot_in[link.parents[0]]]
+        parents = [estimates.get(parent_ids[0])]
+    else:
+        parent_ids = [robot_in[p] for p in link.parents]
+        parents = [estimates.get(pid) for pid in parent_ids]
     leader_id = robot_in[0]
     leader = estimates.get(leader_id)
-    if leader is None or None in parents:
+    if leader is None or parents[0] is None or parents[-1] is None:  # a link has one or two parents
         return _stop(
             replace(memory, docking=False),
             "stopped",
@@ -374,10 +401,9 @@ def _follower_step(
     px, py = me.x + d * c, me.y + d * s  # P = me.off_axis_point(d)
 
     docked = False
-    holding_mission = mission.path is None and not mission.route
     if (
         config.docking
-        and (holding_mission or config.dock_at_goal)
+        and (config.dock_at_goal or (mission.path is None and not mission.route))  # or: holding still
         and abs(leader_v) < STATIC_SPEED_MPS
         and abs(leader_omega) < STATIC_TURN_RPS
     ):
@@ -434,14 +460,4 @@ def _follower_step(
             pdx, pdy, active = solve_planes(pdx, pdy, planes)
     v, omega = c * pdx + s * pdy, (-s * pdx + c * pdy) / d  # point_to_unicycle
     v, omega, saturated = saturate(v, omega, config.robot)
-    return AgentOutput(
-        v,
-        omega,
-        mode,
-        saturated,
-        memory,
-        role="follower",
-        leader_id=roles.leader,
-        slot=slot,
-        safety_active=active,
-    )
+    return AgentOutput(v, omega, mode, saturated, memory, "follower", roles.leader, slot, None, active)

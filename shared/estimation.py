@@ -50,6 +50,7 @@ class _Base:
         self.accepted = 0
         self._consecutive_rejections = 0
         self._commands: deque[tuple[float, float, float]] = deque(maxlen=32)
+        self._in_order = True  # every command so far stamped no earlier than the one before
 
     @property
     def initialised(self) -> bool:
@@ -57,10 +58,18 @@ class _Base:
 
     def command(self, t: float, v: float, omega: float) -> None:
         """The command the robot broadcast at time t; it holds until the next one."""
-        self._commands.append((t, v, omega))
+        commands = self._commands
+        if commands and t < commands[-1][0]:
+            self._in_order = False
+        commands.append((t, v, omega))
 
     def _pieces(self, t0: float, t1: float) -> list[tuple[float, float, float]]:
         """(duration, v, omega) of the commands in force over [t0, t1]."""
+        commands = self._commands
+        if self._in_order and commands and commands[-1][0] <= t0:
+            # The common case (the last command is older than t0): one piece, without the scan below.
+            _, v, omega = commands[-1]
+            return [(t1 - t0, v, omega)] if t1 > t0 else []
         pieces: list[tuple[float, float, float]] = []
         v = omega = 0.0
         start = t0
@@ -302,7 +311,7 @@ class EstimatorBank:
         return [f.rejected for f in self.filters]
 
 
-VECTOR_MIN_ROBOTS = 24
+VECTOR_MIN_ROBOTS = 64
 """From this many robots `BatchCommandEkf` runs on numpy arrays; below it plain floats are cheaper."""
 
 _Cov = tuple[float, float, float, float, float, float]  # P00 P01 P02 P11 P12 P22 of a symmetric 3x3
@@ -525,7 +534,7 @@ class BatchCommandEkf(_Base):
         self._streak_a = np.where(rejected, self._streak_a + 1, 0)
 
     def command(self, t: float, v: list[float], omega: list[float]) -> None:  # type: ignore[override]
-        self._commands.append((t, v, omega))  # type: ignore[arg-type]
+        super().command(t, v, omega)  # type: ignore[arg-type]
 
     def estimate(self, t: float) -> list[Pose]:
         if self.time_s is None:

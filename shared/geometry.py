@@ -131,8 +131,9 @@ def saturate(v: float, omega: float, params: RobotParams) -> tuple[float, float,
     Returns (v, omega, saturated). One common factor keeps the path curvature and the direction of the
     off-axis point's velocity, so saturation slows a robot but never deflects it.
     """
-    left, right = body_to_wheels(v, omega, params.wheel_base_m)
-    peak = max(abs(left), abs(right))
+    half = 0.5 * omega * params.wheel_base_m  # body_to_wheels, written out
+    left, right = abs(v - half), abs(v + half)
+    peak = right if right > left else left
     if peak <= params.max_wheel_speed_mps:
         return v, omega, False
     scale = params.max_wheel_speed_mps / peak

@@ -249,7 +249,7 @@ def test_ekf_rejects_a_late_pose_and_resets_after_repeated_outliers():
     assert ekf.estimate(1.3).x == pytest.approx(2.0)
 
 
-@pytest.mark.parametrize("n", [5, 30])
+@pytest.mark.parametrize("n", [5, 70])
 def test_batch_ekf_float_and_array_paths_equal_filterpy_through_resets_and_late_poses(n):
     from shared.estimation import VECTOR_MIN_ROBOTS
 

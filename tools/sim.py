@@ -18,7 +18,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from shared.agent import AgentMemory, AgentView, agent_step
+from shared.agent import AgentMemory, AgentOutput, AgentView, agent_step
 from shared.config import Scenario
 from shared.control.limit_cycle import build_cycles
 from shared.estimation import make_bank
@@ -30,7 +30,12 @@ log = logging.getLogger(__name__)
 
 NEARBY_M = 0.45
 """Robots closer than this along x and y are handed to an agent as collision candidates: beyond the
-barrier's reach (2 r_b + margin + activation band = 0.33 m) with room for one tick of motion."""
+barrier's reach (2 r_b + margin + activation band = 0.33 m) with room for one tick of motion.  The
+agent itself drops every candidate beyond the reach, so the simulator hands it only those within
+min(NEARBY_M, reach + NEARBY_SLACK_M): the same barriers, fewer candidates to look at."""
+NEARBY_SLACK_M = 0.01
+NOISE_BLOCK_TICKS = 64
+"""Camera noise is drawn for this many ticks at once (the same numbers as one draw per tick)."""
 NEARBY_LOOP_MAX = 12
 """Up to this many robots the nearby sets are found by a plain loop; beyond it numpy is cheaper."""
 
@@ -51,24 +56,20 @@ def _nominal_path(scenario: Scenario) -> np.ndarray | None:
     return np.array([[r.x, r.y] for r in (path.at(t) for t in times)])
 
 
-def _nearby(believed: list[Pose], ids: list[int], ids_arr: np.ndarray) -> list[list[int]]:
-    """Per robot (column order), the ids of the robots within NEARBY_M along x and y, itself included,
-    in column order."""
+def _nearby(believed: list[Pose], ids: list[int], ids_arr: np.ndarray, box: float) -> list[list[int]]:
+    """Per robot (column order), the ids of the robots closer than `box` along x and y, itself
+    included, in column order."""
     n = len(ids)
     if n <= 1:
         return [[]]
     if n <= NEARBY_LOOP_MAX:
         return [
-            [
-                ids[j]
-                for j, q in enumerate(believed)
-                if abs(q.x - p.x) < NEARBY_M and abs(q.y - p.y) < NEARBY_M
-            ]
+            [ids[j] for j, q in enumerate(believed) if abs(q.x - p.x) < box and abs(q.y - p.y) < box]
             for p in believed
         ]
     xs = np.array([p.x for p in believed])
     ys = np.array([p.y for p in believed])
-    close = (np.abs(xs[:, None] - xs[None, :]) < NEARBY_M) & (np.abs(ys[:, None] - ys[None, :]) < NEARBY_M)
+    close = (np.abs(xs[:, None] - xs[None, :]) < box) & (np.abs(ys[:, None] - ys[None, :]) < box)
     rows, cols = np.nonzero(close)
     found = ids_arr[cols].tolist()
     ends = np.cumsum(np.bincount(rows, minlength=n)).tolist()
@@ -91,7 +92,8 @@ def run(scenario: Scenario, seed: int | None = None) -> RunRecord:
     live = frozenset(ids)
 
     start_pose = dict(scenario.robots)
-    truth = [start_pose[rid] for rid in ids]  # in column order; a new list every tick
+    # True poses as (x, y, theta) in column order; a new list every tick.
+    truth = [(p.x, p.y, p.theta) for p in (start_pose[rid] for rid in ids)]
     plants = {
         rid: Plant(1.0 + rng.normal(0.0, opts.wheel_gain_sigma), 1.0 + rng.normal(0.0, opts.wheel_gain_sigma))
         if opts.wheel_gain_sigma > 0.0
@@ -100,9 +102,9 @@ def run(scenario: Scenario, seed: int | None = None) -> RunRecord:
     }
     gains = [(plants[rid].left_gain, plants[rid].right_gain) for rid in ids]
     bank = make_bank(scenario.estimator, n, scenario.estimator_params)
-    memories = {rid: AgentMemory() for rid in ids}
+    memories = [AgentMemory()] * n  # by column
     commands: dict[int, tuple[float, float]] = {rid: (0.0, 0.0) for rid in ids}
-    history: deque[list[Pose]] = deque(maxlen=opts.latency_ticks + 1)  # truth at past ticks, for latency
+    history: deque[list[tuple[float, float, float]]] = deque(maxlen=opts.latency_ticks + 1)  # for latency
 
     nan_ref = (math.nan,) * 5
     # The record is kept in flat float lists (numpy converts those far faster than nested tuples).
@@ -120,8 +122,12 @@ def run(scenario: Scenario, seed: int | None = None) -> RunRecord:
     current = opts.feedforward == "current"
     obstacles = scenario.obstacles
     ids_arr = np.array(ids)
+    safety = config.safety
+    reach = 2.0 * params.body_radius_m + safety.robot_margin_m + safety.robot_activation_m
+    box = min(NEARBY_M, reach + NEARBY_SLACK_M)
     pi, two_pi = math.pi, 2.0 * math.pi
     cos, sin = math.cos, math.sin
+    block: list[list[list[float]]] = []
 
     for k in range(ticks):
         t = k * period
@@ -129,56 +135,59 @@ def run(scenario: Scenario, seed: int | None = None) -> RunRecord:
         measured = history[0]
         stamp = t - (len(history) - 1) * period
         if noisy:
-            noise = rng.normal(0.0, 1.0, size=(n, 3)).tolist()
+            if wheel_noise > 0.0:  # the plant draws from the same generator every tick
+                noise = rng.normal(0.0, 1.0, size=(n, 3)).tolist()
+            else:  # nothing else draws: take the same stream in blocks of ticks
+                if k % NOISE_BLOCK_TICKS == 0:
+                    block = rng.normal(0.0, 1.0, size=(NOISE_BLOCK_TICKS, n, 3)).tolist()
+                noise = block[k % NOISE_BLOCK_TICKS]
             z = [
-                [p.x + a * sigma_xy, p.y + b * sigma_xy, (p.theta + c * sigma_th + pi) % two_pi - pi]
-                for p, (a, b, c) in zip(measured, noise, strict=True)
+                [x + a * sigma_xy, y + b * sigma_xy, (th + c * sigma_th + pi) % two_pi - pi]
+                for (x, y, th), (a, b, c) in zip(measured, noise, strict=True)
             ]
         else:
-            z = [[p.x, p.y, p.theta] for p in measured]
+            z = [list(p) for p in measured]
         bank.update(z, stamp)
         believed = bank.estimate(t)
         estimates = dict(zip(ids, believed, strict=True))
-        nearby_of = _nearby(believed, ids, ids_arr)
+        nearby_of = _nearby(believed, ids, ids_arr, box)
 
         # Leader first, then the followers in slot order (parents before children, section 4.6): with
         # "current" feed-forward a follower sees the command its parents broadcast this tick.
         new_commands = dict(commands)
         seen = new_commands if current else commands
-        flags: list[tuple[bool, int, int]] = [(False, 0, -1)] * n
+        outs: list[AgentOutput] = [None] * n  # type: ignore[list-item]  # every column is in `order`
         reference = nan_ref
         for col in order:
             rid = ids[col]
             view = AgentView(rid, t, estimates, seen, obstacles, mission, live, nearby_of[col])
-            out = agent_step(memories[rid], view, config)
-            memories[rid] = out.memory
+            out = agent_step(memories[col], view, config)
+            memories[col] = out.memory
             new_commands[rid] = (out.v, out.omega)
-            flags[col] = (out.saturated, MODE_INDEX[out.mode], out.slot)
+            outs[col] = out
             if out.reference is not None:
                 r = out.reference
                 reference = (r.x, r.y, r.theta, r.v, r.omega)
         commands = new_commands
-        cmd_row = [commands[rid] for rid in ids]
-        bank.command(t, [c[0] for c in cmd_row], [c[1] for c in cmd_row])
+        vs, omegas = [o.v for o in outs], [o.omega for o in outs]
+        bank.command(t, vs, omegas)
         for p in believed:
             est_flat += (p.x, p.y, p.theta)
-        for c in cmd_row:
-            cmd_flat += c
-        for f in flags:
-            flag_flat += f
+        for o in outs:
+            cmd_flat += (o.v, o.omega)
+            flag_flat += (o.saturated, MODE_INDEX[o.mode], o.slot)
         ref_flat += reference
 
         # Plant: the wheels get the command, scaled by the actuator mismatch, held over the period, and
         # integrated exactly (S-4, `unicycle_step` written out) over the sub-steps.
-        moved: list[Pose] = []
-        for pose, (v, omega), (left_gain, right_gain) in zip(truth, cmd_row, gains, strict=True):
+        moved: list[tuple[float, float, float]] = []
+        for (x, y, th), v, omega, (left_gain, right_gain) in zip(truth, vs, omegas, gains, strict=True):
             half = 0.5 * omega * wheel_base
             left, right = (v - half) * left_gain, (v + half) * right_gain
             if wheel_noise > 0.0:
                 left += rng.normal(0.0, wheel_noise)
                 right += rng.normal(0.0, wheel_noise)
             v_true, omega_true = 0.5 * (left + right), (right - left) / wheel_base
-            x, y, th = pose.x, pose.y, pose.theta
             turn = omega_true * h
             if abs(omega_true) < 1e-9:
                 run_h, half_turn = v_true * h, 0.5 * omega_true * h
@@ -194,7 +203,7 @@ def run(scenario: Scenario, seed: int | None = None) -> RunRecord:
                     y = y - radius * (cos(th_next) - cos(th))
                     th = (th_next + pi) % two_pi - pi
                     fine_flat += (x, y, th)
-            moved.append(Pose(x, y, th))
+            moved.append((x, y, th))
         truth = moved
 
     fine = (

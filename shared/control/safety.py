@@ -84,7 +84,10 @@ def filter_velocity(ux: float, uy: float, constraints: list[HalfPlane]) -> tuple
 
 def solve_planes(ux: float, uy: float, planes: list[Plane]) -> tuple[float, float, bool]:
     """`filter_velocity` on constraints given as (a_x, a_y, b) tuples."""
-    if _feasible(ux, uy, planes):
+    for ax, ay, b in planes:  # _feasible(ux, uy, planes), written out: most calls end here
+        if not ax * ux + ay * uy - b >= -FEASIBILITY_TOL:
+            break
+    else:
         return ux, uy, False
     best: tuple[float, float] | None = None
     best_cost = math.inf

@@ -8,9 +8,9 @@ limit cycle (S-13 to S-15); its state lives in `GoalReferenceState` and is advan
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
-from shared.control.limit_cycle import Cycle, field, field_turn_rate, is_disturbing, rotation_sign
+from shared.control.limit_cycle import Cycle, field_turn_rate, is_disturbing, rotation_sign
 from shared.geometry import slot_init, wrap
 
 
@@ -161,8 +161,9 @@ def _remaining_path(waypoints: tuple[tuple[float, float], ...], index: int, x: f
     """Path length from p through the remaining waypoints: what the deceleration profile needs."""
     gx, gy = waypoints[index]
     total = math.hypot(gx - x, gy - y)
-    for (ax, ay), (bx, by) in zip(waypoints[index:-1], waypoints[index + 1 :], strict=False):
-        total += math.hypot(bx - ax, by - ay)
+    if index < len(waypoints) - 1:
+        for (ax, ay), (bx, by) in zip(waypoints[index:-1], waypoints[index + 1 :], strict=False):
+            total += math.hypot(bx - ax, by - ay)
     return total
 
 
@@ -207,7 +208,7 @@ def goal_reference_step(
         index += 1
         gx, gy = waypoints[index]
         last = index == len(waypoints) - 1
-        state = replace(state, waypoint=index, active_cycle=-1, sign=0)
+        state = GoalReferenceState(state.x, state.y, state.theta, index, -1, 0, state.arrived)
 
     active, sign = _choose_cycle(state, cycles, gx, gy)
     remaining = _remaining_path(waypoints, index, state.x, state.y)
@@ -217,14 +218,18 @@ def goal_reference_step(
         # Straight to the (way)point: integrate the 1-D distance so p_r stops exactly at G.
         to_goal = math.hypot(gx - state.x, gy - state.y)
         if last and to_goal < 1e-9:
-            parked = replace(state, x=gx, y=gy, active_cycle=-1, sign=0, arrived=True)
+            parked = GoalReferenceState(gx, gy, state.theta, state.waypoint, -1, 0, True)
             return ReferenceState(gx, gy, state.theta, 0.0, 0.0), parked, "arrived"
         theta = math.atan2(gy - state.y, gx - state.x) if to_goal > 1e-9 else state.theta
         ref = ReferenceState(state.x, state.y, theta, speed, 0.0)
         tail = remaining - to_goal
 
-        def rate(s: float) -> float:
-            return -_speed(params, s + tail)
+        cruise, two_dec = params.cruise_speed_mps, 2.0 * params.deceleration_mps2
+
+        def rate(s: float) -> float:  # -_speed(params, s + tail), written out
+            left = s + tail
+            v = math.sqrt(two_dec * (0.0 if left < 0.0 else left))
+            return -(v if v < cruise else cruise)
 
         s = to_goal
         k1 = rate(s)
@@ -235,19 +240,28 @@ def goal_reference_step(
         if last and s_next < 1e-6:
             s_next = 0.0
         ux, uy = math.cos(theta), math.sin(theta)
-        advanced = replace(
-            state, x=gx - s_next * ux, y=gy - s_next * uy, theta=theta, active_cycle=-1, sign=0
-        )
+        advanced = GoalReferenceState(gx - s_next * ux, gy - s_next * uy, theta, index, -1, 0, state.arrived)
         return ref, advanced, "goal"
 
     cycle = cycles[active]
     theta, omega, _ = field_turn_rate(cycle, state.x, state.y, sign, speed, params.scale_free_field)
     ref = ReferenceState(state.x, state.y, theta, speed, omega)
 
+    # The normalised field at the reference speed: `field` and `_speed(_remaining_path(...))` written out,
+    # with what is constant over the four RK4 stages hoisted.
+    cx, cy = cycle.x, cycle.y
+    scale = cycle.radius_m if params.scale_free_field else 1.0
+    r2 = (cycle.radius_m / scale) ** 2
+    cruise, two_dec = params.cruise_speed_mps, 2.0 * params.deceleration_mps2
+
     def flow(x: float, y: float) -> tuple[float, float]:
-        fx, fy = field(cycle, x, y, sign, params.scale_free_field)
+        xs, ys = (x - cx) / scale, (y - cy) / scale
+        g = r2 - xs * xs - ys * ys
+        fx, fy = sign * ys + xs * g, -sign * xs + ys * g
         norm = math.hypot(fx, fy)
-        v = _speed(params, _remaining_path(waypoints, index, x, y))
+        left = math.hypot(gx - x, gy - y) if last else _remaining_path(waypoints, index, x, y)
+        v = math.sqrt(two_dec * (0.0 if left < 0.0 else left))
+        v = v if v < cruise else cruise
         return (v * fx / norm, v * fy / norm) if norm > 0.0 else (0.0, 0.0)
 
     x, y = state.x, state.y
@@ -255,12 +269,13 @@ def goal_reference_step(
     k2x, k2y = flow(x + 0.5 * dt * k1x, y + 0.5 * dt * k1y)
     k3x, k3y = flow(x + 0.5 * dt * k2x, y + 0.5 * dt * k2y)
     k4x, k4y = flow(x + dt * k3x, y + dt * k3y)
-    advanced = replace(
-        state,
-        x=x + dt * (k1x + 2.0 * k2x + 2.0 * k3x + k4x) / 6.0,
-        y=y + dt * (k1y + 2.0 * k2y + 2.0 * k3y + k4y) / 6.0,
-        theta=theta,
-        active_cycle=active,
-        sign=sign,
+    advanced = GoalReferenceState(
+        x + dt * (k1x + 2.0 * k2x + 2.0 * k3x + k4x) / 6.0,
+        y + dt * (k1y + 2.0 * k2y + 2.0 * k3y + k4y) / 6.0,
+        theta,
+        index,
+        active,
+        sign,
+        state.arrived,
     )
     return ref, advanced, "avoid"

@@ -13,6 +13,9 @@ from typing import Any
 from shared.config import Scenario, parse_scenario
 from tools.sim import run
 
+TARGETS = {3: 200.0, 100: 10.0}
+"""Real-time factor the EKF rows should reach, by swarm size."""
+
 
 def bench_scenario(robots: int, seconds: float, estimator: str) -> Scenario:
     data: dict[str, Any] = {
@@ -41,11 +44,18 @@ def main(sizes: list[int], seconds: float) -> int:
     print(f"lockstep simulator, 30 Hz control, 3 plant sub-steps, {seconds:g} simulated s per size, one core")
     header = ("robots", "estimator", "ticks/s", "robot-steps/s", "x real time", "us/robot-step")
     print("{:>6} {:>9} {:>9} {:>14} {:>12} {:>14}".format(*header))
+    ekf_factor: dict[int, float] = {}
     for n in sizes:
         for estimator in ("ekf", "none"):
             ticks_per_s, factor = measure(n, seconds, estimator)
             per_robot_us = 1e6 / (ticks_per_s * n)
             row = (n, estimator, ticks_per_s, ticks_per_s * n, factor, per_robot_us)
             print("{:6d} {:>9} {:9.0f} {:14.0f} {:12.1f} {:14.1f}".format(*row))
+            if estimator == "ekf":
+                ekf_factor[n] = factor
     print("targets: >= 200x real time for 3 robots, >= 10x for 100 robots (ekf rows)")
+    for n, want in TARGETS.items():
+        if n in ekf_factor:
+            verdict = "met" if ekf_factor[n] >= want else "MISSED"
+            print(f"  target for {n} robots: {want:g}x, measured {ekf_factor[n]:.1f}x: {verdict}")
     return 0

@@ -11,6 +11,7 @@ that run the subscriber callbacks, and the Rust runtime threads of the session (
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -53,14 +54,28 @@ class Children:
     def __exit__(self, *_exc: object) -> None:
         self.stop()
 
-    def spawn(self, name: str, argv: list[str], module: str = "tools.cli") -> subprocess.Popen[bytes]:
-        """Start ``python -m MODULE ARGV...`` with its output in ``LOG_DIR/NAME.log``."""
+    def spawn(
+        self, name: str, argv: list[str], module: str = "tools.cli", nice: int = 0
+    ) -> subprocess.Popen[bytes]:
+        """Start ``python -m MODULE ARGV...`` with its output in ``LOG_DIR/NAME.log``.
+
+        A `nice` other than 0 runs it through nice(1), which execs Python in place (same PID), so every
+        thread the child creates inherits the priority; a negative value needs root.  The child runs in
+        its own session, which with the kernel's autogroup scheduling (sched(7)) is its own scheduling
+        group that the machine's CPU is shared between equally whatever the threads' nice values, so
+        the group's nice is set too (``/proc/PID/autogroup``)."""
         if name in self.procs:
             raise ValueError(f"a child named {name!r} is already running")
         self.log_dir.mkdir(parents=True, exist_ok=True)
+        prefix: list[str] = []
+        if nice:
+            tool = shutil.which("nice")
+            if tool is None:
+                raise BenchError("nice(1) is not installed; run without a priority change")
+            prefix = [tool, "-n", str(nice)]
         with self.log_path(name).open("wb") as handle:
             proc = subprocess.Popen(
-                [sys.executable, "-m", module, *argv],
+                [*prefix, sys.executable, "-m", module, *argv],
                 stdout=handle,
                 stderr=subprocess.STDOUT,
                 stdin=subprocess.DEVNULL,
@@ -69,6 +84,9 @@ class Children:
                 start_new_session=True,  # Ctrl-C reaches the bench only; it stops the children itself
             )
         self.procs[name] = proc
+        if nice:
+            with suppress(OSError):  # no autogroup support: nice(1) alone is what counts then
+                Path(f"/proc/{proc.pid}/autogroup").write_text(str(nice), encoding="ascii")
         return proc
 
     def log_path(self, name: str) -> Path:
@@ -223,15 +241,6 @@ def interrupt_on_sigterm() -> Iterator[None]:
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
-
-
-@contextmanager
-def measuring(pids: dict[str, int], threads: bool = False) -> Iterator[CpuWindow]:
-    """``with measuring(pids) as cpu: ...``; `cpu` holds the figures after the block."""
-    window = CpuWindow(pids, threads)
-    window.start()
-    yield window
-    window.stop()
 
 
 # ---------------------------------------------------------------------------------------------------

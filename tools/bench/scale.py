@@ -73,6 +73,7 @@ class ScaleOptions:
     startup_s_per_peer: float = 1.0
     log_dir: Path | None = None
     threads: bool = True
+    world_nice: int = -10
 
 
 @dataclass
@@ -235,7 +236,9 @@ def run_config(mode: str, peers: int, port: int, options: ScaleOptions, log_root
         ]
         try:
             world_net = [*net, "--listen", local_endpoint(port + 1)] if mode == "mesh" else net
-            children.spawn("world", ["world", str(scenario_path), "--swarm", swarm, *world_net])
+            children.spawn(
+                "world", ["world", str(scenario_path), "--swarm", swarm, *world_net], nice=options.world_nice
+            )
             for i, rid in enumerate(sorted(ids)):
                 listen = ["--listen", local_endpoint(port + 3 + i)] if mode == "mesh" else []
                 children.spawn(
@@ -426,8 +429,9 @@ def diagnosis(r: ScaleResult) -> str:
         causes.append(f"the machine is CPU-bound ({r.machine_percent:.0f} % of {CORES} cores busy)")
     if r.cpu_mean > TARGET_CPU_PER_PEER:
         top = max(r.thread_cpu.items(), key=lambda kv: kv[1], default=("?", 0.0))
+        verb = "got (less than it needs: the machine is full)" if r.machine_percent >= 90 else "needs"
         causes.append(
-            f"a peer needs {r.cpu_mean:.1f} % of a core (> {TARGET_CPU_PER_PEER:.0f} %), most in its "
+            f"a peer {verb} {r.cpu_mean:.1f} % of a core (budget {TARGET_CPU_PER_PEER:.0f} %), most in its "
             f"{top[0]} threads ({top[1]:.1f} %)"
         )
     if r.world_fps < 29.5:
@@ -456,6 +460,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--formation", default=d.formation, help="built-in shape (default %(default)s)")
     parser.add_argument("--spacing", type=float, default=d.spacing_m, help="slot spacing, m (%(default)s)")
+    parser.add_argument(
+        "--world-nice",
+        type=int,
+        default=d.world_nice,
+        help="nice value of the world process (default %(default)s): the stand-in camera, which on a site "
+        "is another machine, must not be starved by the peers it serves (negative needs root)",
+    )
     parser.add_argument("--log-dir", type=Path, help="child logs (default: a new temporary folder)")
     return parser
 
@@ -475,6 +486,7 @@ def main(argv: list[str] | None = None) -> int:
         formation=args.formation,
         spacing_m=args.spacing,
         log_dir=args.log_dir,
+        world_nice=args.world_nice,
     )
     log_root = options.log_dir or Path(tempfile.mkdtemp(prefix="swarm-bench-scale-"))
     try:

@@ -179,10 +179,10 @@ def _robot_planes(
         slot_of = roles.slot_of
         for o in others:
             if o not in slot_of:
-                others = [o for o in others if o not in slot_of]
                 break
         else:
-            return []
+            return []  # every candidate holds a slot (checked without building a list)
+        others = [o for o in others if o not in slot_of]
     safety = config.safety
     min_distance = 2.0 * config.robot.body_radius_m + safety.robot_margin_m
     limit = min_distance + safety.robot_activation_m

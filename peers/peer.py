@@ -112,12 +112,12 @@ class Peer:
     def start(self) -> None:
         k, s = self.keys, self.session
         self._publishers = {
-            "state": s.declare_publisher(k.state(self.me), express=True),
-            "wheels": s.declare_publisher(k.wheels(self.me), express=True),
+            "state": s.declare_publisher(k.state(self.me)),
+            "wheels": s.declare_publisher(k.wheels(self.me)),
         }
+        self._state_subs: dict[int, Any] = {}
         self._declared += [
             s.declare_subscriber(k.all_robots("pose"), self._on_pose),
-            s.declare_subscriber(k.all_robots("state"), self._on_state),
             s.declare_subscriber(k.mission, self._on_mission),
             s.declare_subscriber(k.estop, self._on_estop),
             s.declare_subscriber(k.obstacles, self._on_obstacles),
@@ -143,9 +143,23 @@ class Peer:
         log.info("robot %d up on swarm %r", self.me, self.options.swarm)
 
     def close(self) -> None:
-        for entity in self._declared:
+        for entity in [*self._declared, *self._state_subs.values()]:
             entity.undeclare()
         self._declared.clear()
+        self._state_subs.clear()
+
+    def _follow_states(self, needed: set[int]) -> None:
+        """Subscribe to the states of exactly the robots this one needs (never all of them: every
+        received message costs tens of microseconds, and a swarm of N would cost N^2)."""
+        wanted = needed - {self.me}
+        for rid in list(self._state_subs):
+            if rid not in wanted:
+                self._state_subs.pop(rid).undeclare()
+                with self._lock:
+                    self._states.pop(rid, None)
+                    self._state_rx.pop(rid, None)
+        for rid in wanted - self._state_subs.keys():
+            self._state_subs[rid] = self.session.declare_subscriber(self.keys.state(rid), self._on_state)
 
     def _decode(self, sample: zenoh.Sample) -> tuple[str, int | None, Any] | None:
         key = str(sample.key_expr)
@@ -177,7 +191,7 @@ class Peer:
 
     def _on_state(self, sample: zenoh.Sample) -> None:
         got = self._decode(sample)
-        if got is None or got[1] == self.me:
+        if got is None:
             return
         _, robot_id, message = got
         with self._lock:
@@ -255,11 +269,11 @@ class Peer:
         deadline = None if duration_s is None else time.monotonic() + duration_s
         try:
             while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
-                clocked = self.wake.wait(self.period_s)
+                self.wake.wait(self.period_s)
                 self.wake.clear()
                 started = time.perf_counter()
                 try:
-                    self.tick(time.time(), clocked)
+                    self.tick(time.time())
                 except Exception as exc:
                     self.errors += 1
                     log.exception("robot %d: control step failed; motors stopped", self.me)
@@ -278,7 +292,8 @@ class Peer:
             if self.motors.publishes_wheels:
                 self._publishers["wheels"].put(WheelsMsg(self.me, time.time(), 0.0, 0.0, reason).encode())
 
-    def tick(self, now: float, clocked: bool) -> None:
+    def tick(self, now: float) -> None:
+        """One pass: a full control step if a new own pose came in, otherwise only the watchdogs."""
         with self._lock:
             poses, self._new_poses = self._new_poses, {}
             states = dict(self._states)
@@ -295,13 +310,14 @@ class Peer:
         if own is not None:
             self._own_pose_t = own.t if self._own_pose_t is None else max(self._own_pose_t, own.t)
         needed = self._needed(live, poses)
+        self._follow_states(needed)
         self._feed(now, poses, states, needed, live)
 
         stop = self._watchdog(now, live, state_rx, estop)
         if stop is not None:
             self._apply(now, None, stop)
             return
-        if not clocked or own is None:
+        if own is None:
             return  # between camera frames: keep the command, which the next frame renews
         estimates = {rid: p for rid in needed if (p := self._estimate(rid, now)) is not None}
         assert self._mission is not None

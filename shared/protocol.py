@@ -11,6 +11,7 @@ the camera share a clock (one machine, or NTP/chrony on hardware).
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 from dataclasses import dataclass, field, fields
@@ -314,13 +315,13 @@ class Message:
             raise ProtocolError(
                 f"{cls.TOPIC}.ver: schema version {version!r}, this build speaks {SCHEMA_VERSION}"
             )
-        values = {}
-        for f in fields(cls):  # type: ignore[arg-type]
-            name = f"{cls.TOPIC}.{f.name}"
-            if f.name not in data:
+        values = []
+        for key, name, check in _checks(cls):
+            value = data.get(key, _MISSING)
+            if value is _MISSING:
                 raise ProtocolError(f"{name}: missing")
-            values[f.name] = f.metadata["check"].check(data[f.name], name)
-        message = cls(**values)
+            values.append(check.check(value, name))
+        message = cls(*values)
         message.validate()
         return message
 
@@ -341,6 +342,15 @@ class Message:
             "properties": props,
             "required": list(props),
         }
+
+
+_MISSING = object()
+
+
+@functools.cache
+def _checks(kind: type[Message]) -> tuple[tuple[str, str, Any], ...]:
+    """(field, "topic.field", check) of a message type, in constructor order (decoding is hot)."""
+    return tuple((f.name, f"{kind.TOPIC}.{f.name}", f.metadata["check"]) for f in fields(kind))  # type: ignore[arg-type]
 
 
 def _plain(value: Any) -> Any:

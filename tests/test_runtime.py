@@ -272,7 +272,16 @@ def test_a_stale_pose_stops_the_motors_and_they_resume_with_the_camera(rig: Rig)
             "every robot stopped for a stale pose",
         )
         print(f"stopped {(stopped - frozen) * 1000:.0f} ms after the camera froze")
-        assert 0.3 <= stopped - frozen <= 0.5, f"stopped {stopped - frozen:.2f} s after the last pose"
+        assert stopped - frozen <= 0.6, f"stopped {stopped - frozen:.2f} s after the camera froze"
+        # Each peer stopped on its own clock as soon as its newest pose was over 0.3 s old (plus at most
+        # one 33 ms watchdog tick, and the message delay).
+        for r in (1, 2, 3):
+            with rig.lock:
+                first = next(
+                    s.msg.reason for s in rig.wheels if s.msg.id == r and "own pose stale" in s.msg.reason
+                )
+            age = float(first.split("(")[1].split(" s")[0])
+            assert 0.3 < age <= 0.4, (r, first)
     finally:
         rig.signal("world", signal.SIGCONT)
     rig.wait_for(lambda: all(abs(rig.last_wheels(r).left) > 0.01 for r in (1, 2, 3)), 3.0, "driving again")

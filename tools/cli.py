@@ -189,7 +189,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     peer = sub.add_parser("peer", help="one robot's program")
     add_peer_args(peer)
-    peer.set_defaults(func=_cmd_peer)
+    peer.set_defaults(func=_cmd_peer, fast_exit=True)
 
     world = sub.add_parser("world", help="the virtual world: integrates robots from their wheel commands")
     world.add_argument("scenario", help="a scenario file or the name of a bundled one")
@@ -204,11 +204,11 @@ def build_parser() -> argparse.ArgumentParser:
     world.add_argument("--seed", type=int, help="override the scenario's seed")
     world.add_argument("--duration", type=float, help="stop after this many seconds")
     add_net_args(world)
-    world.set_defaults(func=_cmd_world)
+    world.set_defaults(func=_cmd_world, fast_exit=True)
 
     router = sub.add_parser("router", help="a Zenoh router (robots then use --mode client)")
     add_net_args(router, mode="router")
-    router.set_defaults(func=_cmd_router)
+    router.set_defaults(func=_cmd_router, fast_exit=True)
 
     bench = sub.add_parser("bench", help="benchmarks")
     bench_sub = bench.add_subparsers(dest="bench", required=True)
@@ -228,6 +228,16 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _fast_exit(code: int) -> None:
+    """Long-running programs (peer, world, router) have stopped their motors and closed their Zenoh
+    session when they get here; tearing down the interpreter (numpy, scipy) would only delay the exit
+    that a launcher or a service manager waits for, by 0.1 s idle and much more on a loaded robot."""
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
@@ -239,7 +249,10 @@ def main(argv: list[str] | None = None) -> int:
         level=logging.DEBUG if args.verbose else logging.WARNING, format="%(name)s: %(message)s"
     )
     try:
-        return int(args.func(args))
+        code = int(args.func(args))
+        if getattr(args, "fast_exit", False):
+            _fast_exit(code)
+        return code
     except (ConfigError, NetError, MotorError, LaunchError) as exc:
         print(f"swarm: error: {exc}", file=sys.stderr)
         return 2

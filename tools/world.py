@@ -109,7 +109,9 @@ class World:
 
     def start(self) -> None:
         k, s = self.keys, self.session
-        self._pub_pose = {rid: s.declare_publisher(k.pose(rid), express=True) for rid in self.robots}
+        # Not express: the poses of one frame go out together, batched (ZENOH-NOTES.md: batching is what
+        # keeps a big swarm's receive cost down).
+        self._pub_pose = {rid: s.declare_publisher(k.pose(rid)) for rid in self.robots}
         self._pub_truth = {rid: s.declare_publisher(k.truth(rid)) for rid in self.robots}
         self._declared += [
             s.declare_subscriber(k.all_robots("wheels"), self._on_wheels),

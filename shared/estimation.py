@@ -2,7 +2,10 @@
 
 * `CommandEkf` (default): state [x, y, theta], predicted with S-4 and the command the robot broadcast,
   updated by camera poses with a wrapped innovation and Mahalanobis gating.  Its bandwidth follows the
-  robot's model, not the noise, which is why it lowers the formation error (section 11).
+  robot's model, not the noise, which is why it lowers the formation error (section 11).  It runs on
+  filterpy, the reference; `FloatCommandEkf` is the same filter in closed form on plain floats (the
+  tests hold the two equal), which is what `make_estimator("ekf")` gives the live peers: a peer filters
+  several robots 30 times a second, and filterpy's numpy/scipy calls cost it ~0.14 ms per update.
 * `ConstantVelocityKf`: the model-free alternative, [x, y, x_dot, y_dot] and [theta, theta_dot].
 * `RawPose`: no filtering, the last measurement as it came.
 
@@ -15,11 +18,14 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-from filterpy.kalman import ExtendedKalmanFilter, KalmanFilter
 
 from shared.geometry import TWO_PI, Pose, unicycle_step, wrap
+
+if TYPE_CHECKING:  # filterpy imports scipy (a second of start-up): only the filters that use it load it
+    from filterpy.kalman import KalmanFilter
 
 ESTIMATORS = ("ekf", "cv", "none")
 GATE_CHI2_3DOF = 16.27  # 99.9 % of chi^2 with 3 degrees of freedom
@@ -50,6 +56,7 @@ class _Base:
         self.accepted = 0
         self._consecutive_rejections = 0
         self._commands: deque[tuple[float, float, float]] = deque(maxlen=32)
+        self._at_rest: tuple = (0.0, 0.0)  # the command in force before the first one: standing still
         self._in_order = True  # every command so far stamped no earlier than the one before
 
     @property
@@ -71,7 +78,7 @@ class _Base:
             _, v, omega = commands[-1]
             return [(t1 - t0, v, omega)] if t1 > t0 else []
         pieces: list[tuple[float, float, float]] = []
-        v = omega = 0.0
+        v, omega = self._at_rest
         start = t0
         for stamp, cv, cw in self._commands:
             if stamp <= t0:
@@ -116,6 +123,8 @@ class CommandEkf(_Base):
     """Input-driven EKF on filterpy (section 7)."""
 
     def __init__(self, params: EstimatorParams | None = None) -> None:
+        from filterpy.kalman import ExtendedKalmanFilter
+
         super().__init__(params or EstimatorParams())
         p = self.params
         self._ekf = ExtendedKalmanFilter(dim_x=3, dim_z=3)
@@ -185,6 +194,8 @@ def _wrapped_residual(z: np.ndarray, hx: np.ndarray) -> np.ndarray:
 
 
 def _cv_filter(sigma: float, psd: float, dims: int) -> KalmanFilter:
+    from filterpy.kalman import KalmanFilter
+
     kf = KalmanFilter(dim_x=2 * dims, dim_z=dims)
     kf.H = np.hstack([np.eye(dims), np.zeros((dims, dims))])
     kf.R = np.eye(dims) * sigma**2
@@ -270,13 +281,10 @@ class RawPose(_Base):
         return self._last
 
 
-PoseEstimator = CommandEkf | ConstantVelocityKf | RawPose
-
-
 def make_estimator(kind: str, params: EstimatorParams | None = None) -> PoseEstimator:
-    """`kind` is one of ESTIMATORS."""
+    """`kind` is one of ESTIMATORS ("ekf" is the closed-form `FloatCommandEkf`)."""
     if kind == "ekf":
-        return CommandEkf(params)
+        return FloatCommandEkf(params)
     if kind == "cv":
         return ConstantVelocityKf(params)
     if kind == "none":
@@ -331,6 +339,7 @@ class BatchCommandEkf(_Base):
         super().__init__(params or EstimatorParams())
         p = self.params
         self.count = count
+        self._at_rest = ([0.0] * count, [0.0] * count)
         self.vectorised = count >= VECTOR_MIN_ROBOTS
         self._r = (p.position_sigma_m**2, p.position_sigma_m**2, p.heading_sigma_rad**2)
         # Float path: one tuple per robot.  Array path: rows of a (3, count) and a (6, count) array.
@@ -554,6 +563,43 @@ class BatchCommandEkf(_Base):
         return out
 
 
+class FloatCommandEkf:
+    """`CommandEkf` for one robot on plain floats: a one-robot `BatchCommandEkf` (its float path) behind
+    the single-robot interface."""
+
+    def __init__(self, params: EstimatorParams | None = None) -> None:
+        self._bank = BatchCommandEkf(1, params)
+        self.params = self._bank.params
+        self.accepted = 0
+
+    @property
+    def time_s(self) -> float | None:
+        return self._bank.time_s
+
+    @property
+    def initialised(self) -> bool:
+        return self._bank.time_s is not None
+
+    @property
+    def rejected(self) -> int:
+        return int(self._bank.rejections[0])
+
+    def command(self, t: float, v: float, omega: float) -> None:
+        self._bank.command(t, [v], [omega])
+
+    def update(self, z: Pose, t: float) -> bool:
+        before = self.rejected
+        self._bank.update([[z.x, z.y, z.theta]], t)
+        if self.rejected != before:
+            return False
+        self.accepted += 1
+        return True
+
+    def estimate(self, t: float) -> Pose | None:
+        poses = self._bank.estimate(t)
+        return poses[0] if poses else None
+
+
 def make_bank(
     kind: str, count: int, params: EstimatorParams | None = None
 ) -> EstimatorBank | BatchCommandEkf:
@@ -561,3 +607,6 @@ def make_bank(
     if kind == "ekf":
         return BatchCommandEkf(count, params)
     return EstimatorBank(kind, count, params)
+
+
+PoseEstimator = FloatCommandEkf | CommandEkf | ConstantVelocityKf | RawPose

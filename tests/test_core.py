@@ -303,3 +303,45 @@ def test_slot_init_keeps_the_dataclass_behaviour():
     with pytest.raises(TypeError):
         Pose(1.0, 2.0)  # type: ignore[call-arg]
     assert AgentMemory() == AgentMemory(-1, False, None, False, False, False, None, None, (), None, ())
+
+
+def test_float_ekf_the_peers_run_equals_filterpy_update_by_update():
+    """make_estimator("ekf") (closed form, floats) against the filterpy reference: same accept/reject
+    decisions through an outlier run, a reset and a late pose, same means to 1e-10."""
+    from shared.estimation import FloatCommandEkf, make_estimator
+
+    rng = np.random.default_rng(3)
+    fast, ref = make_estimator("ekf"), CommandEkf()
+    assert isinstance(fast, FloatCommandEkf)
+    truth = (1.0, 2.0, 0.3)
+    for k in range(120):
+        t = k / 30
+        z = np.array(truth) + rng.normal(0, 1, 3) * (0.005, 0.005, 0.017)
+        if 40 <= k < 47:
+            z[0] += 0.4  # moved by hand
+        late = k == 60
+        stamp = t - 0.05 if late else t
+        assert fast.update(Pose(*z), stamp) == ref.update(Pose(*z), stamp), k
+        v, w = float(rng.uniform(0, 0.2)), float(rng.uniform(-1, 1))
+        fast.command(t, v, w)
+        ref.command(t, v, w)
+        a, b = fast.estimate(t + 0.02), ref.estimate(t + 0.02)
+        assert (a.x, a.y, a.theta) == pytest.approx((b.x, b.y, b.theta), abs=1e-10), k
+        truth = unicycle_step(*truth, v, w, 1 / 30)
+    assert (fast.rejected, fast.accepted) == (ref.rejected, ref.accepted)
+    assert fast.rejected >= 6 and fast.initialised and fast.time_s == ref.time_s
+
+
+def test_float_ekf_predicts_at_rest_before_any_command_and_after_a_long_gap():
+    from shared.estimation import make_estimator
+
+    ekf = make_estimator("ekf")
+    assert ekf.update(Pose(1.0, 2.0, 0.5), 10.0)
+    assert ekf.estimate(10.5) == Pose(1.0, 2.0, 0.5)  # no command was ever broadcast: at rest
+    assert ekf.update(Pose(1.001, 2.0, 0.5), 10.1)
+    x_post = ekf.estimate(10.1).x
+    for k in range(20):  # commands that all start after the filter's time
+        ekf.command(11.0 + k * 0.01, 0.1, 0.0)
+    # At rest until 11.0, then 0.1 m/s along theta = 0.5 rad.
+    assert ekf.estimate(12.0).x == pytest.approx(x_post + 0.1 * math.cos(0.5), abs=1e-9)
+    assert not ekf.update(Pose(x_post, 2.0, 0.5), 12.0)  # 10 cm off the prediction: gated out

@@ -82,6 +82,7 @@ class Peer:
         # Written by callbacks, read by the control thread: guarded by _lock.
         self._lock = threading.Lock()
         self._new_poses: dict[int, PoseMsg] = {}
+        self._own_latest_t = -math.inf  # capture time of the newest own pose received
         self._states: dict[int, StateMsg] = {}
         self._state_rx: dict[int, float] = {}  # monotonic receive time
         self._live: set[int] = {self.me}
@@ -117,7 +118,10 @@ class Peer:
         }
         self._state_subs: dict[int, Any] = {}
         self._declared += [
-            s.declare_subscriber(k.all_robots("pose"), self._on_pose),
+            # Its own pose on its own key (a per-robot localiser may serve it), and everyone's in the
+            # camera's frame message: one reception per frame however big the swarm.
+            s.declare_subscriber(k.pose(self.me), self._on_pose),
+            s.declare_subscriber(k.frame, self._on_frame),
             s.declare_subscriber(k.mission, self._on_mission),
             s.declare_subscriber(k.estop, self._on_estop),
             s.declare_subscriber(k.obstacles, self._on_obstacles),
@@ -178,14 +182,27 @@ class Peer:
 
     def _on_pose(self, sample: zenoh.Sample) -> None:
         got = self._decode(sample)
-        if got is None:
-            return
-        _, robot_id, message = got
+        if got is not None:
+            self._take_poses([got[2]])
+
+    def _on_frame(self, sample: zenoh.Sample) -> None:
+        got = self._decode(sample)
+        if got is not None:
+            self._take_poses(got[2].pose_msgs())
+
+    def _take_poses(self, poses: list[PoseMsg]) -> None:
+        """Keep the newest pose of each robot; the own pose wakes the control step (once per frame,
+        whichever key delivers it first)."""
+        own_is_new = False
         with self._lock:
-            previous = self._new_poses.get(robot_id)  # type: ignore[arg-type]
-            if previous is None or message.t >= previous.t:
-                self._new_poses[robot_id] = message  # type: ignore[index]
-        if robot_id == self.me:
+            for msg in poses:
+                previous = self._new_poses.get(msg.id)
+                if previous is None or msg.t > previous.t:
+                    self._new_poses[msg.id] = msg
+                    if msg.id == self.me and msg.t > self._own_latest_t:
+                        self._own_latest_t = msg.t
+                        own_is_new = True
+        if own_is_new:
             self.pose_rate.tick()
             self.wake.set()
 
@@ -394,7 +411,7 @@ class Peer:
                 est.command(broadcast.t, broadcast.v, broadcast.omega)
                 self._fed_state_t[rid] = broadcast.t
             msg = poses.get(rid)
-            if msg is not None:
+            if msg is not None and (est.time_s is None or msg.t > est.time_s):  # each frame once
                 est.update(msg.pose, msg.t)
 
     def _estimate(self, rid: int, now: float | None) -> Pose | None:

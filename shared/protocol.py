@@ -99,6 +99,10 @@ class Keys:
         return f"{self.root}/estop"
 
     @property
+    def frame(self) -> str:
+        return f"{self.root}/frame"
+
+    @property
     def everything(self) -> str:
         return f"{self.root}/**"
 
@@ -583,11 +587,75 @@ class EstopMsg(Message):
     source: str = spec(Str(max_len=100), "who pressed it")
 
 
+@dataclass(frozen=True, slots=True)
+class PoseRows:
+    """The robots of one camera frame: rows [id, x, y, theta]."""
+
+    max_len: int = 4096
+
+    def check(self, value: Any, name: str) -> tuple[tuple[int, float, float, float], ...]:
+        if not isinstance(value, list | tuple):
+            raise ProtocolError(f"{name}: expected a list, got {type(value).__name__}")
+        if len(value) > self.max_len:
+            raise ProtocolError(f"{name}: has {len(value)} rows, at most {self.max_len}")
+        rows = []
+        seen = set()
+        for i, row in enumerate(value):
+            where = f"{name}[{i}]"
+            if not isinstance(row, list | tuple) or len(row) != 4:
+                raise ProtocolError(f"{where}: expected [id, x, y, theta]")
+            rid = ROBOT_ID.check(row[0], f"{where}.id")
+            if rid in seen:
+                raise ProtocolError(f"{where}.id: robot {rid} appears twice")
+            seen.add(rid)
+            rows.append(
+                (
+                    rid,
+                    COORD.check(row[1], f"{where}.x"),
+                    COORD.check(row[2], f"{where}.y"),
+                    ANGLE.check(row[3], f"{where}.theta"),
+                )
+            )
+        return tuple(rows)
+
+    def schema(self) -> dict[str, Any]:
+        return {
+            "type": "array",
+            "maxItems": self.max_len,
+            "items": {
+                "type": "array",
+                "prefixItems": [ROBOT_ID.schema(), COORD.schema(), COORD.schema(), ANGLE.schema()],
+                "minItems": 4,
+                "maxItems": 4,
+            },
+        }
+
+
+@dataclass(frozen=True, slots=True)
+class FrameMsg(Message):
+    """Every robot the camera saw in one frame (``frame``), the same measurements as the per-robot pose
+    keys.  A peer reads its neighbours from this one message: subscribing to N pose keys would cost
+    every peer N receptions per frame, and the swarm N^2."""
+
+    TOPIC: ClassVar[str] = "frame"
+    t: float = spec(TIME, "capture time, s since the epoch")
+    frame: int = spec(Int(), "camera frame number")
+    source: str = spec(Str(max_len=100), "the camera (or world) that saw it")
+    poses: tuple[tuple[int, float, float, float], ...] = spec(PoseRows(), "rows [id, x m, y m, theta rad]")
+
+    @classmethod
+    def of(cls, source: str, t: float, frame: int, poses: list[PoseMsg]) -> FrameMsg:
+        return cls(t, frame, source, tuple((p.id, p.x, p.y, p.theta) for p in poses))
+
+    def pose_msgs(self) -> list[PoseMsg]:
+        return [PoseMsg(rid, self.t, self.frame, x, y, th) for rid, x, y, th in self.poses]
+
+
 MESSAGES: dict[str, type[Message]] = {
-    m.TOPIC: m for m in (PoseMsg, TruthMsg, WheelsMsg, StateMsg, ObstaclesMsg, MissionMsg, EstopMsg)
+    m.TOPIC: m for m in (PoseMsg, TruthMsg, WheelsMsg, StateMsg, ObstaclesMsg, MissionMsg, EstopMsg, FrameMsg)
 }
 ROBOT_TOPICS = ("pose", "state", "wheels", "truth")
-SWARM_TOPICS = ("obstacles", "mission", "estop")
+SWARM_TOPICS = ("obstacles", "mission", "estop", "frame")
 
 
 def unpack(payload: bytes) -> Any:

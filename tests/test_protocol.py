@@ -12,6 +12,7 @@ from shared.protocol import (
     MESSAGES,
     SCHEMA_VERSION,
     EstopMsg,
+    FrameMsg,
     Keys,
     MissionMsg,
     ObstaclesMsg,
@@ -91,6 +92,8 @@ def samples() -> list[object]:
         MissionMsg.of(scenario.mission, T),
         MissionMsg.of(load_scenario("track_single").mission, T),
         EstopMsg(T, True, "operator"),
+        FrameMsg(T, 7, "world", ((1, 1.0, 2.0, 0.1), (2, 1.5, -0.25, 3.0))),
+        FrameMsg(T, 8, "camera0", ()),
     ]
 
 
@@ -163,6 +166,29 @@ def test_bad_missions_are_refused() -> None:
         with pytest.raises(ProtocolError):
             decode("mission", msgpack.packb(data))
             pytest.fail(label)
+
+
+@pytest.mark.parametrize(
+    ("rows", "names"),
+    [
+        ([[1, 0.0, 0.0]], r"poses\[0\]: expected \[id, x, y, theta\]"),
+        ([[1, math.nan, 0.0, 0.0]], r"poses\[0\].x: nan"),
+        ([[0, 0.0, 0.0, 0.0]], r"poses\[0\].id"),
+        ([[1.5, 0.0, 0.0, 0.0]], r"poses\[0\].id: expected an integer"),
+        ([[1, 0.0, 0.0, 0.0], [1, 1.0, 1.0, 0.0]], "robot 1 appears twice"),
+        ("everyone", "expected a list"),
+    ],
+)
+def test_bad_frames_are_refused(rows: object, names: str) -> None:
+    data = {"ver": SCHEMA_VERSION, "t": T, "frame": 1, "source": "cam", "poses": rows}
+    with pytest.raises(ProtocolError, match=names):
+        decode("frame", msgpack.packb(data))
+
+
+def test_a_frame_is_the_same_poses_as_the_pose_keys() -> None:
+    poses = [PoseMsg(3, T, 9, 1.0, 2.0, 0.5), PoseMsg(4, T, 9, -1.0, 0.5, -2.0)]
+    frame = decode("frame", FrameMsg.of("world", T, 9, poses).encode())
+    assert frame.pose_msgs() == poses
 
 
 def test_keys_and_topics() -> None:

@@ -198,7 +198,17 @@ def test_hostile_publisher_is_counted_and_changes_nothing(rig: Rig) -> None:
         b"",
         b"\x00" * 70_000,
     ]
-    keys = [k.pose(1), k.pose(2), k.state(1), k.state(2), k.mission, k.estop, k.obstacles, k.wheels(1)]
+    keys = [
+        k.pose(1),
+        k.pose(2),
+        k.state(1),
+        k.state(2),
+        k.mission,
+        k.estop,
+        k.obstacles,
+        k.frame,
+        k.wheels(1),
+    ]
     sent = 0
     for _ in range(5):
         for key in keys:
@@ -211,7 +221,8 @@ def test_hostile_publisher_is_counted_and_changes_nothing(rig: Rig) -> None:
         proc = rig.procs[f"peer {rid}"]
         assert proc.poll() is None, f"peer {rid} died: {rig.log(f'peer {rid}')[-2000:]}"
         health = states[rid].health
-        # Every peer subscribes to pose, state, mission, estop and obstacles: 5 of the 8 keys.
+        # Every peer hears at least 5 of these keys: its own pose or the state of a neighbour, the
+        # leader's state (or a follower's), mission, estop, obstacles and frame.
         assert health["rejected"] >= 5 * 5 * len(garbage), (rid, health)
         assert health["errors"] == 0
         assert states[rid].mission_seq == 1
@@ -281,7 +292,7 @@ def test_a_stale_pose_stops_the_motors_and_they_resume_with_the_camera(rig: Rig)
                     s.msg.reason for s in rig.wheels if s.msg.id == r and "own pose stale" in s.msg.reason
                 )
             age = float(first.split("(")[1].split(" s")[0])
-            assert 0.3 < age <= 0.4, (r, first)
+            assert 0.295 <= age <= 0.4, (r, first)  # printed to 10 ms
     finally:
         rig.signal("world", signal.SIGCONT)
     rig.wait_for(lambda: all(abs(rig.last_wheels(r).left) > 0.01 for r in (1, 2, 3)), 3.0, "driving again")

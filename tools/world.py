@@ -6,9 +6,10 @@ and publishes:
 
 * ``robot/<id>/truth`` for every robot at each camera frame (what a report measures against);
 * ``obstacles`` once a second, and on request (a queryable) for late joiners;
-* ``robot/<id>/pose`` through a camera model: the `TruthCamera` adds the scenario's pose noise and
-  latency.  `camera="none"` leaves the poses to a separate camera process (the synthetic renderer
-  and detector of camera_node read the truth), which is the seam for the full vision path.
+* ``robot/<id>/pose`` through a camera model (the `TruthCamera` adds the scenario's pose noise and
+  latency), and the same poses of all robots as one ``frame`` message.  `camera="none"` leaves the
+  poses to a separate camera process (the synthetic renderer and detector of camera_node read the
+  truth), which is the seam for the full vision path.
 """
 
 from __future__ import annotations
@@ -27,7 +28,16 @@ import zenoh
 from peers.health import Rejections
 from shared.config import Scenario
 from shared.geometry import Pose, unicycle_step, wheels_to_body
-from shared.protocol import Keys, ObstaclesMsg, PoseMsg, ProtocolError, TruthMsg, WheelsMsg, decode_robot
+from shared.protocol import (
+    FrameMsg,
+    Keys,
+    ObstaclesMsg,
+    PoseMsg,
+    ProtocolError,
+    TruthMsg,
+    WheelsMsg,
+    decode_robot,
+)
 
 log = logging.getLogger(__name__)
 
@@ -113,6 +123,7 @@ class World:
         # keeps a big swarm's receive cost down).
         self._pub_pose = {rid: s.declare_publisher(k.pose(rid)) for rid in self.robots}
         self._pub_truth = {rid: s.declare_publisher(k.truth(rid)) for rid in self.robots}
+        self._pub_frame = s.declare_publisher(k.frame)
         self._declared += [
             s.declare_subscriber(k.all_robots("wheels"), self._on_wheels),
             s.declare_queryable(k.obstacles, self._serve_obstacles),
@@ -173,8 +184,11 @@ class World:
         for rid, p in truth.items():
             self._pub_truth[rid].put(TruthMsg(rid, t, p.x, p.y, p.theta).encode())
         if self.camera is not None:
-            for msg in self.camera.frame(self.frames, t, truth):
+            poses = self.camera.frame(self.frames, t, truth)
+            for msg in poses:
                 self._pub_pose[msg.id].put(msg.encode())
+            if poses:
+                self._pub_frame.put(FrameMsg.of("world", poses[0].t, poses[0].frame, poses).encode())
 
     def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
         """Physics at `physics_hz`, a camera frame every `camera_dt`, obstacles once a second, on an

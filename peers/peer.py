@@ -27,7 +27,7 @@ import zenoh
 
 from peers.health import RateMeter, Rejections
 from peers.motors import Motors
-from shared.agent import AgentMemory, AgentOutput, AgentView, Mission, agent_step
+from shared.agent import AgentMemory, AgentOutput, AgentView, Mission, agent_step, robot_barrier_reach_m
 from shared.config import RobotConfig
 from shared.control.limit_cycle import Obstacle
 from shared.estimation import make_estimator
@@ -57,7 +57,8 @@ class PeerOptions:
     config: RobotConfig
     pose_timeout_s: float = 0.3
     leader_timeout_s: float = 0.5
-    nearby_m: float = 0.45  # robots closer than this (along x and y) get a filter and a barrier
+    track_slack_m: float = 0.05  # a robot this far beyond barrier reach already gets a filter (and keeps
+    # it until twice as far): it may close in before the next frame
     query_timeout_s: float = 0.5
     seen_timeout_s: float = 1.0  # a pose this old no longer makes a stray robot an obstacle
 
@@ -371,13 +372,14 @@ class Peer:
                 needed.update(roles.robot_in[p] for p in parents if p in roles.robot_in)
         me = self._estimate(self.me, None)
         if me is not None:
-            reach = self.options.nearby_m
+            enter = robot_barrier_reach_m(self.agent_config) + self.options.track_slack_m
+            keep = enter + self.options.track_slack_m
             for rid, est in self._estimators.items():
                 p = est.estimate(est.time_s) if est.initialised else None
-                if p is not None and abs(p.x - me.x) < reach and abs(p.y - me.y) < reach:
+                if p is not None and math.hypot(p.x - me.x, p.y - me.y) < keep:
                     needed.add(rid)
             for rid, msg in poses.items():
-                if abs(msg.x - me.x) < reach and abs(msg.y - me.y) < reach:
+                if math.hypot(msg.x - me.x, msg.y - me.y) < enter:
                     needed.add(rid)
         return needed
 

@@ -167,6 +167,13 @@ def _obstacle_planes(
     return out
 
 
+def robot_barrier_reach_m(config: AgentConfig) -> float:
+    """Centre distance beyond which another robot puts no barrier on this one (S-24): two bodies, the
+    margin and the activation band.  Robots farther than this need not be tracked for collisions."""
+    safety = config.safety
+    return 2.0 * config.robot.body_radius_m + safety.robot_margin_m + safety.robot_activation_m
+
+
 def _robot_planes(
     me: Pose, ex: float, ey: float, view: AgentView, config: AgentConfig, roles: Roles, in_formation: bool
 ) -> list[Plane]:
@@ -185,7 +192,7 @@ def _robot_planes(
         others = [o for o in others if o not in slot_of]
     safety = config.safety
     min_distance = 2.0 * config.robot.body_radius_m + safety.robot_margin_m
-    limit = min_distance + safety.robot_activation_m
+    limit = robot_barrier_reach_m(config)
     alpha = safety.alpha
     estimates, commands = view.estimates, view.commands
     x, y, me_id = me.x, me.y, view.robot_id

@@ -18,7 +18,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from shared.agent import AgentMemory, AgentOutput, AgentView, agent_step
+from shared.agent import AgentMemory, AgentOutput, AgentView, agent_step, robot_barrier_reach_m
 from shared.config import Scenario
 from shared.control.limit_cycle import build_cycles
 from shared.estimation import make_bank
@@ -122,9 +122,7 @@ def run(scenario: Scenario, seed: int | None = None) -> RunRecord:
     current = opts.feedforward == "current"
     obstacles = scenario.obstacles
     ids_arr = np.array(ids)
-    safety = config.safety
-    reach = 2.0 * params.body_radius_m + safety.robot_margin_m + safety.robot_activation_m
-    box = min(NEARBY_M, reach + NEARBY_SLACK_M)
+    box = min(NEARBY_M, robot_barrier_reach_m(config) + NEARBY_SLACK_M)
     pi, two_pi = math.pi, 2.0 * math.pi
     cos, sin = math.cos, math.sin
     block: list[list[list[float]]] = []

@@ -172,6 +172,10 @@ class Num:
     hi: float = math.inf
 
     def check(self, value: Any, name: str) -> float:
+        # Fast path for the common case (decoding is hot): a finite float in range; NaN fails the
+        # comparisons and infinities the +-1e300 bound, and the slow path then names the problem.
+        if type(value) is float and -1e300 < value < 1e300 and self.lo <= value <= self.hi:
+            return value
         return _number(value, name, self.lo, self.hi)
 
     def schema(self) -> dict[str, Any]:
@@ -189,6 +193,8 @@ class Int:
     hi: int = 2**62
 
     def check(self, value: Any, name: str) -> int:
+        if type(value) is int and self.lo <= value <= self.hi:
+            return value
         return _integer(value, name, self.lo, self.hi)
 
     def schema(self) -> dict[str, Any]:
@@ -303,8 +309,8 @@ class Message:
 
     def to_wire(self) -> dict[str, Any]:
         out: dict[str, Any] = {"ver": SCHEMA_VERSION}
-        for f in fields(self):  # type: ignore[arg-type]
-            out[f.name] = _plain(getattr(self, f.name))
+        for key, _, _ in _checks(type(self)):
+            out[key] = _plain(getattr(self, key))
         return out
 
     def encode(self) -> bytes:
@@ -349,6 +355,7 @@ class Message:
 
 
 _MISSING = object()
+_SCALARS = frozenset((float, int, str, bool, type(None)))
 
 
 @functools.cache
@@ -358,6 +365,9 @@ def _checks(kind: type[Message]) -> tuple[tuple[str, str, Any], ...]:
 
 
 def _plain(value: Any) -> Any:
+    """Tuples become lists (msgpack would do the same; JSON recordings need it)."""
+    if type(value) in _SCALARS:
+        return value
     if isinstance(value, tuple):
         return [_plain(v) for v in value]
     if isinstance(value, dict):

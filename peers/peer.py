@@ -114,9 +114,8 @@ class Peer:
     def start(self) -> None:
         k, s = self.keys, self.session
         self._publishers = {
-            # One message each per step: nothing to batch, so send at once (express).
-            "state": s.declare_publisher(k.state(self.me), express=True),
-            "wheels": s.declare_publisher(k.wheels(self.me), express=True),
+            "state": s.declare_publisher(k.state(self.me)),
+            "wheels": s.declare_publisher(k.wheels(self.me)),
         }
         self._state_subs: dict[int, Any] = {}
         self._declared += [

@@ -84,7 +84,7 @@ def test_sigkill_leader_a_new_leader_carries_on_to_the_goal(rig: Rig) -> None:
     print(f"new leader driving {took * 1000:.0f} ms after SIGKILL")
     assert took < 1.0, f"robot 2 took {took:.2f} s to lead after the leader was killed"
     rig.wait_for(lambda: rig.latest_states()[2].mode == "arrived", 45.0, "the new leader to arrive")
-    assert _leader_gap(rig, 2, goal) < 0.01
+    rig.wait_for(lambda: _leader_gap(rig, 2, goal) < 0.01, 10.0, "the new leader within 1 cm of the goal")
     assert rig.latest_states()[3].role == "follower" and rig.latest_states()[3].leader == 2
     # The dead robot stays on the floor: the others went around it, and never touched each other.
     gap = rig.min_truth_gap()

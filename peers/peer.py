@@ -197,17 +197,20 @@ class Peer:
             self._take_poses(got[2].pose_msgs())
 
     def _take_poses(self, poses: list[PoseMsg]) -> None:
-        """Keep the newest pose of each robot; the own pose wakes the control step (once per frame,
-        whichever key delivers it first)."""
+        """Keep the newest pose of each robot.  An own pose newer than any before runs the control step:
+        exactly one step per camera frame, whichever key delivers it first (a second step would move
+        the leader's reference twice as fast)."""
         own_is_new = False
         with self._lock:
             for msg in poses:
+                if msg.id == self.me:
+                    if msg.t <= self._own_latest_t:
+                        continue
+                    self._own_latest_t = msg.t
+                    own_is_new = True
                 previous = self._new_poses.get(msg.id)
                 if previous is None or msg.t > previous.t:
                     self._new_poses[msg.id] = msg
-                    if msg.id == self.me and msg.t > self._own_latest_t:
-                        self._own_latest_t = msg.t
-                        own_is_new = True
         if own_is_new:
             self.pose_rate.tick()
             self._guarded_tick()

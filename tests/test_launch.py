@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+from conftest import simulated
 from rig import ROOT
 
 
@@ -43,6 +44,10 @@ def test_live_swarm_obstacle_with_noise_meets_the_acceptance(tmp_path: Path, por
     assert metrics["min_safety_clearance_m"] >= 0.0
     assert metrics["reached_goal"] and metrics["goal_error_m"] <= 0.01
     assert metrics["formation_rms_error_m"] <= 0.005
+    # One control step per camera frame: the leader's reference moves at the cruise speed, so the live
+    # run takes as long as the lockstep one (a double-stepping peer would arrive far too early).
+    lockstep = simulated("swarm_obstacle_noisy")[1]["time_to_goal_s"]
+    assert abs(metrics["time_to_goal_s"] - lockstep) < 2.0, (metrics["time_to_goal_s"], lockstep)
     assert (out / "report.png").stat().st_size > 10_000
     assert (out / "recording.mcap").stat().st_size > 10_000
     assert "goal reached" in proc.stdout

@@ -34,7 +34,7 @@ from shared.agent import AgentMemory, AgentOutput, AgentView, Mission, agent_ste
 from shared.config import RobotConfig
 from shared.control.limit_cycle import Obstacle
 from shared.estimation import make_estimator
-from shared.formations import assign_roles
+from shared.formations import Roles, assign_roles
 from shared.geometry import Pose, body_to_wheels
 from shared.protocol import (
     EstopMsg,
@@ -99,7 +99,7 @@ class Peer:
         self.pose_rate = RateMeter()
         self.state_rate = RateMeter()
 
-        # Control thread only.
+        # Tick state: only touched by a tick, and ticks hold _tick_lock.
         self._estimators: dict[int, Any] = {}
         self._fed_state_t: dict[int, float] = {}
         self._at_rest: set[int] = set()  # robots without a token, predicted with a zero command
@@ -108,10 +108,9 @@ class Peer:
         self._mission: Mission | None = None
         self._mission_seq = -1
         self._own_pose_t: float | None = None  # capture time of the newest own pose
-        self._command = (0.0, 0.0)
         self.steps = self.overruns = self.errors = 0
         self._declared: list[Any] = []
-        self.last_output: AgentOutput | None = None
+        self._state_subs: dict[int, Any] = {}  # robot id -> subscriber to its state
 
     # ----------------------------------------------------------------------------------------------
     # Zenoh side
@@ -122,7 +121,6 @@ class Peer:
             "state": s.declare_publisher(k.state(self.me)),
             "wheels": s.declare_publisher(k.wheels(self.me)),
         }
-        self._state_subs: dict[int, Any] = {}
         self._declared += [
             # Its own pose on its own key (a per-robot localiser may serve it), and everyone's in the
             # camera's frame message: one reception per frame however big the swarm.
@@ -282,11 +280,6 @@ class Peer:
         if obstacles:
             query.reply(self.keys.obstacles, ObstaclesMsg.of(time.time(), obstacles).encode())
 
-    @property
-    def live_ids(self) -> frozenset[int]:
-        with self._lock:
-            return frozenset(self._live)
-
     # ----------------------------------------------------------------------------------------------
     # Control thread
 
@@ -327,7 +320,6 @@ class Peer:
         try:
             self.motors.stop()
         finally:
-            self._command = (0.0, 0.0)
             if self.motors.publishes_wheels:
                 self._publishers["wheels"].put(WheelsMsg(self.me, time.time(), 0.0, 0.0, reason).encode())
 
@@ -348,11 +340,12 @@ class Peer:
         own = poses.get(self.me)
         if own is not None:
             self._own_pose_t = own.t if self._own_pose_t is None else max(self._own_pose_t, own.t)
-        needed = self._needed(live, poses)
+        roles = None if self._mission is None else assign_roles(live, self._mission.formation)
+        needed = self._needed(roles, poses)
         self._follow_states(needed)
         self._feed(now, poses, states, needed, live)
 
-        stop = self._watchdog(now, live, state_rx, estop)
+        stop = self._watchdog(now, roles, state_rx, estop)
         if stop is not None:
             self._apply(now, None, stop)
             return
@@ -376,20 +369,17 @@ class Peer:
         )
         out = agent_step(self._memory, view, self.agent_config)
         self._memory = out.memory
-        self.last_output = out
         self._apply(now, out, None)
 
-    def _needed(self, live: frozenset[int], poses: dict[int, PoseMsg]) -> set[int]:
+    def _needed(self, roles: Roles | None, poses: dict[int, PoseMsg]) -> set[int]:
         """Robots this one filters: itself, its leader and formation parents, and close robots."""
         needed = {self.me}
-        mission = self._mission
-        if mission is not None:
-            roles = assign_roles(live, mission.formation)
+        if roles is not None and self._mission is not None:
             if roles.leader is not None:
                 needed.add(roles.leader)
             slot = roles.slot_of.get(self.me, -1)
             if slot > 0:
-                parents = mission.formation.parents[slot]
+                parents = self._mission.formation.parents[slot]
                 needed.update(roles.robot_in[p] for p in parents if p in roles.robot_in)
         me = self._estimate(self.me, None)
         if me is not None:
@@ -444,7 +434,7 @@ class Peer:
         return est.estimate(est.time_s if now is None else max(now, est.time_s))
 
     def _watchdog(
-        self, now: float, live: frozenset[int], state_rx: dict[int, float], estop: EstopMsg | None
+        self, now: float, roles: Roles | None, state_rx: dict[int, float], estop: EstopMsg | None
     ) -> _Stop | None:
         if estop is not None and estop.active:
             return _Stop("stopped", f"estop ({estop.source})")
@@ -452,9 +442,9 @@ class Peer:
             return _Stop("stopped", "no pose of my own yet")
         if now - self._own_pose_t > self.options.pose_timeout_s:
             return _Stop("stopped", f"own pose stale ({now - self._own_pose_t:.2f} s)")
-        if self._mission is None:
+        if roles is None:
             return _Stop("idle", "no mission")
-        leader = assign_roles(live, self._mission.formation).leader
+        leader = roles.leader
         if leader is not None and leader != self.me:
             seen = state_rx.get(leader)
             if seen is None or time.monotonic() - seen > self.options.leader_timeout_s:
@@ -479,7 +469,6 @@ class Peer:
         left, right = body_to_wheels(v, omega, self.agent_config.robot.wheel_base_m)
         if out is not None:
             self.motors.drive(left, right)
-        self._command = (v, omega)
         self.steps += 1
         reason = stop.reason if stop is not None else (out.reason if out is not None else "")
         if self.motors.publishes_wheels:

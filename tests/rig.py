@@ -206,6 +206,17 @@ class Rig:
             found = [s.msg for s in self.wheels if s.msg.id == rid]  # type: ignore[attr-defined]
         return found[-1] if found else None  # type: ignore[return-value]
 
+    def driving(self, ids: tuple[int, ...]) -> bool:
+        """Every one of `ids` has sent a wheels message with a wheel turning."""
+        for rid in ids:
+            w = self.last_wheels(rid)
+            if w is None or abs(w.left) + abs(w.right) <= 0.01:
+                return False
+        return True
+
+    def wait_driving(self, ids: tuple[int, ...], timeout_s: float = 10.0, what: str = "driving") -> float:
+        return self.wait_for(lambda: self.driving(ids), timeout_s, f"robots {ids} {what}")
+
     def wait_for(self, condition: Callable[[], bool], timeout_s: float, what: str) -> float:
         """Poll until `condition()`; returns the monotonic time it became true, or fails naming `what`."""
         deadline = time.monotonic() + timeout_s

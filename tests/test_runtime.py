@@ -113,11 +113,7 @@ def test_sigstop_follower_is_seen_gone_within_1_5_s(rig: Rig) -> None:
 def test_sigterm_peer_sends_zero_wheels_and_exits_within_half_a_second(rig: Rig) -> None:
     rig.start_all()
     rig.publish_mission()
-    rig.wait_for(
-        lambda: (w := rig.last_wheels(2)) is not None and abs(w.left) + abs(w.right) > 0.01,
-        10,
-        "robot 2 driving",
-    )
+    rig.wait_driving((2,))
     sent = time.monotonic()
     rig.signal("peer 2", signal.SIGTERM)
     code = rig.procs["peer 2"].wait(2.0)
@@ -133,13 +129,7 @@ def test_sigterm_peer_sends_zero_wheels_and_exits_within_half_a_second(rig: Rig)
 def test_estop_stops_every_wheel_until_cleared(rig: Rig) -> None:
     rig.start_all()
     rig.publish_mission()
-    rig.wait_for(
-        lambda: all(
-            (w := rig.last_wheels(r)) is not None and abs(w.left) + abs(w.right) > 0.01 for r in (1, 2, 3)
-        ),
-        10,
-        "all driving",
-    )
+    rig.wait_driving((1, 2, 3))
     pressed = time.monotonic()
     rig.estop(True)
     rig.wait_for(
@@ -164,11 +154,7 @@ def test_estop_stops_every_wheel_until_cleared(rig: Rig) -> None:
         "the late joiner to know mission and estop",
     )
     rig.estop(False)
-    rig.wait_for(
-        lambda: all(abs(rig.last_wheels(r).left) + abs(rig.last_wheels(r).right) > 0.01 for r in (1, 2, 3)),
-        3.0,
-        "driving again",
-    )
+    rig.wait_driving((1, 2, 3), 3.0, "driving again")
 
 
 def test_hostile_publisher_is_counted_and_changes_nothing(rig: Rig) -> None:
@@ -265,11 +251,7 @@ def test_zenoh_cli_prints_a_live_state_with_our_codec(rig: Rig) -> None:
 def test_a_stale_pose_stops_the_motors_and_they_resume_with_the_camera(rig: Rig) -> None:
     rig.start_all()
     rig.publish_mission()
-    rig.wait_for(
-        lambda: all((w := rig.last_wheels(r)) is not None and abs(w.left) > 0.01 for r in (1, 2, 3)),
-        10,
-        "all driving",
-    )
+    rig.wait_driving((1, 2, 3))
     frozen = time.monotonic()
     rig.signal("world", signal.SIGSTOP)  # the camera (and the floor) freeze
     try:
@@ -294,17 +276,13 @@ def test_a_stale_pose_stops_the_motors_and_they_resume_with_the_camera(rig: Rig)
             assert 0.295 <= age <= 0.4, (r, first)  # printed to 10 ms
     finally:
         rig.signal("world", signal.SIGCONT)
-    rig.wait_for(lambda: all(abs(rig.last_wheels(r).left) > 0.01 for r in (1, 2, 3)), 3.0, "driving again")
+    rig.wait_driving((1, 2, 3), 3.0, "driving again")
 
 
 def test_followers_stop_when_the_leader_falls_silent_then_follow_the_next_leader(rig: Rig) -> None:
     rig.start_all()
     rig.publish_mission()
-    rig.wait_for(
-        lambda: all((w := rig.last_wheels(r)) is not None and abs(w.left) > 0.01 for r in (2, 3)),
-        10,
-        "followers driving",
-    )
+    rig.wait_driving((2, 3))
     frozen = time.monotonic()
     rig.signal("peer 1", signal.SIGSTOP)  # frozen: still alive for its lease, but silent
     stopped = rig.wait_for(
@@ -330,11 +308,7 @@ def test_followers_stop_when_the_leader_falls_silent_then_follow_the_next_leader
 def test_the_world_halts_a_robot_whose_wheel_commands_stop(rig: Rig) -> None:
     rig.start_all()
     rig.publish_mission()
-    rig.wait_for(
-        lambda: all((w := rig.last_wheels(r)) is not None and abs(w.left) > 0.01 for r in (1, 2, 3)),
-        10,
-        "all driving",
-    )
+    rig.wait_driving((1, 2, 3))
     rig.signal("peer 3", signal.SIGKILL)  # no zero command: the motor driver's timeout must stop it
     rig.forget("peer 3")
     time.sleep(0.5)

@@ -7,13 +7,12 @@ It records every ``swarm/<name>/**`` sample to ``recording.mcap`` and, at the en
 metrics.json and report.png as `swarm sim`, computed from that recording.
 
 The run ends when the leader has been parked at the goal for `settle_s`, at the scenario's duration,
-or on Ctrl-C; the children get SIGTERM (then SIGKILL if they hang) by their PIDs.
+or on Ctrl-C; the children (`tools.procs.Children`) get SIGTERM, then SIGKILL if they hang, by PID.
 """
 
 from __future__ import annotations
 
 import logging
-import os
 import signal
 import subprocess
 import sys
@@ -28,6 +27,7 @@ import zenoh
 from peers.net import NetOptions, local_endpoint, open_session
 from shared.config import Scenario
 from shared.protocol import Keys, MissionMsg, ProtocolError, StateMsg, decode
+from tools.procs import Children
 
 log = logging.getLogger(__name__)
 
@@ -78,44 +78,6 @@ class _Tap:
         self.thread.join(5.0)
 
 
-def _child_env() -> dict[str, str]:
-    env = dict(os.environ)
-    root = str(Path(__file__).resolve().parent.parent)
-    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    return env
-
-
-def _spawn(argv: list[str], log_path: Path) -> subprocess.Popen[bytes]:
-    handle = log_path.open("wb")
-    try:
-        return subprocess.Popen(
-            [sys.executable, "-m", "tools.cli", *argv],
-            stdout=handle,
-            stderr=subprocess.STDOUT,
-            env=_child_env(),
-            start_new_session=True,  # Ctrl-C in the terminal reaches the launcher only; it stops them
-        )
-    finally:
-        handle.close()
-
-
-def stop_children(children: dict[str, subprocess.Popen[bytes]], timeout_s: float = 3.0) -> dict[str, int]:
-    """SIGTERM every child we started (by PID), then SIGKILL those still running after the timeout."""
-    for proc in children.values():
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-    deadline = time.monotonic() + timeout_s
-    codes = {}
-    for name, proc in children.items():
-        try:
-            codes[name] = proc.wait(max(0.0, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            log.warning("%s (pid %d) ignored SIGTERM; killing it", name, proc.pid)
-            proc.kill()
-            codes[name] = proc.wait()
-    return codes
-
-
 @dataclass(frozen=True, slots=True)
 class LaunchOptions:
     swarm: str = "demo"
@@ -125,7 +87,6 @@ class LaunchOptions:
     settle_s: float = SETTLE_S
     progress: bool = True
     report: bool = True
-    extra_peer_args: tuple[str, ...] = ()
 
 
 def launch(scenario: Scenario, scenario_path: str, options: LaunchOptions) -> dict:
@@ -181,14 +142,16 @@ def launch(scenario: Scenario, scenario_path: str, options: LaunchOptions) -> di
         session.liveliness().declare_subscriber(keys.all_alive, on_alive, history=True),
         session.declare_queryable(keys.mission, serve_mission),
     ]
-    children: dict[str, subprocess.Popen[bytes]] = {}
+    children = Children(out)
+    scenario_path = str(Path(scenario_path).resolve())  # the children run from the project root
     stopped_by_user = False
     try:
-        children["world"] = _spawn(
-            ["world", scenario_path, *common, "--listen", local_endpoint(options.port + 1)], out / "world.log"
+        children.spawn(
+            "world", ["world", scenario_path, *common, "--listen", local_endpoint(options.port + 1)]
         )
         for i, rid in enumerate(ids):
-            children[f"peer {rid}"] = _spawn(
+            children.spawn(
+                f"peer {rid}",
                 [
                     "peer",
                     "--id",
@@ -198,22 +161,20 @@ def launch(scenario: Scenario, scenario_path: str, options: LaunchOptions) -> di
                     *common,
                     "--listen",
                     local_endpoint(options.port + 2 + i),
-                    *options.extra_peer_args,
                 ],
-                out / f"peer_{rid}.log",
             )
-        _wait_alive(watch, lock, set(ids), children)
+        _wait_alive(watch, lock, set(ids), children.procs)
         start = time.time()
         mission = replace(scenario.mission, seq=1, start_time_s=start)
         mission_msg.append(MissionMsg.of(mission, start))
         session.put(keys.mission, mission_msg[0].encode())
         print(f"{len(ids)} peers and the world are up; mission published (logs in {out}/)", flush=True)
-        _watch_run(watch, lock, ids, mission.goal, duration, options, children)
+        _watch_run(watch, lock, ids, mission.goal, duration, options, children.procs)
     except KeyboardInterrupt:
         stopped_by_user = True
         print("\ninterrupted: stopping the swarm", flush=True)
     finally:
-        codes = stop_children(children)
+        codes = children.stop(timeout_s=3.0)
         for entity in declared:
             entity.undeclare()  # type: ignore[attr-defined]
         tap.close()

@@ -46,12 +46,12 @@ from shared.geometry import Pose, unicycle_step
 from shared.protocol import Keys, MissionMsg, ObstaclesMsg, PoseMsg, ProtocolError, StateMsg, decode
 from tools.bench.procs import (
     BenchError,
-    Children,
     CpuWindow,
     check_port_block,
     interrupt_on_sigterm,
     percentile,
 )
+from tools.procs import ChildError, Children
 from tools.scenarios import load_scenario, resolve
 
 TARGET_P50_MS = 1.0
@@ -465,7 +465,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with interrupt_on_sigterm():
             result = run(options)
-    except (BenchError, ConfigError, NetError) as exc:
+    except (ChildError, ConfigError, NetError) as exc:
         print(f"swarm bench latency: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

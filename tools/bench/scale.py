@@ -48,12 +48,12 @@ from shared.protocol import Keys, MissionMsg, PoseMsg, ProtocolError, StateMsg, 
 from tools.bench.procs import (
     CORES,
     BenchError,
-    Children,
     CpuWindow,
     check_port_block,
     interrupt_on_sigterm,
     percentile,
 )
+from tools.procs import ChildError, Children
 from tools.scenarios import load_scenario
 
 PORT_BLOCK = 100  # ports per configuration: seed, world, router, then one per peer
@@ -493,7 +493,7 @@ def main(argv: list[str] | None = None) -> int:
         check_port_block(options.port, PORT_BLOCK * len(configs))
         log_root.mkdir(parents=True, exist_ok=True)
         write_scenario(log_root / "check.toml", 3, options.formation, options.spacing_m)
-    except (BenchError, ConfigError, OSError) as exc:
+    except (ChildError, ConfigError, OSError) as exc:
         print(f"swarm bench scale: {exc}", file=sys.stderr)
         return 2
     print(
@@ -510,7 +510,7 @@ def main(argv: list[str] | None = None) -> int:
         for index, (mode, peers) in enumerate(configs):
             try:
                 result = run_config(mode, peers, options.port + PORT_BLOCK * index, options, log_root)
-            except (BenchError, NetError, ConfigError) as exc:
+            except (ChildError, NetError, ConfigError) as exc:
                 result = ScaleResult(mode, peers, failure=str(exc).splitlines()[0])
                 print(f"      {exc}", file=sys.stderr)
             except KeyboardInterrupt:

@@ -56,6 +56,36 @@ class SimOptions:
 
 
 @dataclass(frozen=True, slots=True)
+class Arena:
+    """The floor rectangle the robots may use, m: the camera's view, the dashboard's map and the goals
+    an operator may set."""
+
+    xmin: float
+    ymin: float
+    xmax: float
+    ymax: float
+
+    def contains(self, x: float, y: float) -> bool:
+        return self.xmin <= x <= self.xmax and self.ymin <= y <= self.ymax
+
+    @property
+    def bounds(self) -> tuple[float, float, float, float]:
+        return self.xmin, self.ymin, self.xmax, self.ymax
+
+
+ARENA_MARGIN_M = 0.6
+"""Floor added around everything a scenario places when it names no arena."""
+
+
+def fit_arena(points: list[tuple[float, float]], discs: list[tuple[float, float, float]]) -> Arena:
+    """The smallest rectangle holding the points and discs, with ARENA_MARGIN_M all round."""
+    xs = [p[0] for p in points] + [d[0] - d[2] for d in discs] + [d[0] + d[2] for d in discs]
+    ys = [p[1] for p in points] + [d[1] - d[2] for d in discs] + [d[1] + d[2] for d in discs]
+    m = ARENA_MARGIN_M
+    return Arena(min(xs) - m, min(ys) - m, max(xs) + m, max(ys) + m)
+
+
+@dataclass(frozen=True, slots=True)
 class Scenario:
     name: str
     source: str
@@ -67,6 +97,7 @@ class Scenario:
     estimator: str
     estimator_params: EstimatorParams
     sim: SimOptions = field(default_factory=SimOptions)
+    arena: Arena = Arena(-1.0, -1.0, 1.0, 1.0)
 
     @property
     def robot_ids(self) -> list[int]:
@@ -219,7 +250,7 @@ def _robot_params(t: _Table) -> RobotParams:
     return params
 
 
-def _formation(t: _Table, count: int, robot: RobotParams) -> tuple[Formation, bool]:
+def _formation(t: _Table, count: int, robot: RobotParams, check_size: bool = True) -> tuple[Formation, bool]:
     _expect(t, "shape", "spacing_m", "paper", "offsets", "parents", "links", "start_in_formation")
     start_in_formation = t.boolean("start_in_formation", False)
     given = [k for k in ("shape", "paper", "offsets") if t.has(k)]
@@ -277,7 +308,7 @@ def _formation(t: _Table, count: int, robot: RobotParams) -> tuple[Formation, bo
             )
     except FormationError as exc:
         raise ConfigError(t.source, t.path, str(exc)) from None
-    if formation.size < count:
+    if check_size and formation.size < count:
         raise t.error(
             "offsets", f"has {formation.size} slots for {count} robots", "add slots or remove robots"
         )
@@ -444,7 +475,17 @@ def parse_scenario(data: dict[str, Any], source: str, default_name: str = "scena
     """Validate a scenario table read from `source` (used in every message)."""
     top = _Table(data, "", source)
     _expect(
-        top, "name", "description", "robot", "robots", "formation", "mission", "obstacles", "control", "sim"
+        top,
+        "name",
+        "description",
+        "robot",
+        "robots",
+        "formation",
+        "mission",
+        "obstacles",
+        "control",
+        "sim",
+        "arena",
     )
     name = top.text("name", default_name)
     if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", name):
@@ -467,6 +508,7 @@ def parse_scenario(data: dict[str, Any], source: str, default_name: str = "scena
         )
     agent, estimator, estimator_params = _control(top.table("control"), robot)
     sim = _sim(top.table("sim"))
+    arena_table = top.table("arena")
 
     obstacles = []
     for t in top.tables("obstacles"):
@@ -508,6 +550,7 @@ def parse_scenario(data: dict[str, Any], source: str, default_name: str = "scena
             pose = Pose(leader_pose.x + ox, leader_pose.y + oy, leader_pose.theta)
         robots.append((rid, pose))
     _check_start(source, robots, tuple(obstacles))
+    arena = _arena(arena_table, robots, mission, tuple(obstacles), sim)
     return Scenario(
         name,
         source,
@@ -519,7 +562,49 @@ def parse_scenario(data: dict[str, Any], source: str, default_name: str = "scena
         estimator,
         estimator_params,
         sim,
+        arena,
     )
+
+
+def _path_points(path: TimedReference, duration_s: float) -> list[tuple[float, float]]:
+    """Points that bound where a path reference goes during the run."""
+    if isinstance(path, CircleReference):
+        r = path.radius_m
+        return [(path.cx - r, path.cy - r), (path.cx + r, path.cy + r)]
+    if isinstance(path, FigureEightReference):
+        s = path.size_m
+        return [(path.cx - s, path.cy - s), (path.cx + s, path.cy + s)]
+    start = path.at(0.0)
+    end = path.at(duration_s)
+    return [(start.x, start.y), (end.x, end.y)]
+
+
+def _arena(
+    t: _Table,
+    robots: list[tuple[int, Pose]],
+    mission: Mission,
+    obstacles: tuple[Obstacle, ...],
+    sim: SimOptions,
+) -> Arena:
+    _expect(t, "x", "y")
+    points = [(p.x, p.y) for _, p in robots] + list(mission.route)
+    if mission.path is not None:
+        points += _path_points(mission.path, sim.duration_s)
+    if not t.has("x") and not t.has("y"):
+        t.done()
+        return fit_arena(points, [(o.x, o.y, o.safety_radius_m) for o in obstacles])
+    (xmin, xmax), (ymin, ymax) = (t.point(k) for k in ("x", "y"))
+    for k, lo, hi in (("x", xmin, xmax), ("y", ymin, ymax)):
+        if hi <= lo:
+            raise t.error(k, f"[{lo:g}, {hi:g}] is empty", "give [min, max] with min < max")
+    arena = Arena(xmin, ymin, xmax, ymax)
+    for x, y in points:
+        if not arena.contains(x, y):
+            raise t.error(
+                "x", f"({x:g}, {y:g}), a start pose or a goal, lies outside the arena", "enlarge the arena"
+            )
+    t.done()
+    return arena
 
 
 def _check_start(source: str, robots: list[tuple[int, Pose]], obstacles: tuple[Obstacle, ...]) -> None:
@@ -543,6 +628,33 @@ def _check_start(source: str, robots: list[tuple[int, Pose]], obstacles: tuple[O
                     f"starts at the same place as robot {other}",
                     "move one of them",
                 )
+
+
+# ---------------------------------------------------------------------------------------------------
+# Formation files (configs/formations/*.toml): a named [formation] table, the same keys as a scenario's
+
+
+@dataclass(frozen=True, slots=True)
+class FormationFile:
+    name: str
+    description: str
+    formation: Formation
+
+
+def parse_formation_file(
+    data: dict[str, Any], source: str, count: int, default_name: str, robot: RobotParams | None = None
+) -> FormationFile:
+    """A formation an operator can choose; a built-in `shape` is sized for `count` robots, and offsets
+    may have fewer slots than that (the caller decides whether it fits)."""
+    top = _Table(data, "", source)
+    _expect(top, "name", "description", "formation")
+    name = top.text("name", default_name)
+    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}", name):
+        raise top.error("name", f"{name!r} is not a plain name", "use letters, digits, '_', '-' and '.' only")
+    description = top.text("description", "")
+    formation, _ = _formation(top.table("formation"), count, robot or RobotParams(), check_size=False)
+    top.done()
+    return FormationFile(name, description, Formation(name, formation.offsets, formation.parents))
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -103,6 +103,11 @@ class Keys:
         return f"{self.root}/frame"
 
     @property
+    def camera(self) -> str:
+        """Health of the camera node(s) that publish this swarm's poses."""
+        return f"{self.root}/camera"
+
+    @property
     def everything(self) -> str:
         return f"{self.root}/**"
 
@@ -661,11 +666,31 @@ class FrameMsg(Message):
         return [PoseMsg(rid, self.t, self.frame, x, y, th) for rid, x, y, th in self.poses]
 
 
+@dataclass(frozen=True, slots=True)
+class CameraMsg(Message):
+    """The health of a camera node (``camera``), once a second and whenever its status changes."""
+
+    TOPIC: ClassVar[str] = "camera"
+    t: float = spec(TIME)
+    source: str = spec(Str(max_len=100), "the frame source, e.g. usb:0, video:run.mkv, render")
+    status: str = spec(Str(("ok", "waiting", "retrying", "failed")), "ok: frames arrive and are detected")
+    frame: int = spec(Int(), "last frame number")
+    fps: float = spec(Num(0.0, 1e4), "frames processed per second over the last second")
+    proc_ms: float = spec(Num(0.0, 1e6), "median processing time per frame (detect and map), ms")
+    proc_p95_ms: float = spec(Num(0.0, 1e6))
+    robots: int = spec(Int(0, 4096), "robots found in the last frame")
+    obstacles: int = spec(Int(0, 4096), "obstacles found in the last frame")
+    dropped: int = spec(Int(), "frames the source dropped because processing was slower (total)")
+    errors: int = spec(Int(), "failed reads or corrupt frames (total)")
+    detail: str = spec(Str(max_len=200), "the last problem, '' when none")
+
+
 MESSAGES: dict[str, type[Message]] = {
-    m.TOPIC: m for m in (PoseMsg, TruthMsg, WheelsMsg, StateMsg, ObstaclesMsg, MissionMsg, EstopMsg, FrameMsg)
+    m.TOPIC: m
+    for m in (PoseMsg, TruthMsg, WheelsMsg, StateMsg, ObstaclesMsg, MissionMsg, EstopMsg, FrameMsg, CameraMsg)
 }
 ROBOT_TOPICS = ("pose", "state", "wheels", "truth")
-SWARM_TOPICS = ("obstacles", "mission", "estop", "frame")
+SWARM_TOPICS = ("obstacles", "mission", "estop", "frame", "camera")
 
 
 def unpack(payload: bytes) -> Any:

@@ -240,6 +240,20 @@ CASES = [
         ("must exceed the body radius_m", "safety circle (delta) encloses the obstacle"),
     ),
     Case(
+        "arena-empty",
+        SWARM + "\n[arena]\nx = [4, 2]\ny = [0, 10]\n",
+        "arena.x",
+        ("is empty", "min < max"),
+        cli=False,
+    ),
+    Case(
+        "goal-outside-arena",
+        SWARM + "\n[arena]\nx = [0, 5]\ny = [0, 10]\n",
+        "arena.x",
+        ("(5.8, 8)", "outside the arena", "enlarge"),
+        cli=False,
+    ),
+    Case(
         "unstable-docking-gains",
         SWARM + "\n[control]\nk_alpha = 0.5\n",
         "control.k_alpha",
@@ -372,3 +386,28 @@ def test_unsafe_values_are_refused_with_the_key(tmp_path: Path, text: str, key: 
     with pytest.raises(ConfigError) as info:
         load_scenario(path)
     assert info.value.key == key
+
+
+def test_arena_fits_robots_goal_and_obstacles_unless_given(tmp_path: Path) -> None:
+    fitted = load_scenario("swarm_obstacle").arena
+    scenario = load_scenario("swarm_obstacle")
+    for _, pose in scenario.robots:
+        assert fitted.contains(pose.x, pose.y)
+    assert fitted.contains(*scenario.mission.route[-1])
+    ob = scenario.obstacles[0]
+    assert fitted.xmin < ob.x - ob.safety_radius_m and fitted.ymax > ob.y + ob.safety_radius_m
+    path = tmp_path / "arena.toml"
+    path.write_text(SWARM + "\n[arena]\nx = [0, 8]\ny = [1, 9]\n", encoding="utf-8")
+    assert load_scenario(path).arena.bounds == (0.0, 1.0, 8.0, 9.0)
+
+
+def test_formation_catalog_holds_builtins_and_the_files_that_fit(tmp_path: Path) -> None:
+    from tools.scenarios import formation_catalog
+
+    three = formation_catalog(3)
+    assert {"triangle", "line", "column", "wedge", "circle", "paper_triangle", "diamond"} <= set(three)
+    assert all(entry.formation.size >= 3 for entry in three.values())
+    assert "paper_triangle" not in formation_catalog(4)  # three slots cannot hold four robots
+    (tmp_path / "bad.toml").write_text('[formation]\nshape = "blob"\n', encoding="utf-8")
+    with pytest.raises(ConfigError, match="formation.shape"):
+        formation_catalog(3, folder=tmp_path)

@@ -11,6 +11,7 @@ import pytest
 from shared.protocol import (
     MESSAGES,
     SCHEMA_VERSION,
+    CameraMsg,
     EstopMsg,
     FrameMsg,
     Keys,
@@ -94,6 +95,7 @@ def samples() -> list[object]:
         EstopMsg(T, True, "operator"),
         FrameMsg(T, 7, "world", ((1, 1.0, 2.0, 0.1), (2, 1.5, -0.25, 3.0))),
         FrameMsg(T, 8, "camera0", ()),
+        CameraMsg(T, "usb:0", "retrying", 120, 0.0, 4.2, 6.9, 0, 0, 3, 2, "no frame from /dev/video0"),
     ]
 
 

@@ -5,9 +5,13 @@ from __future__ import annotations
 import tomllib
 from pathlib import Path
 
-from shared.config import ConfigError, Scenario, parse_scenario
+from shared.config import ConfigError, FormationFile, Scenario, parse_formation_file, parse_scenario
+from shared.formations import BUILTIN_SHAPES, builtin
+from shared.geometry import RobotParams
 
-SCENARIO_DIR = Path(__file__).resolve().parent.parent / "configs" / "scenarios"
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+SCENARIO_DIR = CONFIG_DIR / "scenarios"
+FORMATION_DIR = CONFIG_DIR / "formations"
 
 
 def resolve(name_or_path: str | Path) -> Path:
@@ -21,20 +25,40 @@ def resolve(name_or_path: str | Path) -> Path:
 def load_scenario(name_or_path: str | Path) -> Scenario:
     """Read and validate a scenario; every problem is a ConfigError naming the file."""
     path = resolve(name_or_path)
-    source = str(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        known = ", ".join(sorted(p.stem for p in SCENARIO_DIR.glob("*.toml")))
-        raise ConfigError(source, "", "no such file", f"give a path or one of: {known}") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(source, "", f"cannot be read ({exc})", "check the file") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(source, "", f"is not valid TOML ({exc})", "fix the syntax at that line") from None
-    return parse_scenario(data, source, default_name=path.stem)
+    if not path.exists():
+        known = ", ".join(bundled_scenarios())
+        raise ConfigError(str(path), "", "no such file", f"give a path or one of: {known}")
+    return parse_scenario(_read_toml(path), str(path), default_name=path.stem)
 
 
 def bundled_scenarios() -> list[str]:
     return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+
+
+def _read_toml(path: Path) -> dict:
+    source = str(path)
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(source, "", f"cannot be read ({exc})", "check the file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(source, "", f"is not valid TOML ({exc})", "fix the syntax at that line") from None
+
+
+def formation_catalog(
+    count: int, robot: RobotParams | None = None, folder: Path = FORMATION_DIR, spacing_m: float = 0.4
+) -> dict[str, FormationFile]:
+    """Every formation an operator can choose for `count` robots: the built-in shapes at `spacing_m`,
+    then the files in configs/formations that have enough slots (a file with too few is left out; a
+    broken file raises its ConfigError)."""
+    robot = robot or RobotParams()
+    count = max(count, 1)
+    catalog = {
+        shape: FormationFile(shape, f"built-in {shape}, {spacing_m:g} m", builtin(shape, count, spacing_m))
+        for shape in BUILTIN_SHAPES
+    }
+    for path in sorted(folder.glob("*.toml")):
+        entry = parse_formation_file(_read_toml(path), str(path), count, path.stem, robot)
+        if entry.formation.size >= count:
+            catalog[entry.name] = entry
+    return catalog

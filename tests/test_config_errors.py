@@ -409,5 +409,5 @@ def test_formation_catalog_holds_builtins_and_the_files_that_fit(tmp_path: Path)
     assert all(entry.formation.size >= 3 for entry in three.values())
     assert "paper_triangle" not in formation_catalog(4)  # three slots cannot hold four robots
     (tmp_path / "bad.toml").write_text('[formation]\nshape = "blob"\n', encoding="utf-8")
-    with pytest.raises(ConfigError, match="formation.shape"):
+    with pytest.raises(ConfigError, match=r"formation\.shape"):
         formation_catalog(3, folder=tmp_path)

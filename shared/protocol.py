@@ -369,6 +369,12 @@ def _checks(kind: type[Message]) -> tuple[tuple[str, str, Any], ...]:
     return tuple((f.name, f"{kind.TOPIC}.{f.name}", f.metadata["check"]) for f in fields(kind))  # type: ignore[arg-type]
 
 
+@functools.cache
+def time_fields(kind: type[Message]) -> tuple[str, ...]:
+    """The fields of a message type that hold epoch times (what a replay shifts to the present)."""
+    return tuple(name for name, _, check in _checks(kind) if check is TIME)
+
+
 def _plain(value: Any) -> Any:
     """Tuples become lists (msgpack would do the same; JSON recordings need it)."""
     if type(value) in _SCALARS:

@@ -53,7 +53,7 @@ class Rig:
         self.alive_events: list[tuple[float, str, int]] = []
         self.router = router
         if router:  # everything, this observer too, is a client of one `swarm router` process
-            self._spawn("router", ["router", "--listen", self.seed])
+            self.spawn("router", ["router", "--listen", self.seed])
             self.session = self._open_client()
         else:
             self.session = open_session(NetOptions("peer", listen=(self.seed,)))
@@ -99,7 +99,7 @@ class Rig:
 
     # processes -------------------------------------------------------------------------------------
 
-    def _spawn(self, name: str, argv: list[str]) -> subprocess.Popen[bytes]:
+    def spawn(self, name: str, argv: list[str]) -> subprocess.Popen[bytes]:
         env = dict(os.environ, PYTHONPATH=str(ROOT))
         log = (self.tmp / f"{name.replace(' ', '_')}.log").open("wb")
         proc = subprocess.Popen(
@@ -114,7 +114,7 @@ class Rig:
         return proc
 
     def start_world(self) -> None:
-        self._spawn(
+        self.spawn(
             "world",
             [
                 "world",
@@ -126,7 +126,7 @@ class Rig:
         )
 
     def start_peer(self, rid: int, *extra: str) -> subprocess.Popen[bytes]:
-        return self._spawn(
+        return self.spawn(
             f"peer {rid}",
             [
                 "peer",

@@ -6,6 +6,9 @@
     swarm peer --id N --swarm NAME              one robot's program (on a Jetson, or in a launch)
     swarm world SCENARIO --swarm NAME           the virtual floor: robots driven by their wheel commands
     swarm router [--listen EP]                  a Zenoh router for sites bigger than a peer mesh
+    swarm record OUT.mcap [--swarm NAME]        record every swarm sample on Zenoh
+    swarm replay IN.mcap [--speed X] [--loop]   publish a recording on Zenoh, timed as recorded
+    swarm report IN.mcap [--out DIR]            metrics.json and report.png of any recording
     swarm bench sim [--robots 3 10 30 100]      simulator speed and real-time factor
     swarm bench latency | scale [OPTIONS]       pose-to-state latency; peers per core, mesh and router
     swarm scenarios                             list the bundled scenarios
@@ -26,6 +29,7 @@ from peers.motors import MotorError
 from peers.net import NetError
 from shared.config import ConfigError
 from tools.launch import LaunchError
+from tools.recording import RecordingError
 
 log = logging.getLogger("swarm")
 
@@ -149,6 +153,24 @@ def _cmd_bench_live(args: argparse.Namespace) -> int:
     return int(importlib.import_module(f"tools.bench.{args.bench}").main(args.options))
 
 
+def _cmd_record(args: argparse.Namespace) -> int:
+    from tools.record_replay import run_record
+
+    return run_record(args)
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from tools.record_replay import run_replay
+
+    return run_replay(args)
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from tools.record_replay import run_report
+
+    return run_report(args)
+
+
 def _cmd_scenarios(_: argparse.Namespace) -> int:
     from tools.scenarios import bundled_scenarios, load_scenario
 
@@ -223,6 +245,18 @@ def build_parser() -> argparse.ArgumentParser:
         live = bench_sub.add_parser(name, help=text, add_help=False)
         live.set_defaults(func=_cmd_bench_live)
 
+    from tools.record_replay import add_record_args, add_replay_args, add_report_args
+
+    record = sub.add_parser("record", help="record every swarm sample on Zenoh to an MCAP file")
+    add_record_args(record)
+    record.set_defaults(func=_cmd_record, fast_exit=True)
+    replay = sub.add_parser("replay", help="publish a recording on Zenoh with its original timing")
+    add_replay_args(replay)
+    replay.set_defaults(func=_cmd_replay, fast_exit=True)
+    report = sub.add_parser("report", help="metrics.json and report.png of any recording")
+    add_report_args(report)
+    report.set_defaults(func=_cmd_report)
+
     scenarios = sub.add_parser("scenarios", help="list the bundled scenarios")
     scenarios.set_defaults(func=_cmd_scenarios)
     return parser
@@ -253,7 +287,7 @@ def main(argv: list[str] | None = None) -> int:
         if getattr(args, "fast_exit", False):
             _fast_exit(code)
         return code
-    except (ConfigError, NetError, MotorError, LaunchError) as exc:
+    except (ConfigError, NetError, MotorError, LaunchError, RecordingError) as exc:
         print(f"swarm: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -18,7 +18,6 @@ import subprocess
 import sys
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -48,36 +47,6 @@ class Watch:
     arrived_since: float | None = None
 
 
-class _Tap:
-    """Every swarm sample goes to a queue in the callback; a writer thread records it."""
-
-    def __init__(self, recorder: object) -> None:
-        self.recorder = recorder
-        self.queue: deque[tuple[str, bytes, int]] = deque()
-        self.event = threading.Event()
-        self.done = threading.Event()
-        self.thread = threading.Thread(target=self._drain, name="recorder", daemon=True)
-        self.thread.start()
-
-    def __call__(self, sample: zenoh.Sample) -> None:
-        self.queue.append((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
-        self.event.set()
-
-    def _drain(self) -> None:
-        while True:
-            self.event.wait(0.2)
-            self.event.clear()
-            while self.queue:
-                self.recorder.write(*self.queue.popleft())  # type: ignore[attr-defined]
-            if self.done.is_set() and not self.queue:
-                return
-
-    def close(self) -> None:
-        self.done.set()
-        self.event.set()
-        self.thread.join(5.0)
-
-
 @dataclass(frozen=True, slots=True)
 class LaunchOptions:
     swarm: str = "demo"
@@ -91,7 +60,7 @@ class LaunchOptions:
 
 def launch(scenario: Scenario, scenario_path: str, options: LaunchOptions) -> dict:
     """Run the scenario live and return the metrics computed from its recording."""
-    from tools.recording import Recorder, recording_metadata
+    from tools.recording import Recorder, SampleTap, recording_metadata
     from tools.run_output import write_report_from_recording
 
     out = options.out_dir
@@ -110,7 +79,7 @@ def launch(scenario: Scenario, scenario_path: str, options: LaunchOptions) -> di
     metadata = recording_metadata(scenario, options.swarm, "launch")
     recording = out / "recording.mcap"
     recorder = Recorder(recording, metadata)
-    tap = _Tap(recorder)
+    tap = SampleTap(recorder)
     watch = Watch()
     lock = threading.Lock()
     declared: list[object] = [session.declare_subscriber(keys.everything, tap)]

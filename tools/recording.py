@@ -17,7 +17,8 @@ import json
 import logging
 import math
 import threading
-from collections import defaultdict
+import time
+from collections import defaultdict, deque
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -49,6 +50,8 @@ from shared.protocol import (
 from shared.record import MODE_INDEX, MODES, LinkInfo, ObstacleInfo, RunRecord
 
 if TYPE_CHECKING:  # shared.config pulls in the estimators (filterpy, scipy): seconds a recorder need not wait
+    import zenoh
+
     from shared.config import Scenario
 
 log = logging.getLogger(__name__)
@@ -237,6 +240,40 @@ class Recorder:
             self.flush()
 
 
+class SampleTap:
+    """A Zenoh subscriber callback that records every sample it gets: the callback only queues the
+    sample with its arrival time (callbacks must never block, ZENOH-NOTES.md); a writer thread records
+    it.  The queue is drained at least every 0.2 s, so with the recorder's flush a killed process loses
+    at most the last ~0.7 s."""
+
+    def __init__(self, recorder: Recorder) -> None:
+        self.recorder = recorder
+        self.queue: deque[tuple[str, bytes, int]] = deque()
+        self.event = threading.Event()
+        self.done = threading.Event()
+        self.thread = threading.Thread(target=self._drain, name="recorder", daemon=True)
+        self.thread.start()
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        self.queue.append((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+        self.event.set()
+
+    def _drain(self) -> None:
+        while True:
+            self.event.wait(0.2)
+            self.event.clear()
+            while self.queue:
+                self.recorder.write(*self.queue.popleft())
+            if self.done.is_set() and not self.queue:
+                return
+
+    def close(self) -> None:
+        """Record what is queued, then stop the writer thread (the recorder stays open)."""
+        self.done.set()
+        self.event.set()
+        self.thread.join(5.0)
+
+
 def recording_metadata(scenario: Scenario, swarm: str, source: str) -> dict[str, str]:
     """What `record_from_recording` needs beyond the messages, from the scenario that was run."""
     robot = scenario.agent.robot
@@ -415,7 +452,14 @@ def _scan(path: Path) -> list[tuple[Channel, McapMessage]]:
                     if _is_swarm(channel):
                         found.append((record.log_time, len(found), channel, record))
         except Exception as exc:  # the cut-off end of a killed recording, in any of its forms
-            log.info("%s: read up to byte %d, then %s", path, stream.tell(), type(exc).__name__)
+            log.warning(
+                "%s: cut off at byte %d (%s: a recorder that was killed, or a partial copy); using the %d "
+                "messages before the cut",
+                path,
+                stream.tell(),
+                type(exc).__name__,
+                len(found),
+            )
     if not any(_is_swarm(c) for c in channels.values()):
         raise RecordingError(f"{path}: has no zenoh-swarm channels (JSON messages on swarm/<name>/... keys)")
     found.sort(key=lambda item: item[:2])

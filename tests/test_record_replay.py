@@ -1,0 +1,195 @@
+"""`swarm record`, `swarm replay` and `swarm report` with real processes on loopback Zenoh.
+
+A live swarm is recorded by a `swarm record` process; `swarm replay` then publishes that file on a
+separate network where a second `swarm record` records it; the two recordings must give the same
+report.  A recorder killed with SIGKILL must leave a file readable up to at most 1 s before the kill.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from rig import ROOT, Rig
+
+from peers.net import local_endpoint
+from shared.metrics import compute_metrics
+from shared.protocol import StateMsg
+from tools.recording import read_recording, record_from_recording
+from tools.scenarios import load_scenario, resolve
+
+SCENARIO = "swarm_obstacle"
+
+
+def swarm_cli(*argv: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "tools.cli", *argv],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=ROOT,
+        env=dict(os.environ, PYTHONPATH=str(ROOT)),
+    )
+
+
+def wait_file(path: Path, min_bytes: int, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if path.exists() and path.stat().st_size >= min_bytes:
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"{path} did not reach {min_bytes} bytes within {timeout_s} s")
+
+
+def test_a_killed_recorder_leaves_a_file_readable_to_its_last_second(tmp_path: Path, port_block: int) -> None:
+    rig = Rig(tmp_path, port_block, load_scenario(SCENARIO), str(resolve(SCENARIO)))
+    out = tmp_path / "killed.mcap"
+    try:
+        rig.start_world()  # truth for 3 robots at 30 Hz is enough traffic
+        recorder = rig.spawn(
+            "recorder",
+            [
+                "record",
+                str(out),
+                "--swarm",
+                "t",
+                "--connect",
+                rig.seed,
+                "--listen",
+                local_endpoint(port_block + 20),
+            ],
+        )
+        wait_file(out, 20_000, 20.0)
+        time.sleep(2.0)
+        killed_at = time.time()
+        recorder.send_signal(signal.SIGKILL)
+        assert recorder.wait(5.0) == -signal.SIGKILL
+        rig.forget("recorder")
+    finally:
+        rig.close()
+    samples = list(read_recording(out))
+    truth = [s for s in samples if s.key.endswith("/truth")]
+    assert len(truth) > 3 * 30, len(truth)
+    newest = max(s.log_time_ns for s in samples) * 1e-9
+    print(f"{len(samples)} samples; the newest was recorded {killed_at - newest:.3f} s before the kill")
+    assert killed_at - newest <= 1.0
+
+
+def _metrics(path: Path) -> dict:
+    metrics, _ = compute_metrics(record_from_recording(path))
+    return metrics
+
+
+def test_a_replayed_recording_gives_the_same_report(tmp_path: Path, port_block: int) -> None:
+    rig = Rig(tmp_path, port_block, load_scenario(SCENARIO), str(resolve(SCENARIO)))
+    original = tmp_path / "original.mcap"
+    try:
+        rig.spawn(
+            "recorder",
+            [
+                "record",
+                str(original),
+                "--swarm",
+                "t",
+                "--scenario",
+                SCENARIO,
+                "--connect",
+                rig.seed,
+                "--listen",
+                local_endpoint(port_block + 20),
+            ],
+        )
+        rig.start_all()
+        time.sleep(0.5)  # the recorder's subscription has reached every peer
+        rig.publish_mission()
+        rig.wait_driving((1, 2, 3))
+        time.sleep(6.0)
+        rig.signal("recorder", signal.SIGTERM)
+        assert rig.procs["recorder"].wait(5.0) == 0, rig.log("recorder")
+        rig.forget("recorder")
+    finally:
+        rig.close()
+
+    # The replay goes out on a network of its own: a recorder listening, the replayer connecting to it.
+    replayed = tmp_path / "replayed.mcap"
+    listen = local_endpoint(port_block + 30)
+    log = (tmp_path / "recorder2.log").open("wb")
+    recorder = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "tools.cli",
+            "record",
+            str(replayed),
+            "--swarm",
+            "t",
+            "--scenario",
+            SCENARIO,
+            "--listen",
+            listen,
+        ],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        cwd=ROOT,
+        env=dict(os.environ, PYTHONPATH=str(ROOT)),
+    )
+    try:
+        wait_file(replayed, 1, 10.0)
+        done = swarm_cli(
+            "replay", str(original), "--connect", listen, "--listen", local_endpoint(port_block + 31)
+        )
+        assert done.returncode == 0, done.stderr
+        assert "replayed" in done.stdout
+        time.sleep(0.5)
+    finally:
+        recorder.send_signal(signal.SIGTERM)
+        assert recorder.wait(5.0) == 0
+        log.close()
+
+    sent = list(read_recording(original))
+    got = list(read_recording(replayed))
+    print(f"original {len(sent)} messages, replay recorded {len(got)}")
+    assert len(got) == len(sent)
+    # Retimed: the same spacing, moved to the present.
+    first = next(s.message for s in sent if isinstance(s.message, StateMsg))
+    again = next(s.message for s in got if isinstance(s.message, StateMsg))
+    assert again.t - first.t > 5.0 and (again.x, again.y, again.mode) == (first.x, first.y, first.mode)
+
+    a, b = _metrics(original), _metrics(replayed)
+    print(json.dumps({k: (a[k], b[k]) for k in a}, indent=1))
+    assert a["robots"] == b["robots"] == 3 and a["collisions"] == b["collisions"]
+    for key, value in a.items():
+        other = b[key]
+        if isinstance(value, float) and math.isfinite(value):
+            # Distances agree to the micrometre; times to a millisecond (epoch seconds in floats).
+            tol = 1e-3 if key.endswith("_s") else 1e-6
+            assert abs(value - other) <= tol, (key, value, other)
+        else:
+            assert value == other, (key, value, other)
+
+    report = swarm_cli("report", str(replayed), "--out", str(tmp_path / "report"))
+    assert report.returncode == 0, report.stderr
+    assert (tmp_path / "report" / "report.png").stat().st_size > 10_000
+    assert json.loads((tmp_path / "report" / "metrics.json").read_text())["robots"] == 3
+
+
+def test_replay_and_report_refuse_foreign_and_broken_files(tmp_path: Path) -> None:
+    foreign = tmp_path / "foreign.mcap"
+    foreign.write_bytes(b"PK\x03\x04 this is a zip file")
+    empty_cut = tmp_path / "cut.mcap"
+    empty_cut.write_bytes(b"\x89MCAP0\r\n\x01\x00")
+    for path, problem in ((foreign, "not an MCAP file"), (empty_cut, "has no zenoh-swarm channels")):
+        for command in ("replay", "report"):
+            done = swarm_cli(command, str(path))
+            assert done.returncode == 2, (command, done.stderr)
+            lines = done.stderr.strip().splitlines()
+            assert lines[-1].startswith("swarm: error: ") and problem in lines[-1], (command, lines)
+            assert "Traceback" not in done.stderr
+    done = swarm_cli("replay", str(foreign), "--speed", "0")
+    assert done.returncode == 2 and "--speed" in done.stderr

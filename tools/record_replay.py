@@ -1,0 +1,205 @@
+"""`swarm record OUT.mcap` and `swarm replay IN.mcap`: a run to a file, and a file back onto Zenoh.
+
+`record` joins the Zenoh network like any tool (a peer of the mesh, or a client of a router) and writes
+every ``swarm/**`` sample it hears to an MCAP recording (tools.recording: one channel per key, a JSON
+schema per topic, flushed every 0.5 s so that a killed recorder leaves a readable file).
+
+`replay` publishes a recording's messages with their original spacing in time (scaled by `--speed`),
+so that the dashboard, the zenoh CLI or a peer watches it as if it were live.  By default every time
+field is moved to the present (a message recorded 2.0 s into the run goes out 2.0 s into the replay
+with times 2.0 s after the replay started), because a consumer judges freshness by those times: a peer
+would call a pose with its original capture time stale.  `--original-times` sends them untouched.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from shared.protocol import Keys, Message, time_fields
+from tools.recording import Recorder, RecordingError, Sample, SampleTap, read_recording
+
+log = logging.getLogger(__name__)
+
+REPORT_EVERY_S = 5.0
+CONNECT_WAIT_S = 0.5
+"""A replay waits this long after opening its session, so that the subscribers of the network it joined
+are known before the first message goes out (Zenoh drops a put that no one has subscribed to yet)."""
+
+
+def _shifted(message: Message, shift: Callable[[float], float]) -> Message:
+    names = time_fields(type(message))
+    if not names:
+        return message
+    return dataclasses.replace(message, **{n: shift(getattr(message, n)) for n in names})  # type: ignore[type-var]
+
+
+def load(path: Path) -> list[Sample]:
+    """Every message of a recording, in log-time order; RecordingError for a foreign, broken or empty
+    file (before a replay opens any network)."""
+    samples = list(read_recording(path))
+    if not samples:
+        raise RecordingError(f"{path}: holds no messages")
+    return samples
+
+
+def replay(
+    samples: list[Sample],
+    publish: Callable[[str, bytes], None],
+    stop: threading.Event,
+    *,
+    speed: float = 1.0,
+    loop: bool = False,
+    retime: bool = True,
+) -> int:
+    """Publish the recording's messages in log-time order, spaced as recorded divided by `speed`,
+    until the end (or, with `loop`, until `stop`).  Returns the number of messages sent."""
+    first_ns = samples[0].log_time_ns
+    sent = 0
+    while not stop.is_set():
+        start_wall = time.time()
+        start = time.monotonic()
+
+        def shift(t: float, origin: float = start_wall) -> float:
+            return origin + (t - first_ns * 1e-9) / speed
+
+        for key, message, log_time_ns in samples:
+            due = start + (log_time_ns - first_ns) * 1e-9 / speed
+            delay = due - time.monotonic()
+            if delay > 0 and stop.wait(delay):
+                return sent
+            publish(key, (_shifted(message, shift) if retime else message).encode())
+            sent += 1
+        if not loop:
+            break
+    return sent
+
+
+def _session(args: argparse.Namespace):
+    from peers.net import net_options, open_session
+
+    return open_session(net_options(args))
+
+
+def run_record(args: argparse.Namespace) -> int:
+    """`swarm record OUT.mcap`: until Ctrl-C, SIGTERM or --duration."""
+    from peers.net import stop_on_signals
+
+    out = Path(args.out)
+    if out.suffix != ".mcap":
+        raise RecordingError(f"{out}: give the recording a .mcap name")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    key = Keys(args.swarm).everything if args.swarm else "swarm/**"
+    metadata = {"source": "record"}
+    if args.swarm:
+        metadata["swarm"] = args.swarm
+    if args.scenario:
+        from tools.recording import recording_metadata
+        from tools.scenarios import load_scenario
+
+        metadata = recording_metadata(load_scenario(args.scenario), args.swarm or "", "record")
+        if not args.swarm:
+            del metadata["swarm"]
+    stop = stop_on_signals()
+    session = _session(args)
+    recorder = Recorder(out, metadata)
+    tap = SampleTap(recorder)
+    subscriber = session.declare_subscriber(key, tap)
+    print(f"recording {key} to {out} (Ctrl-C stops)", flush=True)
+    started = time.monotonic()
+    try:
+        while not stop.wait(min(REPORT_EVERY_S, args.duration or REPORT_EVERY_S)):
+            elapsed = time.monotonic() - started
+            log.info("%.0f s: %d samples, %d rejected", elapsed, recorder.written, recorder.rejected)
+            if args.duration is not None and elapsed >= args.duration:
+                break
+    finally:
+        subscriber.undeclare()
+        tap.close()
+        recorder.close()
+        session.close()
+    print(f"recorded {recorder.written} samples ({recorder.rejected} rejected) to {out}", flush=True)
+    return 0
+
+
+def run_replay(args: argparse.Namespace) -> int:
+    """`swarm replay IN.mcap`: to the end of the recording (or, with --loop, until a signal)."""
+    from peers.net import stop_on_signals
+
+    if not args.speed > 0:
+        raise RecordingError(f"--speed {args.speed:g}: give a positive factor, e.g. 2 for twice as fast")
+    path = Path(args.recording)
+    samples = load(path)
+    stop = stop_on_signals()
+    session = _session(args)
+    publishers: dict[str, object] = {}
+
+    def publish(key: str, payload: bytes) -> None:
+        pub = publishers.get(key)
+        if pub is None:
+            pub = publishers[key] = session.declare_publisher(key)
+        pub.put(payload)  # type: ignore[attr-defined]
+
+    print(
+        f"replaying {path} at {args.speed:g}x{' in a loop' if args.loop else ''} (Ctrl-C stops)", flush=True
+    )
+    try:
+        sent = replay(
+            samples, publish, stop, speed=args.speed, loop=args.loop, retime=not args.original_times
+        )
+    finally:
+        for pub in publishers.values():
+            pub.undeclare()  # type: ignore[attr-defined]
+        session.close()
+    print(f"replayed {sent} messages", flush=True)
+    return 0
+
+
+def run_report(args: argparse.Namespace) -> int:
+    """`swarm report IN.mcap --out DIR`: metrics.json, trajectory.csv and report.png of any recording."""
+    from tools.cli import summary
+    from tools.run_output import write_report_from_recording
+
+    path = Path(args.recording)
+    out = Path(args.out) if args.out else path.parent / f"{path.stem}_report"
+    metrics = write_report_from_recording(path, out, report=not args.no_report)
+    print(summary(metrics))
+    print(f"  results in {out}/")
+    return 0
+
+
+def add_record_args(parser: argparse.ArgumentParser) -> None:
+    from peers.net import add_net_args
+
+    parser.add_argument("out", help="the recording to write (.mcap)")
+    parser.add_argument("--swarm", help="record only swarm/NAME/** (default: every swarm)")
+    parser.add_argument(
+        "--scenario", help="the scenario being run: its robot geometry goes into the metadata for reports"
+    )
+    parser.add_argument("--duration", type=float, help="stop after this many seconds")
+    add_net_args(parser)
+
+
+def add_replay_args(parser: argparse.ArgumentParser) -> None:
+    from peers.net import add_net_args
+
+    parser.add_argument("recording", help="an .mcap recording (swarm record, swarm launch or swarm sim)")
+    parser.add_argument("--speed", type=float, default=1.0, help="time factor: 2 plays twice as fast")
+    parser.add_argument("--loop", action="store_true", help="start again at the end, until Ctrl-C")
+    parser.add_argument(
+        "--original-times",
+        action="store_true",
+        help="send the recorded times untouched (default: moved to the present, so consumers see fresh data)",
+    )
+    add_net_args(parser)
+
+
+def add_report_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("recording", help="an .mcap recording (lockstep, live or hardware)")
+    parser.add_argument("--out", help="output folder (default: next to the recording, NAME_report/)")
+    parser.add_argument("--no-report", action="store_true", help="metrics only, no report.png")

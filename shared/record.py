@@ -76,3 +76,7 @@ class RunRecord:
     body_radius_m: float
     cycles: list[tuple[float, float, float]] = field(default_factory=list)  # leader's limit cycles (x, y, R)
     path: np.ndarray | None = None  # (M, 2) the nominal path for time-parameterised references
+    # Health, known for recorded runs: the age of the pose each control step ran on (K, N) s, NaN where a
+    # robot did not step; and a watchdog warning (stale own pose, leader or estop) at that tick (K, N).
+    latency: np.ndarray | None = None
+    warning: np.ndarray | None = None

@@ -586,6 +586,8 @@ class _Columns:
     mode: np.ndarray
     slot: np.ndarray
     reference: np.ndarray
+    latency: np.ndarray
+    warning: np.ndarray
 
 
 def _columns(rows: list[tuple[float, list[StateMsg]]]) -> _Columns:
@@ -606,7 +608,10 @@ def _columns(rows: list[tuple[float, list[StateMsg]]]) -> _Columns:
         for col, state in enumerate(row):
             if slot[k, col] == 0 and state.reference is not None:
                 reference[k] = state.reference
-    return _Columns(estimate, command, saturated, mode, slot, reference)
+    # Capture to command: how old the pose was when the step that it clocked ran (NaN: no step this frame).
+    latency = np.array([[s.t - s.pose_t if s.pose_t == t else np.nan for s in row] for t, row in rows])
+    warning = np.array([[bool(s.health["stale"]) for s in row] for _, row in rows], dtype=bool) | stale
+    return _Columns(estimate, command, saturated, mode, slot, reference, latency, warning)
 
 
 def _series(times: np.ndarray, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -720,4 +725,6 @@ def record_from_recording(path: str | Path) -> RunRecord:
         body_radius_m=settings.body_radius_m,
         cycles=cycles,
         path=_nominal_path(mission, ticks[0], ticks[-1]) if mission is not None else None,
+        latency=cols.latency,
+        warning=cols.warning,
     )

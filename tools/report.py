@@ -244,7 +244,7 @@ def metrics_text(record: RunRecord, metrics: Mapping[str, object], max_lines: in
         ("duration", f"{duration:.1f} s"),
         ("control ticks", f"{t.size} @ {record.control_period_s * 1000:.0f} ms"),
     ]
-    items = list(metrics.items())
+    items = [(k, v) for k, v in metrics.items() if k not in ("scenario", "robots", "duration_s")]
     shown = items[:max_lines]
     rows += [(metric_label(str(k)), format_metric(str(k), v)) for k, v in shown]
     if len(items) > len(shown):
@@ -652,14 +652,34 @@ def _draw_modes(ax: Axes, record: RunRecord) -> None:
         handles=[Patch(facecolor=MODE_COLOURS.get(m, "#cccccc"), edgecolor="0.5", label=m) for m in used],
         loc="lower center",
         bbox_to_anchor=(0.5, 1.0),
-        ncol=min(len(used), 5),
+        ncol=min(len(used), 3),
         fontsize=LEGEND_SIZE,
         frameon=False,
         handlelength=1.2,
         columnspacing=1.0,
         borderaxespad=0.2,
     )
-    ax.set_title("Mode timeline", fontsize=PANEL_TITLE_SIZE, loc="left", pad=14 if len(used) <= 5 else 26)
+    ax.set_title("Mode timeline", fontsize=PANEL_TITLE_SIZE, loc="left", pad=14 if len(used) <= 3 else 26)
+
+
+def _draw_health(ax: Axes, record: RunRecord) -> None:
+    """Panel 4a': per robot, how old its pose was when its control step ran, with watchdog warnings."""
+    assert record.latency is not None and record.warning is not None
+    t = np.asarray(record.t, dtype=float)
+    latency_ms = 1000.0 * np.asarray(record.latency, dtype=float)
+    for n, rid in enumerate(record.robot_ids):
+        ax.plot(t, latency_ms[:, n], color=robot_colour(n), lw=0.9, label=f"R{rid}")
+        warned = np.flatnonzero(record.warning[:, n])
+        if warned.size:
+            ax.plot(t[warned], np.full(warned.size, n * 0.0), "|", color=SAFETY_COLOUR, ms=9, mew=1.5)
+    if record.warning.any():
+        ax.plot([], [], "|", color=SAFETY_COLOUR, ms=9, mew=1.5, label="watchdog warning")
+    finite = latency_ms[np.isfinite(latency_ms)]
+    peak = float(finite.max()) if finite.size else 0.0
+    ax.set_ylim(0.0, max(1.0, 1.15 * peak))
+    median = float(np.median(finite)) if finite.size else math.nan
+    _time_axis(ax, t, f"Pose age at the control step (median {median:.1f} ms)", "age (ms)")
+    ax.legend(fontsize=LEGEND_SIZE, loc="upper right", ncol=min(len(record.robot_ids) + 1, 4))
 
 
 def _draw_clearance(ax: Axes, record: RunRecord) -> None:
@@ -703,7 +723,7 @@ def _draw_metrics(ax: Axes, record: RunRecord, metrics: Mapping[str, object]) ->
         ha="left",
         va="top",
         family="monospace",
-        fontsize=9.5,
+        fontsize=8.8,
         bbox={"boxstyle": "round,pad=0.6", "facecolor": "#f7f7f7", "edgecolor": "0.75"},
     )
 
@@ -764,34 +784,34 @@ def build_figure(record: RunRecord, metrics: Mapping[str, object]) -> Figure:
     has_ref = bool(ref.size > 0 and np.isfinite(ref[:, 0:3]).all(axis=1).any())
     has_psi = any(link.kind == "lpsi" for link in record.links)
 
-    # (tracking xy, tracking theta, link distances, link bearings, modes, clearance, separation, metrics)
+    health = record.latency is not None and record.warning is not None  # known for recorded runs
+    right = ["modes", *(["health"] if health else []), "clearance", "separation", "metrics"]
     cells: dict[str, SubplotSpec]
     if wide:
-        gs: GridSpec = fig.add_gridspec(3, 4, height_ratios=[1.45, 1.0, 1.0])
-        traj = gs[0, :]
+        gs: GridSpec = fig.add_gridspec(3, 1, height_ratios=[1.45, 1.0, 1.0])
+        traj = gs[0, 0]
+        row = gs[1, 0].subgridspec(1, 4)
         cells = {
-            "track": gs[1, 0] if has_ref else gs[1, 0:2],
-            "theta": gs[1, 1],
-            "links": gs[1, 2] if has_psi else gs[1, 2:4],
-            "psi": gs[1, 3],
-            "modes": gs[2, 0],
-            "clearance": gs[2, 1],
-            "separation": gs[2, 2],
-            "metrics": gs[2, 3],
+            "track": row[0, 0] if has_ref else row[0, 0:2],
+            "theta": row[0, 1],
+            "links": row[0, 2] if has_psi else row[0, 2:4],
+            "psi": row[0, 3],
         }
+        bottom = gs[2, 0].subgridspec(1, len(right))
+        cells.update({name: bottom[0, i] for i, name in enumerate(right)})
     else:
-        gs = fig.add_gridspec(4, 3, width_ratios=[1.55, 1.0, 1.0])
-        traj = gs[:, 0]
+        gs = fig.add_gridspec(1, 3, width_ratios=[1.55, 1.0, 1.0])
+        traj = gs[0, 0]
+        middle = gs[0, 1].subgridspec(4, 1)
         cells = {
-            "track": gs[0, 1] if has_ref else gs[0:2, 1],
-            "theta": gs[1, 1],
-            "links": gs[2, 1] if has_psi else gs[2:4, 1],
-            "psi": gs[3, 1],
-            "modes": gs[0, 2],
-            "clearance": gs[1, 2],
-            "separation": gs[2, 2],
-            "metrics": gs[3, 2],
+            "track": middle[0, 0] if has_ref else middle[0:2, 0],
+            "theta": middle[1, 0],
+            "links": middle[2, 0] if has_psi else middle[2:4, 0],
+            "psi": middle[3, 0],
         }
+        ratios = {"modes": 0.75, "health": 0.85, "clearance": 1.0, "separation": 1.0, "metrics": 1.95}
+        column = gs[0, 2].subgridspec(len(right), 1, height_ratios=[ratios[n] for n in right])
+        cells.update({name: column[i, 0] for i, name in enumerate(right)})
 
     _draw_trajectories(fig.add_subplot(traj), record, leader_col, wide=wide)
     _draw_tracking(
@@ -804,6 +824,8 @@ def build_figure(record: RunRecord, metrics: Mapping[str, object]) -> Figure:
     else:
         _draw_goal_distance(fig.add_subplot(cells["links"]), record)
     _draw_modes(fig.add_subplot(cells["modes"]), record)
+    if health:
+        _draw_health(fig.add_subplot(cells["health"]), record)
     _draw_clearance(fig.add_subplot(cells["clearance"]), record)
     _draw_separation(fig.add_subplot(cells["separation"]), record)
     _draw_metrics(fig.add_subplot(cells["metrics"]), record, metrics)

@@ -6,6 +6,7 @@
     swarm peer --id N --swarm NAME              one robot's program (on a Jetson, or in a launch)
     swarm world SCENARIO --swarm NAME           the virtual floor: robots driven by their wheel commands
     swarm router [--listen EP]                  a Zenoh router for sites bigger than a peer mesh
+    swarm dashboard [--port 8080]               the operator's web page: live map, health, missions, estop
     swarm record OUT.mcap [--swarm NAME]        record every swarm sample on Zenoh
     swarm replay IN.mcap [--speed X] [--loop]   publish a recording on Zenoh, timed as recorded
     swarm report IN.mcap [--out DIR]            metrics.json and report.png of any recording
@@ -244,6 +245,13 @@ def build_parser() -> argparse.ArgumentParser:
     ):
         live = bench_sub.add_parser(name, help=text, add_help=False)
         live.set_defaults(func=_cmd_bench_live)
+
+    from tools.dashboard import add_args as add_dashboard_args
+    from tools.dashboard import run as run_dashboard
+
+    dashboard = sub.add_parser("dashboard", help="the operator's web page over Zenoh (127.0.0.1:8080)")
+    add_dashboard_args(dashboard)
+    dashboard.set_defaults(func=run_dashboard, fast_exit=True)
 
     from tools.record_replay import add_record_args, add_replay_args, add_report_args
 

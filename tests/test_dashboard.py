@@ -1,0 +1,469 @@
+"""The operator dashboard: its request validation (pure functions), and the page in a real browser
+(Debian's Chromium through Playwright) against a live 3-peer swarm on a loopback Zenoh mesh."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+from playwright.sync_api import Browser, Page, sync_playwright
+from rig import ROOT, Rig
+
+from peers.net import local_endpoint
+from shared.config import Arena
+from shared.control.limit_cycle import Obstacle
+from shared.protocol import MissionMsg, ProtocolError, decode
+from tools.dashboard import actions
+from tools.dashboard.actions import RequestError
+from tools.dashboard.server import host_name
+from tools.scenarios import formation_catalog, load_scenario, resolve
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_FLAGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    "--disable-quic",
+]
+SCENARIO = "swarm_obstacle"
+DASHBOARD_ZENOH_OFFSET = 20  # the rig uses its block's ports 0 (seed), 1 (world) and 1 + id (peers)
+DASHBOARD_HTTP_OFFSET = 30
+ARENA = Arena(0.0, 0.0, 4.0, 3.0)
+CATALOG = formation_catalog(3)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Validation: pure functions, no network
+
+
+def _mission(body: str, obstacles: tuple[Obstacle, ...] = ()) -> tuple[str, tuple[tuple[float, float], ...]]:
+    data = actions.parse_body(body.encode(), ("formation", "goal", "waypoints"), ("formation",))
+    entry, route = actions.parse_mission_request(data, ARENA, CATALOG, obstacles)
+    return entry.name, route
+
+
+def test_a_valid_goal_or_path_becomes_a_route_ending_at_the_goal() -> None:
+    assert _mission('{"formation": "line", "goal": [1, 2.5]}') == ("line", ((1.0, 2.5),))
+    assert _mission('{"formation": "wedge", "waypoints": [[0.5, 0.5], [4, 3]]}') == (
+        "wedge",
+        ((0.5, 0.5), (4.0, 3.0)),
+    )
+
+
+@pytest.mark.parametrize(
+    ("body", "problem"),
+    [
+        ('{"formation": "line", "goal": [4.5, 1]}', "outside the arena"),
+        ('{"formation": "line", "goal": [1, -0.01]}', "outside the arena"),
+        ('{"formation": "nosuch", "goal": [1, 1]}', "unknown formation 'nosuch'"),
+        ('{"formation": "line", "goal": [NaN, 1]}', "NaN is not a number"),
+        ('{"formation": "line", "goal": [1, Infinity]}', "Infinity is not a number"),
+        ('{"formation": "line", "goal": [1e999, 1]}', "goal.x is not finite"),
+        ('{"formation": "line", "goal": [true, 1]}', "goal.x must be a number"),
+        ('{"formation": "line", "goal": ["1", 1]}', "goal.x must be a number"),
+        ('{"formation": "line", "goal": [1, 1, 1]}', "goal must be [x, y]"),
+        ('{"formation": "line", "goal": {"x": 1}}', "goal must be [x, y]"),
+        ('{"formation": 3, "goal": [1, 1]}', "formation must be a name"),
+        ('{"goal": [1, 1]}', "missing key 'formation'"),
+        ('{"formation": "line"}', "either goal"),
+        ('{"formation": "line", "goal": [1, 1], "waypoints": [[1, 1]]}', "either goal"),
+        ('{"formation": "line", "waypoints": []}', "waypoints must be a list of 1 to 1000"),
+        ('{"formation": "line", "waypoints": [[1, 1], [9, 9]]}', "waypoints[1] (9.00, 9.00) is outside"),
+        ('{"formation": "line", "goal": [1, 1], "speed": 5}', "unknown key 'speed'"),
+        ('{"formation": "line", "formation": "wedge", "goal": [1, 1]}', "appears twice"),
+        ('{"formation": "line", "goal": ', "not JSON"),
+        ('[["line", 1, 1]]', "must be a JSON object, got list"),
+        ('{"formation": "line", "goal": [2, 1.5]}', "inside obstacle 1"),
+    ],
+)
+def test_a_bad_mission_request_is_refused_naming_the_problem(body: str, problem: str) -> None:
+    obstacle = (Obstacle(2.0, 1.5, 0.3, 0.2, 0.1),)
+    with pytest.raises(RequestError) as caught:
+        _mission(body, obstacle)
+    assert problem in str(caught.value)
+    assert caught.value.status == 400
+
+
+def test_an_oversize_or_binary_body_is_refused() -> None:
+    with pytest.raises(RequestError) as caught:
+        actions.parse_body(b" " * (actions.MAX_BODY_BYTES + 1), ("a",))
+    assert caught.value.status == 413
+    with pytest.raises(RequestError, match="not UTF-8"):
+        actions.parse_body(b'{"a": "\xff"}', ("a",))
+
+
+def test_flags_must_be_json_booleans() -> None:
+    assert actions.parse_flag({"running": False}, "running") is False
+    for value in (0, 1, "true", None):
+        with pytest.raises(RequestError, match="must be true or false"):
+            actions.parse_flag({"running": value}, "running")
+
+
+def test_a_new_mission_supersedes_every_seq_seen_and_decodes_as_the_peers_will() -> None:
+    msg = actions.new_mission(CATALOG["wedge"], ((1.0, 2.0),), 0.12, highest_seq=6, now=1.8e9)
+    decoded = decode("mission", msg.encode())
+    assert isinstance(decoded, MissionMsg)
+    assert (decoded.seq, decoded.running, decoded.route, decoded.cruise_speed_mps) == (
+        7,
+        True,
+        ((1.0, 2.0),),
+        0.12,
+    )
+    assert decoded.formation["name"] == "wedge" and decoded.start_time_s == 1.8e9
+    assert actions.new_mission(CATALOG["line"], ((1.0, 2.0),), 0.1, highest_seq=-1, now=1.8e9).seq == 1
+    stopped = actions.reissue(msg, False, highest_seq=9, now=1.8e9 + 5)
+    assert (stopped.seq, stopped.running, stopped.route, stopped.t) == (10, False, msg.route, 1.8e9 + 5)
+    with pytest.raises(RequestError, match="no mission is known yet"):
+        actions.reissue(None, True, 3, 1.8e9)
+
+
+def test_a_mission_the_peers_would_drop_is_refused_before_it_is_sent() -> None:
+    with pytest.raises(RequestError, match="the swarm would refuse"):
+        actions.new_mission(CATALOG["line"], ((1.0, 2.0),), 50.0, highest_seq=1, now=1.8e9)  # > 10 m/s
+    with pytest.raises(ProtocolError):  # the check is the protocol's own
+        decode("mission", b"\x81\xa3ver\x01")
+
+
+def test_host_name_strips_the_port() -> None:
+    assert host_name("127.0.0.1:8080") == "127.0.0.1"
+    assert host_name("[::1]:8080") == "[::1]"
+    assert host_name("evil.example:80") == "evil.example"
+
+
+# ---------------------------------------------------------------------------------------------------
+# The page in a real browser against a live swarm
+
+
+@pytest.fixture
+def swarm(tmp_path: Path, port_block: int) -> Iterator[Rig]:
+    rig = Rig(tmp_path, port_block, load_scenario(SCENARIO), str(resolve(SCENARIO)))
+    yield rig
+    rig.close()
+
+
+class Dashboard:
+    """`python -m tools.dashboard` as a process of its own, connected to the rig's seed peer."""
+
+    def __init__(self, rig: Rig, tmp_path: Path) -> None:
+        self.rig = rig
+        self.port = rig.port + DASHBOARD_HTTP_OFFSET
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.log_path = tmp_path / "dashboard.log"
+        with self.log_path.open("wb") as log:
+            self.proc = subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "tools.dashboard",
+                    "--swarm",
+                    rig.keys.swarm,
+                    "--scenario",
+                    rig.scenario_path,
+                    "--port",
+                    str(self.port),
+                    "--connect",
+                    rig.seed,
+                    "--listen",
+                    local_endpoint(rig.port + DASHBOARD_ZENOH_OFFSET),
+                ],
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                env=dict(os.environ, PYTHONPATH=str(ROOT)),
+                cwd=ROOT,
+            )
+        self.wait_for(lambda: f"on {self.url}/" in self.log(), 15.0, "the dashboard's URL line")
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace")
+
+    def wait_for(self, condition: Callable[[], bool], timeout_s: float, what: str) -> float:
+        """`rig.wait_for`, and the dashboard must stay up too."""
+
+        def check() -> bool:
+            if self.proc.poll() is not None:
+                raise AssertionError(f"the dashboard exited ({self.proc.returncode}):\n{self.log()[-2000:]}")
+            return bool(condition())
+
+        return self.rig.wait_for(check, timeout_s, what)
+
+    def post(self, path: str, body: bytes, headers: dict[str, str]) -> tuple[int, dict]:
+        request = urllib.request.Request(self.url + path, data=body, headers=headers, method="POST")
+        try:
+            with urllib.request.urlopen(request, timeout=5) as response:
+                return response.status, json.loads(response.read())
+        except urllib.error.HTTPError as exc:
+            return exc.code, json.loads(exc.read())
+
+    def stop(self) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        try:
+            return self.proc.wait(5.0)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+            raise AssertionError("the dashboard did not exit within 5 s of SIGTERM") from None
+
+
+def _held_missions(rig: Rig) -> list[MissionMsg]:
+    """The mission every peer holds, asked of the peers themselves (each answers mission queries)."""
+    held = []
+    for reply in rig.session.get(rig.keys.mission, timeout=1.0, consolidation=zenoh.ConsolidationMode.NONE):
+        if reply.ok is not None:
+            msg = decode("mission", reply.ok.payload.to_bytes())
+            assert isinstance(msg, MissionMsg)
+            held.append(msg)
+    return held
+
+
+def _new_page(browser: Browser) -> Page:
+    # Playwright's waits evaluate strings, which the page's own CSP forbids; the test checks the CSP
+    # header on the response instead, and watches every request for outside hosts.
+    return browser.new_page(viewport={"width": 1440, "height": 900}, bypass_csp=True)
+
+
+def _banner(page: Page) -> tuple[str, str]:
+    return page.get_attribute("#banner", "class") or "", page.inner_text("#banner-text")
+
+
+def test_the_page_shows_the_live_swarm_sends_a_mission_refuses_bad_input_and_estops(
+    swarm: Rig, tmp_path: Path
+) -> None:
+    rig = swarm
+    ids = tuple(rig.scenario.robot_ids)
+    arena = rig.scenario.arena
+    rig.start_all()
+    rig.publish_mission(seq=1)  # what the launcher does once every peer is up
+    rig.wait_driving(ids)
+    missions: list[MissionMsg] = []
+
+    def on_mission(sample: zenoh.Sample) -> None:
+        try:
+            msg = decode("mission", sample.payload.to_bytes())
+        except ProtocolError:
+            return
+        if isinstance(msg, MissionMsg):
+            missions.append(msg)
+
+    watch = rig.session.declare_subscriber(rig.keys.mission, on_mission)
+    dashboard = Dashboard(rig, tmp_path)
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS)
+            try:
+                page = _new_page(browser)
+                outside_requests: list[str] = []
+                page.on(
+                    "request",
+                    lambda r: None if r.url.startswith(dashboard.url) else outside_requests.append(r.url),
+                )
+                response = page.goto(dashboard.url + "/")
+                assert (
+                    response is not None
+                    and "default-src 'self'" in response.headers["content-security-policy"]
+                )
+
+                # 1. Three robots appear and move, and the stream runs at 10 Hz or more.
+                page.wait_for_function(
+                    "Object.keys(window.__dashboard.positions()).length === 3", timeout=10_000
+                )
+                before = page.evaluate("window.__dashboard.positions()")
+                time.sleep(1.5)
+                after = page.evaluate("window.__dashboard.positions()")
+                moved = {rid: math.dist(before[rid][:2], after[rid][:2]) for rid in before}
+                print(f"moved in 1.5 s on the page: { {k: round(v, 3) for k, v in moved.items()} } m")
+                assert sorted(int(k) for k in after) == list(ids)
+                assert all(d > 0.05 for d in moved.values()), f"robots did not move on the page: {moved}"
+                assert page.locator("#health-body tr[data-robot-id]").count() == 3
+                rate = page.evaluate("window.__dashboard.eventRate()")
+                print(f"SSE snapshots at {rate:.1f} Hz in the browser")
+                assert rate >= 10.0, f"the page updates at {rate:.1f} Hz"
+                assert page.inner_text("#mi-state") == "RUNNING"
+                assert page.get_attribute("#mission-indicator", "data-seq") == "1"
+
+                # 2. Choose a formation, click a goal: every peer holds the new mission.
+                goal = (5.6, 6.4)
+                page.select_option("#formation", "line")
+                where = page.evaluate("([x, y]) => window.__dashboard.floorToClient(x, y)", list(goal))
+                clicked = time.monotonic()
+                page.mouse.click(where["x"], where["y"])
+                dashboard.wait_for(
+                    lambda: all(rig.latest_states()[rid].mission_seq == 2 for rid in ids),
+                    10.0,
+                    "every peer on mission 2",
+                )
+                took = time.monotonic() - clicked
+                print(f"click to every peer's mission_seq 2: {took * 1000:.0f} ms")
+                held = _held_missions(rig)
+                assert len(held) == 3, f"{len(held)} peers answered the mission query"
+                for msg in held:
+                    assert (msg.seq, msg.formation["name"], msg.running) == (2, "line", True)
+                    assert math.dist(msg.route[-1], goal) < 0.01, f"goal {msg.route[-1]}, clicked {goal}"
+                page.wait_for_function(
+                    "document.querySelector('#banner-text').textContent.includes('Mission #2 sent')",
+                    timeout=3000,
+                )
+                page.wait_for_function(
+                    "document.querySelector('#mission-indicator').dataset.seq === '2'", timeout=3000
+                )
+                time.sleep(4.0)  # the new formation shows
+                shot = tmp_path / "dashboard.png"
+                page.screenshot(path=str(shot))
+                artifacts = ROOT / "test-artifacts"
+                artifacts.mkdir(exist_ok=True)
+                shutil.copy(shot, artifacts / "dashboard.png")
+
+                # 3. Stop, then start: the mission in force again, with running false, then true.
+                page.click("#stop")
+                dashboard.wait_for(
+                    lambda: all(
+                        (s.mission_seq, s.mode, s.reason) == (3, "stopped", "mission stopped")
+                        for s in (rig.latest_states()[rid] for rid in ids)
+                    ),
+                    5.0,
+                    "every peer stopped by mission 3",
+                )
+                page.wait_for_function("!document.querySelector('#start').disabled", timeout=3000)
+                page.click("#start")
+                dashboard.wait_for(
+                    lambda: all(
+                        s.mission_seq == 4 and s.mode != "stopped"
+                        for s in (rig.latest_states()[rid] for rid in ids)
+                    ),
+                    5.0,
+                    "every peer running mission 4",
+                )
+                assert all(m.formation["name"] == "line" and m.route == held[0].route for m in missions[-2:])
+
+                # 4. Bad input: a visible error, nothing published.
+                published = len(missions)
+                outside = page.evaluate(
+                    "([x, y]) => window.__dashboard.floorToClient(x, y)", [arena.xmax + 0.2, arena.ymin + 0.5]
+                )
+                page.mouse.click(outside["x"], outside["y"])
+                page.wait_for_function("document.querySelector('#banner').classList.contains('error')")
+                assert "outside the arena" in _banner(page)[1]
+                page.click("#banner-close")
+                page.evaluate("window.__dashboard.send('/api/mission', '{\"formation\": ')")
+                page.wait_for_function("document.querySelector('#banner').classList.contains('error')")
+                assert "not JSON" in _banner(page)[1]
+                page.evaluate(
+                    "() => { const s = document.querySelector('#formation');"
+                    " s.add(new Option('no_such_shape', 'no_such_shape')); s.value = 'no_such_shape'; }"
+                )
+                inside = page.evaluate("([x, y]) => window.__dashboard.floorToClient(x, y)", [5.0, 6.0])
+                page.mouse.click(inside["x"], inside["y"])
+                page.wait_for_function(
+                    "document.querySelector('#banner-text').textContent.includes('unknown formation')"
+                )
+                page.screenshot(path=str(tmp_path / "dashboard-refused.png"))
+                json_headers = {"Content-Type": "application/json", "Origin": dashboard.url}
+                good = json.dumps({"formation": "line", "goal": [5.0, 6.0]}).encode()
+                refusals = {
+                    "text/plain": dashboard.post("/api/mission", good, {"Content-Type": "text/plain"}),
+                    "foreign origin": dashboard.post(
+                        "/api/mission", good, {**json_headers, "Origin": "http://evil.example"}
+                    ),
+                    "oversize": dashboard.post("/api/mission", b" " * 70_000, json_headers),
+                    "run flag": dashboard.post("/api/run", b'{"running": 1}', json_headers),
+                    "estop key": dashboard.post("/api/estop", b'{"active": true, "x": 1}', json_headers),
+                }
+                print({name: status for name, (status, _) in refusals.items()})
+                assert {name: status for name, (status, _) in refusals.items()} == {
+                    "text/plain": 415,
+                    "foreign origin": 403,
+                    "oversize": 413,
+                    "run flag": 400,
+                    "estop key": 400,
+                }
+                assert all("error" in reply for _, reply in refusals.values())
+                time.sleep(0.5)
+                assert len(missions) == published, f"a refused request published {missions[published:]}"
+                assert all(rig.latest_states()[rid].mission_seq == 4 for rid in ids)
+                assert all("estop" not in rig.latest_states()[rid].reason for rid in ids), (
+                    "a refused estop acted"
+                )
+
+                # 5. ESTOP: every robot's wheels go to zero within 1 s.
+                page.click("#banner-close")
+                pressed = time.monotonic()
+                page.click("#estop")
+
+                def all_zero() -> bool:
+                    with rig.lock:
+                        last = {}
+                        for seen in rig.wheels:
+                            if seen.rx > pressed:
+                                last[seen.msg.id] = seen.msg  # type: ignore[attr-defined]
+                    return set(last) == set(ids) and all(w.left == 0.0 == w.right for w in last.values())
+
+                dashboard.wait_for(all_zero, 1.0, "every robot's wheels at zero after ESTOP")
+                took = time.monotonic() - pressed
+                print(f"ESTOP click to every robot's wheels at zero: {took * 1000:.0f} ms")
+                for rid in ids:
+                    assert "estop (dashboard)" in rig.last_wheels(rid).reason  # type: ignore[union-attr]
+                page.wait_for_function("document.body.classList.contains('estopped')", timeout=3000)
+                assert page.is_visible("#estop-release")
+                page.screenshot(path=str(tmp_path / "dashboard-estop.png"))
+                assert not outside_requests, f"the page asked outside hosts: {outside_requests}"
+            finally:
+                browser.close()
+    finally:
+        watch.undeclare()
+        code = dashboard.stop()
+    assert code == 0, dashboard.log()[-2000:]
+
+
+def make_docs_screenshot(out: Path, port: int) -> None:
+    """docs/dashboard.png: the demo's scenario live (three peers, camera noise), mid-way round the
+    obstacle, with a trail behind every robot."""
+    import tempfile
+
+    name = "swarm_obstacle_noisy"
+    with tempfile.TemporaryDirectory() as tmp:
+        rig = Rig(Path(tmp), port, load_scenario(name), str(resolve(name)), swarm="demo")
+        dashboard = None
+        try:
+            rig.start_all()
+            rig.publish_mission(seq=1)
+            dashboard = Dashboard(rig, Path(tmp))
+            with sync_playwright() as p:
+                browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS)
+                try:
+                    page = _new_page(browser)
+                    page.goto(dashboard.url + "/")
+                    page.wait_for_function("Object.keys(window.__dashboard.positions()).length === 3")
+                    centre = page.evaluate("window.__dashboard.floorToClient(4.5, 6.9)")
+                    page.mouse.move(centre["x"], centre["y"])
+                    page.mouse.wheel(0, -100)  # zoom in 1.16 times about the obstacle
+                    page.mouse.move(5, 5)
+                    dashboard.wait_for(
+                        lambda: rig.latest_states()[1].x > 5.0, 40.0, "the leader round the obstacle"
+                    )
+                    page.screenshot(path=str(out))
+                finally:
+                    browser.close()
+        finally:
+            if dashboard is not None:
+                dashboard.stop()
+            rig.close()
+
+
+if __name__ == "__main__":
+    # .venv/bin/python tests/test_dashboard.py docs/dashboard.png [PORT]
+    make_docs_screenshot(Path(sys.argv[1]), int(sys.argv[2]) if len(sys.argv) > 2 else 23_000)

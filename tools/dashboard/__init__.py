@@ -1,0 +1,145 @@
+"""`swarm dashboard [--port 8080] [--connect ...]`: the operator's web page over Zenoh.
+
+A local page (127.0.0.1 by default, every asset in the package) shows the live arena, each robot's
+health and the mission in force, and sends missions and the estop on Zenoh.  The process is a thin
+shell: it reads the wire protocol and publishes validated messages, and decides nothing for the robots.
+The same page therefore works against the virtual world, a replay and real hardware.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import sys
+
+from peers.net import (
+    DEFAULT_PORT,
+    NetError,
+    NetOptions,
+    add_net_args,
+    local_endpoint,
+    net_options,
+    open_session,
+    stop_on_signals,
+)
+from shared.config import Arena, ConfigError
+from shared.protocol import Keys
+
+log = logging.getLogger(__name__)
+
+DEFAULT_SCENARIO = "swarm_obstacle_noisy"
+DEFAULT_LISTEN = "tcp/127.0.0.1:0"
+DESCRIPTION = (
+    "The operator's web page for a live swarm: the arena, each robot's health, missions and the estop. "
+    "Without --connect or --zenoh-config it joins the mesh of `swarm demo` (tcp/127.0.0.1:7447)."
+)
+
+
+def add_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--port", type=int, default=8080, help="HTTP port of the page (default 8080)")
+    parser.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address to serve on (default 127.0.0.1, this machine only). Any other address exposes "
+        "control of the robots (missions, estop) to everyone who can reach it",
+    )
+    parser.add_argument("--swarm", default="demo", help="swarm name, the second part of every key")
+    parser.add_argument(
+        "--scenario",
+        default=DEFAULT_SCENARIO,
+        help=f"scenario name or file for the arena and the default cruise speed (default {DEFAULT_SCENARIO})",
+    )
+    parser.add_argument(
+        "--arena",
+        nargs=4,
+        type=float,
+        metavar=("XMIN", "YMIN", "XMAX", "YMAX"),
+        help="floor rectangle in metres, overriding the scenario's (for hardware: the camera's view)",
+    )
+    parser.add_argument("--rate", type=float, default=15.0, help="snapshots per second to the page (5-30)")
+    add_net_args(parser)
+
+
+def _arena(args: argparse.Namespace, scenario_arena: Arena) -> Arena:
+    if args.arena is None:
+        return scenario_arena
+    xmin, ymin, xmax, ymax = args.arena
+    if not all(math.isfinite(v) for v in args.arena) or xmin >= xmax or ymin >= ymax:
+        raise ConfigError(
+            "--arena",
+            "",
+            f"{xmin:g} {ymin:g} {xmax:g} {ymax:g} is not a rectangle",
+            "give XMIN YMIN XMAX YMAX with XMIN < XMAX and YMIN < YMAX, in metres",
+        )
+    return Arena(xmin, ymin, xmax, ymax)
+
+
+def _net(args: argparse.Namespace) -> NetOptions:
+    """Without a config file, the dashboard joins the demo's mesh (`swarm demo` seeds on port 7447) and
+    listens on a port the kernel picks: the bundled peer config listens on 7447 itself, which the
+    demo's seed already holds."""
+    opts = net_options(args)
+    if opts.config_file is not None:
+        return opts
+    listen = () if opts.mode == "client" else (DEFAULT_LISTEN,)  # a client only dials out
+    return opts.with_defaults(listen=listen, connect=(local_endpoint(DEFAULT_PORT),))
+
+
+def run(args: argparse.Namespace) -> int:
+    """Serve until SIGINT or SIGTERM, then close the HTTP server and the Zenoh session."""
+    from tools.dashboard.live import SwarmView
+    from tools.dashboard.server import DashboardServer
+    from tools.scenarios import load_scenario
+
+    if not 5.0 <= args.rate <= 30.0:
+        raise ConfigError("--rate", "", f"{args.rate:g} is outside 5..30", "give snapshots per second")
+    try:
+        keys = Keys(args.swarm)
+    except ValueError as exc:
+        raise ConfigError("--swarm", "", str(exc), "") from None
+    scenario = load_scenario(args.scenario)
+    arena = _arena(args, scenario.arena)
+    stop = stop_on_signals()
+    session = open_session(_net(args))
+    try:
+        view = SwarmView(session, keys, scenario.agent.robot, scenario.mission.cruise_speed_mps)
+        view.catalog(len(scenario.robots))  # a broken formation file fails here, not on a click
+        try:
+            server = DashboardServer((args.host, args.port), view, arena, args.rate)
+        except OSError as exc:
+            print(
+                f"swarm dashboard: error: cannot serve on {args.host}:{args.port}: {exc.strerror or exc}; "
+                "give a free port with --port",
+                file=sys.stderr,
+            )
+            return 2
+        view.start()
+        server.serve()
+        host = f"[{args.host}]" if ":" in args.host else args.host
+        print(
+            f"dashboard for swarm {keys.swarm!r} on http://{host}:{server.port}/ (Ctrl-C stops it)",
+            flush=True,
+        )
+        stop.wait()
+        server.close()
+        view.close()
+    finally:
+        session.close()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m tools.dashboard`: the same as `swarm dashboard`."""
+    parser = argparse.ArgumentParser(prog="swarm dashboard", description=DESCRIPTION)
+    parser.add_argument("-v", "--verbose", action="store_true", help="log every request")
+    add_args(parser)
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.WARNING, format="%(name)s: %(message)s"
+    )
+    try:
+        return run(args)
+    except (ConfigError, NetError) as exc:
+        print(f"swarm dashboard: error: {exc}", file=sys.stderr)
+        return 2

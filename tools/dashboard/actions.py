@@ -1,0 +1,177 @@
+"""The dashboard's actions as pure functions: parse and validate an operator's request, and turn it into
+the message the swarm understands.
+
+Everything a browser sends is untrusted: the page may be stale, buggy or not ours at all.  A request is
+either fully valid, and becomes exactly one message, or it is refused with a `RequestError` that says
+what is wrong; nothing is published for it.  The last check is the protocol's own decoder, so the
+dashboard can never put a message on Zenoh that the peers would drop.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping
+from dataclasses import replace
+from typing import Any
+
+from shared.agent import Mission
+from shared.config import Arena, FormationFile
+from shared.control.limit_cycle import Obstacle
+from shared.protocol import EstopMsg, MissionMsg, ProtocolError, decode
+
+MAX_BODY_BYTES = 64 * 1024
+"""A request body larger than this is refused unread: 1000 waypoints in JSON take about 40 KiB."""
+MAX_WAYPOINTS = 1000
+"""The protocol's limit on a mission's route."""
+ESTOP_SOURCE = "dashboard"
+
+
+class RequestError(ValueError):
+    """A request the dashboard refuses; the message names the field and the problem, for the page."""
+
+    def __init__(self, message: str, status: int = 400) -> None:
+        super().__init__(message)
+        self.status = status
+
+
+def _reject_constant(name: str) -> Any:
+    raise RequestError(f"{name} is not a number: give finite values")
+
+
+def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise RequestError(f"key {key!r} appears twice")
+        out[key] = value
+    return out
+
+
+def parse_body(body: bytes, allowed: tuple[str, ...], required: tuple[str, ...] = ()) -> dict[str, Any]:
+    """A JSON object with only `allowed` keys and every `required` one.  NaN, Infinity and duplicate keys
+    are refused: Python's json accepts them, but they are never what an operator meant."""
+    if len(body) > MAX_BODY_BYTES:
+        raise RequestError(f"request body of {len(body)} bytes exceeds {MAX_BODY_BYTES}", 413)
+    try:
+        data = json.loads(
+            body.decode("utf-8"), parse_constant=_reject_constant, object_pairs_hook=_no_duplicates
+        )
+    except UnicodeDecodeError:
+        raise RequestError("request body is not UTF-8") from None
+    except json.JSONDecodeError as exc:
+        raise RequestError(
+            f"request body is not JSON: {exc.msg} at line {exc.lineno} column {exc.colno}"
+        ) from None
+    if not isinstance(data, dict):
+        raise RequestError(f"request body must be a JSON object, got {type(data).__name__}")
+    unknown = sorted(set(data) - set(allowed))
+    if unknown:
+        raise RequestError(f"unknown key {unknown[0]!r}; allowed: {', '.join(allowed)}")
+    missing = [key for key in required if key not in data]
+    if missing:
+        raise RequestError(f"missing key {missing[0]!r}")
+    return data
+
+
+def parse_flag(data: Mapping[str, Any], key: str) -> bool:
+    value = data[key]
+    if not isinstance(value, bool):
+        raise RequestError(f"{key} must be true or false, got {json.dumps(value)[:40]}")
+    return value
+
+
+def parse_point(
+    value: Any, name: str, arena: Arena, obstacles: tuple[Obstacle, ...] = ()
+) -> tuple[float, float]:
+    """[x, y] in metres, on the arena's floor and not inside an obstacle (a point no robot can reach)."""
+    if not isinstance(value, list) or len(value) != 2:
+        raise RequestError(f"{name} must be [x, y] in metres, got {json.dumps(value)[:60]}")
+    coords = []
+    for axis, item in zip("xy", value, strict=True):
+        if isinstance(item, bool) or not isinstance(item, int | float):
+            raise RequestError(f"{name}.{axis} must be a number, got {json.dumps(item)[:40]}")
+        if not math.isfinite(item):
+            raise RequestError(f"{name}.{axis} is not finite")
+        coords.append(float(item))
+    x, y = coords
+    if not arena.contains(x, y):
+        raise RequestError(
+            f"{name} ({x:.2f}, {y:.2f}) is outside the arena "
+            f"x {arena.xmin:.2f}..{arena.xmax:.2f}, y {arena.ymin:.2f}..{arena.ymax:.2f} m"
+        )
+    for i, o in enumerate(obstacles, start=1):
+        reach = o.radius_m + o.robot_radius_m
+        if math.hypot(x - o.x, y - o.y) < reach:
+            raise RequestError(
+                f"{name} ({x:.2f}, {y:.2f}) is inside obstacle {i} at ({o.x:.2f}, {o.y:.2f}): "
+                f"a robot centre cannot come closer than {reach:.2f} m"
+            )
+    return x, y
+
+
+def parse_mission_request(
+    data: Mapping[str, Any],
+    arena: Arena,
+    catalog: Mapping[str, FormationFile],
+    obstacles: tuple[Obstacle, ...] = (),
+) -> tuple[FormationFile, tuple[tuple[float, float], ...]]:
+    """`{"formation": name, "goal": [x, y]}` or `{"formation": name, "waypoints": [[x, y], ...]}` (the
+    body already went through `parse_body`): the catalog entry and the route, goal last."""
+    name = data.get("formation")
+    if not isinstance(name, str):
+        raise RequestError(f"formation must be a name, got {json.dumps(name)[:40]}")
+    entry = catalog.get(name)
+    if entry is None:
+        raise RequestError(f"unknown formation {name[:100]!r}; choose one of: {', '.join(catalog)}")
+    has_goal, has_waypoints = "goal" in data, "waypoints" in data
+    if has_goal == has_waypoints:
+        raise RequestError("give either goal [x, y] or waypoints [[x, y], ...], not both or neither")
+    if has_goal:
+        return entry, (parse_point(data["goal"], "goal", arena, obstacles),)
+    waypoints = data["waypoints"]
+    if not isinstance(waypoints, list) or not 1 <= len(waypoints) <= MAX_WAYPOINTS:
+        count = len(waypoints) if isinstance(waypoints, list) else type(waypoints).__name__
+        raise RequestError(f"waypoints must be a list of 1 to {MAX_WAYPOINTS} points [x, y], got {count}")
+    route = tuple(parse_point(p, f"waypoints[{i}]", arena, obstacles) for i, p in enumerate(waypoints))
+    return entry, route
+
+
+def _checked(message: MissionMsg) -> MissionMsg:
+    """The message as the peers will decode it: if they would drop it, refuse it here instead."""
+    try:
+        decoded = decode("mission", message.encode())
+    except ProtocolError as exc:
+        raise RequestError(f"the swarm would refuse this mission: {exc}") from None
+    assert isinstance(decoded, MissionMsg)
+    return decoded
+
+
+def new_mission(
+    formation: FormationFile,
+    route: tuple[tuple[float, float], ...],
+    cruise_speed_mps: float,
+    highest_seq: int,
+    now: float,
+) -> MissionMsg:
+    """A running mission that supersedes every one seen (`seq` one higher), timed from `now`."""
+    mission = Mission(
+        formation=formation.formation,
+        route=route,
+        cruise_speed_mps=cruise_speed_mps,
+        running=True,
+        seq=max(highest_seq + 1, 1),
+        start_time_s=now,
+    )
+    return _checked(MissionMsg.of(mission, now))
+
+
+def reissue(current: MissionMsg | None, running: bool, highest_seq: int, now: float) -> MissionMsg:
+    """Start or stop: the mission in force again, with the new `running` flag and a higher `seq`."""
+    if current is None:
+        raise RequestError("no mission is known yet: set a goal or a path first", 409)
+    return _checked(replace(current, seq=max(highest_seq + 1, 1), t=now, running=running))
+
+
+def estop(active: bool, now: float) -> EstopMsg:
+    return EstopMsg(now, active, ESTOP_SOURCE)

@@ -1,0 +1,382 @@
+"""What the dashboard knows about the swarm: the newest validated message of every kind, from Zenoh.
+
+`SwarmView` subscribes to `swarm/<name>/**` and to the liveliness tokens, decodes every sample with
+`shared.protocol.decode` (a bad one is dropped and counted, as in a peer), and keeps the latest state,
+pose, truth and wheels of each robot, the obstacles, the mission with the highest `seq`, the estop and
+the camera's health.  `snapshot()` turns that into plain JSON data for the page.  It holds no control
+logic: the numbers it shows are the ones the robots and the world publish.
+
+Works the same against the virtual world, a replay and hardware because it reads only the wire
+protocol.  Without liveliness tokens (a replay has none) a robot counts as present while its states
+are fresh.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass, replace
+from typing import Any
+
+import zenoh
+
+from peers.health import Rejections
+from shared.config import FormationFile
+from shared.control.limit_cycle import Obstacle
+from shared.control.tracking import CircleReference, FigureEightReference, LineReference
+from shared.geometry import RobotParams
+from shared.protocol import (
+    CameraMsg,
+    EstopMsg,
+    FrameMsg,
+    Keys,
+    MissionMsg,
+    ObstaclesMsg,
+    PoseMsg,
+    ProtocolError,
+    StateMsg,
+    TruthMsg,
+    WheelsMsg,
+    decode,
+    decode_robot,
+)
+from tools.scenarios import formation_catalog
+
+log = logging.getLogger(__name__)
+
+FRESH_S = 0.5
+"""A robot message older than this is shown as stale (the peers' own watchdogs use 0.3-1.0 s)."""
+FORGET_S = 30.0
+"""A robot without a token that has sent nothing for this long leaves the map."""
+PRESENT_S = 2.0
+"""Without liveliness tokens, a robot counts as present while its last state is this recent."""
+PATH_SAMPLES = 160
+
+
+@dataclass(slots=True)
+class _Robot:
+    state: StateMsg | None = None
+    state_rx: float = -math.inf  # monotonic receive times
+    pose: PoseMsg | None = None
+    pose_rx: float = -math.inf
+    truth: TruthMsg | None = None
+    truth_rx: float = -math.inf
+    wheels: WheelsMsg | None = None
+    wheels_rx: float = -math.inf
+
+    @property
+    def last_rx(self) -> float:
+        return max(self.state_rx, self.pose_rx, self.truth_rx, self.wheels_rx)
+
+
+def _age(rx: float, now: float) -> float | None:
+    return None if rx == -math.inf else round(now - rx, 3)
+
+
+def _count(robots: dict[int, _Robot], alive: set[int] | None, now: float) -> int:
+    """Robots taking part: the live tokens, or (`alive` None: the swarm shows no tokens) the robots
+    whose states are fresh."""
+    if alive is not None:
+        return len(alive)
+    return sum(1 for r in robots.values() if now - r.state_rx < PRESENT_S)
+
+
+LINE_SPAN_S = 600.0
+
+
+def path_points(mission: MissionMsg) -> list[list[float]]:
+    """Points along a time-parameterised path, for drawing only: one lap of a circle or figure eight,
+    and ten minutes of a line (the map clips it)."""
+    path = mission.to_mission().path
+    if path is None:
+        return []
+    if isinstance(path, CircleReference):
+        span = 2.0 * math.pi * path.radius_m / path.speed_mps
+    elif isinstance(path, FigureEightReference):
+        span = 2.0 * math.pi * path.size_m * math.sqrt(2.0) / path.speed_mps
+    else:
+        assert isinstance(path, LineReference)
+        span = LINE_SPAN_S
+    steps = 1 if isinstance(path, LineReference) else PATH_SAMPLES
+    points = []
+    for i in range(steps + 1):
+        ref = path.at(span * i / steps)
+        points.append([round(ref.x, 4), round(ref.y, 4)])
+    return points
+
+
+class SwarmView:
+    """The newest validated messages of one swarm, updated by Zenoh callbacks (which only decode and
+    store, under one lock: a slow callback would stall the session's other subscribers)."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        robot: RobotParams,
+        default_cruise_mps: float,
+        query_timeout_s: float = 0.5,
+    ) -> None:
+        self.session = session
+        self.keys = keys
+        self.robot = robot
+        self.default_cruise_mps = default_cruise_mps
+        self.query_timeout_s = query_timeout_s
+        self.rejections = Rejections(log)
+        self.last_rejection = ""
+        self.action_lock = threading.Lock()
+        """Held while an action picks its `seq` and publishes, so two clicks never share a seq."""
+        self._lock = threading.Lock()
+        self._robots: dict[int, _Robot] = {}
+        self._alive: set[int] = set()
+        self._tokens_seen = False
+        self._mission: MissionMsg | None = None
+        self._mission_rx = -math.inf
+        self._max_state_seq = -1
+        self._estop: EstopMsg | None = None
+        self._estop_rx = -math.inf
+        self._obstacles: tuple[Obstacle, ...] = ()
+        self._obstacles_rx = -math.inf
+        self._camera: CameraMsg | None = None
+        self._camera_rx = -math.inf
+        self._catalogs: dict[int, dict[str, FormationFile]] = {}
+        self._path_cache: tuple[int, list[list[float]]] | None = None
+        self._declared: list[Any] = []
+
+    # Zenoh side ------------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Subscribe, then ask the peers (and the world) for what they hold: the mission, estop and
+        obstacles are published only on change or once a second, and the page needs them now."""
+        s, k = self.session, self.keys
+        self._declared += [
+            s.declare_subscriber(f"{k.root}/**", self._on_sample),
+            s.liveliness().declare_subscriber(k.all_alive, self._on_alive, history=True),
+        ]
+        for key in (k.mission, k.estop, k.obstacles):
+            replies = s.get(key, timeout=self.query_timeout_s, consolidation=zenoh.ConsolidationMode.NONE)
+            for reply in replies:
+                if reply.ok is not None:
+                    self._on_sample(reply.ok)
+
+    def close(self) -> None:
+        for entity in self._declared:
+            entity.undeclare()
+        self._declared.clear()
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        found = self.keys.topic_of(key)
+        if found is None or found[0] == "alive":
+            self._reject("unknown", key, "not a key of this swarm")
+            return
+        topic, robot_id = found
+        try:
+            payload = sample.payload.to_bytes()
+            message = decode(topic, payload) if robot_id is None else decode_robot(topic, payload, robot_id)
+        except ProtocolError as exc:
+            self._reject(topic, key, str(exc))
+            return
+        self.ingest(message, time.monotonic())
+
+    def _reject(self, topic: str, key: str, problem: str) -> None:
+        self.rejections.reject(topic, key, problem)
+        self.last_rejection = f"{key}: {problem}"[:200]
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        found = self.keys.topic_of(str(sample.key_expr))
+        if found is None or found[1] is None:
+            return
+        with self._lock:
+            self._tokens_seen = True
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive.add(found[1])
+            else:
+                self._alive.discard(found[1])
+
+    def ingest(self, message: Any, rx: float) -> None:
+        """Keep `message` if it is the newest of its kind (also used for what the dashboard itself
+        publishes, so its own action shows at once)."""
+        with self._lock:
+            if isinstance(message, StateMsg):
+                robot = self._robots.setdefault(message.id, _Robot())
+                robot.state, robot.state_rx = message, rx
+                self._max_state_seq = max(self._max_state_seq, message.mission_seq)
+            elif isinstance(message, PoseMsg):
+                self._take_pose(message, rx)
+            elif isinstance(message, FrameMsg):
+                for pose in message.pose_msgs():
+                    self._take_pose(pose, rx)
+            elif isinstance(message, TruthMsg):
+                robot = self._robots.setdefault(message.id, _Robot())
+                robot.truth, robot.truth_rx = message, rx
+            elif isinstance(message, WheelsMsg):
+                robot = self._robots.setdefault(message.id, _Robot())
+                robot.wheels, robot.wheels_rx = message, rx
+            elif isinstance(message, MissionMsg):
+                if self._mission is None or message.seq > self._mission.seq:
+                    self._mission, self._mission_rx = message, rx
+            elif isinstance(message, EstopMsg):
+                if self._estop is None or message.t >= self._estop.t:
+                    self._estop, self._estop_rx = message, rx
+            elif isinstance(message, ObstaclesMsg):
+                self._obstacles, self._obstacles_rx = message.to_obstacles(), rx
+            elif isinstance(message, CameraMsg):
+                self._camera, self._camera_rx = message, rx
+
+    def _take_pose(self, pose: PoseMsg, rx: float) -> None:
+        robot = self._robots.setdefault(pose.id, _Robot())
+        if robot.pose is None or pose.t > robot.pose.t:
+            robot.pose, robot.pose_rx = pose, rx
+
+    def publish(self, key: str, message: MissionMsg | EstopMsg) -> None:
+        self.session.put(key, message.encode())
+        self.ingest(message, time.monotonic())
+
+    # Queries for the actions -----------------------------------------------------------------------
+
+    def highest_seq(self) -> int:
+        """The highest mission `seq` anyone is known to hold: the missions seen, and the peers' states
+        (a mission published before the dashboard started may only show there)."""
+        with self._lock:
+            seen = self._mission.seq if self._mission is not None else -1
+            return max(seen, self._max_state_seq)
+
+    def mission(self) -> MissionMsg | None:
+        with self._lock:
+            return self._mission
+
+    def obstacles(self) -> tuple[Obstacle, ...]:
+        with self._lock:
+            return self._obstacles
+
+    def cruise_speed_mps(self) -> float:
+        mission = self.mission()
+        return mission.cruise_speed_mps if mission is not None else self.default_cruise_mps
+
+    def robot_count(self) -> int:
+        """Robots taking part: the live tokens, or without tokens the robots with fresh states."""
+        with self._lock:
+            return _count(self._robots, self._alive if self._tokens_seen else None, time.monotonic())
+
+    def catalog(self, count: int) -> dict[str, FormationFile]:
+        """The formations an operator may choose for `count` robots (read once per count)."""
+        count = max(count, 1)
+        with self._lock:
+            cached = self._catalogs.get(count)
+        if cached is None:
+            cached = formation_catalog(count, self.robot)
+            with self._lock:
+                self._catalogs[count] = cached
+        return cached
+
+    # The page's view -------------------------------------------------------------------------------
+
+    def snapshot(self) -> dict[str, Any]:
+        """Everything the page draws, as JSON-ready data.  Ages are measured here, on one clock, so a
+        browser with a wrong clock still sees correct staleness."""
+        now = time.monotonic()
+        with self._lock:
+            for rid in [rid for rid, r in self._robots.items() if rid not in self._alive]:
+                if now - self._robots[rid].last_rx > FORGET_S:
+                    del self._robots[rid]
+            robots = {rid: replace(r) for rid, r in self._robots.items()}
+            alive = set(self._alive)
+            tokens_seen = self._tokens_seen
+            mission, mission_rx = self._mission, self._mission_rx
+            estop, estop_rx = self._estop, self._estop_rx
+            obstacles, obstacles_rx = self._obstacles, self._obstacles_rx
+            camera, camera_rx = self._camera, self._camera_rx
+        rows = [
+            self._robot_row(rid, r, (rid in alive) if tokens_seen else None, now)
+            for rid, r in sorted(robots.items())
+        ]
+        return {
+            "t": time.time(),
+            "swarm": self.keys.swarm,
+            "robot_count": _count(robots, alive if tokens_seen else None, now),
+            "robots": [row for row in rows if row is not None],
+            "obstacles": [
+                {
+                    "x": o.x,
+                    "y": o.y,
+                    "radius_m": o.radius_m,
+                    "safety_radius_m": o.safety_radius_m,
+                    "robot_radius_m": o.robot_radius_m,
+                    "cycle_radius_m": o.cycle_radius_m,
+                }
+                for o in obstacles
+            ],
+            "obstacles_age_s": _age(obstacles_rx, now),
+            "mission": self._mission_row(mission, mission_rx, now),
+            "estop": None
+            if estop is None
+            else {"active": estop.active, "source": estop.source, "age_s": _age(estop_rx, now)},
+            "camera": None if camera is None else {**camera.to_wire(), "age_s": _age(camera_rx, now)},
+            "dropped": self.rejections.total,
+            "last_dropped": self.last_rejection,
+        }
+
+    @staticmethod
+    def _robot_row(rid: int, r: _Robot, alive: bool | None, now: float) -> dict[str, Any] | None:
+        """One robot: where it is (its own filtered belief while its states are fresh, else the camera's
+        pose, else the world's truth) and what its peer reports."""
+        candidates = [
+            ("state", r.state, r.state_rx),
+            ("pose", r.pose, r.pose_rx),
+            ("truth", r.truth, r.truth_rx),
+        ]
+        present = [(name, msg, rx) for name, msg, rx in candidates if msg is not None]
+        if not present:
+            return None
+        fresh = [c for c in present if now - c[2] < FRESH_S]
+        source, where, _ = (fresh or sorted(present, key=lambda c: -c[2]))[0]
+        row: dict[str, Any] = {
+            "id": rid,
+            "alive": alive,
+            "source": source,
+            "x": round(where.x, 4),
+            "y": round(where.y, 4),
+            "theta": round(where.theta, 4),
+            "state_age_s": _age(r.state_rx, now),
+            "pose_rx_age_s": _age(r.pose_rx, now),
+            "wheels": None if r.wheels is None else [round(r.wheels.left, 4), round(r.wheels.right, 4)],
+            "wheels_reason": None if r.wheels is None else r.wheels.reason,
+        }
+        s = r.state
+        if s is not None:
+            row.update(
+                mode=s.mode,
+                role=s.role,
+                leader=s.leader,
+                slot=s.slot,
+                mission_seq=s.mission_seq,
+                v=round(s.v, 4),
+                omega=round(s.omega, 4),
+                saturated=s.saturated,
+                safety=s.safety,
+                reason=s.reason,
+                reference=None if s.reference is None else [round(v, 4) for v in s.reference[:3]],
+                health={k: round(v, 4) if isinstance(v, float) else v for k, v in s.health.items()},
+            )
+        return row
+
+    def _mission_row(self, mission: MissionMsg | None, rx: float, now: float) -> dict[str, Any] | None:
+        if mission is None:
+            return None
+        cached = self._path_cache
+        if cached is None or cached[0] != mission.seq:
+            cached = (mission.seq, path_points(mission))
+            self._path_cache = cached
+        return {
+            "seq": mission.seq,
+            "running": mission.running,
+            "formation": {"name": mission.formation["name"], "offsets": mission.formation["offsets"]},
+            "route": mission.route,
+            "path_kind": None if mission.path is None else mission.path["kind"],
+            "path_points": cached[1],
+            "cruise_speed_mps": mission.cruise_speed_mps,
+            "age_s": _age(rx, now),
+        }

@@ -1,0 +1,342 @@
+"""The dashboard's HTTP side (standard library only): the page, its live data and its actions.
+
+* ``GET /`` and ``/static/<file>``: the page, from the package (no CDN, no internet);
+* ``GET /api/info``: swarm, arena and the formations an operator may choose for the live robot count;
+* ``GET /events``: Server-Sent Events, one JSON snapshot of the swarm per event at `rate_hz`;
+* ``POST /api/mission``, ``/api/run``, ``/api/estop``: validated by `actions`, then one message on
+  Zenoh, or HTTP 4xx ``{"error": ...}`` and nothing published.
+
+The shell holds no control logic.  It also refuses what a browser may be tricked into sending: the
+actions need ``Content-Type: application/json`` (a cross-site page cannot send that without a CORS
+preflight, which this server never grants), a foreign ``Origin`` is refused, and on a loopback address
+the ``Host`` must be a loopback name (against DNS rebinding).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections.abc import Callable
+from http import HTTPStatus
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+from typing import Any
+
+from shared.config import Arena, ConfigError, FormationFile
+from shared.protocol import MissionMsg
+from tools.dashboard import actions
+from tools.dashboard.actions import RequestError
+from tools.dashboard.live import SwarmView
+
+log = logging.getLogger(__name__)
+
+STATIC_DIR = Path(__file__).resolve().parent / "static"
+CONTENT_TYPES = {
+    ".html": "text/html; charset=utf-8",
+    ".js": "text/javascript; charset=utf-8",
+    ".css": "text/css; charset=utf-8",
+    ".svg": "image/svg+xml",
+    ".png": "image/png",
+}
+DRAIN_LIMIT_BYTES = 1024 * 1024
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "[::1]")
+SECURITY_HEADERS = {
+    # Nothing but this server: the page cannot load (or leak to) any outside URL, even by mistake.
+    "Content-Security-Policy": "default-src 'self'; img-src 'self' data:; frame-ancestors 'none'",
+    "X-Content-Type-Options": "nosniff",
+    "X-Frame-Options": "DENY",
+    "Cache-Control": "no-store",
+}
+
+
+def host_name(header: str) -> str:
+    """The name part of a Host header: `127.0.0.1:8080` -> `127.0.0.1`, `[::1]:8080` -> `[::1]`."""
+    if header.startswith("["):
+        return header.split("]", 1)[0] + "]"
+    return header.rsplit(":", 1)[0]
+
+
+class Broadcaster:
+    """Builds one snapshot per period, shared by every open event stream (however many tabs are open,
+    the swarm is read and encoded once), and only while someone listens."""
+
+    def __init__(self, view: SwarmView, rate_hz: float, stop: threading.Event) -> None:
+        self.view = view
+        self.period_s = 1.0 / rate_hz
+        self.stop = stop
+        self._cond = threading.Condition()
+        self._version = 0
+        self._data = b""
+        self._listeners = 0
+        self._thread = threading.Thread(target=self._run, name="dashboard-broadcast", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def _run(self) -> None:
+        next_t = time.monotonic()
+        while not self.stop.is_set():
+            with self._cond:
+                listening = self._listeners > 0
+            if listening:
+                try:
+                    data = json.dumps(self.view.snapshot(), separators=(",", ":")).encode()
+                except Exception:  # a bug must not end the stream for good: log it, try next period
+                    log.exception("snapshot failed")
+                else:
+                    with self._cond:
+                        self._version += 1
+                        self._data = data
+                        self._cond.notify_all()
+            next_t += self.period_s
+            self.stop.wait(max(0.0, next_t - time.monotonic()))
+            next_t = max(next_t, time.monotonic() - self.period_s)  # no burst after a stall
+        with self._cond:
+            self._cond.notify_all()
+
+    def listen(self, delta: int) -> None:
+        with self._cond:
+            self._listeners += delta
+
+    def wait_next(self, version: int, timeout_s: float) -> tuple[int, bytes] | None:
+        """The snapshot after `version`, or None after `timeout_s` (or at shutdown)."""
+        with self._cond:
+            self._cond.wait_for(lambda: self._version != version or self.stop.is_set(), timeout_s)
+            if self._version == version or self.stop.is_set():
+                return None
+            return self._version, self._data
+
+
+class DashboardServer(ThreadingHTTPServer):
+    daemon_threads = True  # an open event stream must not hold the process at exit
+
+    def __init__(
+        self,
+        address: tuple[str, int],
+        view: SwarmView,
+        arena: Arena,
+        rate_hz: float = 15.0,
+    ) -> None:
+        super().__init__(address, Handler)
+        self.view = view
+        self.arena = arena
+        self.stop = threading.Event()
+        self.broadcaster = Broadcaster(view, rate_hz, self.stop)
+        self.loopback = address[0] in ("127.0.0.1", "::1", "localhost") or address[0].startswith("127.")
+
+    @property
+    def port(self) -> int:
+        return int(self.server_address[1])
+
+    def serve(self) -> None:
+        self.broadcaster.start()
+        threading.Thread(target=self.serve_forever, name="dashboard-http", daemon=True).start()
+
+    def close(self) -> None:
+        self.stop.set()
+        self.shutdown()
+        self.server_close()
+
+    # Actions: validate, then publish exactly one message --------------------------------------------
+
+    def _catalog(self, count: int) -> dict[str, FormationFile]:
+        try:
+            return self.view.catalog(count)
+        except ConfigError as exc:  # a file edited while the dashboard runs
+            raise RequestError(f"the formation files cannot be read: {exc}", 500) from None
+
+    def info(self) -> dict[str, Any]:
+        count = self.view.robot_count()
+        catalog = self._catalog(count)
+        mission = self.view.mission()
+        return {
+            "swarm": self.view.keys.swarm,
+            "arena": list(self.arena.bounds),
+            "robot_count": count,
+            "robot_radius_m": self.view.robot.body_radius_m,
+            "cruise_speed_mps": self.view.cruise_speed_mps(),
+            "current_formation": None if mission is None else mission.formation["name"],
+            "formations": [
+                {"name": f.name, "description": f.description, "offsets": f.formation.offsets}
+                for f in catalog.values()
+            ],
+        }
+
+    def post_mission(self, body: bytes) -> dict[str, Any]:
+        data = actions.parse_body(body, ("formation", "goal", "waypoints"), ("formation",))
+        view = self.view
+        with view.action_lock:
+            catalog = self._catalog(view.robot_count())
+            entry, route = actions.parse_mission_request(data, self.arena, catalog, view.obstacles())
+            message = actions.new_mission(
+                entry, route, view.cruise_speed_mps(), view.highest_seq(), time.time()
+            )
+            view.publish(view.keys.mission, message)
+        return self._published(message)
+
+    def post_run(self, body: bytes) -> dict[str, Any]:
+        running = actions.parse_flag(actions.parse_body(body, ("running",), ("running",)), "running")
+        view = self.view
+        with view.action_lock:
+            message = actions.reissue(view.mission(), running, view.highest_seq(), time.time())
+            view.publish(view.keys.mission, message)
+        return self._published(message)
+
+    def post_estop(self, body: bytes) -> dict[str, Any]:
+        active = actions.parse_flag(actions.parse_body(body, ("active",), ("active",)), "active")
+        message = actions.estop(active, time.time())
+        with self.view.action_lock:
+            self.view.publish(self.view.keys.estop, message)
+        log.info("estop %s", "pressed" if active else "released")
+        return {"ok": True, "active": active}
+
+    def _published(self, message: MissionMsg) -> dict[str, Any]:
+        log.info(
+            "mission %d published (%s, running %s)", message.seq, message.formation["name"], message.running
+        )
+        return {
+            "ok": True,
+            "seq": message.seq,
+            "running": message.running,
+            "formation": message.formation["name"],
+            "route": message.route,
+        }
+
+
+class Handler(BaseHTTPRequestHandler):
+    server: DashboardServer
+    server_version = "zenoh-swarm-dashboard"
+    timeout = 10.0  # a client that stops reading cannot hold a thread for ever
+
+    def log_message(self, format: str, *args: Any) -> None:
+        log.debug("%s %s", self.address_string(), format % args)
+
+    def _send(self, status: int, body: bytes, content_type: str, extra: dict[str, str] | None = None) -> None:
+        self.send_response(status)
+        self.send_header("Content-Type", content_type)
+        self.send_header("Content-Length", str(len(body)))
+        for name, value in {**SECURITY_HEADERS, **(extra or {})}.items():
+            self.send_header(name, value)
+        self.end_headers()
+        if self.command != "HEAD":
+            self.wfile.write(body)
+
+    def _json(self, status: int, data: dict[str, Any]) -> None:
+        self._send(status, json.dumps(data).encode(), "application/json")
+
+    def _error(self, status: int, message: str) -> None:
+        log.info("refused %s %s: %s", self.command, self.path, message)
+        self._json(status, {"error": message})
+
+    def _host_ok(self) -> bool:
+        """On loopback, only loopback names (a DNS-rebinding page would arrive with its own name)."""
+        if not self.server.loopback:
+            return True
+        return host_name(self.headers.get("Host") or "") in LOOPBACK_HOSTS
+
+    def do_GET(self) -> None:
+        if not self._host_ok():
+            self._error(HTTPStatus.FORBIDDEN, "this dashboard answers only to its loopback address")
+            return
+        path = self.path.split("?", 1)[0]
+        if path in ("/", "/index.html"):
+            self._static("index.html")
+        elif path.startswith("/static/"):
+            self._static(path[len("/static/") :])
+        elif path == "/api/info":
+            try:
+                self._json(HTTPStatus.OK, self.server.info())
+            except RequestError as exc:
+                self._error(exc.status, str(exc))
+        elif path == "/events":
+            self._events()
+        else:
+            self._error(HTTPStatus.NOT_FOUND, f"no such page: {path[:100]}")
+
+    def _static(self, name: str) -> None:
+        # Only the files that ship in the package: no path from the request reaches the file system.
+        files = {p.name: p for p in STATIC_DIR.iterdir() if p.is_file()}
+        found = files.get(name)
+        if found is None or found.suffix not in CONTENT_TYPES:
+            self._error(HTTPStatus.NOT_FOUND, f"no such file: {name[:100]}")
+            return
+        self._send(HTTPStatus.OK, found.read_bytes(), CONTENT_TYPES[found.suffix])
+
+    def _events(self) -> None:
+        """One `data:` line of JSON per snapshot; a comment line when nothing changed for a second, so
+        that a dead connection is noticed on both sides."""
+        broadcaster = self.server.broadcaster
+        self.send_response(HTTPStatus.OK)
+        self.send_header("Content-Type", "text/event-stream")
+        for name, value in SECURITY_HEADERS.items():
+            self.send_header(name, value)
+        self.end_headers()
+        broadcaster.listen(+1)
+        try:
+            self.wfile.write(b"retry: 1000\n\n")
+            version = -1
+            while not self.server.stop.is_set():
+                got = broadcaster.wait_next(version, 1.0)
+                if got is None:
+                    self.wfile.write(b": idle\n\n")
+                else:
+                    version, data = got
+                    self.wfile.write(b"data: " + data + b"\n\n")
+                self.wfile.flush()
+        except (BrokenPipeError, ConnectionResetError, TimeoutError):
+            pass  # the page went away (or reloaded)
+        finally:
+            broadcaster.listen(-1)
+            self.close_connection = True
+
+    def do_POST(self) -> None:
+        routes: dict[str, Callable[[bytes], dict[str, Any]]] = {
+            "/api/mission": self.server.post_mission,
+            "/api/run": self.server.post_run,
+            "/api/estop": self.server.post_estop,
+        }
+        action = routes.get(self.path)
+        if action is None:
+            self._error(HTTPStatus.NOT_FOUND, f"no such action: {self.path[:100]}")
+            return
+        problem = self._refuse_post()
+        if problem is not None:
+            self._drain()
+            self._error(*problem)
+            return
+        length = int(self.headers.get("Content-Length", "0"))
+        try:
+            result = action(self.rfile.read(length))
+        except RequestError as exc:
+            self._error(exc.status, str(exc))
+            return
+        self._json(HTTPStatus.OK, result)
+
+    def _drain(self) -> None:
+        """Read (and drop) a refused body of reasonable size: closing a socket with unread data resets
+        the connection, and the client would see a reset instead of our error."""
+        length = self.headers.get("Content-Length") or ""
+        if length.isdigit() and int(length) <= DRAIN_LIMIT_BYTES:
+            self.rfile.read(int(length))
+
+    def _refuse_post(self) -> tuple[int, str] | None:
+        """Why this POST is refused before its body is read, or None."""
+        if not self._host_ok():
+            return HTTPStatus.FORBIDDEN, "this dashboard answers only to its loopback address"
+        origin = self.headers.get("Origin")
+        if origin is not None and origin != f"http://{self.headers.get('Host')}":
+            return HTTPStatus.FORBIDDEN, f"requests from {origin[:100]} may not control this swarm"
+        content_type = (self.headers.get("Content-Type") or "").split(";", 1)[0].strip().lower()
+        if content_type != "application/json":
+            return HTTPStatus.UNSUPPORTED_MEDIA_TYPE, "send the request as Content-Type: application/json"
+        length_text = self.headers.get("Content-Length")
+        if length_text is None or not length_text.isdigit():
+            return HTTPStatus.LENGTH_REQUIRED, "the request needs a Content-Length"
+        if int(length_text) > actions.MAX_BODY_BYTES:
+            return (
+                HTTPStatus.REQUEST_ENTITY_TOO_LARGE,
+                f"request body of {length_text} bytes exceeds {actions.MAX_BODY_BYTES}",
+            )
+        return None

@@ -6,12 +6,16 @@
     swarm peer --id N --swarm NAME              one robot's program (on a Jetson, or in a launch)
     swarm world SCENARIO --swarm NAME           the virtual floor: robots driven by their wheel commands
     swarm router [--listen EP]                  a Zenoh router for sites bigger than a peer mesh
+    swarm camera --source S --calib F           the overhead camera: robots and obstacles to poses on Zenoh
+    swarm calibrate intrinsics|floor|colors     camera calibration from chessboard views, floor markers, tags
+    swarm detect IMAGE... --calib F --json      offline detection, with an overlay
     swarm dashboard [--port 8080]               the operator's web page: live map, health, missions, estop
     swarm record OUT.mcap [--swarm NAME]        record every swarm sample on Zenoh
     swarm replay IN.mcap [--speed X] [--loop]   publish a recording on Zenoh, timed as recorded
     swarm report IN.mcap [--out DIR]            metrics.json and report.png of any recording
     swarm bench sim [--robots 3 10 30 100]      simulator speed and real-time factor
     swarm bench latency | scale [OPTIONS]       pose-to-state latency; peers per core, mesh and router
+    swarm bench vision [--json]                 camera-node speed and accuracy on rendered frames
     swarm scenarios                             list the bundled scenarios
 
 Errors in scenario files print one line naming the file, the key and the fix, and exit with code 2.
@@ -91,7 +95,12 @@ def _cmd_launch(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     out = Path(args.out) if args.out else Path("runs") / f"{scenario.name}_live"
     options = LaunchOptions(
-        swarm=args.swarm, port=args.port, out_dir=out, duration_s=args.duration, report=not args.no_report
+        swarm=args.swarm,
+        port=args.port,
+        out_dir=out,
+        duration_s=args.duration,
+        report=not args.no_report,
+        dashboard_port=args.dashboard,
     )
     metrics = launch(scenario, str(resolve(args.scenario)), options)
     if metrics:
@@ -195,13 +204,29 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser("demo", help="a live 3-peer swarm on the paper's obstacle case, with a summary")
     demo.add_argument("--out", help="run folder (default runs/demo)")
-    demo.add_argument("--port", type=int, default=7447, help="first of the loopback ports it uses (N + 2)")
+    demo.add_argument("--port", type=int, default=7447, help="first of the loopback ports it uses (N + 3)")
+    demo.add_argument(
+        "--dashboard",
+        type=int,
+        nargs="?",
+        const=8080,
+        metavar="PORT",
+        help="also serve the dashboard (default port 8080); the run then lasts until Ctrl-C",
+    )
     demo.set_defaults(func=_cmd_demo)
 
     launch = sub.add_parser("launch", help="run a scenario live: the world and one peer process per robot")
     launch.add_argument("scenario", help="a scenario file or the name of a bundled one")
     launch.add_argument("--swarm", default="demo", help="swarm name (the key prefix swarm/NAME)")
-    launch.add_argument("--port", type=int, default=7447, help="first of the loopback ports it uses (N + 2)")
+    launch.add_argument("--port", type=int, default=7447, help="first of the loopback ports it uses (N + 3)")
+    launch.add_argument(
+        "--dashboard",
+        type=int,
+        nargs="?",
+        const=8080,
+        metavar="PORT",
+        help="also serve the dashboard (default port 8080); the run then lasts until Ctrl-C",
+    )
     launch.add_argument("--out", help="run folder (default runs/NAME_live)")
     launch.add_argument("--duration", type=float, help="longest run, s (default: the scenario's)")
     launch.add_argument("--no-report", action="store_true", help="record only")
@@ -242,9 +267,14 @@ def build_parser() -> argparse.ArgumentParser:
     for name, text in (
         ("latency", "pose put to state put through a real peer, against the raw Zenoh round trip"),
         ("scale", "CPU per peer, delivery and overruns for swarms in a mesh and behind a router"),
+        ("vision", "camera-node detection speed and accuracy on rendered frames, against a baseline"),
     ):
         live = bench_sub.add_parser(name, help=text, add_help=False)
         live.set_defaults(func=_cmd_bench_live)
+
+    from camera_node.cli import register as register_camera
+
+    register_camera(sub)
 
     from tools.dashboard import add_args as add_dashboard_args
     from tools.dashboard import run as run_dashboard

@@ -13,6 +13,7 @@ or on Ctrl-C; the children (`tools.procs.Children`) get SIGTERM, then SIGKILL if
 from __future__ import annotations
 
 import logging
+import math
 import signal
 import subprocess
 import sys
@@ -56,11 +57,28 @@ class LaunchOptions:
     settle_s: float = SETTLE_S
     progress: bool = True
     report: bool = True
+    dashboard_port: int | None = None  # also serve `swarm dashboard`; the run then lasts until Ctrl-C
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
 
 
 def launch(scenario: Scenario, scenario_path: str, options: LaunchOptions) -> dict:
-    """Run the scenario live and return the metrics computed from its recording."""
-    from tools.recording import Recorder, SampleTap, recording_metadata
+    """Run the scenario live and return the metrics computed from its recording.
+
+    SIGTERM ends the run like Ctrl-C (the children run in sessions of their own, so nothing else would
+    stop them), and Ctrl-C works even where the launcher was started with SIGINT ignored (`cmd &`)."""
+    previous = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        return _launch(scenario, scenario_path, options)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _launch(scenario: Scenario, scenario_path: str, options: LaunchOptions) -> dict:
+    from tools.recording import Recorder, RecordingError, SampleTap, recording_metadata
     from tools.run_output import write_report_from_recording
 
     out = options.out_dir
@@ -132,12 +150,35 @@ def launch(scenario: Scenario, scenario_path: str, options: LaunchOptions) -> di
                     local_endpoint(options.port + 2 + i),
                 ],
             )
+        if options.dashboard_port is not None:
+            children.spawn(
+                "dashboard",
+                [
+                    "dashboard",
+                    "--port",
+                    str(options.dashboard_port),
+                    "--swarm",
+                    options.swarm,
+                    "--scenario",
+                    scenario_path,
+                    "--connect",
+                    seed,
+                    "--listen",
+                    local_endpoint(options.port + 2 + len(ids)),
+                ],
+            )
         _wait_alive(watch, lock, set(ids), children.procs)
         start = time.time()
         mission = replace(scenario.mission, seq=1, start_time_s=start)
         mission_msg.append(MissionMsg.of(mission, start))
         session.put(keys.mission, mission_msg[0].encode())
         print(f"{len(ids)} peers and the world are up; mission published (logs in {out}/)", flush=True)
+        if options.dashboard_port is not None:
+            print(
+                f"dashboard: http://127.0.0.1:{options.dashboard_port}/  (the run lasts until Ctrl-C)",
+                flush=True,
+            )
+            duration = math.inf
         _watch_run(watch, lock, ids, mission.goal, duration, options, children.procs)
     except KeyboardInterrupt:
         stopped_by_user = True
@@ -152,8 +193,14 @@ def launch(scenario: Scenario, scenario_path: str, options: LaunchOptions) -> di
     bad = {name: code for name, code in codes.items() if code not in (0, -signal.SIGTERM)}
     if bad:
         log.warning("children exited badly: %s (see the logs in %s)", bad, out)
-    if stopped_by_user or not options.report:
+    if not options.report:
         return {}
+    if stopped_by_user:  # the run so far, if it got as far as a control step
+        try:
+            return write_report_from_recording(recording, out)
+        except RecordingError as exc:
+            print(f"no report: {exc}", flush=True)
+            return {}
     return write_report_from_recording(recording, out)
 
 
@@ -191,7 +238,7 @@ def _watch_run(
             states = dict(watch.states)
             alive = len(watch.live & set(ids))
         leader = next((s for s in states.values() if s.role == "leader"), None)
-        if leader is not None and leader.mode == "arrived":
+        if leader is not None and leader.mode == "arrived" and options.dashboard_port is None:
             watch.arrived_since = watch.arrived_since or time.monotonic()
             if time.monotonic() - watch.arrived_since >= options.settle_s:
                 break
@@ -222,7 +269,8 @@ def _progress(
     goal: tuple[float, float] | None,
     leader: StateMsg | None,
 ) -> str:
-    parts = [f"  t {elapsed:5.1f}/{duration:.0f} s", f"{alive}/{count} robots alive"]
+    clock = f"{elapsed:5.1f}/{duration:.0f} s" if math.isfinite(duration) else f"{elapsed:5.1f} s"
+    parts = [f"  t {clock}", f"{alive}/{count} robots alive"]
     if leader is not None:
         parts.append(f"leader {leader.id} {leader.mode}")
         if goal is not None:

@@ -1,0 +1,200 @@
+"""`swarm camera`: frames in, poses out.
+
+Each new frame is detected once and published as one PoseMsg per robot found (``robot/<id>/pose``, with
+the frame's capture time and number) and one FrameMsg with every robot of that frame (what the peers
+read their neighbours from).  Obstacles are detected and published once a second, and the node's health
+(CameraMsg: fps, processing time, detections, dropped frames, errors) once a second and whenever the
+status changes.  A frame is published once or never: when the source fails the node publishes no poses
+(the source retries with back-off and the health says "retrying"), so a peer's pose-age watchdog sees
+the camera go quiet instead of a frozen pose.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from camera_node.calib import Calibration, load_calibration
+from camera_node.detect import Detection, Detector, make_detector
+from camera_node.sources import Frame, FrameSource, open_source
+from shared.control.limit_cycle import Obstacle
+from shared.protocol import CameraMsg, FrameMsg, Keys, ObstaclesMsg, PoseMsg
+
+log = logging.getLogger(__name__)
+
+WAITING_AFTER_S = 1.0  # no frame for this long (and no failure): status "waiting"
+
+
+@dataclass(frozen=True, slots=True)
+class NodeOptions:
+    swarm: str = "demo"
+    obstacles: bool = True
+    safety_radius_m: float | None = None  # None: the calibration's obstacles.safety_radius_m
+    robot_radius_m: float | None = None  # None: the calibration's robots.body_radius_m
+    health_period_s: float = 1.0
+    obstacle_period_s: float = 1.0
+
+
+class CameraNode:
+    """The publisher loop around a source and a detector (one thread: the caller's)."""
+
+    def __init__(
+        self,
+        session: object,
+        source: FrameSource,
+        detector: Detector,
+        calib: Calibration,
+        options: NodeOptions | None = None,
+    ) -> None:
+        self.session, self.source, self.detector, self.calib = session, source, detector, calib
+        self.options = options or NodeOptions()
+        self.keys = Keys(self.options.swarm)
+        self._pose_pubs: dict[int, object] = {}
+        self._frame_pub = session.declare_publisher(self.keys.frame)  # type: ignore[attr-defined]
+        self._recent: deque[tuple[float, float]] = deque()  # (monotonic time, processing s) of last 1 s
+        self.last_frame = 0
+        self.last_robots = 0
+        self.last_obstacles = 0
+        self.bad_frames = 0
+        self.status = "waiting"
+        self.detail = ""
+        self._last_frame_at = time.monotonic()
+        self._next_obstacles = 0.0
+        self._next_health = 0.0
+
+    def process(self, frame: Frame) -> Detection | None:
+        """Detect one frame and publish what it shows; None for a corrupt frame (nothing published)."""
+        if frame.number <= self.last_frame:
+            return None  # never republish an old frame
+        image = frame.image
+        w, h = self.calib.camera.resolution
+        if not isinstance(image, np.ndarray) or image.ndim != 3 or image.shape[:2] != (h, w):
+            self.bad_frames += 1
+            shape = "x".join(map(str, image.shape[1::-1])) if isinstance(image, np.ndarray) else "nothing"
+            self.detail = f"frame {frame.number}: {shape}, calibrated for {w}x{h}"
+            return None
+        now = time.monotonic()
+        want_obstacles = self.options.obstacles and now >= self._next_obstacles
+        started = time.perf_counter()
+        found = self.detector.detect(image, obstacles=want_obstacles)
+        elapsed = time.perf_counter() - started
+        self.last_frame, self._last_frame_at = frame.number, now
+        self._recent.append((now, elapsed))
+        poses = [PoseMsg(rid, frame.t, frame.number, x, y, th) for rid, x, y, th in found.robots]
+        for msg in poses:
+            pub = self._pose_pubs.get(msg.id)
+            if pub is None:
+                pub = self._pose_pubs[msg.id] = self.session.declare_publisher(self.keys.pose(msg.id))  # type: ignore[attr-defined]
+            pub.put(msg.encode())  # type: ignore[attr-defined]
+        if poses:
+            self._frame_pub.put(FrameMsg.of(self.source.name, frame.t, frame.number, poses).encode())  # type: ignore[attr-defined]
+        self.last_robots = len(poses)
+        if want_obstacles:
+            self._next_obstacles = now + self.options.obstacle_period_s
+            self.last_obstacles = len(found.obstacles)
+            self._publish_obstacles(found, frame.t)
+        return found
+
+    def _publish_obstacles(self, found: Detection, t: float) -> None:
+        o = self.options
+        safety = self.calib.obstacles.safety_radius_m if o.safety_radius_m is None else o.safety_radius_m
+        robot = self.calib.robots.body_radius_m if o.robot_radius_m is None else o.robot_radius_m
+        obstacles = tuple(Obstacle(x, y, r, safety, robot) for x, y, r in found.obstacles)
+        self.session.put(self.keys.obstacles, ObstaclesMsg.of(t, obstacles).encode())  # type: ignore[attr-defined]
+
+    def health(self) -> CameraMsg:
+        now = time.monotonic()
+        while self._recent and self._recent[0][0] < now - 1.0:
+            self._recent.popleft()
+        proc = np.array([p for _, p in self._recent]) * 1000.0
+        return CameraMsg(
+            t=time.time(),
+            source=self.source.name[:100],
+            status=self.status,
+            frame=self.last_frame,
+            fps=float(len(self._recent)),
+            proc_ms=float(np.median(proc)) if len(proc) else 0.0,
+            proc_p95_ms=float(np.percentile(proc, 95)) if len(proc) else 0.0,
+            robots=self.last_robots,
+            obstacles=self.last_obstacles,
+            dropped=self.source.dropped,
+            errors=self.source.errors + self.bad_frames,
+            detail=self.detail[:200],
+        )
+
+    def _update_status(self) -> bool:
+        """Status from the source's state; True when it changed.  The detail keeps the last problem."""
+        failure = self.source.failure
+        if failure:
+            status, self.detail = "retrying", failure
+        elif time.monotonic() - self._last_frame_at > WAITING_AFTER_S:
+            status = "waiting"
+        else:
+            status = "ok"
+        changed = status != self.status
+        self.status = status
+        return changed
+
+    def run(self, stop: threading.Event) -> None:
+        """Until `stop` is set or a replay ends.  Reads time out every 0.1 s, so a signal ends the loop
+        well within 0.5 s."""
+        while not stop.is_set():
+            frame = self.source.read(timeout_s=0.1)
+            if frame is not None:
+                self.process(frame)
+            changed = self._update_status()
+            now = time.monotonic()
+            if changed or now >= self._next_health:
+                self._next_health = now + self.options.health_period_s
+                self.session.put(self.keys.camera, self.health().encode())  # type: ignore[attr-defined]
+            if frame is None and self.source.finished:
+                log.info("%s: end of the recording", self.source.name)
+                return
+
+
+def run_camera(args: argparse.Namespace) -> int:
+    """`swarm camera --source SPEC --calib FILE --detector tags|markers`: until a signal or the end of
+    a replay."""
+    from peers.net import net_options, open_session, stop_on_signals
+
+    calib = load_calibration(args.calib)
+    detector = make_detector(args.detector, calib)
+    stop = stop_on_signals()
+    session = open_session(net_options(args))
+    source: FrameSource | None = None
+    try:
+        source = open_source(
+            args.source,
+            calib,
+            fps=args.fps,
+            loop=args.loop,
+            session=session,
+            swarm=args.swarm,
+            exposure=args.exposure,
+            wb_kelvin=args.wb_kelvin,
+        )
+        node = CameraNode(
+            session,
+            source,
+            detector,
+            calib,
+            NodeOptions(
+                swarm=args.swarm,
+                obstacles=args.obstacles == "publish",
+                safety_radius_m=args.safety_radius,
+                robot_radius_m=args.robot_radius,
+            ),
+        )
+        log.info("camera %s -> swarm %s (%s)", source.name, args.swarm, args.detector)
+        node.run(stop)
+    finally:
+        if source is not None:
+            source.close()
+        session.close()  # type: ignore[attr-defined]
+    return 0

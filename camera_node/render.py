@@ -1,0 +1,350 @@
+"""The synthetic overhead camera: what the calibrated camera would see of the virtual world's truth.
+
+The scene is drawn in an ideal pinhole image (the calibration's intrinsics on a canvas large enough for
+the whole distorted view), with sub-pixel anti-aliased polygons projected through the camera pose, each
+at its own height: robot bodies (a cylinder: hull of bottom and top discs), tags or markers on top,
+obstacles.  Then the lens distortion is applied with a precomputed remap, and the sensor effects: uneven
+light or colour casts, defocus and motion blur, noise, and JPEG.  The ground truth is the input, so
+detection accuracy is measurable.  Everything per-camera (maps, light fields, the floor with its
+obstacles) is computed once, which keeps a frame at 1280x720 near 10 ms.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from camera_node.calib import MARKER_DICTIONARIES, Calibration
+from shared.control.limit_cycle import Obstacle
+from shared.geometry import Pose
+
+LIGHTS = ("good", "dim", "gradient", "wb_warm", "wb_cool", "tungsten")
+FLOOR_BGR = (172, 174, 170)
+BODY_SIDE_BGR = (150, 150, 155)
+BODY_TOP_BGR = (226, 228, 228)
+OBSTACLE_BGR = (28, 26, 30)
+SHIFT = 4  # fixed-point bits for sub-pixel polygon vertices
+_ONE = 1 << SHIFT
+_NOISE_PAD = 64
+
+Row = tuple[int, float, float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class RenderOptions:
+    """Sensor and light effects.  `light`: good (slight vignetting), dim (45 %), gradient (50-115 %
+    across the image), wb_warm / wb_cool (red and blue gains +-`wb_shift`), tungsten (uncorrected
+    incandescent light: strong orange cast)."""
+
+    light: str = "good"
+    wb_shift: float = 0.3
+    noise_sigma: float = 2.0
+    blur_sigma_px: float = 0.6
+    motion_blur_px: float = 0.0
+    jpeg_quality: int | None = 90
+    target: str = "tags"  # or "markers"
+
+    def __post_init__(self) -> None:
+        if self.light not in LIGHTS:
+            raise ValueError(f"light {self.light!r} is not one of {', '.join(LIGHTS)}")
+        if self.target not in ("tags", "markers"):
+            raise ValueError("target must be tags or markers")
+
+
+def rows_of(truth: Mapping[int, Pose] | Iterable[Row]) -> list[Row]:
+    """Truth as rows (id, x, y, theta), from a dict of Poses or from rows."""
+    if isinstance(truth, Mapping):
+        return [(int(rid), p.x, p.y, p.theta) for rid, p in truth.items()]
+    return [(int(r[0]), float(r[1]), float(r[2]), float(r[3])) for r in truth]
+
+
+def hue_bgr(hue: float, value: int = 235) -> tuple[int, int, int]:
+    """The fully saturated BGR colour of an OpenCV hue."""
+    hsv = np.array([[[round(hue) % 180, 255, value]]], np.uint8)
+    b, g, r = cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR)[0, 0]
+    return int(b), int(g), int(r)
+
+
+class Renderer:
+    """Draws frames of one camera.  Build it once per camera (it precomputes the distortion maps)."""
+
+    def __init__(self, calib: Calibration, options: RenderOptions | None = None) -> None:
+        calib.require_pose()
+        self.calib = calib
+        self.options = options or RenderOptions()
+        cam = calib.camera
+        self.width, self.height = cam.resolution
+        self._rot = cam.rotation
+        self._tvec = np.asarray(cam.tvec, np.float64).reshape(3)
+        # Where every output pixel comes from in the ideal pinhole image: its undistorted position.
+        grid = np.stack(np.meshgrid(np.arange(self.width), np.arange(self.height)), -1).reshape(-1, 2)
+        norm = cam.undistort(grid.astype(np.float64))
+        fx, fy, cx, cy = cam.matrix[0, 0], cam.matrix[1, 1], cam.matrix[0, 2], cam.matrix[1, 2]
+        ideal = np.column_stack([norm[:, 0] * fx + cx, norm[:, 1] * fy + cy])
+        lo = np.floor(ideal.min(axis=0)) - 2
+        hi = np.ceil(ideal.max(axis=0)) + 2
+        self._offset = -lo  # ideal canvas pixel = ideal pixel + offset
+        self._canvas_size = (int(hi[0] - lo[0]), int(hi[1] - lo[1]))
+        self._k = np.array([[fx, 0, cx + self._offset[0]], [0, fy, cy + self._offset[1]], [0, 0, 1.0]])
+        maps = (ideal + self._offset).astype(np.float32).reshape(self.height, self.width, 2)
+        self._map1, self._map2 = cv2.convertMaps(maps, None, cv2.CV_16SC2)
+        self._tag_bgr = {h.name: hue_bgr(h.centre) for h in calib.tags.hues}
+        self._gain: dict[str, np.ndarray] = {}
+        self._floor_cache: tuple[tuple[Obstacle, ...], np.ndarray] | None = None
+        self._markers: dict[int, np.ndarray] = {}
+        self._noise: np.ndarray | None = None
+        self._marker_dict = cv2.aruco.getPredefinedDictionary(MARKER_DICTIONARIES[calib.markers.dictionary])
+
+    # -- geometry ------------------------------------------------------------------------------------
+
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """Floor points (N, 3) -> ideal canvas pixels (N, 2) (pinhole, no distortion)."""
+        cam = points @ self._rot.T + self._tvec
+        uv = cam @ self._k.T
+        return uv[:, :2] / uv[:, 2:3]
+
+    def _disc(self, x: float, y: float, z: float, radius: float) -> np.ndarray:
+        r_px = radius * self._k[0, 0] / 2.0
+        n = int(min(max(2 * math.pi * r_px / 2.5, 24), 128))
+        a = np.linspace(0.0, 2 * math.pi, n, endpoint=False)
+        pts = np.column_stack([x + radius * np.cos(a), y + radius * np.sin(a), np.full(n, z)])
+        return self.project(pts)
+
+    @staticmethod
+    def _fill(img: np.ndarray, poly: np.ndarray, bgr: tuple[int, int, int]) -> None:
+        pts = np.round(poly * _ONE).astype(np.int32)
+        cv2.fillPoly(img, [pts], bgr, lineType=cv2.LINE_AA, shift=SHIFT)
+
+    # -- scene -----------------------------------------------------------------------------------------
+
+    def _floor(self, obstacles: tuple[Obstacle, ...]) -> np.ndarray:
+        """The floor with its obstacles (cached: obstacles rarely change)."""
+        if self._floor_cache is not None and self._floor_cache[0] == obstacles:
+            return self._floor_cache[1]
+        w, h = self._canvas_size
+        img = np.empty((h, w, 3), np.uint8)
+        img[:] = FLOOR_BGR
+        # a faint fixed floor texture, so that the floor is not a perfectly flat colour
+        texture = np.random.default_rng(7).normal(0.0, 3.0, (h // 8 + 1, w // 8 + 1)).astype(np.float32)
+        texture = cv2.resize(texture, (w, h), interpolation=cv2.INTER_LINEAR)
+        img = cv2.add(img, cv2.merge([texture] * 3), dtype=cv2.CV_8U)
+        z = self.calib.obstacles.height_m
+        for ob in obstacles:
+            self._fill(img, self._disc(ob.x, ob.y, z, ob.radius_m), OBSTACLE_BGR)
+        self._floor_cache = (obstacles, img)
+        return img
+
+    def _draw_robot(self, img: np.ndarray, rid: int, x: float, y: float, theta: float) -> None:
+        cal = self.calib
+        r, top = cal.robots.body_radius_m, cal.robots.height_m
+        hull = cv2.convexHull(
+            np.vstack([self._disc(x, y, 0.0, r), self._disc(x, y, top, r)]).astype(np.float32)
+        ).reshape(-1, 2)
+        self._fill(img, hull, BODY_SIDE_BGR)
+        self._fill(img, self._disc(x, y, top, r), BODY_TOP_BGR)
+        c, s = math.cos(theta), math.sin(theta)
+        if self.options.target == "tags":
+            tags = cal.tags
+            pair = tags.ids.get(rid)
+            if pair is None:
+                return
+            half = tags.spacing_m / 2
+            for sign, name in ((1.0, pair[0]), (-1.0, pair[1])):
+                disc = self._disc(
+                    x + sign * half * c, y + sign * half * s, tags.height_m, tags.diameter_m / 2
+                )
+                self._fill(img, disc, self._tag_bgr[name])
+        else:
+            m = cal.markers
+            self._draw_marker(img, rid, x, y, m.height_m, theta, m.size_m)
+
+    def _marker_texture(self, marker_id: int) -> np.ndarray:
+        if marker_id not in self._markers:
+            cells = self._marker_dict.markerSize + 2
+            side = cells * 12
+            tex = cv2.aruco.generateImageMarker(self._marker_dict, marker_id, side, borderBits=1)
+            self._markers[marker_id] = cv2.cvtColor(tex, cv2.COLOR_GRAY2BGR)
+        return self._markers[marker_id]
+
+    def _draw_marker(
+        self, img: np.ndarray, marker_id: int, x: float, y: float, z: float, theta: float, size: float
+    ) -> None:
+        """A marker lying face up, its top edge (corners 0 -> 1) towards `theta`."""
+        if not 0 <= marker_id < self._marker_dict.bytesList.shape[0]:
+            return
+        f = np.array([math.cos(theta), math.sin(theta)]) * size / 2
+        left = np.array([-math.sin(theta), math.cos(theta)]) * size / 2
+        c = np.array([x, y])
+        corners = np.array([c + f + left, c + f - left, c - f - left, c - f + left])
+        self.warp_plane(img, self._marker_texture(marker_id), np.column_stack([corners, np.full(4, z)]))
+
+    def warp_plane(self, img: np.ndarray, texture: np.ndarray, corners_xyz: np.ndarray) -> None:
+        """Paint a planar texture whose corners (TL, TR, BR, BL) sit at `corners_xyz` (floor frame)."""
+        dst = self.project(corners_xyz)
+        self.warp_to_pixels(img, texture, dst)
+
+    @staticmethod
+    def warp_to_pixels(img: np.ndarray, texture: np.ndarray, dst: np.ndarray) -> None:
+        th, tw = texture.shape[:2]
+        x0, y0 = np.floor(dst.min(axis=0)).astype(int) - 1
+        x1, y1 = np.ceil(dst.max(axis=0)).astype(int) + 2
+        x0, y0 = max(x0, 0), max(y0, 0)
+        x1, y1 = min(x1, img.shape[1]), min(y1, img.shape[0])
+        if x1 <= x0 or y1 <= y0:
+            return
+        src = np.array([[0, 0], [tw, 0], [tw, th], [0, th]], np.float32)
+        homography = cv2.getPerspectiveTransform(src, (dst - [x0, y0]).astype(np.float32))
+        roi = img[y0:y1, x0:x1]
+        cv2.warpPerspective(
+            texture,
+            homography,
+            (x1 - x0, y1 - y0),
+            dst=roi,
+            flags=cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_TRANSPARENT,
+        )
+
+    # -- sensor ----------------------------------------------------------------------------------------
+
+    def _light_gain(self, light: str) -> np.ndarray:
+        """Per-pixel, per-channel gain x128 (uint8) of a light setting, with the lens's vignetting."""
+        if light not in self._gain:
+            w, h = self.width, self.height
+            yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+            r2 = ((xx - w / 2) ** 2 + (yy - h / 2) ** 2) / ((w / 2) ** 2 + (h / 2) ** 2)
+            field = 1.0 - 0.12 * r2
+            s = self.options.wb_shift
+            channel = {
+                "good": (1.0, 1.0, 1.0),
+                "dim": (0.45, 0.45, 0.45),
+                "gradient": (1.0, 1.0, 1.0),
+                "wb_warm": (1.0 - s, 1.0, 1.0 + s),
+                "wb_cool": (1.0 + s, 1.0, 1.0 - s),
+                "tungsten": (0.55, 0.85, 1.25),
+            }[light]
+            if light == "gradient":
+                field = field * (0.5 + 0.65 * xx / w)
+            gain = np.stack([field * g for g in channel], -1)
+            self._gain[light] = np.clip(gain * 128.0, 0, 255).astype(np.uint8)
+        return self._gain[light]
+
+    def _noise_bank(self) -> np.ndarray:
+        if self._noise is None:
+            shape = (self.height + _NOISE_PAD, self.width + _NOISE_PAD, 3)
+            bank = np.random.default_rng(11).normal(128.0, self.options.noise_sigma, shape)
+            self._noise = np.clip(bank, 0, 255).astype(np.uint8)
+        return self._noise
+
+    def finish(self, ideal: np.ndarray, rng: np.random.Generator, light: str | None = None) -> np.ndarray:
+        """Ideal canvas -> camera frame: distortion, light, blur, noise, JPEG."""
+        opt = self.options
+        frame = cv2.remap(ideal, self._map1, self._map2, cv2.INTER_LINEAR)
+        frame = cv2.multiply(frame, self._light_gain(light or opt.light), scale=1.0 / 128.0)
+        if opt.motion_blur_px > 0:
+            n = max(round(opt.motion_blur_px), 1)
+            kernel = np.zeros((n, n), np.float32)
+            kernel[n // 2, :] = 1.0 / n
+            frame = cv2.filter2D(frame, -1, kernel)
+        if opt.blur_sigma_px > 0:
+            frame = cv2.GaussianBlur(frame, (0, 0), opt.blur_sigma_px)
+        if opt.noise_sigma > 0:
+            # A random window of a fixed noise bank: drawing fresh Gaussian noise costs 13 ms a frame.
+            dx, dy = rng.integers(0, _NOISE_PAD, 2)
+            noise = self._noise_bank()[dy : dy + self.height, dx : dx + self.width]
+            frame = cv2.addWeighted(frame, 1.0, noise, 1.0, -128.0)
+        if opt.jpeg_quality is not None:
+            _, data = cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, opt.jpeg_quality])
+            frame = cv2.imdecode(data, cv2.IMREAD_COLOR)
+        return frame
+
+    def render(
+        self,
+        truth: Mapping[int, Pose] | Iterable[Row],
+        obstacles: Sequence[Obstacle] = (),
+        rng: np.random.Generator | None = None,
+        *,
+        light: str | None = None,
+        floor_markers: Sequence[tuple[int, float, float]] = (),
+        floor_marker_size_m: float = 0.1,
+    ) -> np.ndarray:
+        """One BGR frame of robots (`truth`: {id: Pose} or rows (id, x, y, theta)) and obstacles.
+        `floor_markers` (id, x, y) are markers of the calibration's dictionary lying on the floor, top
+        edge towards +y (for floor calibration)."""
+        rng = rng if rng is not None else np.random.default_rng()
+        ideal = self._floor(tuple(obstacles)).copy()
+        for marker_id, mx, my in floor_markers:
+            self._draw_marker(ideal, marker_id, mx, my, 0.0, math.pi / 2, floor_marker_size_m)
+        for rid, x, y, theta in rows_of(truth):
+            self._draw_robot(ideal, rid, x, y, theta)
+        return self.finish(ideal, rng, light)
+
+    def render_board(
+        self,
+        rvec: np.ndarray,
+        tvec: np.ndarray,
+        pattern: tuple[int, int],
+        square_m: float,
+        rng: np.random.Generator,
+    ) -> np.ndarray:
+        """A chessboard (`pattern` inner corners) held in front of the camera at board->camera pose
+        (rvec, tvec); the board's origin is its first inner corner."""
+        cols, rows = pattern[0] + 1, pattern[1] + 1
+        px = 24
+        border = px
+        board = np.full((rows * px + 2 * border, cols * px + 2 * border), 255, np.uint8)
+        for i in range(rows):
+            for j in range(cols):
+                if (i + j) % 2 == 0:
+                    board[
+                        border + i * px : border + (i + 1) * px, border + j * px : border + (j + 1) * px
+                    ] = 0
+        texture = cv2.cvtColor(board, cv2.COLOR_GRAY2BGR)
+        # texture pixel (u, v) <-> board point ((u - border - px) / px * square, same for v)
+        extent = np.array(
+            [[0, 0], [board.shape[1], 0], [board.shape[1], board.shape[0]], [0, board.shape[0]]]
+        )
+        pts = (extent - border - px) / px * square_m
+        rot = cv2.Rodrigues(np.asarray(rvec, np.float64))[0]
+        cam = np.column_stack([pts, np.zeros(4)]) @ rot.T + np.asarray(tvec, np.float64).reshape(3)
+        uv = cam @ self._k.T
+        w, h = self._canvas_size
+        ideal = np.empty((h, w, 3), np.uint8)
+        ideal[:] = (90, 95, 92)
+        self.warp_to_pixels(ideal, texture, uv[:, :2] / uv[:, 2:3])
+        return self.finish(ideal, rng)
+
+
+def random_scene(
+    rng: np.random.Generator,
+    count: int,
+    bounds: tuple[float, float, float, float],
+    ids: Sequence[int],
+    *,
+    body_radius_m: float = 0.1,
+    obstacles: Sequence[Obstacle] = (),
+    gap_m: float = 0.01,
+) -> list[Row]:
+    """`count` robots (ids taken in order) at random non-overlapping poses inside `bounds`, clear of the
+    obstacles: ground truth for accuracy tests and benchmarks."""
+    xmin, ymin, xmax, ymax = bounds
+    lo = np.array([xmin + body_radius_m, ymin + body_radius_m])
+    hi = np.array([xmax - body_radius_m, ymax - body_radius_m])
+    placed: list[np.ndarray] = []
+    for _ in range(200 * count):
+        if len(placed) == count:
+            break
+        p = rng.uniform(lo, hi)
+        if all(np.hypot(*(p - q)) > 2 * body_radius_m + gap_m for q in placed) and all(
+            math.hypot(p[0] - o.x, p[1] - o.y) > o.radius_m + body_radius_m + gap_m for o in obstacles
+        ):
+            placed.append(p)
+    if len(placed) < count:
+        raise ValueError(f"cannot place {count} robots of radius {body_radius_m} m in {bounds}")
+    return [
+        (int(ids[i]), float(p[0]), float(p[1]), float(rng.uniform(-math.pi, math.pi)))
+        for i, p in enumerate(placed)
+    ]

@@ -1,0 +1,185 @@
+"""`swarm bench vision [--quick] [--json]`: per-frame cost and accuracy of the camera node's detectors on
+rendered frames with ground truth (docs/CAMERA.md).
+
+For 3, 10 and 30 robots at 640x480, 1280x720 and 1920x1080 it times, on one core and on the same frames,
+the colour-tag detector, the marker detector and a baseline (cvtColor, one inRange per hue, connected
+components: the paper's pipeline without mapping or pairing).  The per-frame figures leave out obstacle
+detection, which the node runs once a second.  Accuracy is measured on the 30-robot frames, and tag and
+marker detection under the issue's light conditions at 1280x720.  Each target prints as met or MISSED.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import math
+import time
+
+import cv2
+import numpy as np
+
+from camera_node.calib import virtual_camera
+from camera_node.detect import BaselineDetector, make_detector
+from camera_node.render import Renderer, RenderOptions, random_scene
+from shared.control.limit_cycle import Obstacle
+
+BOUNDS = (0.0, 0.0, 2.5, 2.0)
+OBSTACLES = (Obstacle(1.25, 1.0, 0.15, 0.1, 0.1),)
+RESOLUTIONS = ((640, 480), (1280, 720), (1920, 1080))
+ROBOTS = (3, 10, 30)
+
+
+def _frames(calib, kind: str, robots: int, count: int, light: str, seed: int):
+    renderer = Renderer(calib, RenderOptions(light=light, target=kind))
+    rng = np.random.default_rng(seed)
+    ids = sorted(calib.tags.ids) if kind == "tags" else list(range(1, 50))
+    out = []
+    for _ in range(count):
+        truth = random_scene(rng, robots, BOUNDS, list(rng.permutation(ids)[:robots]), obstacles=OBSTACLES)
+        out.append((truth, renderer.render(truth, OBSTACLES, rng)))
+    return out
+
+
+def _timed(func, frames) -> tuple[list[float], list]:
+    times, results = [], []
+    for _, image in frames:
+        started = time.perf_counter()
+        results.append(func(image))
+        times.append((time.perf_counter() - started) * 1000.0)
+    return times, results
+
+
+def _accuracy(frames, detections) -> dict:
+    pos, head, truths, false = [], [], 0, 0
+    for (truth, _), found in zip(frames, detections, strict=True):
+        by_id = {row[0]: row for row in truth}
+        truths += len(truth)
+        for rid, x, y, theta in found.robots:
+            true = by_id.get(rid)
+            if true is None or math.hypot(x - true[1], y - true[2]) > 0.02:
+                false += 1
+                continue
+            pos.append(math.hypot(x - true[1], y - true[2]) * 1000.0)
+            head.append(math.degrees(abs((theta - true[3] + math.pi) % (2 * math.pi) - math.pi)))
+    p, h = np.array(pos or [math.nan]), np.array(head or [math.nan])
+    return {
+        "frames": len(frames),
+        "detected": len(pos) / max(truths, 1),
+        "false_robots": false,
+        "pos_mean_mm": float(p.mean()),
+        "pos_p95_mm": float(np.percentile(p, 95)),
+        "pos_max_mm": float(p.max()),
+        "heading_mean_deg": float(h.mean()),
+        "heading_p95_deg": float(np.percentile(h, 95)),
+    }
+
+
+def _stats(times: list[float]) -> dict:
+    return {"median_ms": float(np.median(times)), "p95_ms": float(np.percentile(times, 95))}
+
+
+def run(frames: int, light_frames: int) -> dict:
+    cv2.setNumThreads(1)  # one core, as the targets are stated
+    speed, accuracy = [], {}
+    for res in RESOLUTIONS:
+        calib = virtual_camera(BOUNDS, res)
+        tags, markers, baseline = (
+            make_detector("tags", calib),
+            make_detector("markers", calib),
+            BaselineDetector(calib),
+        )
+        for robots in ROBOTS:
+            tag_frames = _frames(calib, "tags", robots, frames, "good", seed=robots)
+            marker_frames = _frames(calib, "markers", robots, frames, "good", seed=robots)
+            t_tags, found_tags = _timed(functools.partial(tags.detect, obstacles=False), tag_frames)
+            t_base, _ = _timed(baseline.detect, tag_frames)
+            t_markers, found_markers = _timed(
+                functools.partial(markers.detect, obstacles=False), marker_frames
+            )
+            speed.append(
+                {
+                    "resolution": f"{res[0]}x{res[1]}",
+                    "robots": robots,
+                    "tags": _stats(t_tags),
+                    "markers": _stats(t_markers),
+                    "baseline": _stats(t_base),
+                }
+            )
+            if robots == 30:
+                key = f"{res[0]}x{res[1]}"
+                accuracy[f"tags {key}"] = _accuracy(tag_frames, found_tags)
+                accuracy[f"markers {key}"] = _accuracy(marker_frames, found_markers)
+    calib = virtual_camera(BOUNDS, (1280, 720))
+    lights = {}
+    for kind, light in [("tags", x) for x in ("wb_warm", "wb_cool", "dim", "gradient")] + [
+        ("markers", "tungsten")
+    ]:
+        detector = make_detector(kind, calib)
+        shots = _frames(calib, kind, 30, light_frames, light, seed=99)
+        lights[f"{kind} {light}"] = _accuracy(
+            shots, [detector.detect(im, obstacles=False) for _, im in shots]
+        )
+    return {"speed": speed, "accuracy": accuracy, "light": lights}
+
+
+def targets(result: dict) -> list[tuple[str, bool]]:
+    a720, a480 = result["accuracy"]["tags 1280x720"], result["accuracy"]["tags 640x480"]
+    at = {(s["resolution"], s["robots"]): s for s in result["speed"]}
+    checks = [
+        ("tags 1280x720: position mean <= 1 mm", a720["pos_mean_mm"] <= 1.0),
+        ("tags 1280x720: position p95 <= 2 mm", a720["pos_p95_mm"] <= 2.0),
+        ("tags 1280x720: position max <= 3 mm", a720["pos_max_mm"] <= 3.0),
+        ("tags 1280x720: heading mean <= 0.8 deg", a720["heading_mean_deg"] <= 0.8),
+        ("tags 1280x720: heading p95 <= 2 deg", a720["heading_p95_deg"] <= 2.0),
+        ("tags 1280x720: detection >= 99.5 %", a720["detected"] >= 0.995),
+        ("tags 1280x720: no false robots", a720["false_robots"] == 0),
+        ("tags 640x480: position mean <= 1.5 mm", a480["pos_mean_mm"] <= 1.5),
+        ("tags 640x480: position p95 <= 3 mm", a480["pos_p95_mm"] <= 3.0),
+    ]
+    for name, acc in result["light"].items():
+        need = 0.98 if name.startswith("markers") else 0.99
+        checks.append((f"{name}: detection >= {need:.0%}", acc["detected"] >= need))
+    checks.append(
+        ("tags 1280x720, 30 robots: median <= 8 ms", at[("1280x720", 30)]["tags"]["median_ms"] <= 8.0)
+    )
+    checks.append(
+        ("markers 1280x720, 30 robots: median <= 6 ms", at[("1280x720", 30)]["markers"]["median_ms"] <= 6.0)
+    )
+    return checks
+
+
+def main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="swarm bench vision", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="fewer frames (about 30 s)")
+    parser.add_argument("--frames", type=int, help="frames per size (default 40, quick 10)")
+    parser.add_argument("--json", action="store_true", help="print JSON")
+    args = parser.parse_args(argv)
+    frames = args.frames or (10 if args.quick else 40)
+    result = run(frames, light_frames=4 if args.quick else 15)
+    checks = targets(result)
+    result["targets"] = {name: ok for name, ok in checks}
+    if args.json:
+        print(json.dumps(result, indent=1))
+        return 0
+    print(f"per-frame detection, ms on one core (median / p95), {frames} frames each; obstacles excluded")
+    print(f"{'resolution':>10s} {'robots':>6s} {'tags':>13s} {'markers':>13s} {'baseline':>13s}")
+    for s in result["speed"]:
+        cells = " ".join(
+            f"{s[k]['median_ms']:6.2f}/{s[k]['p95_ms']:6.2f}" for k in ("tags", "markers", "baseline")
+        )
+        print(f"{s['resolution']:>10s} {s['robots']:6d} {cells}")
+    print("\naccuracy, 30 robots")
+    print(
+        f"{'':24s} {'detected':>8s} {'false':>5s} {'pos mean/p95/max mm':>20s} {'heading mean/p95 deg':>21s}"
+    )
+    for name, a in {**result["accuracy"], **result["light"]}.items():
+        print(
+            f"{name:24s} {a['detected']:8.2%} {a['false_robots']:5d} "
+            f"{a['pos_mean_mm']:6.2f}/{a['pos_p95_mm']:5.2f}/{a['pos_max_mm']:5.2f}     "
+            f"{a['heading_mean_deg']:6.2f}/{a['heading_p95_deg']:5.2f}"
+        )
+    print()
+    for name, ok in checks:
+        print(f"{'met   ' if ok else 'MISSED'} {name}")
+    return 0

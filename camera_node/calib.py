@@ -182,7 +182,7 @@ class ObstacleConfig:
     v_max: int = 50
     height_m: float = 0.0
     min_radius_m: float = 0.03
-    safety_radius_m: float = 0.1
+    safety_margin_m: float = 0.1
 
 
 @dataclass(frozen=True)
@@ -255,7 +255,7 @@ def calibration_to_json(calib: Calibration) -> dict[str, Any]:
             "v_max": calib.obstacles.v_max,
             "height_m": calib.obstacles.height_m,
             "min_radius_m": calib.obstacles.min_radius_m,
-            "safety_radius_m": calib.obstacles.safety_radius_m,
+            "safety_margin_m": calib.obstacles.safety_margin_m,
         },
     }
 
@@ -454,13 +454,13 @@ def _markers(r: _Reader) -> MarkerConfig:
 
 
 def _obstacles(r: _Reader) -> ObstacleConfig:
-    r.unknown(("v_max", "height_m", "min_radius_m", "safety_radius_m"))
+    r.unknown(("v_max", "height_m", "min_radius_m", "safety_margin_m"))
     d = ObstacleConfig()
     return ObstacleConfig(
         int(r.number("v_max", d.v_max, 0, 254)),
         r.number("height_m", d.height_m, 0.0, 2.0),
         r.number("min_radius_m", d.min_radius_m, 0.001, 10.0),
-        r.number("safety_radius_m", d.safety_radius_m, 0.0, 100.0),
+        r.number("safety_margin_m", d.safety_margin_m, 0.001, 100.0),
     )
 
 

@@ -218,7 +218,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     camera.add_argument("--loop", action="store_true", help="replay a video or image folder forever")
     camera.add_argument("--obstacles", choices=("publish", "off"), default="publish")
     camera.add_argument(
-        "--safety-radius", type=float, help="obstacle safety radius, m (default: calibration)"
+        "--safety-margin",
+        type=float,
+        help="an obstacle's safety circle is its detected radius plus this, m (default: calibration)",
     )
     camera.add_argument(
         "--robot-radius", type=float, help="robot radius for obstacles, m (default: calibration)"

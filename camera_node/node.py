@@ -35,7 +35,7 @@ WAITING_AFTER_S = 1.0  # no frame for this long (and no failure): status "waitin
 class NodeOptions:
     swarm: str = "demo"
     obstacles: bool = True
-    safety_radius_m: float | None = None  # None: the calibration's obstacles.safety_radius_m
+    safety_margin_m: float | None = None  # None: the calibration's obstacles.safety_margin_m
     robot_radius_m: float | None = None  # None: the calibration's robots.body_radius_m
     health_period_s: float = 1.0
     obstacle_period_s: float = 1.0
@@ -103,9 +103,9 @@ class CameraNode:
 
     def _publish_obstacles(self, found: Detection, t: float) -> None:
         o = self.options
-        safety = self.calib.obstacles.safety_radius_m if o.safety_radius_m is None else o.safety_radius_m
+        margin = self.calib.obstacles.safety_margin_m if o.safety_margin_m is None else o.safety_margin_m
         robot = self.calib.robots.body_radius_m if o.robot_radius_m is None else o.robot_radius_m
-        obstacles = tuple(Obstacle(x, y, r, safety, robot) for x, y, r in found.obstacles)
+        obstacles = tuple(Obstacle(x, y, r, r + margin, robot) for x, y, r in found.obstacles)
         self.session.put(self.keys.obstacles, ObstaclesMsg.of(t, obstacles).encode())  # type: ignore[attr-defined]
 
     def health(self) -> CameraMsg:
@@ -187,7 +187,7 @@ def run_camera(args: argparse.Namespace) -> int:
             NodeOptions(
                 swarm=args.swarm,
                 obstacles=args.obstacles == "publish",
-                safety_radius_m=args.safety_radius,
+                safety_margin_m=args.safety_margin,
                 robot_radius_m=args.robot_radius,
             ),
         )

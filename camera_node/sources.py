@@ -259,6 +259,10 @@ class ImagesSource(FrameSource):
         return time.time(), image
 
 
+TRUTH_GATHER_S = 0.005
+"""How long the render source waits for the rest of a frame's truth once its first robot arrived."""
+
+
 class RenderSource(FrameSource):
     """The live synthetic camera: the newest truth of the virtual world (``robot/*/truth`` and
     ``obstacles`` of the swarm), rendered through the calibrated camera at `fps`, with capture time =
@@ -315,16 +319,25 @@ class RenderSource(FrameSource):
             self._obstacles = msg.to_obstacles()
 
     def _grab(self) -> tuple[float, np.ndarray] | None:
+        first_seen = -math.inf  # when the newest frame's first robot arrived (monotonic)
         while not self._stop.is_set():
             with self._lock:
                 newest = max((t for t, _ in self._truth.values()), default=-math.inf)
                 # robots whose truth stopped (gone from the world) are not drawn
-                truth = {rid: p for rid, (t, p) in self._truth.items() if t > newest - 0.5}
+                truth = {rid: (t, p) for rid, (t, p) in self._truth.items() if t > newest - 0.5}
                 obstacles = self._obstacles
             if newest > self._rendered_t:
-                self._rendered_t = newest
-                return newest, self._renderer.render(truth, obstacles, self._rng)
-            self._stop.wait(0.002)
+                now = time.monotonic()
+                if first_seen == -math.inf:
+                    first_seen = now
+                # The world sends a frame's truth one robot at a time: wait (briefly) for all of them, or a
+                # robot still at the previous frame's pose would be drawn 1/30 s out of place.
+                complete = all(t == newest for t, _ in truth.values())
+                if complete or now - first_seen > TRUTH_GATHER_S:
+                    self._rendered_t = newest
+                    poses = {rid: p for rid, (_, p) in truth.items()}
+                    return newest, self._renderer.render(poses, obstacles, self._rng)
+            self._stop.wait(0.001)
         return None
 
     def _release(self) -> None:

@@ -101,6 +101,7 @@ def _cmd_launch(args: argparse.Namespace) -> int:
         duration_s=args.duration,
         report=not args.no_report,
         dashboard_port=args.dashboard,
+        camera=args.camera,
     )
     metrics = launch(scenario, str(resolve(args.scenario)), options)
     if metrics:
@@ -206,6 +207,13 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", help="run folder (default runs/demo)")
     demo.add_argument("--port", type=int, default=7447, help="first of the loopback ports it uses (N + 3)")
     demo.add_argument(
+        "--camera",
+        choices=("render", "truth"),
+        default="render",
+        help="render (default): the world's truth is drawn by a synthetic overhead camera and the robots "
+        "are found by the tag detector; truth: the world publishes noisy poses itself (faster)",
+    )
+    demo.add_argument(
         "--dashboard",
         type=int,
         nargs="?",
@@ -219,6 +227,13 @@ def build_parser() -> argparse.ArgumentParser:
     launch.add_argument("scenario", help="a scenario file or the name of a bundled one")
     launch.add_argument("--swarm", default="demo", help="swarm name (the key prefix swarm/NAME)")
     launch.add_argument("--port", type=int, default=7447, help="first of the loopback ports it uses (N + 3)")
+    launch.add_argument(
+        "--camera",
+        choices=("render", "truth"),
+        default="render",
+        help="render (default): the world's truth is drawn by a synthetic overhead camera and the robots "
+        "are found by the tag detector; truth: the world publishes noisy poses itself (faster)",
+    )
     launch.add_argument(
         "--dashboard",
         type=int,

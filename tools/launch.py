@@ -58,6 +58,7 @@ class LaunchOptions:
     progress: bool = True
     report: bool = True
     dashboard_port: int | None = None  # also serve `swarm dashboard`; the run then lasts until Ctrl-C
+    camera: str = "render"  # "render": world truth -> synthetic camera -> tag detector; "truth": the world's
 
 
 def _interrupt(signum: int, frame: object) -> None:
@@ -133,9 +134,39 @@ def _launch(scenario: Scenario, scenario_path: str, options: LaunchOptions) -> d
     scenario_path = str(Path(scenario_path).resolve())  # the children run from the project root
     stopped_by_user = False
     try:
+        world_camera = "truth" if options.camera == "truth" else "none"
         children.spawn(
-            "world", ["world", scenario_path, *common, "--listen", local_endpoint(options.port + 1)]
+            "world",
+            [
+                "world",
+                scenario_path,
+                *common,
+                "--camera",
+                world_camera,
+                "--listen",
+                local_endpoint(options.port + 1),
+            ],
         )
+        if options.camera == "render":
+            children.spawn(
+                "camera",
+                [
+                    "camera",
+                    "--source",
+                    "render",
+                    "--calib",
+                    str(_virtual_calibration(scenario, out).resolve()),
+                    "--detector",
+                    "tags",
+                    # The obstacles are the world's surveyed map: the renderer draws them from it, so a
+                    # camera publishing them too would feed its own detections back into the picture.
+                    "--obstacles",
+                    "off",
+                    *common,
+                    "--listen",
+                    local_endpoint(options.port + 2 + len(ids) + 1),
+                ],
+            )
         for i, rid in enumerate(ids):
             children.spawn(
                 f"peer {rid}",
@@ -172,7 +203,8 @@ def _launch(scenario: Scenario, scenario_path: str, options: LaunchOptions) -> d
         mission = replace(scenario.mission, seq=1, start_time_s=start)
         mission_msg.append(MissionMsg.of(mission, start))
         session.put(keys.mission, mission_msg[0].encode())
-        print(f"{len(ids)} peers and the world are up; mission published (logs in {out}/)", flush=True)
+        parts = "the world and the camera" if options.camera == "render" else "the world"
+        print(f"{len(ids)} peers and {parts} are up; mission published (logs in {out}/)", flush=True)
         if options.dashboard_port is not None:
             print(
                 f"dashboard: http://127.0.0.1:{options.dashboard_port}/  (the run lasts until Ctrl-C)",
@@ -202,6 +234,18 @@ def _launch(scenario: Scenario, scenario_path: str, options: LaunchOptions) -> d
             print(f"no report: {exc}", flush=True)
             return {}
     return write_report_from_recording(recording, out)
+
+
+CAMERA_RESOLUTION = (1280, 720)
+
+
+def _virtual_calibration(scenario: Scenario, out: Path) -> Path:
+    """The calibration of a virtual overhead camera over the scenario's arena, for `swarm camera`."""
+    from camera_node import save_calibration, virtual_camera
+
+    path = out / "camera.json"
+    save_calibration(virtual_camera(scenario.arena.bounds, CAMERA_RESOLUTION), path)
+    return path
 
 
 def _wait_alive(

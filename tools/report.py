@@ -675,8 +675,8 @@ def _draw_health(ax: Axes, record: RunRecord) -> None:
     if record.warning.any():
         ax.plot([], [], "|", color=SAFETY_COLOUR, ms=9, mew=1.5, label="watchdog warning")
     finite = latency_ms[np.isfinite(latency_ms)]
-    peak = float(finite.max()) if finite.size else 0.0
-    ax.set_ylim(0.0, max(1.0, 1.15 * peak))
+    peak = float(np.percentile(finite, 99.5)) if finite.size else 0.0  # start-up outliers go off the top
+    ax.set_ylim(0.0, max(1.0, 1.3 * peak))
     median = float(np.median(finite)) if finite.size else math.nan
     _time_axis(ax, t, f"Pose age at the control step (median {median:.1f} ms)", "age (ms)")
     ax.legend(fontsize=LEGEND_SIZE, loc="upper right", ncol=min(len(record.robot_ids) + 1, 4))

@@ -295,6 +295,13 @@ def test_the_page_shows_the_live_swarm_sends_a_mission_refuses_bad_input_and_est
                 assert rate >= 10.0, f"the page updates at {rate:.1f} Hz"
                 assert page.inner_text("#mi-state") == "RUNNING"
                 assert page.get_attribute("#mission-indicator", "data-seq") == "1"
+                # The formation in force (the scenario's own, in no file) is on offer and selected, so
+                # that moving only the goal keeps the swarm's shape.
+                page.wait_for_function(
+                    "(name) => document.querySelector('#formation').value === name",
+                    arg=rig.scenario.mission.formation.name,
+                    timeout=5_000,
+                )
 
                 # 2. Choose a formation, click a goal: every peer holds the new mission.
                 goal = (5.6, 6.4)

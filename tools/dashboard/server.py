@@ -142,10 +142,19 @@ class DashboardServer(ThreadingHTTPServer):
     # Actions: validate, then publish exactly one message --------------------------------------------
 
     def _catalog(self, count: int) -> dict[str, FormationFile]:
+        """The formations on offer: the one in force first (a scenario's own formation is in no file, and
+        an operator who only moves the goal must not reshape the swarm), then the catalog."""
         try:
-            return self.view.catalog(count)
+            catalog = self.view.catalog(count)
         except ConfigError as exc:  # a file edited while the dashboard runs
             raise RequestError(f"the formation files cannot be read: {exc}", 500) from None
+        mission = self.view.mission()
+        if mission is not None:
+            current = mission.to_mission().formation
+            if current.name not in catalog and current.size >= count:
+                entry = FormationFile(current.name, "the formation of the mission in force", current)
+                catalog = {current.name: entry, **catalog}
+        return catalog
 
     def info(self) -> dict[str, Any]:
         count = self.view.robot_count()

@@ -594,7 +594,10 @@
     ui.eventCount += 1;
     ui.snap = snap;
     updateTrails(snap);
-    if (ui.info && snap.robot_count !== ui.info.robot_count) loadInfo();
+    const inForce = snap.mission ? snap.mission.formation.name : null;
+    if (ui.info && (snap.robot_count !== ui.info.robot_count || inForce !== ui.info.current_formation)) {
+      loadInfo();  // the choice of formations depends on both
+    }
     renderStatus(snap);
     renderHealth(snap);
     ui.dirty = true;
@@ -631,7 +634,8 @@
       const response = await fetch("/api/info");
       const info = await response.json();
       if (!response.ok) throw new Error(info.error || `HTTP ${response.status}`);
-      const first = !ui.info;
+      // Select the formation in force at first, and whenever a new one comes into force.
+      const first = !ui.info || ui.info.current_formation !== info.current_formation;
       ui.info = info;
       $("swarm-name").textContent = info.swarm;
       fillFormations(info, first);

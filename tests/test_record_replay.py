@@ -14,6 +14,7 @@ import signal
 import subprocess
 import sys
 import time
+import urllib.request
 from pathlib import Path
 
 from rig import ROOT, Rig
@@ -21,8 +22,9 @@ from rig import ROOT, Rig
 from peers.net import local_endpoint
 from shared.metrics import compute_metrics
 from shared.protocol import StateMsg
-from tools.recording import read_recording, record_from_recording
+from tools.recording import read_recording, record_from_recording, write_sim_recording
 from tools.scenarios import load_scenario, resolve
+from tools.sim import run
 
 SCENARIO = "swarm_obstacle"
 
@@ -193,3 +195,88 @@ def test_replay_and_report_refuse_foreign_and_broken_files(tmp_path: Path) -> No
             assert "Traceback" not in done.stderr
     done = swarm_cli("replay", str(foreign), "--speed", "0")
     assert done.returncode == 2 and "--speed" in done.stderr
+
+
+def _snapshots(url: str, count: int, timeout_s: float) -> list[dict]:
+    """The first `count` snapshots of the dashboard's event stream that show robots."""
+    found: list[dict] = []
+    deadline = time.monotonic() + timeout_s
+    with urllib.request.urlopen(url + "/events", timeout=timeout_s) as stream:
+        while len(found) < count and time.monotonic() < deadline:
+            line = stream.readline().decode()
+            if line.startswith("data: {"):
+                snap = json.loads(line[len("data: ") :])
+                if snap["robots"]:
+                    found.append(snap)
+    return found
+
+
+def test_the_dashboard_watches_a_replay_as_it_would_a_live_swarm(tmp_path: Path, port_block: int) -> None:
+    """A lockstep run's recording replayed into a dashboard: no liveliness tokens, times moved to the
+    present, and the page's data shows the robots moving under the recorded mission."""
+    scenario = load_scenario(SCENARIO)
+    recording = write_sim_recording(run(scenario), scenario, tmp_path / "sim.mcap", swarm="t")
+    listen, http = local_endpoint(port_block + 30), port_block + 35
+    log = (tmp_path / "dashboard.log").open("wb")
+    dashboard = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "tools.cli",
+            "dashboard",
+            "--swarm",
+            "t",
+            "--scenario",
+            SCENARIO,
+            "--port",
+            str(http),
+            "--listen",
+            listen,
+        ],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        cwd=ROOT,
+        env=dict(os.environ, PYTHONPATH=str(ROOT)),
+    )
+    replay = None
+    try:
+        deadline = time.monotonic() + 15.0
+        while f":{http}/" not in (tmp_path / "dashboard.log").read_text() and time.monotonic() < deadline:
+            assert dashboard.poll() is None, (tmp_path / "dashboard.log").read_text()
+            time.sleep(0.05)
+        replay = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "tools.cli",
+                "replay",
+                str(recording),
+                "--connect",
+                listen,
+                "--listen",
+                local_endpoint(port_block + 31),
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            cwd=ROOT,
+            env=dict(os.environ, PYTHONPATH=str(ROOT)),
+        )
+        snaps = _snapshots(f"http://127.0.0.1:{http}", 30, 20.0)
+    finally:
+        if replay is not None:
+            replay.send_signal(signal.SIGTERM)
+            replay.wait(5.0)
+        dashboard.send_signal(signal.SIGTERM)
+        assert dashboard.wait(5.0) == 0
+        log.close()
+    assert len(snaps) == 30, f"only {len(snaps)} snapshots with robots"
+    first, last = snaps[0], snaps[-1]
+    assert last["robot_count"] == 3 and sorted(r["id"] for r in last["robots"]) == [1, 2, 3]
+    assert last["mission"]["formation"]["name"] == scenario.mission.formation.name
+    moved = [
+        math.hypot(a["x"] - b["x"], a["y"] - b["y"])
+        for a, b in zip(first["robots"], last["robots"], strict=True)
+    ]
+    print(f"robots moved {[round(m, 3) for m in moved]} m over {last['t'] - first['t']:.2f} s of snapshots")
+    assert all(m > 0.05 for m in moved), moved
+    assert all(r["state_age_s"] < 0.5 for r in last["robots"])  # retimed: the replay looks live

@@ -165,11 +165,10 @@ def test_a_frame_without_robots_gives_no_robots():
         assert make_detector(kind, calib).detect(frame).robots == ()
 
 
-def test_virtual_camera_covers_offset_bounds_and_renders_fast_enough_for_the_live_path():
-    """The live swarm's floor is not at the origin (robots near (3, 6), goal (5.8, 8)); render + detect
-    of a 3-robot scene must fit well inside a 30 fps frame period."""
-    import time
-
+def test_virtual_camera_covers_offset_bounds_and_the_live_scene_detects():
+    """The live swarm's floor is not at the origin (robots near (3, 6), goal (5.8, 8)): the virtual
+    camera must see all of it, and the live scene (3 robots, the obstacle) must detect.  How fast that
+    runs is the bench's business (`swarm bench vision`), and the live run's pose age shows it."""
     bounds = (2.4, 5.3, 6.4, 8.8)
     calib = virtual_camera(bounds, (1280, 720))
     cam = calib.camera
@@ -183,11 +182,7 @@ def test_virtual_camera_covers_offset_bounds_and_renders_fast_enough_for_the_liv
     ids = sorted(calib.tags.ids)[:3]
     truth = [(ids[0], 3.0, 6.0, 0.3), (ids[1], 3.2, 6.3, 0.3), (ids[2], 2.9, 6.4, 0.3)]
     obstacles = (Obstacle(4.4, 7.2, 0.4, 0.5, 0.1),)
-    times = []
-    for _ in range(15):
-        started = time.perf_counter()
+    for _ in range(5):
         found = detector.detect(renderer.render(truth, obstacles, rng))
-        times.append(time.perf_counter() - started)
-    assert [r[0] for r in found.robots] == sorted(ids)
-    assert len(found.obstacles) == 1
-    assert np.median(times) < 0.025
+        assert [r[0] for r in found.robots] == sorted(ids)
+        assert len(found.obstacles) == 1

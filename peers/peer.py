@@ -52,6 +52,11 @@ from shared.strays import stray_obstacles
 
 log = logging.getLogger(__name__)
 
+FALLBACK_AFTER_PERIODS_POSE = 1.5
+"""After a pose-clocked step the fallback loop waits this many control periods: a frame that comes a
+little late (jitter) must not find it ticking in between.  Staleness is still caught within 1.5 periods."""
+FALLBACK_AFTER_PERIODS_IDLE = 1.0
+
 
 @dataclass(frozen=True, slots=True)
 class PeerOptions:
@@ -96,6 +101,7 @@ class Peer:
         self.wake = threading.Event()
         self._tick_lock = threading.Lock()  # the pose callbacks and the fallback loop both tick
         self._running = False
+        self._fallback_due = -math.inf  # monotonic time the fallback loop ticks unless a pose does first
         self.pose_rate = RateMeter()
         self.state_rate = RateMeter()
 
@@ -292,19 +298,25 @@ class Peer:
         self._running = True
         try:
             while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
-                self.wake.wait(self.period_s)
+                # While poses clock the steps this loop never ticks (a tick per period on top of the
+                # pose-clocked ones doubled the bookkeeping); when they stop, it runs the watchdogs
+                # every period.
+                woke = self.wake.wait(max(0.0, self._fallback_due - time.monotonic()))
                 self.wake.clear()
-                self._guarded_tick()
+                if woke or time.monotonic() >= self._fallback_due:
+                    self._guarded_tick(FALLBACK_AFTER_PERIODS_IDLE)
         finally:
             with self._tick_lock:
                 self._running = False
                 self.shutdown("shutdown")
 
-    def _guarded_tick(self) -> None:
-        """One tick, never two at once, never after shutdown; an exception stops the motors."""
+    def _guarded_tick(self, fallback_after: float = FALLBACK_AFTER_PERIODS_POSE) -> None:
+        """One tick, never two at once, never after shutdown; an exception stops the motors.  The
+        fallback loop ticks next if nothing else has `fallback_after` periods from now."""
         with self._tick_lock:
             if not self._running:
                 return
+            self._fallback_due = time.monotonic() + fallback_after * self.period_s
             started = time.perf_counter()
             try:
                 self.tick(time.time())

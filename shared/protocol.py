@@ -23,7 +23,7 @@ from shared.agent import Mission
 from shared.control.limit_cycle import Obstacle
 from shared.control.tracking import CircleReference, FigureEightReference, LineReference, TimedReference
 from shared.formations import FormationError, from_offsets
-from shared.geometry import Pose
+from shared.geometry import Pose, slot_init
 from shared.record import MODES
 
 SCHEMA_VERSION = 1
@@ -390,6 +390,7 @@ def _plain(value: Any) -> Any:
 # Messages
 
 
+@slot_init
 @dataclass(frozen=True, slots=True)
 class PoseMsg(Message):
     """A camera measurement of one robot (``robot/<id>/pose``)."""
@@ -407,6 +408,7 @@ class PoseMsg(Message):
         return Pose(self.x, self.y, self.theta)
 
 
+@slot_init
 @dataclass(frozen=True, slots=True)
 class TruthMsg(Message):
     """The virtual world's true pose of one robot (``robot/<id>/truth``)."""
@@ -419,6 +421,7 @@ class TruthMsg(Message):
     theta: float = spec(ANGLE, "rad")
 
 
+@slot_init
 @dataclass(frozen=True, slots=True)
 class WheelsMsg(Message):
     """The wheel speeds a peer sends to its motors (``robot/<id>/wheels``); zero while stopped."""
@@ -445,6 +448,7 @@ HEALTH = Map(
 )
 
 
+@slot_init
 @dataclass(frozen=True, slots=True)
 class StateMsg(Message):
     """What a peer believes and did this tick (``robot/<id>/state``)."""
@@ -483,6 +487,7 @@ OBSTACLE = Map(
 )
 
 
+@slot_init
 @dataclass(frozen=True, slots=True)
 class ObstaclesMsg(Message):
     """The round obstacles on the floor (``obstacles``)."""
@@ -525,6 +530,7 @@ PATH_SPECS: dict[str, tuple[type, tuple[str, ...]]] = {
 }
 
 
+@slot_init
 @dataclass(frozen=True, slots=True)
 class MissionMsg(Message):
     """What the swarm is asked to do (``mission``).  The highest `seq` wins."""
@@ -598,6 +604,7 @@ class MissionMsg(Message):
         )
 
 
+@slot_init
 @dataclass(frozen=True, slots=True)
 class EstopMsg(Message):
     """Emergency stop (``estop``): while `active`, every peer holds its motors at zero."""
@@ -615,6 +622,9 @@ class PoseRows:
     max_len: int = 4096
 
     def check(self, value: Any, name: str) -> tuple[tuple[int, float, float, float], ...]:
+        fast = self._fast(value)  # every peer decodes every frame: the common case in one tight pass
+        if fast is not None:
+            return fast
         if not isinstance(value, list | tuple):
             raise ProtocolError(f"{name}: expected a list, got {type(value).__name__}")
         if len(value) > self.max_len:
@@ -639,6 +649,32 @@ class PoseRows:
             )
         return tuple(rows)
 
+    def _fast(self, value: Any) -> tuple[tuple[int, float, float, float], ...] | None:
+        """The rows if every one is [int id, float x, float y, float theta] within range and the ids are
+        unique; None sends the value through the full check, which names the problem."""
+        if type(value) is not list or len(value) > self.max_len:
+            return None
+        rows = []
+        ids = set()
+        for row in value:
+            if type(row) is not list or len(row) != 4:
+                return None
+            rid, x, y, th = row
+            if (
+                type(rid) is not int
+                or type(x) is not float
+                or type(y) is not float
+                or type(th) is not float
+                or not (1 <= rid <= MAX_ROBOT_ID)
+                or not (-MAX_COORD_M <= x <= MAX_COORD_M)  # false for NaN too
+                or not (-MAX_COORD_M <= y <= MAX_COORD_M)
+                or not (-4.0 * math.pi <= th <= 4.0 * math.pi)
+            ):
+                return None
+            ids.add(rid)
+            rows.append((rid, x, y, th))
+        return tuple(rows) if len(ids) == len(rows) else None
+
     def schema(self) -> dict[str, Any]:
         return {
             "type": "array",
@@ -652,6 +688,7 @@ class PoseRows:
         }
 
 
+@slot_init
 @dataclass(frozen=True, slots=True)
 class FrameMsg(Message):
     """Every robot the camera saw in one frame (``frame``), the same measurements as the per-robot pose
@@ -672,6 +709,7 @@ class FrameMsg(Message):
         return [PoseMsg(rid, self.t, self.frame, x, y, th) for rid, x, y, th in self.poses]
 
 
+@slot_init
 @dataclass(frozen=True, slots=True)
 class CameraMsg(Message):
     """The health of a camera node (``camera``), once a second and whenever its status changes."""

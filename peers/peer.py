@@ -365,8 +365,10 @@ class Peer:
             return  # between camera frames: keep the command, which the next frame renews
         estimates = {rid: p for rid in needed if (p := self._estimate(rid, now)) is not None}
         assert self._mission is not None
-        recent = {
-            rid: msg.pose for rid, msg in self._seen.items() if now - msg.t < self.options.seen_timeout_s
+        recent = {  # seen but not live: the strays (only they become obstacles)
+            rid: msg.pose
+            for rid, msg in self._seen.items()
+            if rid not in live and now - msg.t < self.options.seen_timeout_s
         }
         strays = stray_obstacles(recent, live, self.agent_config.robot)
         view = AgentView(

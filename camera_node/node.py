@@ -67,6 +67,7 @@ class CameraNode:
         self._last_frame_at = time.monotonic()
         self._next_obstacles = 0.0
         self._next_health = 0.0
+        self._next_error_log = 0.0
 
     def process(self, frame: Frame) -> Detection | None:
         """Detect one frame and publish what it shows; None for a corrupt frame (nothing published)."""
@@ -74,7 +75,12 @@ class CameraNode:
             return None  # never republish an old frame
         image = frame.image
         w, h = self.calib.camera.resolution
-        if not isinstance(image, np.ndarray) or image.ndim != 3 or image.shape[:2] != (h, w):
+        if (
+            not isinstance(image, np.ndarray)
+            or image.dtype != np.uint8
+            or image.ndim != 3
+            or image.shape[:2] != (h, w)
+        ):
             self.bad_frames += 1
             shape = "x".join(map(str, image.shape[1::-1])) if isinstance(image, np.ndarray) else "nothing"
             self.detail = f"frame {frame.number}: {shape}, calibrated for {w}x{h}"
@@ -147,7 +153,14 @@ class CameraNode:
         while not stop.is_set():
             frame = self.source.read(timeout_s=0.1)
             if frame is not None:
-                self.process(frame)
+                try:
+                    self.process(frame)
+                except Exception as exc:  # a frame the detector chokes on costs that frame, not the node
+                    self.bad_frames += 1
+                    self.detail = f"frame {frame.number}: {type(exc).__name__}: {exc}"[:200]
+                    if time.monotonic() >= self._next_error_log:  # at most one traceback per 5 s
+                        self._next_error_log = time.monotonic() + 5.0
+                        log.exception("%s: frame %d could not be processed", self.source.name, frame.number)
             changed = self._update_status()
             now = time.monotonic()
             if changed or now >= self._next_health:

@@ -174,7 +174,7 @@ class CameraNode:
 def run_camera(args: argparse.Namespace) -> int:
     """`swarm camera --source SPEC --calib FILE --detector tags|markers`: until a signal or the end of
     a replay."""
-    from peers.net import net_options, open_session, stop_on_signals
+    from peers.net import close_session, net_options, open_session, stop_on_signals
 
     calib = load_calibration(args.calib)
     detector = make_detector(args.detector, calib)
@@ -209,5 +209,5 @@ def run_camera(args: argparse.Namespace) -> int:
     finally:
         if source is not None:
             source.close()
-        session.close()  # type: ignore[attr-defined]
+        close_session(session)  # type: ignore[arg-type]
     return 0

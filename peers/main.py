@@ -8,7 +8,7 @@ import tomllib
 from pathlib import Path
 
 from peers.motors import BACKENDS, make_motors
-from peers.net import add_net_args, net_options, open_session, stop_on_signals
+from peers.net import add_net_args, close_session, net_options, open_session, stop_on_signals
 from peers.peer import Peer, PeerOptions
 from shared.config import ConfigError, RobotConfig, parse_robot_config, robot_config_of
 
@@ -62,5 +62,5 @@ def run_peer(args: argparse.Namespace) -> int:
         peer.close()
     finally:
         motors.close()
-        session.close()
+        close_session(session)
     return 0

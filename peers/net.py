@@ -129,3 +129,20 @@ def stop_on_signals() -> threading.Event:
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
     return stop
+
+
+CLOSE_TIMEOUT_S = 1.0
+
+
+def close_session(session: zenoh.Session, timeout_s: float = CLOSE_TIMEOUT_S) -> bool:
+    """Close a session, waiting at most `timeout_s`: a program that is exiting (its motors already
+    stopped) must not hang on a close that waits for the network; `swarm bench scale` once saw a router
+    outlast a 5 s SIGTERM grace.  False when the close did not finish (the caller exits anyway; the
+    closing thread is a daemon)."""
+    closer = threading.Thread(target=session.close, name="zenoh-close", daemon=True)
+    closer.start()
+    closer.join(timeout_s)
+    if closer.is_alive():
+        log.warning("the Zenoh session did not close within %.1f s; exiting anyway", timeout_s)
+        return False
+    return True

@@ -138,7 +138,7 @@ def _cmd_world(args: argparse.Namespace) -> int:
 
 
 def _cmd_router(args: argparse.Namespace) -> int:
-    from peers.net import net_options, open_session, stop_on_signals
+    from peers.net import close_session, net_options, open_session, stop_on_signals
 
     stop = stop_on_signals()
     opts = net_options(args).with_defaults(listen=("tcp/127.0.0.1:7447",))
@@ -147,7 +147,7 @@ def _cmd_router(args: argparse.Namespace) -> int:
     try:
         stop.wait()
     finally:
-        session.close()
+        close_session(session)
     return 0
 
 

@@ -88,7 +88,7 @@ def _session(args: argparse.Namespace):
 
 def run_record(args: argparse.Namespace) -> int:
     """`swarm record OUT.mcap`: until Ctrl-C, SIGTERM or --duration."""
-    from peers.net import stop_on_signals
+    from peers.net import close_session, stop_on_signals
 
     out = Path(args.out)
     if out.suffix != ".mcap":
@@ -122,14 +122,14 @@ def run_record(args: argparse.Namespace) -> int:
         subscriber.undeclare()
         tap.close()
         recorder.close()
-        session.close()
+        close_session(session)
     print(f"recorded {recorder.written} samples ({recorder.rejected} rejected) to {out}", flush=True)
     return 0
 
 
 def run_replay(args: argparse.Namespace) -> int:
     """`swarm replay IN.mcap`: to the end of the recording (or, with --loop, until a signal)."""
-    from peers.net import stop_on_signals
+    from peers.net import close_session, stop_on_signals
 
     if not args.speed > 0:
         raise RecordingError(f"--speed {args.speed:g}: give a positive factor, e.g. 2 for twice as fast")
@@ -155,7 +155,7 @@ def run_replay(args: argparse.Namespace) -> int:
     finally:
         for pub in publishers.values():
             pub.undeclare()  # type: ignore[attr-defined]
-        session.close()
+        close_session(session)
     print(f"replayed {sent} messages", flush=True)
     return 0
 

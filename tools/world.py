@@ -217,7 +217,7 @@ class World:
 
 def run_world(args: argparse.Namespace) -> int:
     """`swarm world SCENARIO`: until a signal, or --duration seconds."""
-    from peers.net import net_options, open_session, stop_on_signals
+    from peers.net import close_session, net_options, open_session, stop_on_signals
     from tools.scenarios import load_scenario
 
     scenario = load_scenario(args.scenario)
@@ -239,5 +239,5 @@ def run_world(args: argparse.Namespace) -> int:
         world.run(stop, args.duration)
         world.close()
     finally:
-        session.close()
+        close_session(session)
     return 0

@@ -18,6 +18,7 @@ from peers.net import (
     NetError,
     NetOptions,
     add_net_args,
+    close_session,
     local_endpoint,
     net_options,
     open_session,
@@ -125,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
         server.close()
         view.close()
     finally:
-        session.close()
+        close_session(session)
     return 0
 
 

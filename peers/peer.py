@@ -56,6 +56,8 @@ FALLBACK_AFTER_PERIODS_POSE = 1.5
 """After a pose-clocked step the fallback loop waits this many control periods: a frame that comes a
 little late (jitter) must not find it ticking in between.  Staleness is still caught within 1.5 periods."""
 FALLBACK_AFTER_PERIODS_IDLE = 1.0
+FRAMES_BEFORE_POSE_KEY_DROP = 30
+"""Frames holding the own pose before the own pose key's subscription goes (a second, at 30 Hz)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -117,6 +119,8 @@ class Peer:
         self.steps = self.overruns = self.errors = 0
         self._declared: list[Any] = []
         self._state_subs: dict[int, Any] = {}  # robot id -> subscriber to its state
+        self._pose_sub: Any = None  # the own pose key's subscriber, while frames do not bring it
+        self._own_framed = 0  # frame messages that held the own pose
 
     # ----------------------------------------------------------------------------------------------
     # Zenoh side
@@ -127,10 +131,10 @@ class Peer:
             "state": s.declare_publisher(k.state(self.me)),
             "wheels": s.declare_publisher(k.wheels(self.me)),
         }
+        # Its own pose on its own key (a per-robot localiser may serve it), and everyone's in the
+        # camera's frame message: one reception per frame however big the swarm.
+        self._pose_sub = s.declare_subscriber(k.pose(self.me), self._on_pose)
         self._declared += [
-            # Its own pose on its own key (a per-robot localiser may serve it), and everyone's in the
-            # camera's frame message: one reception per frame however big the swarm.
-            s.declare_subscriber(k.pose(self.me), self._on_pose),
             s.declare_subscriber(k.frame, self._on_frame),
             s.declare_subscriber(k.mission, self._on_mission),
             s.declare_subscriber(k.estop, self._on_estop),
@@ -157,6 +161,9 @@ class Peer:
         log.info("robot %d up on swarm %r", self.me, self.options.swarm)
 
     def close(self) -> None:
+        if self._pose_sub is not None:
+            self._declared.append(self._pose_sub)
+            self._pose_sub = None
         for entity in [*self._declared, *self._state_subs.values()]:
             entity.undeclare()
         self._declared.clear()
@@ -174,6 +181,19 @@ class Peer:
                     self._state_rx.pop(rid, None)
         for rid in wanted - self._state_subs.keys():
             self._state_subs[rid] = self.session.declare_subscriber(self.keys.state(rid), self._on_state)
+
+    def _follow_own_pose_key(self, now: float) -> None:
+        """While the camera's frames bring the own pose, drop the subscription to the own pose key: it
+        delivered every pose a second time (at 50 robots behind a router, 6 % of a peer's CPU).  When
+        the own pose goes stale, subscribe again, for a localiser that serves only that key."""
+        stale = self._own_pose_t is None or now - self._own_pose_t > self.options.pose_timeout_s
+        if self._pose_sub is not None and not stale and self._own_framed >= FRAMES_BEFORE_POSE_KEY_DROP:
+            self._pose_sub.undeclare()
+            self._pose_sub = None
+            log.info("robot %d: own pose from the camera's frames; pose key dropped", self.me)
+        elif self._pose_sub is None and stale:
+            self._pose_sub = self.session.declare_subscriber(self.keys.pose(self.me), self._on_pose)
+            self._own_framed = 0
 
     def _decode(self, sample: zenoh.Sample) -> tuple[str, int | None, Any] | None:
         key = str(sample.key_expr)
@@ -198,9 +218,9 @@ class Peer:
     def _on_frame(self, sample: zenoh.Sample) -> None:
         got = self._decode(sample)
         if got is not None:
-            self._take_poses(got[2].pose_msgs())
+            self._take_poses(got[2].pose_msgs(), framed=True)
 
-    def _take_poses(self, poses: list[PoseMsg]) -> None:
+    def _take_poses(self, poses: list[PoseMsg], framed: bool = False) -> None:
         """Keep the newest pose of each robot.  An own pose newer than any before runs the control step:
         exactly one step per camera frame, whichever key delivers it first (a second step would move
         the leader's reference twice as fast)."""
@@ -208,6 +228,7 @@ class Peer:
         with self._lock:
             for msg in poses:
                 if msg.id == self.me:
+                    self._own_framed += framed
                     if msg.t <= self._own_latest_t:
                         continue
                     self._own_latest_t = msg.t
@@ -355,6 +376,7 @@ class Peer:
         roles = None if self._mission is None else assign_roles(live, self._mission.formation)
         needed = self._needed(roles, poses)
         self._follow_states(needed)
+        self._follow_own_pose_key(now)
         self._feed(now, poses, states, needed, live)
 
         stop = self._watchdog(now, roles, state_rx, estop)

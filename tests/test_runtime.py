@@ -248,10 +248,22 @@ def test_zenoh_cli_prints_a_live_state_with_our_codec(rig: Rig) -> None:
     assert '"id":2' in lines[0] and '"role":"follower"' in lines[0]
 
 
+def _pose_key_followed(rig: Rig, rid: int) -> bool:
+    """Whether anyone subscribes to robot `rid`'s pose key (the rig's observer does not)."""
+    publisher = rig.session.declare_publisher(rig.keys.pose(rid))
+    try:
+        return bool(publisher.matching_status.matching)
+    finally:
+        publisher.undeclare()
+
+
 def test_a_stale_pose_stops_the_motors_and_they_resume_with_the_camera(rig: Rig) -> None:
     rig.start_all()
     rig.publish_mission()
     rig.wait_driving((1, 2, 3))
+    # While the frames bring each robot its own pose, the peers drop the own pose key: one reception
+    # per frame fewer.  When the pose goes stale they take it up again (a localiser may serve only it).
+    rig.wait_for(lambda: not any(_pose_key_followed(rig, r) for r in (1, 2, 3)), 5.0, "pose keys dropped")
     frozen = time.monotonic()
     rig.signal("world", signal.SIGSTOP)  # the camera (and the floor) freeze
     try:
@@ -274,6 +286,7 @@ def test_a_stale_pose_stops_the_motors_and_they_resume_with_the_camera(rig: Rig)
                 )
             age = float(first.split("(")[1].split(" s")[0])
             assert 0.295 <= age <= 0.4, (r, first)  # printed to 10 ms
+        rig.wait_for(lambda: all(_pose_key_followed(rig, r) for r in (1, 2, 3)), 2.0, "pose keys taken up")
     finally:
         rig.signal("world", signal.SIGCONT)
     rig.wait_driving((1, 2, 3), 3.0, "driving again")

@@ -118,9 +118,14 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     args.duration = None
     args.no_report = False
     args.out = args.out or "runs/demo"
+    seen = (
+        "a synthetic overhead camera at 30 Hz, its colour tags found by the camera node"
+        if args.camera == "render"
+        else "the world's poses with 5 mm / 1 deg noise at 30 Hz"
+    )
     print(
         "zenoh-swarm demo: three robots, each its own process on a Zenoh peer mesh, hold a triangle and "
-        "avoid an obstacle\n(virtual world with 5 mm / 1 deg camera noise at 30 Hz; Ctrl-C stops it)"
+        f"avoid an obstacle\n(localised by {seen}; Ctrl-C stops it)"
     )
     return _cmd_launch(args)
 

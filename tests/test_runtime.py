@@ -10,6 +10,7 @@ from pathlib import Path
 
 import msgpack
 import pytest
+import zenoh
 from rig import ROOT, Rig
 
 from shared.protocol import SCHEMA_VERSION
@@ -198,17 +199,22 @@ def test_hostile_publisher_is_counted_and_changes_nothing(rig: Rig) -> None:
     for _ in range(5):
         for key in keys:
             for payload in garbage:
-                rig.session.put(key, payload)
+                # Blocking: a put that the default congestion control drops under load is not a test.
+                rig.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
                 sent += 1
-    time.sleep(1.0)
+    # Every peer hears at least 5 of these keys: the leader's state (or a follower's), mission, estop,
+    # obstacles and frame (and its own pose or a neighbour's state).
+    least = 5 * 5 * len(garbage)
+    rig.wait_for(
+        lambda: all(s.health["rejected"] >= least for s in rig.latest_states().values()),
+        5.0,
+        f"every peer counting {least} rejections",
+    )
     states = rig.latest_states()
     for rid in (1, 2, 3):
         proc = rig.procs[f"peer {rid}"]
         assert proc.poll() is None, f"peer {rid} died: {rig.log(f'peer {rid}')[-2000:]}"
         health = states[rid].health
-        # Every peer hears at least 5 of these keys: its own pose or the state of a neighbour, the
-        # leader's state (or a follower's), mission, estop, obstacles and frame.
-        assert health["rejected"] >= 5 * 5 * len(garbage), (rid, health)
         assert health["errors"] == 0
         assert states[rid].mission_seq == 1
         assert states[rid].mode in ("goal", "formation", "avoid"), states[rid]

@@ -211,6 +211,10 @@ class TagDetector:
         return robots, used
 
 
+SINGLE_PASS_CELL_PX = 3.5
+"""Marker cells at least this many pixels wide are found with one adaptive-threshold window."""
+
+
 class MarkerDetector:
     """One square marker per robot (camera_node.calib.MarkerConfig); marker id = robot id (0 unused).
     Corner refinement stays off: 15-20x slower and it biased the centre (VISION-NOTES.md)."""
@@ -223,11 +227,29 @@ class MarkerDetector:
         dictionary = cv2.aruco.getPredefinedDictionary(MARKER_DICTIONARIES[calib.markers.dictionary])
         params = cv2.aruco.DetectorParameters()
         params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
-        # Two adaptive-threshold windows (3 and 13 px) instead of three (3, 13, 23): the 23 px pass found
-        # nothing more on robot-top markers of 4-8 px cells and cost a third of the time.
-        params.adaptiveThreshWinSizeMax = 13
+        if self._cell_px(calib, dictionary) >= SINGLE_PASS_CELL_PX:
+            # Cells of 3.5 px or more (1280x720 over a 2.5 m floor: 4.2 px): one 5 px threshold window
+            # with a lower constant finds as many markers as the windows 3 and 13 with the default 7,
+            # in good, dim, gradient and tungsten light (99.2-99.7 %), in 4.4 ms instead of 5.9.
+            params.adaptiveThreshWinSizeMin = params.adaptiveThreshWinSizeMax = 5
+            params.adaptiveThreshConstant = 4
+        else:
+            # Smaller cells (640x480: 2.8 px) need the 3 px window and the 13 px one (89 % against 81 %
+            # with the single window).  The default third window (23 px) found nothing more on robot-top
+            # markers and cost a third of the time.
+            params.adaptiveThreshWinSizeMax = 13
         self._detector = cv2.aruco.ArucoDetector(dictionary, params)
         self.obstacles = ObstacleFinder(calib)
+
+    @staticmethod
+    def _cell_px(calib: Calibration, dictionary: cv2.aruco.Dictionary) -> float:
+        """The side of one marker cell (bits and the black border) in pixels, mid-view at marker height."""
+        cam, m = calib.camera, calib.markers
+        middle = np.array([[cam.resolution[0] / 2, cam.resolution[1] / 2]])
+        centre = cam.pixels_to_floor(middle, m.height_m)[0]
+        ends = np.array([[centre[0], centre[1], m.height_m], [centre[0] + m.size_m, centre[1], m.height_m]])
+        side = cam.project(ends)
+        return float(np.linalg.norm(side[1] - side[0])) / (dictionary.markerSize + 2)
 
     def markers(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(corners (N, 4, 2) pixels, ids (N,)) of the markers in a grey image."""

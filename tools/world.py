@@ -181,12 +181,18 @@ class World:
         t = time.time()
         truth = self.truth()
         self.frames += 1
+        # Encoding costs more than asking whether anyone listens (5 us against 1.4): the truth is for
+        # recorders, and a peer that reads its pose from the frame drops its pose key.
         for rid, p in truth.items():
-            self._pub_truth[rid].put(TruthMsg(rid, t, p.x, p.y, p.theta).encode())
+            pub = self._pub_truth[rid]
+            if pub.matching_status.matching:
+                pub.put(TruthMsg(rid, t, p.x, p.y, p.theta).encode())
         if self.camera is not None:
             poses = self.camera.frame(self.frames, t, truth)
             for msg in poses:
-                self._pub_pose[msg.id].put(msg.encode())
+                pub = self._pub_pose[msg.id]
+                if pub.matching_status.matching:
+                    pub.put(msg.encode())
             if poses:
                 self._pub_frame.put(FrameMsg.of("world", poses[0].t, poses[0].frame, poses).encode())
 

@@ -38,6 +38,7 @@ from shared.formations import Roles, assign_roles
 from shared.geometry import Pose, body_to_wheels
 from shared.protocol import (
     EstopMsg,
+    FrameMsg,
     Keys,
     MissionMsg,
     ObstaclesMsg,
@@ -56,6 +57,8 @@ FALLBACK_AFTER_PERIODS_POSE = 1.5
 """After a pose-clocked step the fallback loop waits this many control periods: a frame that comes a
 little late (jitter) must not find it ticking in between.  Staleness is still caught within 1.5 periods."""
 FALLBACK_AFTER_PERIODS_IDLE = 1.0
+NEAR_MARGIN_M = 0.2
+"""Frame rows within barrier reach + slack + this of the robot are kept (it moves between steps)."""
 FRAMES_BEFORE_POSE_KEY_DROP = 30
 """Frames holding the own pose before the own pose key's subscription goes (a second, at 30 Hz)."""
 
@@ -112,6 +115,10 @@ class Peer:
         self._fed_state_t: dict[int, float] = {}
         self._at_rest: set[int] = set()  # robots without a token, predicted with a zero command
         self._seen: dict[int, PoseMsg] = {}  # newest pose of every robot the camera reports
+        # What the frame callback keeps, set by each step: (x, y, radius^2, robots needed, live robots).
+        # A step uses the poses of the robots it needs, of robots near enough to become needed, and of
+        # robots that are not live (strays are obstacles); the rest of a frame is skipped.
+        self._near: tuple[float, float, float, frozenset[int], frozenset[int]] | None = None
         self._memory = AgentMemory()
         self._mission: Mission | None = None
         self._mission_seq = -1
@@ -217,8 +224,20 @@ class Peer:
 
     def _on_frame(self, sample: zenoh.Sample) -> None:
         got = self._decode(sample)
-        if got is not None:
-            self._take_poses(got[2].pose_msgs(), framed=True)
+        if got is None:
+            return
+        frame: FrameMsg = got[2]
+        rows = frame.poses
+        near = self._near
+        if near is not None:  # only the rows a step can use; far robots cost every peer every frame
+            x0, y0, r2, interest, live = near
+            rows = tuple(
+                row
+                for row in rows
+                if row[0] in interest or row[0] not in live or (row[1] - x0) ** 2 + (row[2] - y0) ** 2 < r2
+            )
+        t, number = frame.t, frame.frame
+        self._take_poses([PoseMsg(rid, t, number, x, y, th) for rid, x, y, th in rows], framed=True)
 
     def _take_poses(self, poses: list[PoseMsg], framed: bool = False) -> None:
         """Keep the newest pose of each robot.  An own pose newer than any before runs the control step:
@@ -375,6 +394,11 @@ class Peer:
             self._own_pose_t = own.t if self._own_pose_t is None else max(self._own_pose_t, own.t)
         roles = None if self._mission is None else assign_roles(live, self._mission.formation)
         needed = self._needed(roles, poses)
+        me = self._estimate(self.me, None)
+        if me is not None:
+            reach = robot_barrier_reach_m(self.agent_config)
+            radius = reach + 2.0 * self.options.track_slack_m + NEAR_MARGIN_M
+            self._near = (me.x, me.y, radius * radius, frozenset(needed), live)
         self._follow_states(needed)
         self._follow_own_pose_key(now)
         self._feed(now, poses, states, needed, live)

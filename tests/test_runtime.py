@@ -202,13 +202,21 @@ def test_hostile_publisher_is_counted_and_changes_nothing(rig: Rig) -> None:
                 # Blocking: a put that the default congestion control drops under load is not a test.
                 rig.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
                 sent += 1
-    # Every peer hears at least 5 of these keys: the leader's state (or a follower's), mission, estop,
-    # obstacles and frame (and its own pose or a neighbour's state).
-    least = 5 * 5 * len(garbage)
+    # Every peer hears at least 4 of these keys whatever its role and neighbours: mission, estop,
+    # obstacles and frame (the states and pose keys it hears depend on who is near, and a peer drops
+    # its own pose key once the frames bring its pose).
+    least = 4 * 5 * len(garbage)
     rig.wait_for(
         lambda: all(s.health["rejected"] >= least for s in rig.latest_states().values()),
         5.0,
-        f"every peer counting {least} rejections",
+        f"every peer counting {least} rejections "
+        f"(now { ({rid: s.health['rejected'] for rid, s in rig.latest_states().items()}) })",
+    )
+    # The flood can hold up a camera frame long enough for a pose watchdog to fire (a stop is the
+    # right answer to that); what must hold is that nothing broke: every peer drives on, same mission.
+    driving = ("goal", "formation", "avoid")
+    rig.wait_for(
+        lambda: all(s.mode in driving for s in rig.latest_states().values()), 3.0, "every peer driving"
     )
     states = rig.latest_states()
     for rid in (1, 2, 3):
@@ -217,7 +225,6 @@ def test_hostile_publisher_is_counted_and_changes_nothing(rig: Rig) -> None:
         health = states[rid].health
         assert health["errors"] == 0
         assert states[rid].mission_seq == 1
-        assert states[rid].mode in ("goal", "formation", "avoid"), states[rid]
     assert rig.procs["world"].poll() is None
     # The rejections are logged, but rate-limited: a few lines, not one per message.
     lines = [line for line in rig.log("peer 2").splitlines() if "dropped a message" in line]

@@ -95,9 +95,12 @@ def test_tags_still_detect_under_shifted_or_uneven_light(light):
     assert false == 0
 
 
-def test_markers_detect_under_tungsten_light():
+@pytest.mark.parametrize("light", ["tungsten", "dim", "gradient"])
+def test_markers_detect_under_tungsten_or_weak_light(light):
+    """Tungsten is the issue's case; dim and gradient light hold the single threshold window that the
+    marker detector uses at this resolution to its word (one 3 px window found 16 % in dim light)."""
     calib = virtual_camera(BOUNDS, (1280, 720))
-    pos, _, truths, matched, false = score(calib, "markers", 8, 30, light="tungsten", seed=3)
+    pos, _, truths, matched, false = score(calib, "markers", 8, 30, light=light, seed=3)
     assert matched / truths >= 0.98
     assert false == 0
     assert pos.mean() * 1000 <= 2.0

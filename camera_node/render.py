@@ -348,3 +348,26 @@ def random_scene(
         (int(ids[i]), float(p[0]), float(p[1]), float(rng.uniform(-math.pi, math.pi)))
         for i, p in enumerate(placed)
     ]
+
+
+MATCH_GATE_M = 0.02
+"""A detection farther than this from the truth of its id counts as a false robot."""
+
+
+def match_truth(truth: Sequence[Row], found: Iterable[Row]) -> tuple[list[float], list[float], int]:
+    """Score one frame's detections against its ground truth: (position errors m, heading errors rad)
+    of the robots found where their id is, and the number of false robots (unknown id, or off by more
+    than MATCH_GATE_M)."""
+    by_id = {row[0]: row for row in truth}
+    pos: list[float] = []
+    head: list[float] = []
+    false = 0
+    for rid, x, y, theta in found:
+        true = by_id.get(rid)
+        error = math.inf if true is None else math.hypot(x - true[1], y - true[2])
+        if error > MATCH_GATE_M:
+            false += 1
+            continue
+        pos.append(error)
+        head.append(abs((theta - true[3] + math.pi) % (2 * math.pi) - math.pi))
+    return pos, head, false

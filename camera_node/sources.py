@@ -22,6 +22,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -294,29 +295,28 @@ class RenderSource(FrameSource):
         ]
         super().__init__(period_s=1.0 / fps)
 
-    def _on_truth(self, sample: object) -> None:
-        from shared.protocol import ProtocolError, TruthMsg, decode
+    @staticmethod
+    def _decoded(topic: str, sample: object) -> Any:
+        """The sample's message, or None (logged) when it is not a valid `topic` message."""
+        from shared.protocol import ProtocolError, decode
 
         try:
-            msg = decode("truth", sample.payload.to_bytes())  # type: ignore[attr-defined]
+            return decode(topic, sample.payload.to_bytes())  # type: ignore[attr-defined]
         except ProtocolError as exc:
-            log.debug("truth dropped: %s", exc)
-            return
-        assert isinstance(msg, TruthMsg)
-        with self._lock:
-            self._truth[msg.id] = (msg.t, Pose(msg.x, msg.y, msg.theta))
+            log.debug("%s dropped: %s", topic, exc)
+            return None
+
+    def _on_truth(self, sample: object) -> None:
+        msg = self._decoded("truth", sample)
+        if msg is not None:
+            with self._lock:
+                self._truth[msg.id] = (msg.t, Pose(msg.x, msg.y, msg.theta))
 
     def _on_obstacles(self, sample: object) -> None:
-        from shared.protocol import ObstaclesMsg, ProtocolError, decode
-
-        try:
-            msg = decode("obstacles", sample.payload.to_bytes())  # type: ignore[attr-defined]
-        except ProtocolError as exc:
-            log.debug("obstacles dropped: %s", exc)
-            return
-        assert isinstance(msg, ObstaclesMsg)
-        with self._lock:
-            self._obstacles = msg.to_obstacles()
+        msg = self._decoded("obstacles", sample)
+        if msg is not None:
+            with self._lock:
+                self._obstacles = msg.to_obstacles()
 
     def _grab(self) -> tuple[float, np.ndarray] | None:
         first_seen = -math.inf  # when the newest frame's first robot arrived (monotonic)

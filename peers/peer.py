@@ -393,8 +393,8 @@ class Peer:
         if own is not None:
             self._own_pose_t = own.t if self._own_pose_t is None else max(self._own_pose_t, own.t)
         roles = None if self._mission is None else assign_roles(live, self._mission.formation)
-        needed = self._needed(roles, poses)
         me = self._estimate(self.me, None)
+        needed = self._needed(roles, poses, me)
         if me is not None:
             reach = robot_barrier_reach_m(self.agent_config)
             radius = reach + 2.0 * self.options.track_slack_m + NEAR_MARGIN_M
@@ -431,8 +431,9 @@ class Peer:
         self._memory = out.memory
         self._apply(now, out, None)
 
-    def _needed(self, roles: Roles | None, poses: dict[int, PoseMsg]) -> set[int]:
-        """Robots this one filters: itself, its leader and formation parents, and close robots."""
+    def _needed(self, roles: Roles | None, poses: dict[int, PoseMsg], me: Pose | None) -> set[int]:
+        """Robots this one filters: itself, its leader and formation parents, and robots close to its
+        own estimate `me`."""
         needed = {self.me}
         if roles is not None and self._mission is not None:
             if roles.leader is not None:
@@ -441,7 +442,6 @@ class Peer:
             if slot > 0:
                 parents = self._mission.formation.parents[slot]
                 needed.update(roles.robot_in[p] for p in parents if p in roles.robot_in)
-        me = self._estimate(self.me, None)
         if me is not None:
             enter = robot_barrier_reach_m(self.agent_config) + self.options.track_slack_m
             keep = enter + self.options.track_slack_m

@@ -10,7 +10,7 @@ import pytest
 
 from camera_node.calib import virtual_camera
 from camera_node.detect import make_detector
-from camera_node.render import Renderer, RenderOptions, random_scene
+from camera_node.render import Renderer, RenderOptions, match_truth, random_scene
 from shared.control.limit_cycle import Obstacle
 
 BOUNDS = (0.0, 0.0, 2.5, 2.0)  # the arena of VISION-NOTES.md
@@ -29,15 +29,11 @@ def score(calib, kind, frames, robots, light="good", seed=0, res=None, obstacles
         chosen = rng.permutation(ids)[:robots]
         truth = random_scene(rng, robots, BOUNDS, chosen, obstacles=obstacles)
         found = detector.detect(renderer.render(truth, obstacles, rng), obstacles=False)
-        by_id = {row[0]: row for row in truth}
         truths += len(truth)
-        for rid, x, y, theta in found.robots:
-            true = by_id.get(rid)
-            if true is None or math.hypot(x - true[1], y - true[2]) > 0.02:
-                false += 1
-                continue
-            pos.append(math.hypot(x - true[1], y - true[2]))
-            head.append(abs((theta - true[3] + math.pi) % (2 * math.pi) - math.pi))
+        p, h, f = match_truth(truth, found.robots)
+        pos += p
+        head += h
+        false += f
     return np.array(pos), np.array(head), truths, len(pos), false
 
 

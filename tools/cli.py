@@ -196,6 +196,26 @@ def _cmd_scenarios(_: argparse.Namespace) -> int:
     return 0
 
 
+def _add_live_args(parser: argparse.ArgumentParser) -> None:
+    """The options `swarm demo` and `swarm launch` share."""
+    parser.add_argument("--port", type=int, default=7447, help="first of the loopback ports it uses (N + 3)")
+    parser.add_argument(
+        "--camera",
+        choices=("render", "truth"),
+        default="render",
+        help="render (default): the world's truth is drawn by a synthetic overhead camera and the robots "
+        "are found by the tag detector; truth: the world publishes noisy poses itself (faster)",
+    )
+    parser.add_argument(
+        "--dashboard",
+        type=int,
+        nargs="?",
+        const=8080,
+        metavar="PORT",
+        help="also serve the dashboard (default port 8080); the run then lasts until Ctrl-C",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="swarm", description=__doc__.split("\n\n")[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -210,43 +230,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser("demo", help="a live 3-peer swarm on the paper's obstacle case, with a summary")
     demo.add_argument("--out", help="run folder (default runs/demo)")
-    demo.add_argument("--port", type=int, default=7447, help="first of the loopback ports it uses (N + 3)")
-    demo.add_argument(
-        "--camera",
-        choices=("render", "truth"),
-        default="render",
-        help="render (default): the world's truth is drawn by a synthetic overhead camera and the robots "
-        "are found by the tag detector; truth: the world publishes noisy poses itself (faster)",
-    )
-    demo.add_argument(
-        "--dashboard",
-        type=int,
-        nargs="?",
-        const=8080,
-        metavar="PORT",
-        help="also serve the dashboard (default port 8080); the run then lasts until Ctrl-C",
-    )
+    _add_live_args(demo)
     demo.set_defaults(func=_cmd_demo)
 
     launch = sub.add_parser("launch", help="run a scenario live: the world and one peer process per robot")
     launch.add_argument("scenario", help="a scenario file or the name of a bundled one")
     launch.add_argument("--swarm", default="demo", help="swarm name (the key prefix swarm/NAME)")
-    launch.add_argument("--port", type=int, default=7447, help="first of the loopback ports it uses (N + 3)")
-    launch.add_argument(
-        "--camera",
-        choices=("render", "truth"),
-        default="render",
-        help="render (default): the world's truth is drawn by a synthetic overhead camera and the robots "
-        "are found by the tag detector; truth: the world publishes noisy poses itself (faster)",
-    )
-    launch.add_argument(
-        "--dashboard",
-        type=int,
-        nargs="?",
-        const=8080,
-        metavar="PORT",
-        help="also serve the dashboard (default port 8080); the run then lasts until Ctrl-C",
-    )
+    _add_live_args(launch)
     launch.add_argument("--out", help="run folder (default runs/NAME_live)")
     launch.add_argument("--duration", type=float, help="longest run, s (default: the scenario's)")
     launch.add_argument("--no-report", action="store_true", help="record only")

@@ -21,7 +21,7 @@ import numpy as np
 
 from camera_node.calib import virtual_camera
 from camera_node.detect import BaselineDetector, make_detector
-from camera_node.render import Renderer, RenderOptions, random_scene
+from camera_node.render import Renderer, RenderOptions, match_truth, random_scene
 from shared.control.limit_cycle import Obstacle
 
 BOUNDS = (0.0, 0.0, 2.5, 2.0)
@@ -53,15 +53,11 @@ def _timed(func, frames) -> tuple[list[float], list]:
 def _accuracy(frames, detections) -> dict:
     pos, head, truths, false = [], [], 0, 0
     for (truth, _), found in zip(frames, detections, strict=True):
-        by_id = {row[0]: row for row in truth}
         truths += len(truth)
-        for rid, x, y, theta in found.robots:
-            true = by_id.get(rid)
-            if true is None or math.hypot(x - true[1], y - true[2]) > 0.02:
-                false += 1
-                continue
-            pos.append(math.hypot(x - true[1], y - true[2]) * 1000.0)
-            head.append(math.degrees(abs((theta - true[3] + math.pi) % (2 * math.pi) - math.pi)))
+        errors_m, errors_rad, f = match_truth(truth, found.robots)
+        pos += [e * 1000.0 for e in errors_m]
+        head += [math.degrees(e) for e in errors_rad]
+        false += f
     p, h = np.array(pos or [math.nan]), np.array(head or [math.nan])
     return {
         "frames": len(frames),

@@ -117,10 +117,27 @@ def local_endpoint(port: int) -> str:
     return f"tcp/127.0.0.1:{port}"
 
 
-def stop_on_signals() -> threading.Event:
+SIGNAL_POLL_S = 0.2
+
+
+class StopEvent(threading.Event):
+    """An Event whose untimed `wait` wakes every `SIGNAL_POLL_S`.  Python runs signal handlers in the
+    main thread only; a signal the kernel hands to one of the Zenoh runtime's threads cannot interrupt
+    a main thread asleep in an untimed wait, and the handler would run only when it next woke, i.e.
+    never (a likely cause of the router that once outlasted a 5 s SIGTERM grace)."""
+
+    def wait(self, timeout: float | None = None) -> bool:
+        if timeout is not None:
+            return super().wait(timeout)
+        while not super().wait(SIGNAL_POLL_S):
+            pass
+        return True
+
+
+def stop_on_signals() -> StopEvent:
     """An Event set by SIGINT or SIGTERM.  The main loop watches it and then closes its session: a
     process with Zenoh callbacks that never calls `close()` hangs at exit (ZENOH-NOTES.md)."""
-    stop = threading.Event()
+    stop = StopEvent()
 
     def handler(signum: int, _frame: object) -> None:
         log.info("%s: stopping", signal.Signals(signum).name)

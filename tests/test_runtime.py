@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import math
+import os
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -363,3 +365,44 @@ def test_the_swarm_runs_behind_a_router_with_clients(tmp_path: Path, port_block:
     finally:
         codes = rig.close()
     assert codes["router"] == 0
+
+
+def _signal_thread(pid: int, tid: int, signum: int) -> None:
+    """tgkill(2): a signal to one thread of a process, as the kernel may pick any thread for a
+    process-directed signal."""
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    sys_tgkill = 234  # x86-64
+    if libc.syscall(sys_tgkill, pid, tid, signum) != 0:
+        raise OSError(ctypes.get_errno(), f"tgkill({pid}, {tid}) failed")
+
+
+def test_sigterm_taken_by_a_zenoh_thread_still_stops_the_router(tmp_path: Path, port_block: int) -> None:
+    """Python runs signal handlers in the main thread only.  A SIGTERM the kernel hands to one of the
+    Zenoh runtime's threads left the router's main thread asleep in an untimed wait for good (seen as a
+    router outlasting the 5 s grace of `swarm bench scale`)."""
+    log = (tmp_path / "router.log").open("wb")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tools.cli", "router", "--listen", f"tcp/127.0.0.1:{port_block}"],
+        stdout=subprocess.PIPE,
+        stderr=log,
+        cwd=ROOT,
+    )
+    try:
+        assert proc.stdout is not None
+        assert "listening" in proc.stdout.readline().decode()
+        others = [int(t) for t in os.listdir(f"/proc/{proc.pid}/task") if int(t) != proc.pid]
+        assert others, "the router runs Zenoh threads beside its main thread"
+        sent = time.monotonic()
+        _signal_thread(proc.pid, others[0], signal.SIGTERM)
+        code = proc.wait(3.0)
+        took = time.monotonic() - sent
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        log.close()
+    print(f"router exited {took * 1000:.0f} ms after a SIGTERM to thread {others[0]}")
+    assert code == 0
+    assert took <= 0.5, f"the router took {took:.2f} s to exit"

@@ -99,7 +99,7 @@ class Peer:
         self._own_latest_t = -math.inf  # capture time of the newest own pose received
         self._states: dict[int, StateMsg] = {}
         self._state_rx: dict[int, float] = {}  # monotonic receive time
-        self._live: set[int] = {self.me}
+        self._live: frozenset[int] = frozenset((self.me,))  # replaced (not mutated) on every change
         self._mission_msg: MissionMsg | None = None
         self._estop: EstopMsg | None = None
         self._obstacles: tuple[Obstacle, ...] = ()
@@ -121,6 +121,8 @@ class Peer:
         self._near: tuple[float, float, float, frozenset[int], frozenset[int]] | None = None
         self._memory = AgentMemory()
         self._mission: Mission | None = None
+        self._roles_key: tuple[frozenset[int], Any] | None = None
+        self._roles_value: Roles | None = None
         self._mission_seq = -1
         self._own_pose_t: float | None = None  # capture time of the newest own pose
         self.steps = self.overruns = self.errors = 0
@@ -187,7 +189,9 @@ class Peer:
                     self._states.pop(rid, None)
                     self._state_rx.pop(rid, None)
         for rid in wanted - self._state_subs.keys():
-            self._state_subs[rid] = self.session.declare_subscriber(self.keys.state(rid), self._on_state)
+            self._state_subs[rid] = self.session.declare_subscriber(
+                self.keys.state(rid), self._state_callback(rid)
+            )
 
     def _follow_own_pose_key(self, now: float) -> None:
         """While the camera's frames bring the own pose, drop the subscription to the own pose key: it
@@ -202,31 +206,25 @@ class Peer:
             self._pose_sub = self.session.declare_subscriber(self.keys.pose(self.me), self._on_pose)
             self._own_framed = 0
 
-    def _decode(self, sample: zenoh.Sample) -> tuple[str, int | None, Any] | None:
-        key = str(sample.key_expr)
-        found = self.keys.topic_of(key)
-        if found is None:
-            self.rejections.reject("unknown", key, "not a key of this swarm")
-            return None
-        topic, robot_id = found
+    def _decode(self, sample: zenoh.Sample, topic: str, robot_id: int | None = None) -> Any | None:
+        """The message of a sample on one of this peer's exact keys (its topic and robot are known from
+        the subscription), or None when it is malformed: counted and logged, never raised."""
         try:
             payload = sample.payload.to_bytes()
-            message = decode(topic, payload) if robot_id is None else decode_robot(topic, payload, robot_id)
+            return decode(topic, payload) if robot_id is None else decode_robot(topic, payload, robot_id)
         except ProtocolError as exc:
-            self.rejections.reject(topic, key, str(exc))
+            self.rejections.reject(topic, str(sample.key_expr), str(exc))
             return None
-        return topic, robot_id, message
 
     def _on_pose(self, sample: zenoh.Sample) -> None:
-        got = self._decode(sample)
-        if got is not None:
-            self._take_poses([got[2]])
+        message = self._decode(sample, "pose", self.me)
+        if message is not None:
+            self._take_poses([message])
 
     def _on_frame(self, sample: zenoh.Sample) -> None:
-        got = self._decode(sample)
-        if got is None:
+        frame: FrameMsg | None = self._decode(sample, "frame")
+        if frame is None:
             return
-        frame: FrameMsg = got[2]
         rows = frame.poses
         near = self._near
         if near is not None:  # only the rows a step can use; far robots cost every peer every frame
@@ -259,39 +257,39 @@ class Peer:
             self.pose_rate.tick()
             self._guarded_tick()
 
-    def _on_state(self, sample: zenoh.Sample) -> None:
-        got = self._decode(sample)
-        if got is None:
-            return
-        _, robot_id, message = got
-        with self._lock:
-            self._states[robot_id] = message  # type: ignore[index]
-            self._state_rx[robot_id] = time.monotonic()  # type: ignore[index]
+    def _state_callback(self, robot_id: int) -> Any:
+        def on_state(sample: zenoh.Sample) -> None:
+            message = self._decode(sample, "state", robot_id)
+            if message is not None:
+                with self._lock:
+                    self._states[robot_id] = message
+                    self._state_rx[robot_id] = time.monotonic()
+
+        return on_state
 
     def _on_mission(self, sample: zenoh.Sample) -> None:
-        got = self._decode(sample)
-        if got is None:
+        message: MissionMsg | None = self._decode(sample, "mission")
+        if message is None:
             return
-        message: MissionMsg = got[2]
         with self._lock:
             if self._mission_msg is None or message.seq > self._mission_msg.seq:
                 self._mission_msg = message
         self.wake.set()
 
     def _on_estop(self, sample: zenoh.Sample) -> None:
-        got = self._decode(sample)
-        if got is None:
+        message: EstopMsg | None = self._decode(sample, "estop")
+        if message is None:
             return
         with self._lock:
             current = self._estop
-            if current is None or got[2].t >= current.t:
-                self._estop = got[2]
+            if current is None or message.t >= current.t:
+                self._estop = message
         self.wake.set()
 
     def _on_obstacles(self, sample: zenoh.Sample) -> None:
-        got = self._decode(sample)
-        if got is not None:
-            obstacles = got[2].to_obstacles()
+        message: ObstaclesMsg | None = self._decode(sample, "obstacles")
+        if message is not None:
+            obstacles = message.to_obstacles()
             with self._lock:
                 self._obstacles = obstacles
 
@@ -301,9 +299,9 @@ class Peer:
             return
         with self._lock:
             if sample.kind == zenoh.SampleKind.PUT:
-                self._live.add(found[1])
+                self._live = self._live | {found[1]}
             elif found[1] != self.me:
-                self._live.discard(found[1])
+                self._live = self._live - {found[1]}
                 self._states.pop(found[1], None)
                 self._state_rx.pop(found[1], None)
         self.wake.set()
@@ -381,7 +379,7 @@ class Peer:
             poses, self._new_poses = self._new_poses, {}
             states = dict(self._states)
             state_rx = dict(self._state_rx)
-            live = frozenset(self._live)
+            live = self._live
             mission_msg = self._mission_msg
             estop = self._estop
             obstacles = self._obstacles
@@ -392,7 +390,7 @@ class Peer:
         own = poses.get(self.me)
         if own is not None:
             self._own_pose_t = own.t if self._own_pose_t is None else max(self._own_pose_t, own.t)
-        roles = None if self._mission is None else assign_roles(live, self._mission.formation)
+        roles = self._roles(live)
         me = self._estimate(self.me, None)
         needed = self._needed(roles, poses, me)
         if me is not None:
@@ -430,6 +428,16 @@ class Peer:
         out = agent_step(self._memory, view, self.agent_config)
         self._memory = out.memory
         self._apply(now, out, None)
+
+    def _roles(self, live: frozenset[int]) -> Roles | None:
+        """The roles of the live set in the mission's formation, worked out again only when either
+        changes (the agent step caches its own the same way)."""
+        if self._mission is None:
+            return None
+        key = (live, self._mission.formation)
+        if self._roles_key is None or self._roles_key[0] is not live or self._roles_key[1] is not key[1]:
+            self._roles_key, self._roles_value = key, assign_roles(live, self._mission.formation)
+        return self._roles_value
 
     def _needed(self, roles: Roles | None, poses: dict[int, PoseMsg], me: Pose | None) -> set[int]:
         """Robots this one filters: itself, its leader and formation parents, and robots close to its

@@ -582,7 +582,7 @@ class FloatCommandEkf:
 
     @property
     def rejected(self) -> int:
-        return int(self._bank.rejections[0])
+        return self._bank._rejections[0]  # the float path's counter (no array for one robot)
 
     def command(self, t: float, v: float, omega: float) -> None:
         self._bank.command(t, [v], [omega])

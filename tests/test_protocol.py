@@ -105,6 +105,63 @@ def test_every_message_round_trips(message) -> None:
     assert back == message
 
 
+def _mutations(wire: dict) -> list[tuple[str, dict]]:
+    """Every field of a wire map, and every field of its nested maps, replaced by odd values."""
+    odd = (
+        None,
+        True,
+        0,
+        1,
+        -1,
+        2.5,
+        1e301,
+        math.nan,
+        math.inf,
+        "",
+        "formation",
+        "x" * 300,
+        [],
+        [1.0] * 5,
+        {},
+    )
+    out = [("extra key", {**wire, "later": 1}), ("no version", {k: v for k, v in wire.items() if k != "ver"})]
+    for key, value in wire.items():
+        out.append((f"without {key}", {k: v for k, v in wire.items() if k != key}))
+        out += [(f"{key}={v!r}", {**wire, key: v}) for v in odd]
+        if isinstance(value, dict):
+            for inner in value:
+                out += [(f"{key}.{inner}={v!r}", {**wire, key: {**value, inner: v}}) for v in odd]
+    return out
+
+
+@pytest.mark.parametrize("message", samples(), ids=lambda m: type(m).__name__)
+def test_the_generated_decoder_agrees_with_the_field_by_field_checks(message) -> None:
+    """`from_wire` takes a generated one-pass path for the common case; on any value, valid or not, it
+    must decide exactly as the checked path does (same message, or a ProtocolError)."""
+    kind = type(message)
+    wire = message.to_wire()
+    cases = _mutations(wire)
+    accepted = 0
+    for label, data in cases:
+        try:
+            expected: object = kind._checked_from_wire(data)
+            expected.validate()  # type: ignore[attr-defined]
+        except (ProtocolError, TypeError, ValueError) as exc:
+            expected = type(exc)
+        try:
+            got: object = kind.from_wire(data)
+        except (ProtocolError, TypeError, ValueError) as exc:
+            got = type(exc)
+        assert got == expected, label
+        assert type(got) is type(expected), label
+        if isinstance(got, kind):
+            accepted += 1
+            for name, value in zip(got.__slots__, (getattr(got, n) for n in got.__slots__), strict=True):
+                assert type(value) is type(getattr(expected, name)), f"{label}: {name}"
+    assert accepted >= 2, "the extra key and some coercions must pass"  # the test can tell both outcomes
+    assert message.encode() == msgpack.packb(wire, use_bin_type=True)  # generated encoder, same bytes
+
+
 def test_mission_round_trips_to_the_same_mission() -> None:
     for name in ("swarm_obstacle", "track_single", "n10_wedge", "exp_triangle"):
         mission = load_scenario(name).mission

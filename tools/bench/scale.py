@@ -393,10 +393,11 @@ def row(r: ScaleResult) -> str:
     verdict = "ok" if r.ok else "FAIL"
     if r.is_target:
         verdict += " (target)"
+    router = r.other_cpu.get("router")
     return (
         f"{r.peers:5d} {r.mode:>6} {r.cpu_mean:11.1f} {r.cpu_max:6.1f} {r.total_cpu:8.0f} "
         f"{r.machine_percent:7.0f}% {r.other_cpu.get('world', 0.0):8.1f} "
-        f"{r.other_cpu.get('router', float('nan')):8.1f} {r.world_fps:5.1f} {r.delivery_percent:8.2f} "
+        f"{'-' if router is None else f'{router:.1f}':>8} {r.world_fps:5.1f} {r.delivery_percent:8.2f} "
         f"{r.missed:7d} {r.overruns:7d} {percentile(r.latencies_ms, 50):7.1f} "
         f"{percentile(r.latencies_ms, 99):7.1f}  {verdict}"
     )

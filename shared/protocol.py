@@ -244,7 +244,8 @@ class Str:
 
     def fast(self, v: str) -> str:
         if self.choices is not None:
-            return f"type({v}) is str and len({v}) <= {self.max_len!r} and {v} in {frozenset(self.choices)!r}"
+            choices = "{" + ", ".join(map(repr, self.choices)) + "}"  # a constant frozenset once compiled
+            return f"type({v}) is str and len({v}) <= {self.max_len!r} and {v} in {choices}"
         return f"type({v}) is str and len({v}) <= {self.max_len!r}"
 
     def schema(self) -> dict[str, Any]:

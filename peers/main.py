@@ -57,6 +57,7 @@ def run_peer(args: argparse.Namespace) -> int:
     session = open_session(net_options(args))
     try:
         peer = Peer(session, options, motors)
+        stop.also_set(peer.wake)  # the control loop sleeps on its wake event, up to a watchdog deadline
         peer.start()
         peer.run(stop, args.duration)
         peer.close()

@@ -126,12 +126,27 @@ class StopEvent(threading.Event):
     a main thread asleep in an untimed wait, and the handler would run only when it next woke, i.e.
     never (a likely cause of the router that once outlasted a 5 s SIGTERM grace)."""
 
+    def __init__(self) -> None:
+        super().__init__()
+        self._also: list[threading.Event] = []
+
     def wait(self, timeout: float | None = None) -> bool:
         if timeout is not None:
             return super().wait(timeout)
         while not super().wait(SIGNAL_POLL_S):
             pass
         return True
+
+    def also_set(self, event: threading.Event) -> None:
+        """Set `event` too when this one is set (a loop that sleeps on its own event wakes at once)."""
+        self._also.append(event)
+        if self.is_set():
+            event.set()
+
+    def set(self) -> None:
+        super().set()
+        for event in self._also:
+            event.set()
 
 
 def stop_on_signals() -> StopEvent:

@@ -30,6 +30,7 @@ import zenoh
 
 from peers.health import RateMeter, Rejections
 from peers.motors import Motors
+from peers.net import SIGNAL_POLL_S
 from shared.agent import AgentMemory, AgentOutput, AgentView, Mission, agent_step, robot_barrier_reach_m
 from shared.config import RobotConfig
 from shared.control.limit_cycle import Obstacle
@@ -54,9 +55,12 @@ from shared.strays import stray_obstacles
 log = logging.getLogger(__name__)
 
 FALLBACK_AFTER_PERIODS_POSE = 1.5
-"""After a pose-clocked step the fallback loop waits this many control periods: a frame that comes a
-little late (jitter) must not find it ticking in between.  Staleness is still caught within 1.5 periods."""
+"""After a pose-clocked step the fallback loop waits at least this many control periods (and until a
+watchdog could fire, if the robot drives): a frame that comes a little late (jitter) must not find it
+ticking in between."""
 FALLBACK_AFTER_PERIODS_IDLE = 1.0
+WATCH_MARGIN_S = 0.002
+"""The fallback loop wakes this long after a watchdog's deadline, so that the watchdog then fires."""
 NEAR_MARGIN_M = 0.2
 """Frame rows within barrier reach + slack + this of the robot are kept (it moves between steps)."""
 FRAMES_BEFORE_POSE_KEY_DROP = 30
@@ -107,6 +111,7 @@ class Peer:
         self._tick_lock = threading.Lock()  # the pose callbacks and the fallback loop both tick
         self._running = False
         self._fallback_due = -math.inf  # monotonic time the fallback loop ticks unless a pose does first
+        self._watch_due: float | None = None  # set by a tick: when a watchdog can next fire (monotonic)
         self.pose_rate = RateMeter()
         self.state_rate = RateMeter()
 
@@ -330,16 +335,18 @@ class Peer:
     def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
         """Until `stop` is set (or `duration_s` passes): each own pose runs a control step at once, in
         the Zenoh callback that delivered it (no hand-over to another thread, so no wake-up delay);
-        this loop is the fallback that runs the watchdogs when no pose comes for a period, and reacts
-        to mission, estop and liveliness changes.  Motors stop on the way out."""
+        this loop is the fallback that runs the watchdogs when no pose comes, and reacts to mission,
+        estop and liveliness changes (and `stop`) through `wake`.  Motors stop on the way out."""
         deadline = None if duration_s is None else time.monotonic() + duration_s
         self._running = True
         try:
             while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
                 # While poses clock the steps this loop never ticks (a tick per period on top of the
-                # pose-clocked ones doubled the bookkeeping); when they stop, it runs the watchdogs
-                # every period.
-                woke = self.wake.wait(max(0.0, self._fallback_due - time.monotonic()))
+                # pose-clocked ones doubled the bookkeeping): it sleeps until a watchdog could fire,
+                # and while the robot is stopped it runs them every period.  It looks at `stop` at
+                # least every SIGNAL_POLL_S (a signal taken by a Zenoh thread sets it late).
+                timeout = min(self._fallback_due - time.monotonic(), SIGNAL_POLL_S)
+                woke = self.wake.wait(max(0.0, timeout))
                 self.wake.clear()
                 if woke or time.monotonic() >= self._fallback_due:
                     self._guarded_tick(FALLBACK_AFTER_PERIODS_IDLE)
@@ -354,16 +361,22 @@ class Peer:
         with self._tick_lock:
             if not self._running:
                 return
-            self._fallback_due = time.monotonic() + fallback_after * self.period_s
+            self._watch_due = None
             started = time.perf_counter()
             try:
                 self.tick(time.time())
             except Exception as exc:
+                self._watch_due = None
                 self.errors += 1
                 log.exception("robot %d: control step failed; motors stopped", self.me)
                 self._apply(time.time(), None, _Stop("stopped", f"exception: {type(exc).__name__}"))
             if time.perf_counter() - started > self.period_s:
                 self.overruns += 1
+            # While the robot drives, nothing needs the fallback loop before a watchdog can fire (a
+            # wake-up every frame cost 0.2 % of a core per peer); while it is stopped, it ticks every
+            # period, publishing why.
+            due = time.monotonic() + fallback_after * self.period_s
+            self._fallback_due = due if self._watch_due is None else max(due, self._watch_due)
 
     def shutdown(self, reason: str) -> None:
         """Zero the wheels (and say so on Zenoh) before the session goes."""
@@ -405,6 +418,7 @@ class Peer:
         if stop is not None:
             self._apply(now, None, stop)
             return
+        self._watch_due = self._watchdog_due(now, roles, state_rx)
         if own is None:
             return  # between camera frames: keep the command, which the next frame renews
         estimates = {rid: p for rid in needed if (p := self._estimate(rid, now)) is not None}
@@ -518,6 +532,17 @@ class Peer:
             if seen is None or time.monotonic() - seen > self.options.leader_timeout_s:
                 return _Stop("stopped", f"leader {leader} state stale")
         return None
+
+    def _watchdog_due(self, now: float, roles: Roles | None, state_rx: dict[int, float]) -> float:
+        """Monotonic time at which, with no new data, `_watchdog` would next stop the motors: the own
+        pose turning stale, or the leader's state (it has just passed both)."""
+        mono = time.monotonic()
+        assert self._own_pose_t is not None and roles is not None
+        due = mono + (self._own_pose_t + self.options.pose_timeout_s - now)
+        leader = roles.leader
+        if leader is not None and leader != self.me:
+            due = min(due, state_rx[leader] + self.options.leader_timeout_s)
+        return due + WATCH_MARGIN_S
 
     def _stale(self, now: float, state_rx: dict[int, float]) -> list[str]:
         out = []

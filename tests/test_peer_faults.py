@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 
 from peers.motors import VirtualMotors
 from peers.net import NetOptions, local_endpoint, open_session
@@ -14,9 +16,13 @@ from shared.protocol import Keys, MissionMsg, PoseMsg, WheelsMsg, decode
 from tools.scenarios import load_scenario
 
 
-def test_an_exception_in_the_step_stops_the_motors_and_the_peer_recovers(
-    port_block: int, monkeypatch
-) -> None:
+@contextmanager
+def _single_peer(
+    port_block: int, wake: threading.Event | None = None
+) -> Iterator[tuple[Peer, list[WheelsMsg], Callable[[float], float]]]:
+    """Robot 1 of `track_single` as a real peer (its control loop in a thread, sleeping on `wake` if
+    given), the wheels it publishes, and `feed(seconds)`, which puts its pose at 30 Hz on a real
+    session and returns the capture time of the last one."""
     scenario = load_scenario("track_single")
     keys = Keys("faults")
     session = open_session(NetOptions("peer", listen=(local_endpoint(port_block),)))
@@ -25,24 +31,41 @@ def test_an_exception_in_the_step_stops_the_motors_and_the_peer_recovers(
         keys.wheels(1), lambda s: wheels.append(decode("wheels", s.payload.to_bytes()))
     )
     peer = Peer(session, PeerOptions(1, keys.swarm, robot_config_of(scenario)), VirtualMotors())
+    if wake is not None:
+        peer.wake = wake
     stop = threading.Event()
-    thread = threading.Thread(target=peer.run, args=(stop,), daemon=True)
+    thread = threading.Thread(target=peer.run, args=(stop,), daemon=True, name="control-loop")
+    start = scenario.robots[0][1]
+    frame = [0]
+
+    def feed(seconds: float) -> float:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            frame[0] += 1
+            captured = time.time()
+            session.put(keys.pose(1), PoseMsg(1, captured, frame[0], start.x, start.y, start.theta).encode())
+            time.sleep(1 / 30)
+        return captured
+
     try:
         peer.start()
         thread.start()
         session.put(keys.mission, MissionMsg.of(scenario.mission, time.time()).encode())
-        start = scenario.robots[0][1]
+        yield peer, wheels, feed
+        assert thread.is_alive()
+    finally:
+        stop.set()
+        thread.join(2.0)
+        peer.close()
+        sub.undeclare()
+        session.close()
+    assert wheels[-1].reason == "shutdown" and wheels[-1].left == 0.0
 
-        def feed(seconds: float) -> None:
-            end = time.monotonic() + seconds
-            frame = 0
-            while time.monotonic() < end:
-                frame += 1
-                session.put(
-                    keys.pose(1), PoseMsg(1, time.time(), frame, start.x, start.y, start.theta).encode()
-                )
-                time.sleep(1 / 30)
 
+def test_an_exception_in_the_step_stops_the_motors_and_the_peer_recovers(
+    port_block: int, monkeypatch
+) -> None:
+    with _single_peer(port_block) as (peer, wheels, feed):
         feed(1.0)
         assert wheels and abs(wheels[-1].left) + abs(wheels[-1].right) > 0.01, "not driving before the fault"
 
@@ -59,11 +82,53 @@ def test_an_exception_in_the_step_stops_the_motors_and_the_peer_recovers(
         monkeypatch.undo()
         feed(0.5)
         assert abs(wheels[-1].left) + abs(wheels[-1].right) > 0.01, "did not resume after the fault"
-        assert thread.is_alive()
-    finally:
-        stop.set()
-        thread.join(2.0)
-        peer.close()
-        sub.undeclare()
-        session.close()
-    assert wheels[-1].reason == "shutdown" and wheels[-1].left == 0.0
+
+
+class _CountedEvent(threading.Event):
+    def __init__(self) -> None:
+        super().__init__()
+        self.waits: list[float] = []
+
+    def wait(self, timeout: float | None = None) -> bool:
+        self.waits.append(time.monotonic())
+        return super().wait(timeout)
+
+
+def test_the_fallback_loop_sleeps_while_poses_drive_and_wakes_for_the_stale_pose(
+    port_block: int, monkeypatch
+) -> None:
+    """Pose-clocked steps need no fallback loop: it sleeps until the own pose could turn stale (it
+    used to wake every frame), then stops the motors at 0.3 s and ticks every period while the robot
+    stands."""
+    ticks: list[tuple[float, str]] = []
+    original = Peer._guarded_tick
+
+    def counted(self: Peer, *args: float) -> None:
+        ticks.append((time.monotonic(), threading.current_thread().name))
+        original(self, *args)
+
+    monkeypatch.setattr(Peer, "_guarded_tick", counted)
+    wake = _CountedEvent()
+    with _single_peer(port_block, wake) as (_peer, wheels, feed):
+        feed(0.5)  # the mission and the first poses: the loop ticks for those wake-ups
+        assert abs(wheels[-1].left) + abs(wheels[-1].right) > 0.01, "not driving"
+        begin = time.monotonic()
+        last_capture = feed(1.0)
+        driven = time.monotonic()
+        time.sleep(1.0)
+    in_loop = [t for t, name in ticks if begin <= t < driven and name == "control-loop"]
+    posed = [t for t, name in ticks if begin <= t < driven and name != "control-loop"]
+    woke = [t for t in wake.waits if begin <= t < driven]
+    assert len(posed) >= 25, f"{len(posed)} pose-clocked steps in 1 s at 30 Hz"
+    assert in_loop == [], f"the fallback loop ticked {len(in_loop)} times while poses drove"
+    assert len(woke) <= 8, f"the fallback loop woke {len(woke)} times in 1 s of driving"
+    stale = [w for w in wheels if w.reason.startswith("own pose stale")]
+    assert stale, "the stale pose did not stop the motors"
+    late = stale[0].t - last_capture
+    print(
+        f"fallback loop: {len(woke)} wake-ups in 1 s of driving; "
+        f"stopped {late * 1000:.0f} ms after the last pose"
+    )
+    assert 0.3 <= late <= 0.35
+    standing = [t for t, name in ticks if t > driven + 0.35 and name == "control-loop"]
+    assert 18 <= len(standing) <= 25, f"{len(standing)} fallback ticks in the 0.65 s after the stop (30 Hz)"

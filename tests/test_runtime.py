@@ -347,6 +347,38 @@ def test_the_world_halts_a_robot_whose_wheel_commands_stop(rig: Rig) -> None:
     assert math.hypot(after.x - before.x, after.y - before.y) < 1e-6
 
 
+def test_the_world_integrates_each_command_exactly_until_it_turns_stale(
+    port_block: int, short_scenario
+) -> None:
+    """Between two events a robot moves on the exact S-4 arc of the command in force, and a command
+    older than the wheel timeout halts it at the moment it turns stale (no physics rate)."""
+    from peers.net import NetOptions, local_endpoint, open_session
+    from shared.geometry import unicycle_step, wheels_to_body
+    from tools.world import World
+
+    scenario, _ = short_scenario
+    session = open_session(NetOptions("peer", listen=(local_endpoint(port_block),)))
+    try:
+        world = World(session, scenario, "exact", wheel_timeout_s=0.25)
+        robot = world.robots[2]
+        start = robot.pose
+        world._advance(robot, 10.0)  # the clock starts: no motion before the first command
+        robot.left, robot.right, robot.wheels_rx = 0.10, 0.14, 10.0
+        v, omega = wheels_to_body(0.10 * robot.left_gain, 0.14 * robot.right_gain, world.wheel_base)
+        world._advance(robot, 10.1)
+        world._advance(robot, 10.05)  # an older time (another thread's clock read) changes nothing
+        expected = unicycle_step(start.x, start.y, start.theta, v, omega, 0.1)
+        assert (robot.pose.x, robot.pose.y, robot.pose.theta) == pytest.approx(expected, abs=1e-12)
+        world._advance(robot, 11.0)  # the command turned stale at 10.25
+        expected = unicycle_step(start.x, start.y, start.theta, v, omega, 0.25)
+        assert (robot.pose.x, robot.pose.y, robot.pose.theta) == pytest.approx(expected, abs=1e-12)
+        assert robot.left == robot.right == 0.0 and world.halts == 1
+        world._advance(robot, 12.0)
+        assert (robot.pose.x, robot.pose.y, robot.pose.theta) == pytest.approx(expected, abs=1e-12)
+    finally:
+        session.close()
+
+
 def test_the_swarm_runs_behind_a_router_with_clients(tmp_path: Path, port_block: int, short_scenario) -> None:
     scenario, path = short_scenario
     rig = Rig(tmp_path, port_block, scenario, path, router=True)

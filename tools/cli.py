@@ -252,7 +252,6 @@ def build_parser() -> argparse.ArgumentParser:
     world = sub.add_parser("world", help="the virtual world: integrates robots from their wheel commands")
     world.add_argument("scenario", help="a scenario file or the name of a bundled one")
     world.add_argument("--swarm", default="demo", help="swarm name")
-    world.add_argument("--physics-hz", type=float, default=200.0, help="integration rate (>= 100)")
     world.add_argument(
         "--camera",
         choices=("truth", "none"),

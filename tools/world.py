@@ -1,8 +1,11 @@
 """`swarm world SCENARIO`: the virtual floor the peers drive on.
 
-It integrates every robot from the wheel speeds its peer publishes (exact zero-order hold, S-4, at
-`physics_hz`), halts a robot whose wheel commands go stale (as a real motor driver's timeout does),
-and publishes:
+It integrates every robot from the wheel speeds its peer publishes, exactly: the speeds are constant
+between two commands (zero-order hold), so each robot moves on the S-4 arc from one event to the next
+(a new command, a camera frame, the stale-command halt) with no physics rate at all.  A fixed rate
+applied a command up to a step late and sampled the truth up to a step old (1 mm at 0.2 m/s and
+200 Hz), and cost a wake-up per step.  It halts a robot whose wheel commands go stale (as a real motor
+driver's timeout does), at the moment they do, and publishes:
 
 * ``robot/<id>/truth`` for every robot at each camera frame (what a report measures against);
 * ``obstacles`` once a second, and on request (a queryable) for late joiners;
@@ -52,6 +55,7 @@ class _Robot:
     left: float = 0.0
     right: float = 0.0
     wheels_rx: float = -math.inf  # monotonic time of the last wheels message
+    t: float = -math.inf  # monotonic time `pose` is at (-inf: not started)
 
 
 class TruthCamera:
@@ -87,7 +91,6 @@ class World:
         scenario: Scenario,
         swarm: str,
         *,
-        physics_hz: float = 200.0,
         camera_hz: float = 30.0,
         camera: str = "truth",
         wheel_timeout_s: float = 0.25,
@@ -98,7 +101,6 @@ class World:
         self.session = session
         self.scenario = scenario
         self.keys = Keys(swarm)
-        self.physics_dt = 1.0 / physics_hz
         self.camera_dt = 1.0 / camera_hz
         self.wheel_timeout_s = wheel_timeout_s
         rng = np.random.default_rng(scenario.sim.seed if seed is None else seed)
@@ -154,27 +156,37 @@ class World:
         assert isinstance(msg, WheelsMsg)
         with self._lock:
             robot = self.robots[msg.id]
-            robot.left, robot.right, robot.wheels_rx = msg.left, msg.right, time.monotonic()
+            now = time.monotonic()
+            self._advance(robot, now)  # the old command up to now, the new one from now on
+            robot.left, robot.right, robot.wheels_rx = msg.left, msg.right, now
 
-    def step(self, dt: float) -> None:
-        """Advance every robot by dt with the wheel speeds in force (zero if stale)."""
-        now = time.monotonic()
-        with self._lock:
-            for robot in self.robots.values():
-                if now - robot.wheels_rx > self.wheel_timeout_s:
-                    if robot.left or robot.right:
-                        self.halts += 1
-                    robot.left = robot.right = 0.0
-                v, omega = wheels_to_body(
-                    robot.left * robot.left_gain, robot.right * robot.right_gain, self.wheel_base
-                )
-                if v or omega:
-                    robot.pose = Pose(
-                        *unicycle_step(robot.pose.x, robot.pose.y, robot.pose.theta, v, omega, dt)
-                    )
+    def _advance(self, robot: _Robot, t: float) -> None:
+        """Move `robot` to monotonic time t with the wheel speeds in force, halting it when its last
+        command turns stale on the way (hold `_lock`)."""
+        start = robot.t
+        if t <= start:
+            return  # never back in time
+        robot.t = t
+        if start == -math.inf or not (robot.left or robot.right):  # not started, or standing
+            return
+        stale_at = robot.wheels_rx + self.wheel_timeout_s
+        end = min(t, stale_at)
+        if end > start:
+            v, omega = wheels_to_body(
+                robot.left * robot.left_gain, robot.right * robot.right_gain, self.wheel_base
+            )
+            p = robot.pose
+            robot.pose = Pose(*unicycle_step(p.x, p.y, p.theta, v, omega, end - start))
+        if t >= stale_at:
+            self.halts += 1
+            robot.left = robot.right = 0.0
 
     def truth(self) -> dict[int, Pose]:
+        """Every robot's pose now (the clock is read under the lock, so time only goes forward)."""
         with self._lock:
+            now = time.monotonic()
+            for robot in self.robots.values():
+                self._advance(robot, now)
             return {rid: r.pose for rid, r in self.robots.items()}
 
     def publish_frame(self) -> None:
@@ -197,19 +209,13 @@ class World:
                 self._pub_frame.put(FrameMsg.of("world", poses[0].t, poses[0].frame, poses).encode())
 
     def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
-        """Physics at `physics_hz`, a camera frame every `camera_dt`, obstacles once a second, on an
-        absolute schedule so that the rates hold on average even when a step is late."""
+        """A camera frame every `camera_dt` and obstacles once a second, on an absolute schedule so
+        that the rate holds on average even when a frame is late."""
+        self.truth()  # the robots start moving now
         start = time.monotonic()
-        next_physics = next_frame = next_obstacles = start
-        last = start
+        next_frame = next_obstacles = start
         while not stop.is_set() and (duration_s is None or time.monotonic() - start < duration_s):
             now = time.monotonic()
-            if now >= next_physics:
-                self.step(now - last)
-                last = now
-                next_physics += self.physics_dt
-                if next_physics < now - 0.1:  # hopelessly behind (suspended): do not spin to catch up
-                    next_physics = now + self.physics_dt
             if now >= next_frame:
                 self.publish_frame()
                 next_frame += self.camera_dt
@@ -218,7 +224,7 @@ class World:
             if now >= next_obstacles:
                 self.session.put(self.keys.obstacles, self._obstacles_msg().encode())
                 next_obstacles += 1.0
-            time.sleep(max(0.0, min(next_physics, next_frame) - time.monotonic()))
+            stop.wait(max(0.0, min(next_frame, next_obstacles) - time.monotonic()))
 
 
 def run_world(args: argparse.Namespace) -> int:
@@ -234,7 +240,6 @@ def run_world(args: argparse.Namespace) -> int:
             session,
             scenario,
             args.swarm,
-            physics_hz=args.physics_hz,
             camera=args.camera,
             seed=args.seed,
         )

@@ -414,7 +414,7 @@ class Peer:
         self._follow_own_pose_key(now)
         self._feed(now, poses, states, needed, live)
 
-        stop = self._watchdog(now, roles, state_rx, estop)
+        stop = self._watchdog(now, roles, states, state_rx, estop)
         if stop is not None:
             self._apply(now, None, stop)
             return
@@ -516,7 +516,12 @@ class Peer:
         return est.estimate(est.time_s if now is None else max(now, est.time_s))
 
     def _watchdog(
-        self, now: float, roles: Roles | None, state_rx: dict[int, float], estop: EstopMsg | None
+        self,
+        now: float,
+        roles: Roles | None,
+        states: dict[int, StateMsg],
+        state_rx: dict[int, float],
+        estop: EstopMsg | None,
     ) -> _Stop | None:
         if estop is not None and estop.active:
             return _Stop("stopped", f"estop ({estop.source})")
@@ -531,6 +536,9 @@ class Peer:
             seen = state_rx.get(leader)
             if seen is None or time.monotonic() - seen > self.options.leader_timeout_s:
                 return _Stop("stopped", f"leader {leader} state stale")
+            state = states.get(leader)
+            if state is not None and state.mission_seq < self._mission_seq:
+                return _Stop("stopped", f"leader {leader} not yet on mission {self._mission_seq}")
         return None
 
     def _watchdog_due(self, now: float, roles: Roles | None, state_rx: dict[int, float]) -> float:

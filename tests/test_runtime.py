@@ -333,6 +333,30 @@ def test_followers_stop_when_the_leader_falls_silent_then_follow_the_next_leader
     )
 
 
+def test_followers_drive_the_mission_only_once_their_leader_has_taken_it(rig: Rig) -> None:
+    """A follower's formation law feeds forward the leader's broadcast command.  Before the leader's
+    first state under the new mission that command is the old one (standing still, at the start):
+    followers then took a first step at ~0 m/s beside a leader already driving, and in one start of
+    four R2 ended 11-15 mm off its slot.  So a follower holds until its leader has taken the mission."""
+    rig.start_all()
+    rig.wait_for(lambda: rig.latest_states().keys() == {1, 2, 3}, 15, "every robot to see itself")
+    rig.publish_mission()
+    rig.wait_driving((1, 2, 3))
+    with rig.lock:
+        states = sorted((seen.msg for seen in rig.states), key=lambda s: s.t)  # type: ignore[attr-defined]
+    lead = next(s for s in states if s.id == 1 and s.mission_seq == 1)
+    assert lead.mode == "goal" and lead.v > 0.05
+    for rid in (2, 3):
+        first = next(s for s in states if s.id == rid and s.mode == "formation")
+        print(
+            f"robot {rid}: first step {1000 * (first.t - lead.t):.0f} ms after the leader's, v {first.v:.3f}"
+        )
+        assert first.t > lead.t
+        assert first.v > 0.5 * lead.v, f"robot {rid} fed forward the leader's command from before the mission"
+        waited = [s for s in states if s.id == rid and s.reason.startswith("leader 1 not yet on mission")]
+        assert all(s.mode == "stopped" and s.v == s.omega == 0.0 for s in waited)
+
+
 def test_the_world_halts_a_robot_whose_wheel_commands_stop(rig: Rig) -> None:
     rig.start_all()
     rig.publish_mission()

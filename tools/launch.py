@@ -2,8 +2,8 @@
 
 The launcher opens the seed session of a loopback peer mesh (it prints the endpoint so outside tools can
 connect), starts the virtual world and one `swarm peer` per robot, waits until every robot's liveliness
-token is up, and publishes the scenario's mission (it also answers mission queries, like every peer).
-It records every ``swarm/<name>/**`` sample to ``recording.mcap`` and, at the end, writes the same
+token is up and every robot reports a pose of its own, and publishes the scenario's mission (it also
+answers mission queries, like every peer).  It records every ``swarm/<name>/**`` sample to ``recording.mcap`` and, at the end, writes the same
 metrics.json and report.png as `swarm sim`, computed from that recording.
 
 The run ends when the leader has been parked at the goal for `settle_s`, at the scenario's duration,
@@ -198,7 +198,7 @@ def _launch(scenario: Scenario, scenario_path: str, options: LaunchOptions) -> d
                     local_endpoint(options.port + 2 + len(ids)),
                 ],
             )
-        _wait_alive(watch, lock, set(ids), children.procs)
+        _wait_ready(watch, lock, set(ids), children.procs)
         start = time.time()
         mission = replace(scenario.mission, seq=1, start_time_s=start)
         mission_msg.append(MissionMsg.of(mission, start))
@@ -248,21 +248,30 @@ def _virtual_calibration(scenario: Scenario, out: Path) -> Path:
     return path
 
 
-def _wait_alive(
+def _wait_ready(
     watch: Watch, lock: threading.Lock, ids: set[int], children: dict[str, subprocess.Popen[bytes]]
 ) -> None:
+    """Until every robot holds its token and has published a state, which a peer does only once it
+    has a pose of its own: a mission published before that started its clock (a path's time origin)
+    while the camera was still starting, 0.7 s before any robot could move."""
     deadline = time.monotonic() + STARTUP_TIMEOUT_S
     while time.monotonic() < deadline:
         with lock:
-            if ids <= watch.live:
+            if ids <= watch.live and ids <= watch.states.keys():
                 return
         for name, proc in children.items():
             if proc.poll() is not None:
                 raise LaunchError(f"{name} exited with code {proc.returncode} during start-up; see its log")
-        time.sleep(0.05)
+        time.sleep(0.02)
     with lock:
         missing = sorted(ids - watch.live)
-    raise LaunchError(f"robots {missing} did not come up within {STARTUP_TIMEOUT_S:.0f} s; see their logs")
+        blind = sorted(ids - watch.states.keys() - set(missing))
+    if missing:
+        raise LaunchError(f"robots {missing} did not come up within {STARTUP_TIMEOUT_S:.0f} s; see the logs")
+    raise LaunchError(
+        f"robots {blind} are up but saw no pose of their own within {STARTUP_TIMEOUT_S:.0f} s "
+        "(is the camera or the world publishing? see its log)"
+    )
 
 
 def _watch_run(

@@ -3,11 +3,12 @@
 The launcher opens the seed session of a loopback peer mesh (it prints the endpoint so outside tools can
 connect), starts the virtual world and one `swarm peer` per robot, waits until every robot's liveliness
 token is up and every robot reports a pose of its own, and publishes the scenario's mission (it also
-answers mission queries, like every peer).  It records every ``swarm/<name>/**`` sample to ``recording.mcap`` and, at the end, writes the same
-metrics.json and report.png as `swarm sim`, computed from that recording.
+answers mission queries, like every peer). It records every ``swarm/<name>/**`` sample to
+``recording.mcap`` and, at the end, writes the same metrics.json and report.png as `swarm sim`, computed
+from that recording.
 
-The run ends when the leader has been parked at the goal for `settle_s`, at the scenario's duration,
-or on Ctrl-C; the children (`tools.procs.Children`) get SIGTERM, then SIGKILL if they hang, by PID.
+The run ends when the leader has been parked at the goal for `settle_s`, at the scenario's duration, or
+on Ctrl-C; the children (`tools.procs.Children`) get SIGTERM, then SIGKILL if they hang, by PID.
 """
 
 from __future__ import annotations

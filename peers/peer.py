@@ -78,6 +78,8 @@ class PeerOptions:
     # it until twice as far): it may close in before the next frame
     query_timeout_s: float = 0.5
     seen_timeout_s: float = 1.0  # a pose this old no longer makes a stray robot an obstacle
+    parents_wait_s: float = 0.005  # a follower's step waits this long at most for its formation
+    # parents' states of the same frame (their commands, which its formation law feeds forward)
 
 
 @dataclass(slots=True)
@@ -99,6 +101,7 @@ class Peer:
 
         # Written by callbacks, read by the control thread: guarded by _lock.
         self._lock = threading.Lock()
+        self._state_arrived = threading.Condition(self._lock)
         self._new_poses: dict[int, PoseMsg] = {}
         self._own_latest_t = -math.inf  # capture time of the newest own pose received
         self._states: dict[int, StateMsg] = {}
@@ -124,6 +127,7 @@ class Peer:
         # A step uses the poses of the robots it needs, of robots near enough to become needed, and of
         # robots that are not live (strays are obstacles); the rest of a frame is skipped.
         self._near: tuple[float, float, float, frozenset[int], frozenset[int]] | None = None
+        self._parents: tuple[int, ...] = ()  # the robots in this one's formation parent slots
         self._memory = AgentMemory()
         self._mission: Mission | None = None
         self._roles_key: tuple[frozenset[int], Any] | None = None
@@ -260,7 +264,28 @@ class Peer:
                     self._new_poses[msg.id] = msg
         if own_is_new:
             self.pose_rate.tick()
+            self._wait_for_parents(self._own_latest_t)
             self._guarded_tick()
+
+    def _wait_for_parents(self, frame_t: float) -> None:
+        """Give the formation parents' states of this frame (captured at `frame_t`) up to
+        `parents_wait_s` to arrive.  A parent steps on the same frame and its state comes a
+        millisecond or two later; a follower stepping first would feed forward the parent's command
+        of the frame before, which at a start from rest is standing still beside a leader already
+        turning hard: R2 then ended 11-15 mm off its slot (the lockstep simulation shows the same
+        with `feedforward = "previous"`, and 2.6 mm with "current", the order of ALGORITHMS 4.6)."""
+        parents = self._parents
+        if not parents:
+            return
+        deadline = time.monotonic() + self.options.parents_wait_s
+        with self._state_arrived:
+            while True:
+                states = self._states
+                if all((st := states.get(p)) is not None and st.pose_t >= frame_t for p in parents):
+                    return
+                remaining = deadline - time.monotonic()
+                if remaining <= 0.0 or not self._state_arrived.wait(remaining):
+                    return
 
     def _state_callback(self, robot_id: int) -> Any:
         def on_state(sample: zenoh.Sample) -> None:
@@ -269,6 +294,7 @@ class Peer:
                 with self._lock:
                     self._states[robot_id] = message
                     self._state_rx[robot_id] = time.monotonic()
+                    self._state_arrived.notify_all()
 
         return on_state
 
@@ -457,13 +483,16 @@ class Peer:
         """Robots this one filters: itself, its leader and formation parents, and robots close to its
         own estimate `me`."""
         needed = {self.me}
+        parents: tuple[int, ...] = ()
         if roles is not None and self._mission is not None:
             if roles.leader is not None:
                 needed.add(roles.leader)
             slot = roles.slot_of.get(self.me, -1)
             if slot > 0:
-                parents = self._mission.formation.parents[slot]
-                needed.update(roles.robot_in[p] for p in parents if p in roles.robot_in)
+                slots = self._mission.formation.parents[slot]
+                parents = tuple(roles.robot_in[p] for p in slots if p in roles.robot_in)
+                needed.update(parents)
+        self._parents = parents
         if me is not None:
             enter = robot_barrier_reach_m(self.agent_config) + self.options.track_slack_m
             keep = enter + self.options.track_slack_m

@@ -357,6 +357,24 @@ def test_followers_drive_the_mission_only_once_their_leader_has_taken_it(rig: Ri
         assert all(s.mode == "stopped" and s.v == s.omega == 0.0 for s in waited)
 
 
+def test_followers_step_after_their_parents_on_each_frame(rig: Rig) -> None:
+    """The order of ALGORITHMS 4.6: a follower's step on a frame uses its parents' commands of that
+    frame, not of the frame before (it waits a few milliseconds for their states)."""
+    rig.start_all()
+    rig.publish_mission()
+    rig.wait_driving((1, 2, 3))
+    time.sleep(2.0)
+    with rig.lock:
+        states = [seen.msg for seen in rig.states if seen.msg.mission_seq == 1]  # type: ignore[attr-defined]
+    leader_t = {s.pose_t: s.t for s in states if s.id == 1 and s.mode != "stopped"}
+    for rid in (2, 3):  # both l-psi followers of robot 1 in this triangle
+        steps = [s for s in states if s.id == rid and s.mode == "formation" and s.pose_t in leader_t]
+        after = sum(s.t > leader_t[s.pose_t] for s in steps)
+        print(f"robot {rid}: {after} of {len(steps)} steps after the leader's step on the same frame")
+        assert len(steps) >= 50
+        assert after >= 0.95 * len(steps)
+
+
 def test_the_world_halts_a_robot_whose_wheel_commands_stop(rig: Rig) -> None:
     rig.start_all()
     rig.publish_mission()

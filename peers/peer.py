@@ -3,8 +3,9 @@
 Threads: Zenoh callbacks decode, validate and store the newest value (under one lock).  The callback
 that delivers the robot's own pose then runs the control step itself, at once: handing it to another
 thread cost a wake-up (measured with `swarm bench latency`: 0.52 -> 0.16 ms from pose put to step
-start, and half the peer's CPU).  A fallback loop runs the watchdogs when poses stop.  A tick filters,
-decides and drives:
+start, and half the peer's CPU); a follower's step first waits up to 5 ms for its formation parents'
+states of the same frame, whose commands its formation law feeds forward.  A fallback loop runs the
+watchdogs when poses stop.  A tick filters, decides and drives:
 
 1. new poses go into the estimators of the robots this one needs (itself, its leader and formation
    parents, robots near enough to matter); the commands other robots broadcast in their states drive
@@ -382,8 +383,9 @@ class Peer:
                 self.shutdown("shutdown")
 
     def _guarded_tick(self, fallback_after: float = FALLBACK_AFTER_PERIODS_POSE) -> None:
-        """One tick, never two at once, never after shutdown; an exception stops the motors.  The
-        fallback loop ticks next if nothing else has `fallback_after` periods from now."""
+        """One tick, never two at once, never after shutdown; an exception stops the motors.  Unless a
+        pose does first, the fallback loop ticks next `fallback_after` periods from now, or, while the
+        robot drives, when a watchdog could next fire (whichever is later)."""
         with self._tick_lock:
             if not self._running:
                 return

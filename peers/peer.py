@@ -32,7 +32,16 @@ import zenoh
 from peers.health import RateMeter, Rejections
 from peers.motors import Motors
 from peers.net import SIGNAL_POLL_S
-from shared.agent import AgentMemory, AgentOutput, AgentView, Mission, agent_step, robot_barrier_reach_m
+from shared.agent import (
+    STATIC_SPEED_MPS,
+    STATIC_TURN_RPS,
+    AgentMemory,
+    AgentOutput,
+    AgentView,
+    Mission,
+    agent_step,
+    robot_barrier_reach_m,
+)
 from shared.config import RobotConfig
 from shared.control.limit_cycle import Obstacle
 from shared.estimation import make_estimator
@@ -128,7 +137,6 @@ class Peer:
         # A step uses the poses of the robots it needs, of robots near enough to become needed, and of
         # robots that are not live (strays are obstacles); the rest of a frame is skipped.
         self._near: tuple[float, float, float, frozenset[int], frozenset[int]] | None = None
-        self._parents: tuple[int, ...] = ()  # the robots in this one's formation parent slots
         self._memory = AgentMemory()
         self._mission: Mission | None = None
         self._roles_key: tuple[frozenset[int], Any] | None = None
@@ -265,8 +273,7 @@ class Peer:
                     self._new_poses[msg.id] = msg
         if own_is_new:
             self.pose_rate.tick()
-            self._wait_for_parents(self._own_latest_t)
-            self._guarded_tick()
+            self._guarded_tick(frame_t=self._own_latest_t)
 
     def _wait_for_parents(self, frame_t: float) -> None:
         """Give the formation parents' states of this frame (captured at `frame_t`) up to
@@ -275,7 +282,10 @@ class Peer:
         of the frame before, which at a start from rest is standing still beside a leader already
         turning hard: R2 then ended 11-15 mm off its slot (the lockstep simulation shows the same
         with `feedforward = "previous"`, and 2.6 mm with "current", the order of ALGORITHMS 4.6)."""
-        parents = self._parents
+        self._take_mission()  # a mission that came with this frame already names the parents
+        with self._lock:
+            live = self._live
+        parents = self._parents_of(self._roles(live))
         if not parents:
             return
         deadline = time.monotonic() + self.options.parents_wait_s
@@ -382,7 +392,9 @@ class Peer:
                 self._running = False
                 self.shutdown("shutdown")
 
-    def _guarded_tick(self, fallback_after: float = FALLBACK_AFTER_PERIODS_POSE) -> None:
+    def _guarded_tick(
+        self, fallback_after: float = FALLBACK_AFTER_PERIODS_POSE, frame_t: float | None = None
+    ) -> None:
         """One tick, never two at once, never after shutdown; an exception stops the motors.  Unless a
         pose does first, the fallback loop ticks next `fallback_after` periods from now, or, while the
         robot drives, when a watchdog could next fire (whichever is later)."""
@@ -392,6 +404,9 @@ class Peer:
             self._watch_due = None
             started = time.perf_counter()
             try:
+                if frame_t is not None:  # a step clocked by the own pose of the frame captured then
+                    self._wait_for_parents(frame_t)
+                    started = time.perf_counter()  # waiting is not computing: not an overrun
                 self.tick(time.time())
             except Exception as exc:
                 self._watch_due = None
@@ -421,12 +436,9 @@ class Peer:
             states = dict(self._states)
             state_rx = dict(self._state_rx)
             live = self._live
-            mission_msg = self._mission_msg
             estop = self._estop
             obstacles = self._obstacles
-        if mission_msg is not None and mission_msg.seq != self._mission_seq:
-            self._mission, self._mission_seq = mission_msg.to_mission(), mission_msg.seq
-            log.info("robot %d: mission %d (%s)", self.me, mission_msg.seq, self._mission.formation.name)
+        self._take_mission()
         self._seen.update(poses)
         own = poses.get(self.me)
         if own is not None:
@@ -481,20 +493,30 @@ class Peer:
             self._roles_key, self._roles_value = key, assign_roles(live, self._mission.formation)
         return self._roles_value
 
+    def _take_mission(self) -> None:
+        """Adopt the newest mission received (tick state: the caller holds `_tick_lock`)."""
+        with self._lock:
+            mission_msg = self._mission_msg
+        if mission_msg is not None and mission_msg.seq != self._mission_seq:
+            self._mission, self._mission_seq = mission_msg.to_mission(), mission_msg.seq
+            log.info("robot %d: mission %d (%s)", self.me, mission_msg.seq, self._mission.formation.name)
+
+    def _parents_of(self, roles: Roles | None) -> tuple[int, ...]:
+        """The robots in this one's formation parent slots (none for the leader or without a mission)."""
+        if roles is None or self._mission is None:
+            return ()
+        slot = roles.slot_of.get(self.me, -1)
+        if slot <= 0:
+            return ()
+        robot_in = roles.robot_in
+        return tuple(robot_in[p] for p in self._mission.formation.parents[slot] if p in robot_in)
+
     def _needed(self, roles: Roles | None, poses: dict[int, PoseMsg], me: Pose | None) -> set[int]:
         """Robots this one filters: itself, its leader and formation parents, and robots close to its
         own estimate `me`."""
-        needed = {self.me}
-        parents: tuple[int, ...] = ()
-        if roles is not None and self._mission is not None:
-            if roles.leader is not None:
-                needed.add(roles.leader)
-            slot = roles.slot_of.get(self.me, -1)
-            if slot > 0:
-                slots = self._mission.formation.parents[slot]
-                parents = tuple(roles.robot_in[p] for p in slots if p in roles.robot_in)
-                needed.update(parents)
-        self._parents = parents
+        needed = {self.me, *self._parents_of(roles)}
+        if roles is not None and roles.leader is not None and self._mission is not None:
+            needed.add(roles.leader)
         if me is not None:
             enter = robot_barrier_reach_m(self.agent_config) + self.options.track_slack_m
             keep = enter + self.options.track_slack_m
@@ -568,7 +590,12 @@ class Peer:
             if seen is None or time.monotonic() - seen > self.options.leader_timeout_s:
                 return _Stop("stopped", f"leader {leader} state stale")
             state = states.get(leader)
-            if state is not None and state.mission_seq < self._mission_seq:
+            if (
+                state is not None
+                and state.mission_seq < self._mission_seq
+                and abs(state.v) < STATIC_SPEED_MPS
+                and abs(state.omega) < STATIC_TURN_RPS
+            ):  # a start from rest: its standing-still command says nothing of the turn it is taking
                 return _Stop("stopped", f"leader {leader} not yet on mission {self._mission_seq}")
         return None
 

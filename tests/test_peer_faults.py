@@ -103,9 +103,9 @@ def test_the_fallback_loop_sleeps_while_poses_drive_and_wakes_for_the_stale_pose
     ticks: list[tuple[float, str]] = []
     original = Peer._guarded_tick
 
-    def counted(self: Peer, *args: float) -> None:
+    def counted(self: Peer, *args: float, **kwargs: float) -> None:
         ticks.append((time.monotonic(), threading.current_thread().name))
-        original(self, *args)
+        original(self, *args, **kwargs)
 
     monkeypatch.setattr(Peer, "_guarded_tick", counted)
     wake = _CountedEvent()

@@ -33,6 +33,8 @@ from tools.procs import Children
 log = logging.getLogger(__name__)
 
 STARTUP_TIMEOUT_S = 20.0
+READY_AFTER_S = 0.5
+"""Every robot has been publishing states this long before the mission goes out (`_wait_ready`)."""
 SETTLE_S = 3.0
 
 
@@ -45,6 +47,7 @@ class Watch:
     """What the launcher sees of the run, for the progress line and the end condition."""
 
     states: dict[int, StateMsg] = field(default_factory=dict)
+    first_state: dict[int, float] = field(default_factory=dict)  # monotonic time of each robot's first
     live: set[int] = field(default_factory=set)
     arrived_since: float | None = None
 
@@ -113,6 +116,7 @@ def _launch(scenario: Scenario, scenario_path: str, options: LaunchOptions) -> d
         if found is not None:
             with lock:
                 watch.states[found[1]] = msg  # type: ignore[index]
+                watch.first_state.setdefault(found[1], time.monotonic())  # type: ignore[arg-type]
 
     def on_alive(sample: zenoh.Sample) -> None:
         found = keys.topic_of(str(sample.key_expr))
@@ -252,13 +256,16 @@ def _virtual_calibration(scenario: Scenario, out: Path) -> Path:
 def _wait_ready(
     watch: Watch, lock: threading.Lock, ids: set[int], children: dict[str, subprocess.Popen[bytes]]
 ) -> None:
-    """Until every robot holds its token and has published a state, which a peer does only once it
-    has a pose of its own: a mission published before that started its clock (a path's time origin)
-    while the camera was still starting, 0.7 s before any robot could move."""
+    """Until every robot holds its token and has published states for `READY_AFTER_S` (a peer does so
+    only once it has a pose of its own).  A mission published before any state started its clock (a
+    path's time origin) while the camera was still starting, 0.7 s before any robot could move; one
+    published on the first frame found followers that had not yet heard their leader, which then
+    started a frame late, behind a leader already turning hard (11 mm off the slot)."""
     deadline = time.monotonic() + STARTUP_TIMEOUT_S
     while time.monotonic() < deadline:
         with lock:
-            if ids <= watch.live and ids <= watch.states.keys():
+            now = time.monotonic()
+            if ids <= watch.live and all(now - watch.first_state.get(r, now) >= READY_AFTER_S for r in ids):
                 return
         for name, proc in children.items():
             if proc.poll() is not None:

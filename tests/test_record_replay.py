@@ -16,6 +16,7 @@ import sys
 import time
 import urllib.request
 from pathlib import Path
+from typing import Any
 
 from rig import ROOT, Rig
 
@@ -35,6 +36,17 @@ def swarm_cli(*argv: str, timeout: float = 60.0) -> subprocess.CompletedProcess[
         capture_output=True,
         text=True,
         timeout=timeout,
+        cwd=ROOT,
+        env=dict(os.environ, PYTHONPATH=str(ROOT)),
+    )
+
+
+def swarm_process(*argv: str, stdout: Any, stderr: Any = subprocess.STDOUT) -> subprocess.Popen[bytes]:
+    """`swarm ARGV...` started in the background (the caller stops it by PID)."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "tools.cli", *argv],
+        stdout=stdout,
+        stderr=stderr,
         cwd=ROOT,
         env=dict(os.environ, PYTHONPATH=str(ROOT)),
     )
@@ -122,24 +134,8 @@ def test_a_replayed_recording_gives_the_same_report(tmp_path: Path, port_block: 
     replayed = tmp_path / "replayed.mcap"
     listen = local_endpoint(port_block + 30)
     log = (tmp_path / "recorder2.log").open("wb")
-    recorder = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "tools.cli",
-            "record",
-            str(replayed),
-            "--swarm",
-            "t",
-            "--scenario",
-            SCENARIO,
-            "--listen",
-            listen,
-        ],
-        stdout=log,
-        stderr=subprocess.STDOUT,
-        cwd=ROOT,
-        env=dict(os.environ, PYTHONPATH=str(ROOT)),
+    recorder = swarm_process(
+        "record", str(replayed), "--swarm", "t", "--scenario", SCENARIO, "--listen", listen, stdout=log
     )
     try:
         wait_file(replayed, 1, 10.0)
@@ -218,25 +214,17 @@ def test_the_dashboard_watches_a_replay_as_it_would_a_live_swarm(tmp_path: Path,
     recording = write_sim_recording(run(scenario), scenario, tmp_path / "sim.mcap", swarm="t")
     listen, http = local_endpoint(port_block + 30), port_block + 35
     log = (tmp_path / "dashboard.log").open("wb")
-    dashboard = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "tools.cli",
-            "dashboard",
-            "--swarm",
-            "t",
-            "--scenario",
-            SCENARIO,
-            "--port",
-            str(http),
-            "--listen",
-            listen,
-        ],
+    dashboard = swarm_process(
+        "dashboard",
+        "--swarm",
+        "t",
+        "--scenario",
+        SCENARIO,
+        "--port",
+        str(http),
+        "--listen",
+        listen,
         stdout=log,
-        stderr=subprocess.STDOUT,
-        cwd=ROOT,
-        env=dict(os.environ, PYTHONPATH=str(ROOT)),
     )
     replay = None
     try:
@@ -244,22 +232,15 @@ def test_the_dashboard_watches_a_replay_as_it_would_a_live_swarm(tmp_path: Path,
         while f":{http}/" not in (tmp_path / "dashboard.log").read_text() and time.monotonic() < deadline:
             assert dashboard.poll() is None, (tmp_path / "dashboard.log").read_text()
             time.sleep(0.05)
-        replay = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "tools.cli",
-                "replay",
-                str(recording),
-                "--connect",
-                listen,
-                "--listen",
-                local_endpoint(port_block + 31),
-            ],
+        replay = swarm_process(
+            "replay",
+            str(recording),
+            "--connect",
+            listen,
+            "--listen",
+            local_endpoint(port_block + 31),
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
-            cwd=ROOT,
-            env=dict(os.environ, PYTHONPATH=str(ROOT)),
         )
         snaps = _snapshots(f"http://127.0.0.1:{http}", 30, 20.0)
     finally:

@@ -48,6 +48,10 @@ DOCK_ENTER_M = 0.02
 DOCK_EXIT_M = 0.10
 DOCK_HOLD_M, DOCK_HOLD_RAD = 0.002, math.radians(0.5)
 DOCK_RESUME_M, DOCK_RESUME_RAD = 0.008, math.radians(2.0)
+REFERENCE_CATCHUP_S = 0.3
+"""The goal reference keeps to the clock, a control period a period (`_reference_clock`): after a gap
+in the ticks (dropped camera frames) it catches up the periods missed, up to this long (the own-pose
+watchdog's limit, beyond which the robot has stood still, and the reference has waited with it)."""
 """A docked follower holds still inside the first band and docks again outside the second: the polar law
 is singular at rho = 0, and there its turn rate would only chase noise."""
 
@@ -119,6 +123,7 @@ class AgentMemory:
     links: tuple[Link, ...] = ()
     cycles_key: tuple[tuple[Obstacle, ...], float, tuple[float, float] | None] | None = None
     cycles: tuple[Cycle, ...] = ()
+    reference_t: float = 0.0  # the time `reference` is the goal reference of
 
 
 @slot_init
@@ -297,7 +302,7 @@ def _leader_step(
     mission = view.mission
     fresh = memory.mission_seq != mission.seq or not memory.was_leader
     parked = memory.parked and not fresh
-    state = memory.reference
+    state, state_t = memory.reference, memory.reference_t
     cycles_key, cycles = memory.cycles_key, memory.cycles
 
     def remember() -> AgentMemory:
@@ -307,6 +312,7 @@ def _leader_step(
             m.mission_seq == mission.seq
             and m.was_leader
             and m.reference is state
+            and m.reference_t == state_t
             and not m.docking
             and m.parked == parked
             and m.cycles_key is cycles_key
@@ -324,6 +330,7 @@ def _leader_step(
             m.links,
             cycles_key,
             cycles,
+            state_t,
         )
 
     if mission.path is not None:
@@ -335,10 +342,17 @@ def _leader_step(
         if cycles_key != key:
             cycles_key, cycles = key, build_cycles(view.obstacles, radius, mission.goal)
         if fresh or state is None:
-            state = GoalReferenceState(me.x, me.y, me.theta)
-        ref, state, mode = goal_reference_step(
-            state, mission.route, cycles, _reference_params(mission, config), config.control_period_s
-        )
+            state, state_t = GoalReferenceState(me.x, me.y, me.theta), view.t
+        params, period = _reference_params(mission, config), config.control_period_s
+        lag = round((view.t - state_t) / period)  # periods the reference is behind this tick
+        if lag * period > REFERENCE_CATCHUP_S:
+            state_t, lag = view.t, 0
+        for _ in range(lag):  # ticks were missed: catch up, period by period, as they would have
+            _, state, _ = goal_reference_step(state, mission.route, cycles, params, period)
+            state_t += period
+        ref, ahead, mode = goal_reference_step(state, mission.route, cycles, params, period)
+        if lag >= 0:  # (a tick a period early takes this reference again and does not advance it)
+            state, state_t = ahead, state_t + period
     else:
         return _stop(remember(), "hold", "", role="leader", leader_id=roles.leader, slot=0)
 

@@ -302,7 +302,7 @@ def test_slot_init_keeps_the_dataclass_behaviour():
         p.x = 0.0  # type: ignore[misc]
     with pytest.raises(TypeError):
         Pose(1.0, 2.0)  # type: ignore[call-arg]
-    assert AgentMemory() == AgentMemory(-1, False, None, False, False, False, None, None, (), None, ())
+    assert AgentMemory() == AgentMemory(-1, False, None, False, False, False, None, None, (), None, (), 0.0)
 
 
 def test_float_ekf_the_peers_run_equals_filterpy_update_by_update():

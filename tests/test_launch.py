@@ -7,10 +7,13 @@ import json
 import os
 import subprocess
 import sys
+from collections import Counter
 from pathlib import Path
 
 from conftest import simulated
 from rig import ROOT
+
+from tools.recording import read_recording
 
 
 def test_live_swarm_obstacle_with_noise_meets_the_acceptance(tmp_path: Path, port_block: int) -> None:
@@ -44,10 +47,19 @@ def test_live_swarm_obstacle_with_noise_meets_the_acceptance(tmp_path: Path, por
     assert metrics["min_safety_clearance_m"] >= 0.0
     assert metrics["reached_goal"] and metrics["goal_error_m"] <= 0.01
     assert metrics["formation_rms_error_m"] <= 0.005
-    # One control step per camera frame: the leader's reference moves at the cruise speed, so the live
-    # run takes as long as the lockstep one (a double-stepping peer would arrive far too early).
+    # The leader's reference keeps to the clock, frames dropped or not, and the run's time starts with
+    # the mission: the live run takes as long as the lockstep one.
     lockstep = simulated("swarm_obstacle_noisy")[1]["time_to_goal_s"]
-    assert abs(metrics["time_to_goal_s"] - lockstep) < 2.0, (metrics["time_to_goal_s"], lockstep)
+    assert abs(metrics["time_to_goal_s"] - lockstep) < 1.0, (metrics["time_to_goal_s"], lockstep)
+    # The camera found every robot in (nearly) every frame it published, the formation's closest
+    # approach (0.17 m) included.
+    frames, seen = 0, Counter()
+    for sample in read_recording(out / "recording.mcap"):
+        if sample.key.endswith("/frame"):
+            frames += 1
+        elif sample.key.endswith("/pose"):
+            seen[sample.message.id] += 1
+    assert frames > 1000 and all(seen[rid] >= 0.99 * frames for rid in (1, 2, 3)), (frames, seen)
     assert (out / "report.png").stat().st_size > 10_000
     assert (out / "recording.mcap").stat().st_size > 10_000
     assert "goal reached" in proc.stdout

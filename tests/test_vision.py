@@ -185,3 +185,27 @@ def test_virtual_camera_covers_offset_bounds_and_the_live_scene_detects():
         found = detector.detect(renderer.render(truth, obstacles, rng))
         assert [r[0] for r in found.robots] == sorted(ids)
         assert len(found.obstacles) == 1
+
+
+def test_the_launched_camera_sees_every_robot_of_a_tight_formation(tmp_path):
+    """`swarm launch` renders the scenario's robots: two that do not touch (centres >= 2 r_b apart) are
+    both found, in any heading.  The paper's formation brings them 0.17 m together (r_b = 0.08 m)."""
+    from camera_node import load_calibration
+    from tools.launch import scenario_camera
+    from tools.scenarios import load_scenario
+
+    scenario = load_scenario("swarm_obstacle_noisy")
+    calib = load_calibration(scenario_camera(scenario, tmp_path))
+    renderer, detector = Renderer(calib), make_detector("tags", calib)
+    rng = np.random.default_rng(11)
+    leader = scenario.robots[0][1]
+    gap = 2 * scenario.agent.robot.body_radius_m + 0.005
+    misses = []
+    for k in range(24):
+        bearing, heading = k * math.pi / 12, (k * 7 % 24) * math.pi / 12
+        other = (leader.x + gap * math.cos(bearing), leader.y + gap * math.sin(bearing))
+        truth = [(1, leader.x, leader.y, heading), (2, *other, heading + 1.0)]
+        found = [r[0] for r in detector.detect(renderer.render(truth, (), rng), obstacles=False).robots]
+        if found != [1, 2]:
+            misses.append((k, found))
+    assert not misses, misses

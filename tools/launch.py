@@ -160,7 +160,7 @@ def _launch(scenario: Scenario, scenario_path: str, options: LaunchOptions) -> d
                     "--source",
                     "render",
                     "--calib",
-                    str(_virtual_calibration(scenario, out).resolve()),
+                    str(scenario_camera(scenario, out).resolve()),
                     "--detector",
                     "tags",
                     # The obstacles are the world's surveyed map: the renderer draws them from it, so a
@@ -244,12 +244,17 @@ def _launch(scenario: Scenario, scenario_path: str, options: LaunchOptions) -> d
 CAMERA_RESOLUTION = (1280, 720)
 
 
-def _virtual_calibration(scenario: Scenario, out: Path) -> Path:
-    """The calibration of a virtual overhead camera over the scenario's arena, for `swarm camera`."""
+def scenario_camera(scenario: Scenario, out: Path) -> Path:
+    """The calibration of a virtual overhead camera over the scenario's arena, for `swarm camera`.  Its
+    robots are the scenario's: the renderer draws their bodies, and the tag detector rejects a pair whose
+    robot would overlap one already found (a camera robot radius of 0.1 m against the scenario's 0.08 m
+    rejected a robot of the paper's formation, 0.17 m from its neighbour, in most frames of a start)."""
     from camera_node import save_calibration, virtual_camera
 
+    calib = virtual_camera(scenario.arena.bounds, CAMERA_RESOLUTION)
+    robots = replace(calib.robots, body_radius_m=scenario.agent.robot.body_radius_m)
     path = out / "camera.json"
-    save_calibration(virtual_camera(scenario.arena.bounds, CAMERA_RESOLUTION), path)
+    save_calibration(replace(calib, robots=robots), path)
     return path
 
 

@@ -563,8 +563,10 @@ def _tick_rows(states: dict[int, list[StateMsg]], ids: list[int]) -> list[tuple[
     """(frame time, each robot's state) per control tick.
 
     A tick is one camera frame: the states whose pose_t is that frame's capture time.  The run starts at
-    the first frame by which every robot has published; afterwards a robot missing from a frame repeats
-    its newest state (`_columns` retires it from its slot once that is older than STALE_S)."""
+    the first frame by which every robot has published and, if one has taken a mission, at the first on
+    which one has (before it they stand idle, which would count into the time to the goal); afterwards a
+    robot missing from a frame repeats its newest state (`_columns` retires it from its slot once that is
+    older than STALE_S)."""
     frames: dict[float, dict[int, StateMsg]] = defaultdict(dict)
     for rid in ids:
         for state in states[rid]:
@@ -575,7 +577,8 @@ def _tick_rows(states: dict[int, list[StateMsg]], ids: list[int]) -> list[tuple[
         newest.update(frames[pose_t])
         if len(newest) == len(ids):
             rows.append((pose_t, [newest[rid] for rid in ids]))
-    return rows
+    start = next((k for k, (_, row) in enumerate(rows) if any(s.mission_seq >= 0 for s in row)), 0)
+    return rows[start:]
 
 
 @dataclass(frozen=True, slots=True)

@@ -2,7 +2,8 @@
 
 Time-parameterised references (line, circle, figure-eight) are pure functions of the mission time.
 The goal and waypoint references move a reference point p_r that flows straight to the goal or along a
-limit cycle (S-13 to S-15); its state lives in `GoalReferenceState` and is advanced once per tick.
+limit cycle (S-13 to S-15); its state lives in `GoalReferenceState` and is advanced a control period at a
+time (the agent step catches up on ticks missed, `agent.REFERENCE_CATCHUP_S`).
 """
 
 from __future__ import annotations

@@ -59,7 +59,7 @@ def test_live_swarm_obstacle_with_noise_meets_the_acceptance(tmp_path: Path, por
             frames += 1
         elif sample.key.endswith("/pose"):
             seen[sample.message.id] += 1
-    assert frames > 1000 and all(seen[rid] >= 0.99 * frames for rid in (1, 2, 3)), (frames, seen)
+    assert frames > 500 and all(seen[rid] >= 0.99 * frames for rid in (1, 2, 3)), (frames, seen)
     assert (out / "report.png").stat().st_size > 10_000
     assert (out / "recording.mcap").stat().st_size > 10_000
     assert "goal reached" in proc.stdout

@@ -478,6 +478,7 @@ class Peer:
             self._mission,
             live,
             [rid for rid in estimates if rid != self.me],
+            own.t,
         )
         out = agent_step(self._memory, view, self.agent_config)
         self._memory = out.memory

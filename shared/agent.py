@@ -48,12 +48,13 @@ DOCK_ENTER_M = 0.02
 DOCK_EXIT_M = 0.10
 DOCK_HOLD_M, DOCK_HOLD_RAD = 0.002, math.radians(0.5)
 DOCK_RESUME_M, DOCK_RESUME_RAD = 0.008, math.radians(2.0)
-REFERENCE_CATCHUP_S = 0.3
-"""The goal reference keeps to the clock, a control period a period (`_reference_clock`): after a gap
-in the ticks (dropped camera frames) it catches up the periods missed, up to this long (the own-pose
-watchdog's limit, beyond which the robot has stood still, and the reference has waited with it)."""
 """A docked follower holds still inside the first band and docks again outside the second: the polar law
 is singular at rho = 0, and there its turn rate would only chase noise."""
+REFERENCE_CATCHUP_S = 0.3
+"""The goal reference keeps to the frame clock (`AgentView.frame_t`), a control period per period:
+after a gap in the frames (dropped, or the robot not found) it catches up on the periods missed, up to
+this long (the own-pose watchdog's limit, beyond which the robot has stood still, and the reference has
+waited with it)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -95,7 +96,8 @@ class AgentConfig:
 @dataclass(frozen=True, slots=True)
 class AgentView:
     """What the robot knows at time t.  `nearby` limits the robots checked for collisions (None: all
-    robots in `estimates`)."""
+    robots in `estimates`).  `frame_t` is the capture time of the camera frame that clocks the step
+    (None: t); the goal reference keeps to its clock, which delivery jitter does not disturb."""
 
     robot_id: int
     t: float
@@ -105,6 +107,7 @@ class AgentView:
     mission: Mission
     live_ids: frozenset[int]
     nearby: Collection[int] | None = None
+    frame_t: float | None = None
 
 
 @slot_init
@@ -341,12 +344,13 @@ def _leader_step(
         key = (view.obstacles, radius, mission.goal)
         if cycles_key != key:
             cycles_key, cycles = key, build_cycles(view.obstacles, radius, mission.goal)
+        clock = view.t if view.frame_t is None else view.frame_t
         if fresh or state is None:
-            state, state_t = GoalReferenceState(me.x, me.y, me.theta), view.t
+            state, state_t = GoalReferenceState(me.x, me.y, me.theta), clock
         params, period = _reference_params(mission, config), config.control_period_s
-        lag = round((view.t - state_t) / period)  # periods the reference is behind this tick
+        lag = round((clock - state_t) / period)  # periods the reference is behind this tick
         if lag * period > REFERENCE_CATCHUP_S:
-            state_t, lag = view.t, 0
+            state_t, lag = clock, 0
         for _ in range(lag):  # ticks were missed: catch up, period by period, as they would have
             _, state, _ = goal_reference_step(state, mission.route, cycles, params, period)
             state_t += period

@@ -16,12 +16,14 @@ MISSION = Mission(builtin("line", 1), route=((4.0, 1.0),), cruise_speed_mps=0.1)
 OBSTACLES = (Obstacle(2.0, 1.05, 0.3, 0.4, 0.1),)  # on the way: the reference flows round a limit cycle
 
 
-def references(times: list[float]) -> dict[float, tuple[float, float]]:
-    """The leader's reference point at each tick, for a robot kept on its start pose."""
+def references(times: list[float], frames: list[float] | None = None) -> dict[float, tuple[float, float]]:
+    """The leader's reference point at each tick (at `times`, acting on frames captured at `frames`), for
+    a robot kept on its start pose."""
     memory, out = AgentMemory(), {}
     me = {1: Pose(0.0, 1.0, 0.0)}
-    for t in times:
-        view = AgentView(1, t, me, {}, OBSTACLES, MISSION, frozenset({1}))
+    for k, t in enumerate(times):
+        frame_t = None if frames is None else frames[k]
+        view = AgentView(1, t, me, {}, OBSTACLES, MISSION, frozenset({1}), None, frame_t)
         step = agent_step(memory, view, CONFIG)
         memory = step.memory
         assert step.reference is not None, step
@@ -44,6 +46,11 @@ def test_the_goal_reference_keeps_to_the_clock_when_frames_are_dropped_or_late()
     late = references(jittered)
     for t, frame in zip(jittered, ticks, strict=True):
         assert math.dist(late[t], every[frame]) < 1e-12, (frame, t)
+    # A peer steps on a frame up to 1.5 periods after its capture (load): the frame times keep the clock.
+    delivered = [t + rng.uniform(0.0, 1.5) * PERIOD for t in ticks]
+    slow = references(delivered, ticks)
+    for t, frame in zip(delivered, ticks, strict=True):
+        assert math.dist(slow[t], every[frame]) < 1e-12, (frame, t)
 
 
 def test_after_a_stall_the_goal_reference_waits_instead_of_jumping() -> None:

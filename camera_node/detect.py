@@ -175,8 +175,11 @@ class TagDetector:
     def pair(self, floor: np.ndarray, classes: np.ndarray) -> tuple[list[RobotRow], set[int]]:
         """Robots from tags in floor metres.  A candidate pair has the known spacing (within tolerance) and
         a colour pair that names a robot; candidates are taken best spacing first, each tag once, each id
-        once, and never where they would overlap a robot already found (footprint).  Bodies that do not
-        overlap keep tags of different robots at least 2 r_body - spacing apart, far outside the window."""
+        once, and never with the centre inside the body of a robot already found (footprint).  Bodies that
+        do not overlap keep tags of different robots at least 2 r_body - spacing apart, far outside the
+        window; a false pair of two robots' tags has its centre within 2 x spacing/2 = 60 mm of both.  (The
+        rule used to reject centres within 1.8 radii: with the paper's radius of 0.1 m it lost robots of the
+        paper's formation, whose centres come 0.17 m together.)"""
         n = len(floor)
         if n < 2:
             return [], set()
@@ -193,7 +196,7 @@ class TagDetector:
             elif (cj, ci) in self._pair_id:
                 candidates.append((err[i, j], j, i, self._pair_id[(cj, ci)]))
         candidates.sort()
-        min_gap = 1.8 * self.calib.robots.body_radius_m
+        min_gap = self.calib.robots.body_radius_m
         used: set[int] = set()
         ids: set[int] = set()
         robots: list[RobotRow] = []

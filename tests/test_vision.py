@@ -4,6 +4,7 @@ the issue's targets (docs/CAMERA.md), obstacles, and the pitfalls of VISION-NOTE
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -187,16 +188,22 @@ def test_virtual_camera_covers_offset_bounds_and_the_live_scene_detects():
         assert len(found.obstacles) == 1
 
 
-def test_the_launched_camera_sees_every_robot_of_a_tight_formation(tmp_path):
-    """`swarm launch` renders the scenario's robots: two that do not touch (centres >= 2 r_b apart) are
-    both found, in any heading.  The paper's formation brings them 0.17 m together (r_b = 0.08 m)."""
+@pytest.mark.parametrize("radius", ["footprint", "paper"])
+def test_two_robots_that_do_not_touch_are_both_found(tmp_path, radius):
+    """Two robots whose footprints do not touch (centres >= 2 r_b apart) are both found, in any heading:
+    with the camera `swarm launch` writes for the scenario (its robots' r_b = 0.08 m), and with one that
+    gives them the paper's radius of 0.1 m, the calibration default.  The paper's formation brings them
+    0.17 m together."""
     from camera_node import load_calibration
     from tools.launch import scenario_camera
     from tools.scenarios import load_scenario
 
     scenario = load_scenario("swarm_obstacle_noisy")
     calib = load_calibration(scenario_camera(scenario, tmp_path))
-    renderer, detector = Renderer(calib), make_detector("tags", calib)
+    renderer = Renderer(calib)
+    if radius == "paper":
+        calib = replace(calib, robots=replace(calib.robots, body_radius_m=0.1))
+    detector = make_detector("tags", calib)
     rng = np.random.default_rng(11)
     leader = scenario.robots[0][1]
     gap = 2 * scenario.agent.robot.body_radius_m + 0.005

@@ -246,9 +246,8 @@ CAMERA_RESOLUTION = (1280, 720)
 
 def scenario_camera(scenario: Scenario, out: Path) -> Path:
     """The calibration of a virtual overhead camera over the scenario's arena, for `swarm camera`.  Its
-    robots are the scenario's: the renderer draws their bodies, and the tag detector rejects a pair whose
-    robot would overlap one already found (a camera robot radius of 0.1 m against the scenario's 0.08 m
-    rejected a robot of the paper's formation, 0.17 m from its neighbour, in most frames of a start)."""
+    robots have the scenario's footprint, so that the renderer draws the robots the world simulates
+    (bodies of the camera default 0.1 m, 0.17 m apart in the paper's formation, would overlap)."""
     from camera_node import save_calibration, virtual_camera
 
     calib = virtual_camera(scenario.arena.bounds, CAMERA_RESOLUTION)

@@ -177,9 +177,9 @@ class TagDetector:
         a colour pair that names a robot; candidates are taken best spacing first, each tag once, each id
         once, and never with the centre inside the body of a robot already found (footprint).  Bodies that
         do not overlap keep tags of different robots at least 2 r_body - spacing apart, far outside the
-        window; a false pair of two robots' tags has its centre within 2 x spacing/2 = 60 mm of both.  (The
-        rule used to reject centres within 1.8 radii: with the paper's radius of 0.1 m it lost robots of the
-        paper's formation, whose centres come 0.17 m together.)"""
+        window; a false pair of two robots' tags has its centre within 2 x spacing/2 = 60 mm of both.  One
+        radius, not more, so that a calibration with the paper's radius (0.1 m) still finds JetBots of the
+        paper's formation, 0.17 m apart."""
         n = len(floor)
         if n < 2:
             return [], set()

@@ -31,34 +31,35 @@ def references(times: list[float], frames: list[float] | None = None) -> dict[fl
     return out
 
 
+def assert_on_frames(
+    refs: dict[float, tuple[float, float]], times: list[float], frames: list[float], every: dict
+) -> None:
+    """The tick at times[k] took the reference of the tick at frames[k] of the regular run `every`."""
+    for t, frame in zip(times, frames, strict=True):
+        assert math.dist(refs[t], every[frame]) < 1e-12, (frame, t, refs[t], every[frame])
+
+
 def test_the_goal_reference_keeps_to_the_clock_when_frames_are_dropped_or_late() -> None:
     ticks = [k * PERIOD for k in range(600)]
     every = references(ticks)
     # 20 s of ticks, the reference well into its limit cycle.
     assert every[ticks[-1]][0] > 1.5 and abs(every[ticks[-1]][1] - 1.0) > 0.1, every[ticks[-1]]
     # Two frames in three dropped (gaps of 0.1 s): the same reference on the frames that came.
-    kept = references([t for k, t in enumerate(ticks) if k % 3 == 0])
-    for t, point in kept.items():
-        assert math.dist(point, every[t]) < 1e-12, (t, point, every[t])
+    kept = ticks[::3]
+    assert_on_frames(references(kept), kept, kept, every)
     # Frames delivered up to 0.45 of a period late or early: each tick takes the reference of its frame.
     rng = random.Random(4)
     jittered = [0.0] + [t + rng.uniform(-0.45, 0.45) * PERIOD for t in ticks[1:]]
-    late = references(jittered)
-    for t, frame in zip(jittered, ticks, strict=True):
-        assert math.dist(late[t], every[frame]) < 1e-12, (frame, t)
+    assert_on_frames(references(jittered), jittered, ticks, every)
     # A peer steps on a frame up to 1.5 periods after its capture (load): the frame times keep the clock.
     delivered = [t + rng.uniform(0.0, 1.5) * PERIOD for t in ticks]
-    slow = references(delivered, ticks)
-    for t, frame in zip(delivered, ticks, strict=True):
-        assert math.dist(slow[t], every[frame]) < 1e-12, (frame, t)
+    assert_on_frames(references(delivered, ticks), delivered, ticks, every)
 
 
 def test_after_a_stall_the_goal_reference_waits_instead_of_jumping() -> None:
     stall = REFERENCE_CATCHUP_S + 0.5
     before = [k * PERIOD for k in range(30)]
     after = [before[-1] + stall + k * PERIOD for k in range(1, 4)]
-    refs = references(before + after)
     regular = references([k * PERIOD for k in range(40)])
     # The reference goes on from where it stood, a period per tick, as though the stall had not been.
-    for k, t in enumerate(after):
-        assert math.dist(refs[t], regular[(30 + k) * PERIOD]) < 1e-12, (k, refs[t])
+    assert_on_frames(references(before + after), after, [(30 + k) * PERIOD for k in range(3)], regular)

@@ -9,10 +9,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from camera_node.calib import virtual_camera
+from camera_node.calib import load_calibration, virtual_camera
 from camera_node.detect import make_detector
 from camera_node.render import Renderer, RenderOptions, match_truth, random_scene
 from shared.control.limit_cycle import Obstacle
+from tools.launch import scenario_camera
+from tools.scenarios import load_scenario
 
 BOUNDS = (0.0, 0.0, 2.5, 2.0)  # the arena of VISION-NOTES.md
 OBSTACLES = (Obstacle(1.25, 1.0, 0.15, 0.1, 0.1),)
@@ -194,10 +196,6 @@ def test_two_robots_that_do_not_touch_are_both_found(tmp_path, radius):
     with the camera `swarm launch` writes for the scenario (its robots' r_b = 0.08 m), and with one that
     gives them the paper's radius of 0.1 m, the calibration default.  The paper's formation brings them
     0.17 m together."""
-    from camera_node import load_calibration
-    from tools.launch import scenario_camera
-    from tools.scenarios import load_scenario
-
     scenario = load_scenario("swarm_obstacle_noisy")
     calib = load_calibration(scenario_camera(scenario, tmp_path))
     renderer = Renderer(calib)

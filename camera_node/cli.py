@@ -205,7 +205,7 @@ def cmd_camera(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     """Add `camera`, `calibrate` and `detect` to the swarm CLI's subparsers."""
-    from peers.net import add_net_args
+    from runtime.net import add_net_args
 
     camera = sub.add_parser("camera", help="the camera node: frames -> robot poses and obstacles on Zenoh")
     camera.add_argument(

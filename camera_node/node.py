@@ -174,40 +174,30 @@ class CameraNode:
 def run_camera(args: argparse.Namespace) -> int:
     """`swarm camera --source SPEC --calib FILE --detector tags|markers`: until a signal or the end of
     a replay."""
-    from peers.net import close_session, net_options, open_session, stop_on_signals
+    from runtime.net import net_options
+    from runtime.program import Program
 
     calib = load_calibration(args.calib)
     detector = make_detector(args.detector, calib)
-    stop = stop_on_signals()
-    session = open_session(net_options(args))
-    source: FrameSource | None = None
-    try:
+    with Program(net_options(args)) as program:
         source = open_source(
             args.source,
             calib,
             fps=args.fps,
             loop=args.loop,
-            session=session,
+            session=program.session,
             swarm=args.swarm,
             exposure=args.exposure,
             wb_kelvin=args.wb_kelvin,
         )
-        node = CameraNode(
-            session,
-            source,
-            detector,
-            calib,
-            NodeOptions(
-                swarm=args.swarm,
-                obstacles=args.obstacles == "publish",
-                safety_margin_m=args.safety_margin,
-                robot_radius_m=args.robot_radius,
-            ),
+        program.defer(source.close)
+        options = NodeOptions(
+            swarm=args.swarm,
+            obstacles=args.obstacles == "publish",
+            safety_margin_m=args.safety_margin,
+            robot_radius_m=args.robot_radius,
         )
+        node = CameraNode(program.session, source, detector, calib, options)
         log.info("camera %s -> swarm %s (%s)", source.name, args.swarm, args.detector)
-        node.run(stop)
-    finally:
-        if source is not None:
-            source.close()
-        close_session(session)  # type: ignore[arg-type]
+        node.run(program.stop)
     return 0

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import argparse
 import logging
-import tomllib
 from pathlib import Path
 
 from peers.motors import BACKENDS, make_motors
-from peers.net import add_net_args, close_session, net_options, open_session, stop_on_signals
 from peers.peer import Peer, PeerOptions
-from shared.config import ConfigError, RobotConfig, parse_robot_config, robot_config_of
+from runtime.files import load_robot_config, load_scenario
+from runtime.net import add_net_args, net_options
+from runtime.program import Program
+from shared.config import ConfigError, RobotConfig, robot_config_of
 
 log = logging.getLogger("swarm.peer")
 
@@ -28,40 +29,23 @@ def add_peer_args(parser: argparse.ArgumentParser) -> None:
     add_net_args(parser)
 
 
-def load_robot_config(args: argparse.Namespace) -> RobotConfig:
+def robot_config(args: argparse.Namespace) -> RobotConfig:
     if args.scenario:
-        from tools.scenarios import load_scenario
-
         return robot_config_of(load_scenario(args.scenario))
-    if args.robot_config is None:
-        return parse_robot_config({}, "<defaults>")
-    path: Path = args.robot_config
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise ConfigError(str(path), "", f"cannot be read ({exc.strerror})", "check the path") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(
-            str(path), "", f"is not valid TOML ({exc})", "fix the syntax at that line"
-        ) from None
-    return parse_robot_config(data, str(path))
+    return load_robot_config(args.robot_config)
 
 
 def run_peer(args: argparse.Namespace) -> int:
     if not 1 <= args.id <= 65535:
         raise ConfigError("--id", "", f"{args.id} is not a robot id", "give 1..65535")
-    config = load_robot_config(args)
+    config = robot_config(args)
     options = PeerOptions(args.id, args.swarm, config)
     motors = make_motors(args.motors, config.agent.robot.max_wheel_speed_mps, config.motors)
-    stop = stop_on_signals()
-    session = open_session(net_options(args))
-    try:
-        peer = Peer(session, options, motors)
-        stop.also_set(peer.wake)  # the control loop sleeps on its wake event, up to a watchdog deadline
+    with Program(net_options(args)) as program:
+        program.defer(motors.close)  # runs after the peer's entities go: the motors stop last
+        peer = Peer(program.session, options, motors)
+        program.stop.also_set(peer.wake)  # the control loop sleeps on its wake event
+        program.defer(peer.close)
         peer.start()
-        peer.run(stop, args.duration)
-        peer.close()
-    finally:
-        motors.close()
-        close_session(session)
+        peer.run(program.stop, args.duration)
     return 0

@@ -1,22 +1,26 @@
-"""Motor backends of a peer.  Each takes wheel rim speeds in m/s; `stop()` must always work.
+"""Motor backends of a peer.  Each takes wheel rim speeds in m/s and returns the speeds it applied
+(after its own limits and trim), which the peer publishes on ``robot/<id>/wheels``; `stop()` must
+always work.
 
-* `virtual`: the wheel speeds go out on ``robot/<id>/wheels`` and the virtual world moves the robot.
+* `virtual`: nothing local to drive; the virtual world moves the robot from the wheels key.
 * `none`: a dry run; the peer computes and publishes its state, but nothing moves.
-* `jetbot`: the JetBot's motor driver (the `jetbot` package on the robot), with the speeds also
-  published on the wheels key for the record.
+* `jetbot`: the JetBot's motor driver (the `jetbot` package on the robot).
 """
 
 from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from typing import Protocol
+from typing import Any, Protocol
 
 from shared.config import MotorOptions
 
 log = logging.getLogger(__name__)
 
 BACKENDS = ("virtual", "none", "jetbot")
+
+Wheels = tuple[float, float]
+"""(left, right) rim speeds, m/s."""
 
 
 class MotorError(RuntimeError):
@@ -26,7 +30,7 @@ class MotorError(RuntimeError):
 class Motors(Protocol):
     publishes_wheels: bool
 
-    def drive(self, left_mps: float, right_mps: float) -> None: ...
+    def drive(self, left_mps: float, right_mps: float) -> Wheels: ...
 
     def stop(self) -> None: ...
 
@@ -36,8 +40,8 @@ class Motors(Protocol):
 class NoMotors:
     publishes_wheels = False
 
-    def drive(self, left_mps: float, right_mps: float) -> None:
-        pass
+    def drive(self, left_mps: float, right_mps: float) -> Wheels:
+        return left_mps, right_mps
 
     def stop(self) -> None:
         pass
@@ -53,30 +57,32 @@ class VirtualMotors(NoMotors):
 
 
 class JetbotMotors:
-    """Open-loop duty commands: duty = trim * speed / max_wheel_speed, clipped to max_duty."""
+    """Open-loop duty commands: duty = trim * speed / max_wheel_speed, clipped to max_duty.  What it
+    reports applied is the speed that the clipped duty stands for."""
 
     publishes_wheels = True
 
     def __init__(self, max_wheel_speed_mps: float, options: MotorOptions) -> None:
         try:
-            from jetbot import Robot  # type: ignore[import-not-found]
+            from jetbot import Robot  # type: ignore[import-not-found]  # (only on a JetBot)
         except ImportError:
             raise MotorError(
                 "--motors jetbot needs the `jetbot` package (NVIDIA-AI-IOT/jetbot) on the robot; "
                 "use --motors virtual with `swarm world`, or --motors none for a dry run"
             ) from None
-        self._robot = Robot()
-        self._scale = 1.0 / max_wheel_speed_mps
+        self._robot: Any = Robot()
+        self._max_speed = max_wheel_speed_mps
         self._options = options
 
     def _duty(self, speed: float, trim: float) -> float:
         limit = self._options.max_duty
-        return max(-limit, min(limit, trim * speed * self._scale))
+        return max(-limit, min(limit, trim * speed / self._max_speed))
 
-    def drive(self, left_mps: float, right_mps: float) -> None:
-        self._robot.set_motors(
-            self._duty(left_mps, self._options.left_trim), self._duty(right_mps, self._options.right_trim)
-        )
+    def drive(self, left_mps: float, right_mps: float) -> Wheels:
+        o = self._options
+        left, right = self._duty(left_mps, o.left_trim), self._duty(right_mps, o.right_trim)
+        self._robot.set_motors(left, right)
+        return left * self._max_speed / o.left_trim, right * self._max_speed / o.right_trim
 
     def stop(self) -> None:
         self._robot.stop()

@@ -16,15 +16,18 @@ from collections.abc import Collection, Mapping
 from dataclasses import dataclass, field, replace
 
 from shared.control.formation import (
+    FORMED_M,
+    FORMED_RAD,
     FormationGains,
     docking,
     ll_law,
     lpsi_law,
     lpsi_outputs,
     point_to_unicycle,
+    unicycle_to_point,
 )
 from shared.control.limit_cycle import Cycle, Obstacle, build_cycles
-from shared.control.safety import Plane, SafetyParams, solve_planes
+from shared.control.safety import Plane, SafetyParams, obstacle_plane, robot_plane, solve_planes
 from shared.control.tracking import (
     GoalReferenceParams,
     GoalReferenceState,
@@ -43,7 +46,6 @@ STATIC_TURN_RPS = 1e-2
 PARK_M, PARK_LEAVE_M = 0.0005, 0.02
 """The leader's reference has stopped at the goal: the leader parks (exactly zero command, so followers
 may dock) once it is this close, and drives again only if pushed this far away."""
-FORMED_M, FORMED_RAD = 0.02, math.radians(2.0)
 DOCK_ENTER_M = 0.02
 DOCK_EXIT_M = 0.10
 DOCK_HOLD_M, DOCK_HOLD_RAD = 0.002, math.radians(0.5)
@@ -55,6 +57,10 @@ REFERENCE_CATCHUP_S = 0.3
 after a gap in the frames (dropped, or the robot not found) it catches up on the periods missed, up to
 this long (the own-pose watchdog's limit, beyond which the robot has stood still, and the reference has
 waited with it)."""
+
+
+CyclesKey = tuple[tuple[Obstacle, ...], float, tuple[float, float] | None]
+"""What the leader's limit cycles were built from: the obstacles, the inflation radius and the goal."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -124,7 +130,8 @@ class AgentMemory:
     roles_key: tuple[frozenset[int], Formation] | None = None
     roles: Roles | None = None
     links: tuple[Link, ...] = ()
-    cycles_key: tuple[tuple[Obstacle, ...], float, tuple[float, float] | None] | None = None
+    formation_radius_m: float = 0.0  # R_form of the occupied slots (S-23)
+    cycles_key: CyclesKey | None = None
     cycles: tuple[Cycle, ...] = ()
     reference_t: float = 0.0  # the time `reference` is the goal reference of
 
@@ -145,34 +152,41 @@ class AgentOutput:
     reason: str = ""  # why the robot is stopped, when it is
 
 
-def _stop(memory: AgentMemory, mode: str, reason: str, **extra: object) -> AgentOutput:
-    return AgentOutput(0.0, 0.0, mode, False, memory, reason=reason, **extra)  # type: ignore[arg-type]
+def _stop(
+    memory: AgentMemory,
+    mode: str,
+    reason: str,
+    *,
+    role: str = "none",
+    leader_id: int | None = None,
+    slot: int = -1,
+    reference: ReferenceState | None = None,
+) -> AgentOutput:
+    return AgentOutput(0.0, 0.0, mode, False, memory, role, leader_id, slot, reference, False, reason)
 
 
-def _roles(memory: AgentMemory, view: AgentView, d: float) -> AgentMemory:
+def with_roles(memory: AgentMemory, live_ids: frozenset[int], formation: Formation, d: float) -> AgentMemory:
+    """The memory with the roles, links and formation radius of `live_ids` in `formation`: worked out
+    again only when either changes (the robot loop asks before the agent step, which then finds them)."""
     key = memory.roles_key
-    formation = view.mission.formation
-    if key is not None and (key[0] is view.live_ids or key[0] == view.live_ids) and key[1] is formation:
+    if key is not None and key[1] is formation and (key[0] is live_ids or key[0] == live_ids):
         return memory
-    roles = assign_roles(view.live_ids, formation)
-    links = formation.links(len(roles.slot_of), d)
-    return replace(memory, roles_key=(view.live_ids, formation), roles=roles, links=links)
+    roles = assign_roles(live_ids, formation)
+    occupied = len(roles.slot_of)
+    return replace(
+        memory,
+        roles_key=(live_ids, formation),
+        roles=roles,
+        links=formation.links(occupied, d),
+        formation_radius_m=formation.radius_m(occupied),
+    )
 
 
 def _obstacle_planes(
     px: float, py: float, obstacles: tuple[Obstacle, ...], d: float, safety: SafetyParams
 ) -> list[Plane]:
-    """S-24 obstacle barriers on P = (px, py), as `obstacle_constraint` builds them."""
-    out = []
-    margin, alpha = safety.obstacle_margin_m, safety.alpha
-    for ob in obstacles:
-        safety_radius, radius = ob.safety_radius_m, ob.radius_m
-        keep_out = (radius if radius > safety_radius else safety_radius) + ob.robot_radius_m + d + margin
-        dx, dy = px - ob.x, py - ob.y
-        dist = math.hypot(dx, dy)
-        if dist >= 1e-9:
-            out.append((dx / dist, dy / dist, -alpha * (dist - keep_out)))
-    return out
+    """The S-24 barriers of every obstacle on P = (px, py)."""
+    return [plane for ob in obstacles if (plane := obstacle_plane(px, py, ob, d, safety)) is not None]
 
 
 def robot_barrier_reach_m(config: AgentConfig) -> float:
@@ -185,7 +199,7 @@ def robot_barrier_reach_m(config: AgentConfig) -> float:
 def _robot_planes(
     me: Pose, ex: float, ey: float, view: AgentView, config: AgentConfig, roles: Roles, in_formation: bool
 ) -> list[Plane]:
-    """S-24 robot barriers (`robot_constraint`), e = (cos theta, sin theta) of `me`.  A follower that
+    """S-24 robot barriers (`robot_plane`), e = (cos theta, sin theta) of `me`.  A follower that
     holds its slot trusts the formation geometry (the config check keeps slots two bodies apart) and
     guards only against robots without a slot; out of formation (forming up, displaced, docking from
     afar) it guards against everyone."""
@@ -201,25 +215,19 @@ def _robot_planes(
     safety = config.safety
     min_distance = 2.0 * config.robot.body_radius_m + safety.robot_margin_m
     limit = robot_barrier_reach_m(config)
-    alpha = safety.alpha
     estimates, commands = view.estimates, view.commands
     x, y, me_id = me.x, me.y, view.robot_id
     out = []
     for other_id in others:
-        if other_id == me_id:
-            continue
         other = estimates.get(other_id)
-        if other is None or abs(other.x - x) > limit or abs(other.y - y) > limit:
-            continue
-        dx, dy = x - other.x, y - other.y
-        dist = math.hypot(dx, dy)
-        if dist >= limit or dist < 1e-9:
+        if other_id == me_id or other is None or abs(other.x - x) > limit or abs(other.y - y) > limit:
+            continue  # (a box test first: most candidates are far)
+        if math.hypot(x - other.x, y - other.y) >= limit:
             continue
         other_v = commands.get(other_id, _STILL)[0]
-        nx, ny = dx / dist, dy / dist
-        along = nx * ex + ny * ey
-        other_along = other_v * (nx * math.cos(other.theta) + ny * math.sin(other.theta))
-        out.append((along * ex, along * ey, -alpha * (dist - min_distance) + other_along))
+        plane = robot_plane(me, ex, ey, other, other_v, min_distance, safety.alpha)
+        if plane is not None:
+            out.append(plane)
     return out
 
 
@@ -241,13 +249,7 @@ def agent_step(memory: AgentMemory, view: AgentView, config: AgentConfig) -> Age
     me = view.estimates.get(view.robot_id)
     if me is None:
         return _stop(memory, "stopped", "no pose of my own")
-    key = memory.roles_key
-    if (
-        key is None
-        or key[1] is not mission.formation
-        or (key[0] is not view.live_ids and key[0] != view.live_ids)
-    ):
-        memory = _roles(memory, view, config.robot.off_axis_m)
+    memory = with_roles(memory, view.live_ids, mission.formation, config.robot.off_axis_m)
     roles = memory.roles
     assert roles is not None
     slot = roles.slot_of.get(view.robot_id, -1)
@@ -273,30 +275,73 @@ def agent_step(memory: AgentMemory, view: AgentView, config: AgentConfig) -> Age
 
 
 _STILL = (0.0, 0.0)
-_params_cache: dict[tuple[float, float, bool], GoalReferenceParams] = {}
 
 
-def _reference_params(mission: Mission, config: AgentConfig) -> GoalReferenceParams:
-    key = (mission.cruise_speed_mps, config.deceleration_mps2, config.scale_free_field)
-    params = _params_cache.get(key)
-    if params is None:
-        if len(_params_cache) > 64:
-            _params_cache.clear()
-        params = _params_cache[key] = GoalReferenceParams(*key)
-    return params
+def _leader_memory(
+    m: AgentMemory,
+    seq: int,
+    parked: bool,
+    reference: GoalReferenceState | None,
+    reference_t: float,
+    cycles_key: CyclesKey | None,
+    cycles: tuple[Cycle, ...],
+) -> AgentMemory:
+    """The memory with this tick's leader fields (the same object when nothing changed)."""
+    if (
+        m.mission_seq == seq
+        and m.was_leader
+        and m.reference is reference
+        and m.reference_t == reference_t
+        and not m.docking
+        and m.parked == parked
+        and m.cycles_key is cycles_key
+    ):
+        return m
+    return AgentMemory(
+        seq,
+        True,
+        reference,
+        False,
+        m.dock_hold,
+        parked,
+        m.roles_key,
+        m.roles,
+        m.links,
+        m.formation_radius_m,
+        cycles_key,
+        cycles,
+        reference_t,
+    )
 
 
-_last_radius: tuple[Formation | None, int, float] = (None, -1, 0.0)
-
-
-def _formation_radius(formation: Formation, slots: int) -> float:
-    """`formation.radius_m(slots)`, remembered for the last formation asked (a max over all slots)."""
-    global _last_radius
-    known, count, radius = _last_radius  # one tuple, so a concurrent caller never sees a torn entry
-    if known is not formation or count != slots:
-        radius = formation.radius_m(slots)
-        _last_radius = (formation, slots, radius)
-    return radius
+def _route_reference(
+    memory: AgentMemory, view: AgentView, config: AgentConfig, me: Pose, fresh: bool
+) -> tuple[ReferenceState, str, GoalReferenceState, float, tuple[Cycle, ...], CyclesKey]:
+    """S-9 `goal` with limit cycles (S-13 to S-16, S-23) on the frame clock: the reference of this tick,
+    its mode, and the reference state, time, cycles and cycles key to remember."""
+    mission = view.mission
+    radius = memory.formation_radius_m if config.inflate_cycles else 0.0
+    key: CyclesKey = (view.obstacles, radius, mission.goal)
+    if memory.cycles_key == key:  # (the remembered key, so that the memory can stay the same object)
+        cycles_key, cycles = memory.cycles_key, memory.cycles
+    else:
+        cycles_key, cycles = key, build_cycles(view.obstacles, radius, mission.goal)
+    clock = view.t if view.frame_t is None else view.frame_t
+    state, state_t = memory.reference, memory.reference_t
+    if fresh or state is None:
+        state, state_t = GoalReferenceState(me.x, me.y, me.theta), clock
+    params = GoalReferenceParams(mission.cruise_speed_mps, config.deceleration_mps2, config.scale_free_field)
+    period = config.control_period_s
+    lag = round((clock - state_t) / period)  # periods the reference is behind this tick
+    if lag * period > REFERENCE_CATCHUP_S:
+        state_t, lag = clock, 0
+    for _ in range(lag):  # ticks were missed: catch up, period by period, as they would have
+        _, state, _ = goal_reference_step(state, mission.route, cycles, params, period)
+        state_t += period
+    ref, ahead, mode = goal_reference_step(state, mission.route, cycles, params, period)
+    if lag >= 0:  # (a tick a period early takes this reference again and does not advance it)
+        state, state_t = ahead, state_t + period
+    return ref, mode, state, state_t, cycles, cycles_key
 
 
 def _leader_step(
@@ -307,146 +352,113 @@ def _leader_step(
     parked = memory.parked and not fresh
     state, state_t = memory.reference, memory.reference_t
     cycles_key, cycles = memory.cycles_key, memory.cycles
-
-    def remember() -> AgentMemory:
-        """The memory with this tick's leader fields (the same object when nothing changed)."""
-        m = memory
-        if (
-            m.mission_seq == mission.seq
-            and m.was_leader
-            and m.reference is state
-            and m.reference_t == state_t
-            and not m.docking
-            and m.parked == parked
-            and m.cycles_key is cycles_key
-        ):
-            return m
-        return AgentMemory(
-            mission.seq,
-            True,
-            state,
-            False,
-            m.dock_hold,
-            parked,
-            m.roles_key,
-            m.roles,
-            m.links,
-            cycles_key,
-            cycles,
-            state_t,
-        )
-
     if mission.path is not None:
-        ref = mission.path.at(view.t - mission.start_time_s)
-        mode = "track"
+        ref, mode = mission.path.at(view.t - mission.start_time_s), "track"
     elif mission.route:
-        radius = _formation_radius(mission.formation, len(roles.slot_of)) if config.inflate_cycles else 0.0
-        key = (view.obstacles, radius, mission.goal)
-        if cycles_key != key:
-            cycles_key, cycles = key, build_cycles(view.obstacles, radius, mission.goal)
-        clock = view.t if view.frame_t is None else view.frame_t
-        if fresh or state is None:
-            state, state_t = GoalReferenceState(me.x, me.y, me.theta), clock
-        params, period = _reference_params(mission, config), config.control_period_s
-        lag = round((clock - state_t) / period)  # periods the reference is behind this tick
-        if lag * period > REFERENCE_CATCHUP_S:
-            state_t, lag = clock, 0
-        for _ in range(lag):  # ticks were missed: catch up, period by period, as they would have
-            _, state, _ = goal_reference_step(state, mission.route, cycles, params, period)
-            state_t += period
-        ref, ahead, mode = goal_reference_step(state, mission.route, cycles, params, period)
-        if lag >= 0:  # (a tick a period early takes this reference again and does not advance it)
-            state, state_t = ahead, state_t + period
+        ref, mode, state, state_t, cycles, cycles_key = _route_reference(memory, view, config, me, fresh)
     else:
-        return _stop(remember(), "hold", "", role="leader", leader_id=roles.leader, slot=0)
-
-    if mode == "arrived" and mission.goal is not None:
+        held = _leader_memory(memory, mission.seq, parked, state, state_t, cycles_key, cycles)
+        return _stop(held, "hold", "", role="leader", leader_id=roles.leader, slot=0)
+    arrived = mode == "arrived" and mission.goal is not None
+    if arrived:
+        assert mission.goal is not None
         gap = math.hypot(mission.goal[0] - me.x, mission.goal[1] - me.y)
         parked = gap < (PARK_LEAVE_M if parked else PARK_M)
-        if parked:
-            return _stop(
-                remember(), "arrived", "", reference=ref, role="leader", leader_id=roles.leader, slot=0
-            )
+    memory = _leader_memory(memory, mission.seq, parked, state, state_t, cycles_key, cycles)
+    if arrived and parked:
+        return _stop(memory, "arrived", "", reference=ref, role="leader", leader_id=roles.leader, slot=0)
     v, omega = kanayama(me.x, me.y, me.theta, ref, config.tracking)
     active = False
-    if config.safety_filter and view.obstacles:
-        # Safety filter on P (S-24), then curvature-preserving saturation (S-3).
+    if config.safety_filter and view.obstacles:  # safety filter on P (S-24), then saturation (S-3)
         d = config.robot.off_axis_m
-        c, s = math.cos(me.theta), math.sin(me.theta)
-        planes = _obstacle_planes(me.x + d * c, me.y + d * s, view.obstacles, d, config.safety)
+        px, py = me.off_axis_point(d)
+        planes = _obstacle_planes(px, py, view.obstacles, d, config.safety)
         if planes:
-            pdx, pdy = v * c - d * omega * s, v * s + d * omega * c
+            pdx, pdy = unicycle_to_point(v, omega, me.theta, d)
             fx, fy, active = solve_planes(pdx, pdy, planes)
             if active:
                 v, omega = point_to_unicycle(fx, fy, me.theta, d)
     v, omega, saturated = saturate(v, omega, config.robot)
-    return AgentOutput(
-        v,
-        omega,
-        mode,
-        saturated,
-        remember(),
-        role="leader",
-        leader_id=roles.leader,
-        slot=0,
-        reference=ref,
-        safety_active=active,
-    )
+    return AgentOutput(v, omega, mode, saturated, memory, "leader", roles.leader, 0, ref, active)
+
+
+def _dock(
+    memory: AgentMemory,
+    mission: Mission,
+    config: AgentConfig,
+    me: Pose,
+    leader: Pose,
+    leader_command: tuple[float, float],
+    slot: int,
+) -> tuple[float, float, bool] | None:
+    """S-25 while the leader stands still: the slot's centre C^d = (x, y) and whether to hold there, or
+    None when the follower runs its formation link instead.  A follower docks once its P is within
+    DOCK_ENTER_M of the slot's P and keeps docking within DOCK_EXIT_M of the slot's centre; a docked
+    follower holds still inside the hold band and docks again outside the resume band."""
+    holding_still = mission.path is None and not mission.route
+    if not (
+        config.docking
+        and (config.dock_at_goal or holding_still)
+        and abs(leader_command[0]) < STATIC_SPEED_MPS
+        and abs(leader_command[1]) < STATIC_TURN_RPS
+    ):
+        return None
+    d = config.robot.off_axis_m
+    rx, ry = rotate(*mission.formation.offsets[slot], leader.theta)
+    cx, cy = leader.x + rx, leader.y + ry
+    gap = math.hypot(cx - me.x, cy - me.y)
+    if memory.docking:
+        if gap >= DOCK_EXIT_M:
+            return None
+    else:
+        px, py = me.off_axis_point(d)
+        tx, ty = cx + d * math.cos(leader.theta), cy + d * math.sin(leader.theta)
+        if math.hypot(tx - px, ty - py) >= DOCK_ENTER_M:
+            return None
+    turn = abs(wrap(leader.theta - me.theta))
+    if memory.dock_hold:
+        return cx, cy, gap < DOCK_RESUME_M and turn < DOCK_RESUME_RAD
+    return cx, cy, gap < DOCK_HOLD_M and turn < DOCK_HOLD_RAD
+
+
+def _link_law(
+    link: Link,
+    parents: list[Pose],
+    parent_commands: list[tuple[float, float]],
+    px: float,
+    py: float,
+    gains: FormationGains,
+) -> tuple[float, float, bool]:
+    """The desired P velocity of the follower's formation link (S-20 l-psi or S-21 l-l), and whether
+    the link holds (its outputs within the formed band)."""
+    want = link.desired
+    if link.kind == "lpsi":
+        pv, pw = parent_commands[0]
+        pdx, pdy, length, psi = lpsi_law(parents[0], pv, pw, px, py, want[0], want[1], gains)
+        return pdx, pdy, abs(length - want[0]) < FORMED_M and abs(wrap(psi - want[1])) < FORMED_RAD
+    first, second = parents
+    v1, v2 = parent_commands[0][0], parent_commands[1][0]
+    pdx, pdy, la, lb = ll_law(first, v1, second, v2, px, py, want[0], want[1], gains)
+    return pdx, pdy, abs(la - want[0]) < FORMED_M and abs(lb - want[1]) < FORMED_M
 
 
 def _follower_step(
     memory: AgentMemory, view: AgentView, config: AgentConfig, me: Pose, roles: Roles, slot: int
 ) -> AgentOutput:
     link = memory.links[slot - 1]
-    robot_in = roles.robot_in
-    estimates, commands = view.estimates, view.commands
-    if len(link.parents) == 1:  # l-psi (no comprehensions: they cost a call each)
-        parent_ids = [robot_in[link.parents[0]]]
-        parents = [estimates.get(parent_ids[0])]
-    else:
-        parent_ids = [robot_in[p] for p in link.parents]
-        parents = [estimates.get(pid) for pid in parent_ids]
-    leader_id = robot_in[0]
-    leader = estimates.get(leader_id)
-    if leader is None or parents[0] is None or parents[-1] is None:  # a link has one or two parents
-        return _stop(
-            replace(memory, docking=False),
-            "stopped",
-            "no pose of my formation parent",
-            role="follower",
-            leader_id=roles.leader,
-            slot=slot,
-        )
+    robot_in, estimates, commands = roles.robot_in, view.estimates, view.commands
+    parent_ids = [robot_in[p] for p in link.parents]
+    found = [estimates.get(pid) for pid in parent_ids]
+    leader = estimates.get(robot_in[0])
+    parents = [p for p in found if p is not None]
+    if leader is None or len(parents) != len(found):
+        lost = replace(memory, docking=False)
+        reason = "no pose of my formation parent"
+        return _stop(lost, "stopped", reason, role="follower", leader_id=roles.leader, slot=slot)
     d = config.robot.off_axis_m
-    gains = config.formation
-    leader_v, leader_omega = commands.get(leader_id, _STILL)
     mission = view.mission
-    theta = me.theta
-    c, s = math.cos(theta), math.sin(theta)
-    px, py = me.x + d * c, me.y + d * s  # P = me.off_axis_point(d)
-
-    docked = False
-    if (
-        config.docking
-        and (config.dock_at_goal or (mission.path is None and not mission.route))  # or: holding still
-        and abs(leader_v) < STATIC_SPEED_MPS
-        and abs(leader_omega) < STATIC_TURN_RPS
-    ):
-        ox, oy = mission.formation.offsets[slot]
-        rx, ry = rotate(ox, oy, leader.theta)
-        cx, cy = leader.x + rx, leader.y + ry
-        if memory.docking:
-            docked = math.hypot(cx - me.x, cy - me.y) < DOCK_EXIT_M
-        else:
-            tx, ty = cx + d * math.cos(leader.theta), cy + d * math.sin(leader.theta)
-            docked = math.hypot(tx - px, ty - py) < DOCK_ENTER_M
-    hold = False
-    if docked:
-        gap, turn = math.hypot(cx - me.x, cy - me.y), abs(wrap(leader.theta - me.theta))
-        if memory.dock_hold:
-            hold = gap < DOCK_RESUME_M and turn < DOCK_RESUME_RAD
-        else:
-            hold = gap < DOCK_HOLD_M and turn < DOCK_HOLD_RAD
+    dock = _dock(memory, mission, config, me, leader, commands.get(robot_in[0], _STILL), slot)
+    docked, hold = dock is not None, dock is not None and dock[2]
     if (
         memory.was_leader
         or memory.mission_seq != mission.seq
@@ -454,35 +466,22 @@ def _follower_step(
         or memory.dock_hold != hold
     ):
         memory = replace(memory, was_leader=False, mission_seq=mission.seq, docking=docked, dock_hold=hold)
-
-    want = link.desired
-    if docked:
-        v, omega = (0.0, 0.0) if hold else docking(me, cx, cy, leader.theta, gains)
-        pdx, pdy = v * c - d * omega * s, v * s + d * omega * c  # unicycle_to_point
-        mode = "docking"
-        in_formation = config.safety_filter and _holds_link(link, parents, me, d)  # type: ignore[arg-type]
-    elif link.kind == "lpsi":
-        parent = parents[0]
-        assert parent is not None
-        pv, pw = commands.get(parent_ids[0], _STILL)
-        pdx, pdy, length, psi = lpsi_law(parent, pv, pw, px, py, want[0], want[1], gains)
-        mode = "formation"
-        in_formation = abs(length - want[0]) < FORMED_M and abs(wrap(psi - want[1])) < FORMED_RAD
+    px, py = me.off_axis_point(d)
+    if dock is not None:
+        v, omega = (0.0, 0.0) if hold else docking(me, dock[0], dock[1], leader.theta, config.formation)
+        pdx, pdy = unicycle_to_point(v, omega, me.theta, d)
+        mode, in_formation = "docking", config.safety_filter and _holds_link(link, parents, me, d)
     else:
-        first, second = parents
-        assert first is not None and second is not None
-        v1 = commands.get(parent_ids[0], _STILL)[0]
-        v2 = commands.get(parent_ids[1], _STILL)[0]
-        pdx, pdy, la, lb = ll_law(first, v1, second, v2, px, py, want[0], want[1], gains)
+        parent_commands = [commands.get(pid, _STILL) for pid in parent_ids]
+        pdx, pdy, in_formation = _link_law(link, parents, parent_commands, px, py, config.formation)
         mode = "formation"
-        in_formation = abs(la - want[0]) < FORMED_M and abs(lb - want[1]) < FORMED_M
-
     active = False
     if config.safety_filter:
+        c, s = math.cos(me.theta), math.sin(me.theta)
         planes = _obstacle_planes(px, py, view.obstacles, d, config.safety)
         planes += _robot_planes(me, c, s, view, config, roles, in_formation)
         if planes:
             pdx, pdy, active = solve_planes(pdx, pdy, planes)
-    v, omega = c * pdx + s * pdy, (-s * pdx + c * pdy) / d  # point_to_unicycle
+    v, omega = point_to_unicycle(pdx, pdy, me.theta, d)
     v, omega, saturated = saturate(v, omega, config.robot)
     return AgentOutput(v, omega, mode, saturated, memory, "follower", roles.leader, slot, None, active)

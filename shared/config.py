@@ -27,6 +27,7 @@ from shared.control.tracking import (
 from shared.estimation import ESTIMATORS, EstimatorParams
 from shared.formations import BUILTIN_SHAPES, Formation, FormationError, builtin, from_offsets, from_paper
 from shared.geometry import Pose, RobotParams, rotate
+from shared.timing import Timing
 
 
 class ConfigError(ValueError):
@@ -36,6 +37,31 @@ class ConfigError(ValueError):
         self.source, self.key, self.problem, self.fix = source, key, problem, fix
         text = f"{source}: {key}: {problem}" if key else f"{source}: {problem}"
         super().__init__(f"{text}; {fix}" if fix else text)
+
+
+FAULT_KINDS = ("blind", "freeze", "kill", "stray")
+
+
+@dataclass(frozen=True, slots=True)
+class Fault:
+    """A fault the lockstep simulator injects between `from_s` and `until_s` (docs/CONFIG.md):
+
+    * ``blind``: the camera misses `robots` (every robot when empty): no poses of them;
+    * ``freeze``: the program of `robots[0]` stops (SIGSTOP, or its network gone): no steps and no
+      states; its liveliness token drops a lease later, and its wheels keep the last command until the
+      motor driver's timeout halts them.  It carries on at `until_s`;
+    * ``kill``: the program of `robots[0]` dies: its token drops at once, its wheels halt at the
+      driver's timeout, and the camera still sees it, a stray for the others;
+    * ``stray``: robot `robots[0]`, which runs no program of this swarm, stands at `pose`."""
+
+    kind: str
+    robots: tuple[int, ...] = ()
+    from_s: float = 0.0
+    until_s: float = math.inf
+    pose: Pose | None = None
+
+    def active(self, t: float) -> bool:
+        return self.from_s <= t < self.until_s
 
 
 @dataclass(frozen=True, slots=True)
@@ -53,6 +79,7 @@ class SimOptions:
     feedforward: str = (
         "current"  # "current": parents' command of this tick (tree order); "previous": last tick's
     )
+    faults: tuple[Fault, ...] = ()
 
 
 @dataclass(frozen=True, slots=True)
@@ -98,6 +125,7 @@ class Scenario:
     estimator_params: EstimatorParams
     sim: SimOptions = field(default_factory=SimOptions)
     arena: Arena = Arena(-1.0, -1.0, 1.0, 1.0)
+    timing: Timing = field(default_factory=Timing)
 
     @property
     def robot_ids(self) -> list[int]:
@@ -174,6 +202,18 @@ class _Table:
             raise self.error(name, f"must be >= {low}, got {value}", f"use at least {low}")
         if high is not None and value > high:
             raise self.error(name, f"must be <= {high}, got {value}", f"use at most {high}")
+        return value
+
+    def integer_list(self, name: str, allowed: set[int]) -> list[int]:
+        """A list of robot ids from `allowed` (empty when absent)."""
+        value = self.raw(name)
+        if value is None:
+            return []
+        if not isinstance(value, list) or any(isinstance(v, bool) or not isinstance(v, int) for v in value):
+            raise self.error(name, f"must be a list of robot ids, got {value!r}", "write e.g. [1, 2]")
+        unknown = sorted(set(value) - allowed)
+        if unknown:
+            raise self.error(name, f"no robot {unknown[0]} in this scenario", f"use ids of {sorted(allowed)}")
         return value
 
     def boolean(self, name: str, default: bool) -> bool:
@@ -371,8 +411,43 @@ def _mission(t: _Table, formation: Formation) -> Mission:
     return Mission(formation=formation, route=tuple(route), path=path, cruise_speed_mps=cruise)
 
 
-def _control(t: _Table, robot: RobotParams) -> tuple[AgentConfig, str, EstimatorParams]:
-    tg, fg, sp, ep = TrackingGains(), FormationGains(), SafetyParams(), EstimatorParams()
+@dataclass(frozen=True, slots=True)
+class Control:
+    """What a `[control]` table sets: the agent's gains and switches, the estimator and the timing."""
+
+    agent: AgentConfig
+    estimator: str
+    estimator_params: EstimatorParams
+    timing: Timing
+
+
+def _estimator_noise(t: _Table) -> EstimatorParams:
+    _expect(
+        t,
+        "position_sigma_m",
+        "heading_sigma_deg",
+        "speed_sigma_mps",
+        "turn_sigma_rps",
+        "accel_psd",
+        "turn_accel_psd",
+    )
+    d = EstimatorParams()
+    params = EstimatorParams(
+        position_sigma_m=t.number("position_sigma_m", d.position_sigma_m, positive=True, high=1.0),
+        heading_sigma_rad=math.radians(
+            t.number("heading_sigma_deg", math.degrees(d.heading_sigma_rad), positive=True, high=90.0)
+        ),
+        speed_sigma_mps=t.number("speed_sigma_mps", d.speed_sigma_mps, positive=True, high=10.0),
+        turn_sigma_rps=t.number("turn_sigma_rps", d.turn_sigma_rps, positive=True, high=100.0),
+        accel_psd=t.number("accel_psd", d.accel_psd, positive=True, high=1e3),
+        turn_accel_psd=t.number("turn_accel_psd", d.turn_accel_psd, positive=True, high=1e3),
+    )
+    t.done()
+    return params
+
+
+def _control(t: _Table, robot: RobotParams) -> Control:
+    tg, fg, sp, dt = TrackingGains(), FormationGains(), SafetyParams(), Timing()
     _expect(
         t,
         "rate_hz",
@@ -392,8 +467,16 @@ def _control(t: _Table, robot: RobotParams) -> tuple[AgentConfig, str, Estimator
         "dock_at_goal",
         "cbf_alpha",
         "estimator",
+        "estimator_noise",
+        "pose_timeout_s",
+        "leader_timeout_s",
     )
     rate = t.number("rate_hz", 30.0, low=1.0, high=1000.0)
+    timing = Timing(
+        period_s=1.0 / rate,
+        pose_timeout_s=t.number("pose_timeout_s", dt.pose_timeout_s, low=2.0 / rate, high=10.0),
+        leader_timeout_s=t.number("leader_timeout_s", dt.leader_timeout_s, low=2.0 / rate, high=10.0),
+    )
     k_alpha = t.number("k_alpha", fg.k_alpha, positive=True)
     k_rho = t.number("k_rho", fg.k_rho, positive=True)
     k_beta = t.number("k_beta", fg.k_beta, high=-1e-9)
@@ -425,12 +508,41 @@ def _control(t: _Table, robot: RobotParams) -> tuple[AgentConfig, str, Estimator
         dock_at_goal=t.boolean("dock_at_goal", False),
     )
     estimator = t.text("estimator", "ekf", ESTIMATORS)
+    noise = _estimator_noise(t.table("estimator_noise"))
     t.done()
-    return config, estimator, ep
+    return Control(config, estimator, noise, timing)
 
 
-def _sim(t: _Table) -> SimOptions:
-    _expect(t, "duration_s", "seed", "substeps", "feedforward", "noise", "actuator")
+def _fault(t: _Table, ids: set[int]) -> Fault:
+    kind = t.text("kind", None, FAULT_KINDS)
+    timed = ("kind", "from_s", "for_s")
+    from_s = t.number("from_s", 0.0, low=0.0)
+    until_s = from_s + t.number("for_s", positive=True) if t.has("for_s") else math.inf
+    if kind == "blind":
+        _expect(t, *timed, "robots")
+        robots = tuple(t.integer_list("robots", ids))
+        t.done()
+        return Fault(kind, robots, from_s, until_s)
+    if kind == "stray":
+        _expect(t, *timed, "id", "x", "y", "theta_deg")
+        rid = t.integer("id", low=1, high=65535)
+        if rid in ids:
+            raise t.error(
+                "id", f"robot {rid} is one of the scenario's robots", "give the stray an id of its own"
+            )
+        pose = Pose(t.number("x"), t.number("y"), math.radians(t.number("theta_deg", 0.0)))
+        t.done()
+        return Fault(kind, (rid,), from_s, until_s, pose)
+    _expect(t, *timed, "robot")
+    rid = t.integer("robot", low=1)
+    if rid not in ids:
+        raise t.error("robot", f"no robot {rid} in this scenario", f"use one of {sorted(ids)}")
+    t.done()
+    return Fault(kind, (rid,), from_s, until_s)
+
+
+def _sim(t: _Table, ids: set[int]) -> SimOptions:
+    _expect(t, "duration_s", "seed", "substeps", "feedforward", "noise", "actuator", "faults")
     noise = _expect(t.table("noise"), "position_sigma_m", "heading_sigma_deg", "latency_ticks")
     actuator = _expect(t.table("actuator"), "wheel_gain_sigma", "wheel_noise_mps")
     options = SimOptions(
@@ -443,6 +555,7 @@ def _sim(t: _Table) -> SimOptions:
         wheel_gain_sigma=actuator.number("wheel_gain_sigma", 0.0, low=0.0, high=0.5),
         wheel_noise_mps=actuator.number("wheel_noise_mps", 0.0, low=0.0, high=1.0),
         feedforward=t.text("feedforward", "current", ("current", "previous")),
+        faults=tuple(_fault(f, ids) for f in t.tables("faults")),
     )
     noise.done()
     actuator.done()
@@ -451,10 +564,6 @@ def _sim(t: _Table) -> SimOptions:
 
 
 def _robots(entries: list[_Table]) -> list[tuple[int, Pose | None, _Table]]:
-    if not entries:
-        raise ConfigError(
-            (entries and entries[0].source) or "", "robots", "no robots", "add [[robots]] entries"
-        )
     out = []
     seen: set[int] = set()
     for t in entries:
@@ -506,8 +615,8 @@ def parse_scenario(data: dict[str, Any], source: str, default_name: str = "scena
             f"({robot.max_wheel_speed_mps:g} m/s)",
             "lower the cruise speed",
         )
-    agent, estimator, estimator_params = _control(top.table("control"), robot)
-    sim = _sim(top.table("sim"))
+    control = _control(top.table("control"), robot)
+    sim = _sim(top.table("sim"), {rid for rid, _, _ in entries})
     arena_table = top.table("arena")
 
     obstacles = []
@@ -558,11 +667,12 @@ def parse_scenario(data: dict[str, Any], source: str, default_name: str = "scena
         tuple(robots),
         mission,
         tuple(obstacles),
-        agent,
-        estimator,
-        estimator_params,
+        control.agent,
+        control.estimator,
+        control.estimator_params,
         sim,
         arena,
+        control.timing,
     )
 
 
@@ -673,16 +783,17 @@ class MotorOptions:
 @dataclass(frozen=True, slots=True)
 class RobotConfig:
     agent: AgentConfig
-    estimator: str
-    estimator_params: EstimatorParams
+    estimator: str = "ekf"
+    estimator_params: EstimatorParams = field(default_factory=EstimatorParams)
     motors: MotorOptions = field(default_factory=MotorOptions)
+    timing: Timing = field(default_factory=Timing)
 
 
 def parse_robot_config(data: dict[str, Any], source: str) -> RobotConfig:
     """A robot file has the `[robot]` and `[control]` tables of a scenario plus `[motors]`."""
     top = _expect(_Table(data, "", source), "robot", "control", "motors")
     robot = _robot_params(top.table("robot"))
-    agent, estimator, estimator_params = _control(top.table("control"), robot)
+    control = _control(top.table("control"), robot)
     m = _expect(top.table("motors"), "left_trim", "right_trim", "max_duty")
     motors = MotorOptions(
         m.number("left_trim", 1.0, low=0.1, high=10.0),
@@ -691,9 +802,9 @@ def parse_robot_config(data: dict[str, Any], source: str) -> RobotConfig:
     )
     m.done()
     top.done()
-    return RobotConfig(agent, estimator, estimator_params, motors)
+    return RobotConfig(control.agent, control.estimator, control.estimator_params, motors, control.timing)
 
 
 def robot_config_of(scenario: Scenario) -> RobotConfig:
     """The robot config a scenario gives its robots (the launcher's peers use it)."""
-    return RobotConfig(scenario.agent, scenario.estimator, scenario.estimator_params)
+    return RobotConfig(scenario.agent, scenario.estimator, scenario.estimator_params, timing=scenario.timing)

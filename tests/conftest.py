@@ -13,9 +13,9 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from runtime.files import load_scenario  # noqa: E402
 from shared.metrics import compute_metrics  # noqa: E402
 from shared.record import RunRecord  # noqa: E402
-from tools.scenarios import load_scenario  # noqa: E402
 from tools.sim import run  # noqa: E402
 
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import zenoh
 
-from peers.net import NetError, NetOptions, local_endpoint, open_session
+from runtime.net import NetError, NetOptions, local_endpoint, open_session
 from shared.config import Scenario
 from shared.protocol import EstopMsg, Keys, MissionMsg, ProtocolError, StateMsg, TruthMsg, WheelsMsg, decode
 

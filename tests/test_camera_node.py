@@ -18,7 +18,7 @@ import pytest
 from camera_node.calib import save_calibration, virtual_camera
 from camera_node.render import Renderer
 from camera_node.sources import Frame, FrameSource, LatestSlot, open_source
-from peers.net import NetOptions, local_endpoint, open_session
+from runtime.net import NetOptions, local_endpoint, open_session
 from shared.control.limit_cycle import Obstacle
 from shared.protocol import CameraMsg, FrameMsg, Keys, PoseMsg, decode
 

@@ -1,6 +1,6 @@
 """Broken scenario files must fail with one clear line (docs/CONFIG.md, "Error messages").
 
-Every case is written to a temporary file and checked twice: through `tools.scenarios.load_scenario`
+Every case is written to a temporary file and checked twice: through `runtime.files.load_scenario`
 (a `ConfigError` whose message starts with "FILE: KEY: " and carries the fix) and through the real
 `swarm sim` command line (exit code 2, a single `swarm: error: ...` line on stderr, no traceback).
 Most cases start from the text of a bundled scenario with one line changed.
@@ -17,8 +17,8 @@ from pathlib import Path
 
 import pytest
 
+from runtime.files import SCENARIO_DIR, bundled_scenarios, load_scenario
 from shared.config import ConfigError
-from tools.scenarios import SCENARIO_DIR, bundled_scenarios, load_scenario
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -402,7 +402,7 @@ def test_arena_fits_robots_goal_and_obstacles_unless_given(tmp_path: Path) -> No
 
 
 def test_formation_catalog_holds_builtins_and_the_files_that_fit(tmp_path: Path) -> None:
-    from tools.scenarios import formation_catalog
+    from runtime.files import formation_catalog
 
     three = formation_catalog(3)
     assert {"triangle", "line", "column", "wedge", "circle", "paper_triangle", "diamond"} <= set(three)

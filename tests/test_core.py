@@ -9,9 +9,9 @@ import pytest
 
 from shared.control.formation import (
     FormationGains,
-    ll_point_velocity,
+    ll_law,
+    lpsi_law,
     lpsi_outputs,
-    lpsi_point_velocity,
     point_to_unicycle,
     unicycle_to_point,
 )
@@ -24,7 +24,7 @@ from shared.control.limit_cycle import (
     is_disturbing,
     rotation_sign,
 )
-from shared.control.safety import HalfPlane, filter_velocity
+from shared.control.safety import SafetyParams, obstacle_plane, robot_plane, solve_planes
 from shared.control.tracking import (
     CircleReference,
     FigureEightReference,
@@ -32,7 +32,7 @@ from shared.control.tracking import (
     TrackingGains,
     kanayama,
 )
-from shared.estimation import BatchCommandEkf, CommandEkf
+from shared.estimation import CommandEkf, make_estimator
 from shared.formations import FormationError, assign_roles, builtin, from_offsets, from_paper
 from shared.geometry import Pose, RobotParams, body_to_wheels, saturate, unicycle_step, wheels_to_body, wrap
 
@@ -138,7 +138,7 @@ def test_lpsi_law_gives_the_commanded_output_rates():
     gains, d = FormationGains(), 0.08
     leader, follower = Pose(0.1, 0.2, 0.3), Pose(-0.3, -0.1, 1.0)
     v1, w1, l_d, psi_d = 0.1, -0.4, 0.35, 2.5
-    pdx, pdy = lpsi_point_velocity(leader, v1, w1, follower, l_d, psi_d, gains, d)
+    pdx, pdy, _, _ = lpsi_law(leader, v1, w1, *follower.off_axis_point(d), l_d, psi_d, gains)
     v2, w2 = point_to_unicycle(pdx, pdy, follower.theta, d)
     dt = 1e-6
     l0, psi0 = lpsi_outputs(leader, follower, d)
@@ -152,7 +152,7 @@ def test_lpsi_law_gives_the_commanded_output_rates():
 def test_ll_law_gives_the_commanded_distance_rates():
     gains, d = FormationGains(), 0.08
     first, second, follower = Pose(0, 0, 0.2), Pose(-0.3, 0.25, 0.1), Pose(-0.35, -0.2, -0.3)
-    pdx, pdy = ll_point_velocity(first, 0.1, second, 0.08, follower, 0.4, 0.45, gains, d)
+    pdx, pdy, _, _ = ll_law(first, 0.1, second, 0.08, *follower.off_axis_point(d), 0.4, 0.45, gains)
     v, w = point_to_unicycle(pdx, pdy, follower.theta, d)
     assert unicycle_to_point(v, w, follower.theta, d) == pytest.approx((pdx, pdy))
     dt = 1e-6
@@ -169,18 +169,31 @@ def test_ll_law_gives_the_commanded_distance_rates():
 
 def test_cbf_filter_solves_the_qp_exactly():
     # One constraint: projection onto the half-plane.
-    assert filter_velocity(1.0, 0.0, [HalfPlane(-1.0, 0.0, -0.5)]) == pytest.approx((0.5, 0.0, True))
+    assert solve_planes(1.0, 0.0, [(-1.0, 0.0, -0.5)]) == pytest.approx((0.5, 0.0, True))
     # Two constraints active at the optimum: their intersection.
-    ux, uy, active = filter_velocity(1.0, 1.0, [HalfPlane(-1.0, 0.0, -0.2), HalfPlane(0.0, -1.0, -0.3)])
+    ux, uy, active = solve_planes(1.0, 1.0, [(-1.0, 0.0, -0.2), (0.0, -1.0, -0.3)])
     assert active and (ux, uy) == pytest.approx((0.2, 0.3))
     # Infeasible: stop.
-    assert filter_velocity(1.0, 0.0, [HalfPlane(1.0, 0.0, 1.0), HalfPlane(-1.0, 0.0, 1.0)]) == (
-        0.0,
-        0.0,
-        True,
-    )
+    assert solve_planes(1.0, 0.0, [(1.0, 0.0, 1.0), (-1.0, 0.0, 1.0)]) == (0.0, 0.0, True)
     # Feasible desired velocity passes untouched.
-    assert filter_velocity(0.1, 0.2, [HalfPlane(1.0, 0.0, -1.0)]) == (0.1, 0.2, False)
+    assert solve_planes(0.1, 0.2, [(1.0, 0.0, -1.0)]) == (0.1, 0.2, False)
+
+
+def test_barriers_keep_the_body_outside_the_safety_circle_and_robots_apart():
+    """S-24: h = |P - Q| - R_P decays no faster than -alpha h; on the boundary P may not move inwards.
+    A robot barrier restricts only motion along the heading, and credits the other's own motion."""
+    params = SafetyParams(alpha=2.0)
+    ob = Obstacle(0.0, 0.0, 0.2, 0.3, 0.1)
+    keep_out = 0.3 + 0.1 + 0.08 + params.obstacle_margin_m
+    ax, ay, b = obstacle_plane(keep_out, 0.0, ob, 0.08, params)
+    assert (ax, ay) == pytest.approx((1.0, 0.0)) and b == pytest.approx(0.0)  # on the boundary
+    assert obstacle_plane(keep_out + 0.1, 0.0, ob, 0.08, params)[2] == pytest.approx(-0.2)
+    assert obstacle_plane(0.0, 0.0, ob, 0.08, params) is None
+    me, other = Pose(0.0, 0.0, 0.0), Pose(-0.3, 0.0, 0.0)  # the other is behind, heading the same way
+    ax, ay, b = robot_plane(me, 1.0, 0.0, other, 0.1, 0.2, 1.0)
+    assert (ax, ay) == pytest.approx((1.0, 0.0)) and b == pytest.approx(-(0.3 - 0.2) + 0.1)
+    side = robot_plane(Pose(0.0, 0.0, math.pi / 2), 0.0, 1.0, other, 0.0, 0.2, 1.0)
+    assert side[:2] == pytest.approx((0.0, 0.0))  # driving sideways to the other changes nothing
 
 
 def test_offsets_to_links_match_the_spec_examples():
@@ -214,29 +227,97 @@ def test_roles_lowest_live_id_leads_and_others_fill_slots_in_id_order():
     assert fewer.leader == 5
 
 
-def test_batch_ekf_equals_per_robot_filterpy_ekf():
-    rng = np.random.default_rng(1)
-    n, T = 4, 1 / 30
-    batch, singles = BatchCommandEkf(n), [CommandEkf() for _ in range(n)]
-    truth = rng.uniform(-1, 1, size=(n, 3))
-    for k in range(200):
-        t = k * T
-        z = truth + rng.normal(0, 1, size=(n, 3)) * (0.005, 0.005, 0.017)
-        if k == 120:
-            z[2, :2] += 0.5  # an outlier for robot 3, gated by both
-        batch.update(z, t)
-        for f, row in zip(singles, z, strict=True):
-            f.update(Pose(*row), t)
-        v, w = rng.uniform(0, 0.2, n), rng.uniform(-1, 1, n)
-        batch.command(t, v.tolist(), w.tolist())
-        for f, cv, cw in zip(singles, v, w, strict=True):
-            f.command(t, float(cv), float(cw))
-        for f, est in zip(singles, batch.estimate(t + 0.01), strict=True):
-            single = f.estimate(t + 0.01)
-            assert (est.x, est.y, est.theta) == pytest.approx((single.x, single.y, single.theta), abs=1e-10)
-        truth = np.array([unicycle_step(*row, cv, cw, T) for row, cv, cw in zip(truth, v, w, strict=True)])
-    assert batch.rejections.tolist() == [f.rejected for f in singles]
-    assert batch.rejections[2] >= 1
+class FilterpyEkf:
+    """The EKF of ALGORITHMS.md section 7 on filterpy's ExtendedKalmanFilter, the oracle the closed
+    form is held to: the same prediction (S-4, J P J^T + Q), gating and resets."""
+
+    def __init__(self) -> None:
+        from filterpy.kalman import ExtendedKalmanFilter
+
+        self.ekf = ExtendedKalmanFilter(dim_x=3, dim_z=3)
+        self.ekf.R = np.diag([0.005**2, 0.005**2, math.radians(1.0) ** 2])
+        self.commands: list[tuple[float, float, float]] = []
+        self.time_s: float | None = None
+        self.streak = self.rejected = self.accepted = 0
+
+    def command(self, t: float, v: float, w: float) -> None:
+        self.commands.append((t, v, w))
+
+    def _pieces(self, t0: float, t1: float) -> list[tuple[float, float, float]]:
+        v = w = 0.0
+        cuts = [(t, cv, cw) for t, cv, cw in self.commands]
+        out, start = [], t0
+        for t, cv, cw in cuts:
+            if t <= t0:
+                v, w = cv, cw
+            elif t < t1:
+                out.append((t - start, v, w))
+                start, v, w = t, cv, cw
+        out.append((t1 - start, v, w))
+        return [p for p in out if p[0] > 0]
+
+    def _predict_to(self, t: float) -> None:
+        x = self.ekf.x[:, 0].copy()
+        for dt, v, w in self._pieces(self.time_s, t):
+            jac = np.array([[1, 0, -v * dt * math.sin(x[2])], [0, 1, v * dt * math.cos(x[2])], [0, 0, 1.0]])
+            c, s = math.cos(x[2]), math.sin(x[2])
+            q = np.array([[c * c, c * s, 0], [c * s, s * s, 0], [0, 0, 0]]) * dt * 0.01**2
+            q[2, 2] = dt * 0.05**2
+            self.ekf.P = jac @ self.ekf.P @ jac.T + q
+            x = np.array(unicycle_step(*x, v, w, dt))
+        self.ekf.x = x.reshape(3, 1)
+        self.time_s = t
+
+    def update(self, z: Pose, t: float) -> bool:
+        if self.time_s is None or self.streak >= 5:
+            self.ekf.x, self.ekf.P = np.array([[z.x], [z.y], [z.theta]]), self.ekf.R.copy()
+            self.time_s, self.streak = t, 0
+            self.accepted += 1
+            return True
+        if t < self.time_s:
+            self.rejected += 1
+            return False
+        self._predict_to(t)
+        y = np.array([z.x, z.y, z.theta]) - self.ekf.x[:, 0]
+        y[2] = wrap(y[2])
+        if y @ np.linalg.solve(self.ekf.P + self.ekf.R, y) > 16.27:
+            self.rejected, self.streak = self.rejected + 1, self.streak + 1
+            return False
+
+        def residual(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+            out = a - b
+            out[2, 0] = wrap(out[2, 0])
+            return out
+
+        self.ekf.update(
+            np.array([[z.x], [z.y], [z.theta]]), lambda _x: np.eye(3), lambda s: s, residual=residual
+        )
+        self.ekf.x[2, 0] = wrap(self.ekf.x[2, 0])
+        self.streak, self.accepted = 0, self.accepted + 1
+        return True
+
+
+def test_the_closed_form_ekf_equals_filterpy_update_by_update():
+    """CommandEkf (the one every robot runs) against filterpy: the same accept/reject decisions through
+    an outlier run, a reset and a late pose, and the same means and covariances to 1e-10."""
+    rng = np.random.default_rng(3)
+    fast, ref = CommandEkf(), FilterpyEkf()
+    truth = (1.0, 2.0, 0.3)
+    for k in range(150):
+        t = k / 30
+        z = np.array(truth) + rng.normal(0, 1, 3) * (0.005, 0.005, 0.017)
+        if 40 <= k < 47:
+            z[0] += 0.4  # moved by hand: gated five times, then both reset
+        stamp = t - 0.05 if k == 60 else t  # a late pose
+        assert fast.update(Pose(*z), stamp) == ref.update(Pose(*z), stamp), k
+        v, w = float(rng.uniform(0, 0.2)), 0.0 if k % 3 == 0 else float(rng.uniform(-1, 1))
+        fast.command(t, v, w)
+        ref.command(t, v, w)
+        assert fast.mean == pytest.approx(tuple(ref.ekf.x[:, 0]), abs=1e-10), k
+        assert fast.covariance == pytest.approx(ref.ekf.P, rel=1e-9, abs=1e-15), k
+        truth = unicycle_step(*truth, v, w, 1 / 30)
+    assert (fast.rejected, fast.accepted) == (ref.rejected, ref.accepted)
+    assert fast.rejected >= 6
 
 
 def test_ekf_rejects_a_late_pose_and_resets_after_repeated_outliers():
@@ -249,43 +330,13 @@ def test_ekf_rejects_a_late_pose_and_resets_after_repeated_outliers():
     assert ekf.estimate(1.3).x == pytest.approx(2.0)
 
 
-@pytest.mark.parametrize("n", [5, 70])
-def test_batch_ekf_float_and_array_paths_equal_filterpy_through_resets_and_late_poses(n):
-    from shared.estimation import VECTOR_MIN_ROBOTS
-
-    rng = np.random.default_rng(7)
-    T = 1 / 30
-    batch, singles = BatchCommandEkf(n), [CommandEkf() for _ in range(n)]
-    assert batch.vectorised == (n >= VECTOR_MIN_ROBOTS)
-    truth = rng.uniform(-1, 1, size=(n, 3))
-    for k in range(150):
-        t = k * T
-        z = truth + rng.normal(0, 1, size=(n, 3)) * (0.005, 0.005, 0.017)
-        if k >= 50:
-            z[1, :2] += 0.5  # robot 2 moved by hand: gated five times, then both filters reset
-        batch.update(z, t)
-        for f, row in zip(singles, z, strict=True):
-            f.update(Pose(*row), t)
-        if k == 80:  # a pose older than the filters: rejected by all
-            batch.update(z, t - T)
-            for f, row in zip(singles, z, strict=True):
-                f.update(Pose(*row), t - T)
-        v, w = rng.uniform(0, 0.2, n), rng.uniform(-1, 1, n)
-        w[::3] = 0.0  # some robots drive straight (the omega ~ 0 branch)
-        batch.command(t, v.tolist(), w.tolist())
-        for f, cv, cw in zip(singles, v, w, strict=True):
-            f.command(t, float(cv), float(cw))
-        for when in (t, t + 0.01):
-            for f, est in zip(singles, batch.estimate(when), strict=True):
-                single = f.estimate(when)
-                assert (est.x, est.y, est.theta) == pytest.approx(
-                    (single.x, single.y, single.theta), abs=1e-10
-                )
-        for i, f in enumerate(singles):
-            assert batch.P[i] == pytest.approx(f._ekf.P, rel=1e-9, abs=1e-15)
-        truth = np.array([unicycle_step(*row, cv, cw, T) for row, cv, cw in zip(truth, v, w, strict=True)])
-    assert batch.rejections.tolist() == [f.rejected for f in singles]
-    assert batch.rejections[1] >= 6
+def test_a_command_stamped_like_the_newest_replaces_it_and_an_older_one_is_ignored():
+    ekf = CommandEkf()
+    ekf.update(Pose(0.0, 0.0, 0.0), 0.0)
+    ekf.command(0.0, 0.1, 0.0)
+    ekf.command(0.0, 0.2, 0.0)  # the same broadcast relayed twice, corrected: the later one counts
+    ekf.command(-1.0, 5.0, 0.0)  # older than the newest: ignored
+    assert ekf.estimate(1.0).x == pytest.approx(0.2)
 
 
 def test_slot_init_keeps_the_dataclass_behaviour():
@@ -302,39 +353,12 @@ def test_slot_init_keeps_the_dataclass_behaviour():
         p.x = 0.0  # type: ignore[misc]
     with pytest.raises(TypeError):
         Pose(1.0, 2.0)  # type: ignore[call-arg]
-    assert AgentMemory() == AgentMemory(-1, False, None, False, False, False, None, None, (), None, (), 0.0)
+    assert AgentMemory() == AgentMemory(
+        -1, False, None, False, False, False, None, None, (), 0.0, None, (), 0.0
+    )
 
 
-def test_float_ekf_the_peers_run_equals_filterpy_update_by_update():
-    """make_estimator("ekf") (closed form, floats) against the filterpy reference: same accept/reject
-    decisions through an outlier run, a reset and a late pose, same means to 1e-10."""
-    from shared.estimation import FloatCommandEkf, make_estimator
-
-    rng = np.random.default_rng(3)
-    fast, ref = make_estimator("ekf"), CommandEkf()
-    assert isinstance(fast, FloatCommandEkf)
-    truth = (1.0, 2.0, 0.3)
-    for k in range(120):
-        t = k / 30
-        z = np.array(truth) + rng.normal(0, 1, 3) * (0.005, 0.005, 0.017)
-        if 40 <= k < 47:
-            z[0] += 0.4  # moved by hand
-        late = k == 60
-        stamp = t - 0.05 if late else t
-        assert fast.update(Pose(*z), stamp) == ref.update(Pose(*z), stamp), k
-        v, w = float(rng.uniform(0, 0.2)), float(rng.uniform(-1, 1))
-        fast.command(t, v, w)
-        ref.command(t, v, w)
-        a, b = fast.estimate(t + 0.02), ref.estimate(t + 0.02)
-        assert (a.x, a.y, a.theta) == pytest.approx((b.x, b.y, b.theta), abs=1e-10), k
-        truth = unicycle_step(*truth, v, w, 1 / 30)
-    assert (fast.rejected, fast.accepted) == (ref.rejected, ref.accepted)
-    assert fast.rejected >= 6 and fast.initialised and fast.time_s == ref.time_s
-
-
-def test_float_ekf_predicts_at_rest_before_any_command_and_after_a_long_gap():
-    from shared.estimation import make_estimator
-
+def test_ekf_predicts_at_rest_before_any_command_and_after_a_long_gap():
     ekf = make_estimator("ekf")
     assert ekf.update(Pose(1.0, 2.0, 0.5), 10.0)
     assert ekf.estimate(10.5) == Pose(1.0, 2.0, 0.5)  # no command was ever broadcast: at rest
@@ -345,3 +369,22 @@ def test_float_ekf_predicts_at_rest_before_any_command_and_after_a_long_gap():
     # At rest until 11.0, then 0.1 m/s along theta = 0.5 rad.
     assert ekf.estimate(12.0).x == pytest.approx(x_post + 0.1 * math.cos(0.5), abs=1e-9)
     assert not ekf.update(Pose(x_post, 2.0, 0.5), 12.0)  # 10 cm off the prediction: gated out
+
+
+def test_the_batch_zoh_kernel_equals_the_reference_step_through_halts_and_straight_runs():
+    from shared.kernels import zoh_substeps
+
+    rng = np.random.default_rng(5)
+    n, h, substeps = 40, 1 / 90, 3
+    pose = rng.uniform(-2, 2, size=(n, 3))
+    v, omega = rng.uniform(-0.3, 0.3, n), rng.uniform(-4, 4, n)
+    omega[::4] = 0.0  # straight
+    omega[1::7] = 1e-12  # straight, numerically
+    run_s = rng.uniform(0, 3 * h, n)  # halted part-way through the period (a motor driver timeout)
+    out = zoh_substeps(pose, v, omega, h, substeps, run_s)
+    for i in range(n):
+        x, y, th = pose[i]
+        for k in range(substeps):
+            dt = min(h, max(0.0, run_s[i] - k * h))
+            x, y, th = unicycle_step(x, y, th, v[i], omega[i], dt)
+            assert out[k, i] == pytest.approx((x, y, th), abs=1e-12)

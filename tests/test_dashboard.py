@@ -21,14 +21,14 @@ import zenoh
 from playwright.sync_api import Browser, Page, sync_playwright
 from rig import ROOT, Rig
 
-from peers.net import local_endpoint
+from runtime.files import formation_catalog, load_scenario, resolve
+from runtime.net import local_endpoint
 from shared.config import Arena
 from shared.control.limit_cycle import Obstacle
 from shared.protocol import MissionMsg, ProtocolError, decode
 from tools.dashboard import actions
 from tools.dashboard.actions import RequestError
 from tools.dashboard.server import host_name
-from tools.scenarios import formation_catalog, load_scenario, resolve
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_FLAGS = [

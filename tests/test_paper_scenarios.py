@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from conftest import simulated
 
+from runtime.files import bundled_scenarios, load_scenario
 from shared.metrics import METRIC_KEYS, compute_metrics
-from tools.scenarios import bundled_scenarios, load_scenario
 from tools.sim import run
 
 

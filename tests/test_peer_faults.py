@@ -9,11 +9,11 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
 from peers.motors import VirtualMotors
-from peers.net import NetOptions, local_endpoint, open_session
 from peers.peer import Peer, PeerOptions
+from runtime.files import load_scenario
+from runtime.net import NetOptions, local_endpoint, open_session
 from shared.config import robot_config_of
 from shared.protocol import Keys, MissionMsg, PoseMsg, WheelsMsg, decode
-from tools.scenarios import load_scenario
 
 
 @contextmanager
@@ -69,12 +69,12 @@ def test_an_exception_in_the_step_stops_the_motors_and_the_peer_recovers(
         feed(1.0)
         assert wheels and abs(wheels[-1].left) + abs(wheels[-1].right) > 0.01, "not driving before the fault"
 
-        import peers.peer as peer_module
+        import shared.loop as loop_module
 
         def broken(*_args, **_kwargs):
             raise ZeroDivisionError("injected")
 
-        monkeypatch.setattr(peer_module, "agent_step", broken)
+        monkeypatch.setattr(loop_module, "agent_step", broken)
         feed(0.5)
         assert wheels[-1].left == wheels[-1].right == 0.0
         assert "ZeroDivisionError" in wheels[-1].reason

@@ -8,6 +8,7 @@ import math
 import msgpack
 import pytest
 
+from runtime.files import load_scenario
 from shared.protocol import (
     MESSAGES,
     SCHEMA_VERSION,
@@ -28,7 +29,6 @@ from shared.protocol import (
     decode_robot,
     topic_of_key,
 )
-from tools.scenarios import load_scenario
 
 T = 1_797_000_000.0
 HEALTH = {

@@ -20,11 +20,11 @@ from typing import Any
 
 from rig import ROOT, Rig
 
-from peers.net import local_endpoint
+from runtime.files import load_scenario, resolve
+from runtime.net import local_endpoint
 from shared.metrics import compute_metrics
 from shared.protocol import StateMsg
 from tools.recording import read_recording, record_from_recording, write_sim_recording
-from tools.scenarios import load_scenario, resolve
 from tools.sim import run
 
 SCENARIO = "swarm_obstacle"

@@ -17,6 +17,7 @@ from conftest import ROOT, simulated
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
+from runtime.files import load_scenario
 from shared.agent import Mission
 from shared.control.limit_cycle import Obstacle, build_cycles
 from shared.control.tracking import CircleReference
@@ -45,7 +46,6 @@ from tools.recording import (
     write_sim_recording,
 )
 from tools.run_output import write_report_from_recording, write_run
-from tools.scenarios import load_scenario
 
 KEYS = Keys("test")
 T0 = 1.75e9  # an epoch time, s

@@ -15,8 +15,8 @@ import pytest
 import zenoh
 from rig import ROOT, Rig
 
+from runtime.files import load_scenario
 from shared.protocol import SCHEMA_VERSION
-from tools.scenarios import load_scenario
 
 SHORT = """
 name = "short"
@@ -394,14 +394,15 @@ def test_the_world_integrates_each_command_exactly_until_it_turns_stale(
 ) -> None:
     """Between two events a robot moves on the exact S-4 arc of the command in force, and a command
     older than the wheel timeout halts it at the moment it turns stale (no physics rate)."""
-    from peers.net import NetOptions, local_endpoint, open_session
+    from runtime.net import NetOptions, local_endpoint, open_session
     from shared.geometry import unicycle_step, wheels_to_body
     from tools.world import World
 
     scenario, _ = short_scenario
     session = open_session(NetOptions("peer", listen=(local_endpoint(port_block),)))
     try:
-        world = World(session, scenario, "exact", wheel_timeout_s=0.25)
+        world = World(session, scenario, "exact")
+        assert world.wheel_timeout_s == 0.25
         robot = world.robots[2]
         start = robot.pose
         world._advance(robot, 10.0)  # the clock starts: no motion before the first command

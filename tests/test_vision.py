@@ -12,9 +12,9 @@ import pytest
 from camera_node.calib import load_calibration, virtual_camera
 from camera_node.detect import make_detector
 from camera_node.render import Renderer, RenderOptions, match_truth, random_scene
+from runtime.files import load_scenario
 from shared.control.limit_cycle import Obstacle
 from tools.launch import scenario_camera
-from tools.scenarios import load_scenario
 
 BOUNDS = (0.0, 0.0, 2.5, 2.0)  # the arena of VISION-NOTES.md
 OBSTACLES = (Obstacle(1.25, 1.0, 0.15, 0.1, 0.1),)

@@ -31,7 +31,7 @@ import time
 from pathlib import Path
 
 from peers.motors import MotorError
-from peers.net import NetError
+from runtime.net import NetError
 from shared.config import ConfigError
 from tools.launch import LaunchError
 from tools.recording import RecordingError
@@ -39,39 +39,9 @@ from tools.recording import RecordingError
 log = logging.getLogger("swarm")
 
 
-def _fmt_mm(value: float | None) -> str:
-    return "n/a" if value is None else f"{value * 1000:.1f} mm"
-
-
-def summary(metrics: dict) -> str:
-    """A few lines for a person: goal, formation, clearances."""
-    lines = [f"scenario {metrics['scenario']}: {metrics['robots']} robots, {metrics['duration_s']:.1f} s"]
-    if metrics["goal_error_m"] is not None:
-        reached = "reached" if metrics["reached_goal"] else "NOT reached"
-        when = f" at {metrics['time_to_goal_s']:.1f} s" if metrics["time_to_goal_s"] is not None else ""
-        lines.append(f"  goal {reached}{when}, error {_fmt_mm(metrics['goal_error_m'])}")
-    if metrics["formation_rms_error_m"] is not None:
-        lines.append(
-            f"  formation RMS {_fmt_mm(metrics['formation_rms_error_m'])}, "
-            f"max {_fmt_mm(metrics['formation_max_error_m'])}, "
-            f"shape error {_fmt_mm(metrics['formation_shape_error_m'])}"
-        )
-    if metrics["min_safety_clearance_m"] is not None:
-        lines.append(
-            f"  clearance to safety circles {_fmt_mm(metrics['min_safety_clearance_m'])}, to obstacle bodies "
-            f"{_fmt_mm(metrics['min_body_clearance_m'])}"
-        )
-    if metrics["min_inter_robot_distance_m"] is not None:
-        lines.append(f"  closest robots {_fmt_mm(metrics['min_inter_robot_distance_m'])} apart (centres)")
-    lines.append(
-        f"  collisions {metrics['collisions']}, wheel saturation {metrics['wheel_saturation_fraction']:.1%}"
-    )
-    return "\n".join(lines)
-
-
 def _cmd_sim(args: argparse.Namespace) -> int:
-    from tools.run_output import write_run
-    from tools.scenarios import load_scenario
+    from runtime.files import load_scenario
+    from tools.run_output import summary, write_run
     from tools.sim import run
 
     scenario = load_scenario(args.scenario)
@@ -89,8 +59,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
 
 def _cmd_launch(args: argparse.Namespace) -> int:
+    from runtime.files import load_scenario, resolve
     from tools.launch import LaunchOptions, launch
-    from tools.scenarios import load_scenario, resolve
 
     scenario = load_scenario(args.scenario)
     out = Path(args.out) if args.out else Path("runs") / f"{scenario.name}_live"
@@ -105,6 +75,8 @@ def _cmd_launch(args: argparse.Namespace) -> int:
     )
     metrics = launch(scenario, str(resolve(args.scenario)), options)
     if metrics:
+        from tools.run_output import summary
+
         print(summary(metrics))
         print(f"  recording: {out / 'recording.mcap'}")
         if not args.no_report:
@@ -143,16 +115,13 @@ def _cmd_world(args: argparse.Namespace) -> int:
 
 
 def _cmd_router(args: argparse.Namespace) -> int:
-    from peers.net import close_session, net_options, open_session, stop_on_signals
+    from runtime.net import net_options
+    from runtime.program import Program
 
-    stop = stop_on_signals()
     opts = net_options(args).with_defaults(listen=("tcp/127.0.0.1:7447",))
-    session = open_session(opts)
-    print(f"zenoh router listening on {', '.join(opts.listen)}", flush=True)
-    try:
-        stop.wait()
-    finally:
-        close_session(session)
+    with Program(opts) as program:
+        print(f"zenoh router listening on {', '.join(opts.listen)}", flush=True)
+        program.stop.wait()
     return 0
 
 
@@ -188,7 +157,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
 
 def _cmd_scenarios(_: argparse.Namespace) -> int:
-    from tools.scenarios import bundled_scenarios, load_scenario
+    from runtime.files import bundled_scenarios, load_scenario
 
     for name in bundled_scenarios():
         scenario = load_scenario(name)
@@ -243,7 +212,7 @@ def build_parser() -> argparse.ArgumentParser:
     launch.set_defaults(func=_cmd_launch)
 
     from peers.main import add_peer_args
-    from peers.net import add_net_args
+    from runtime.net import add_net_args
 
     peer = sub.add_parser("peer", help="one robot's program")
     add_peer_args(peer)

@@ -22,10 +22,12 @@ import threading
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import zenoh
 
-from peers.net import NetOptions, local_endpoint, open_session
+from runtime.net import NetOptions, local_endpoint
+from runtime.program import Program
 from shared.config import Scenario
 from shared.protocol import Keys, MissionMsg, ProtocolError, StateMsg, decode
 from tools.procs import Children
@@ -65,180 +67,152 @@ class LaunchOptions:
     camera: str = "render"  # "render": world truth -> synthetic camera -> tag detector; "truth": the world's
 
 
-def _interrupt(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt
+class _Observer:
+    """What the launcher hears of the run (the states and tokens, for the progress line and the end of
+    the run), and the mission it serves to late joiners, like every peer."""
+
+    def __init__(self, program: Program, keys: Keys) -> None:
+        self.keys = keys
+        self.watch = Watch()
+        self.lock = threading.Lock()
+        self.mission: MissionMsg | None = None
+        s = program.session
+        program.declare(s.declare_subscriber(keys.all_robots("state"), self._on_state))
+        program.declare(s.liveliness().declare_subscriber(keys.all_alive, self._on_alive, history=True))
+        program.declare(s.declare_queryable(keys.mission, self._serve_mission))
+
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        found = self.keys.topic_of(str(sample.key_expr))
+        try:
+            msg = decode("state", sample.payload.to_bytes())
+        except ProtocolError:
+            return
+        if found is not None and found[1] is not None and isinstance(msg, StateMsg):
+            with self.lock:
+                self.watch.states[found[1]] = msg
+                self.watch.first_state.setdefault(found[1], time.monotonic())
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        found = self.keys.topic_of(str(sample.key_expr))
+        if found is not None and found[1] is not None:
+            with self.lock:
+                (self.watch.live.add if sample.kind == zenoh.SampleKind.PUT else self.watch.live.discard)(
+                    found[1]
+                )
+
+    def _serve_mission(self, query: zenoh.Query) -> None:
+        if self.mission is not None:
+            query.reply(self.keys.mission, self.mission.encode())
 
 
-def launch(scenario: Scenario, scenario_path: str, options: LaunchOptions) -> dict:
+def launch(scenario: Scenario, scenario_path: str, options: LaunchOptions) -> dict[str, Any]:
     """Run the scenario live and return the metrics computed from its recording.
 
     SIGTERM ends the run like Ctrl-C (the children run in sessions of their own, so nothing else would
     stop them), and Ctrl-C works even where the launcher was started with SIGINT ignored (`cmd &`)."""
-    previous = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        return _launch(scenario, scenario_path, options)
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-
-
-def _launch(scenario: Scenario, scenario_path: str, options: LaunchOptions) -> dict:
     from tools.recording import Recorder, RecordingError, SampleTap, recording_metadata
     from tools.run_output import write_report_from_recording
 
     out = options.out_dir
     out.mkdir(parents=True, exist_ok=True)
-    keys = Keys(options.swarm)
     seed = local_endpoint(options.port)
-    ids = scenario.robot_ids
-    duration = options.duration_s if options.duration_s is not None else scenario.sim.duration_s
-    common = ["--swarm", options.swarm, "--connect", seed]
-    session = open_session(NetOptions("peer", listen=(seed,)))
-    print(
-        f"zenoh endpoint: {seed}  (swarm {options.swarm!r}; e.g. zenoh --mode client --connect {seed} "
-        f"--cfg scouting/multicast/enabled:false subscribe -k 'swarm/**' --decoder msgpack)",
-        flush=True,
-    )
-    metadata = recording_metadata(scenario, options.swarm, "launch")
     recording = out / "recording.mcap"
-    recorder = Recorder(recording, metadata)
-    tap = SampleTap(recorder)
-    watch = Watch()
-    lock = threading.Lock()
-    declared: list[object] = [session.declare_subscriber(keys.everything, tap)]
-
-    def on_state(sample: zenoh.Sample) -> None:
-        found = keys.topic_of(str(sample.key_expr))
-        try:
-            msg = decode("state", sample.payload.to_bytes())
-        except ProtocolError:
-            return
-        if found is not None:
-            with lock:
-                watch.states[found[1]] = msg  # type: ignore[index]
-                watch.first_state.setdefault(found[1], time.monotonic())  # type: ignore[arg-type]
-
-    def on_alive(sample: zenoh.Sample) -> None:
-        found = keys.topic_of(str(sample.key_expr))
-        if found is not None and found[1] is not None:
-            with lock:
-                (watch.live.add if sample.kind == zenoh.SampleKind.PUT else watch.live.discard)(found[1])
-
-    mission_msg: list[MissionMsg] = []
-
-    def serve_mission(query: zenoh.Query) -> None:
-        if mission_msg:
-            query.reply(keys.mission, mission_msg[0].encode())
-
-    declared += [
-        session.declare_subscriber(keys.all_robots("state"), on_state),
-        session.liveliness().declare_subscriber(keys.all_alive, on_alive, history=True),
-        session.declare_queryable(keys.mission, serve_mission),
-    ]
-    children = Children(out)
-    scenario_path = str(Path(scenario_path).resolve())  # the children run from the project root
     stopped_by_user = False
-    try:
-        world_camera = "truth" if options.camera == "truth" else "none"
-        children.spawn(
-            "world",
-            [
-                "world",
-                scenario_path,
-                *common,
-                "--camera",
-                world_camera,
-                "--listen",
-                local_endpoint(options.port + 1),
-            ],
+    with Program(NetOptions("peer", listen=(seed,)), interrupt=True) as program:
+        print(
+            f"zenoh endpoint: {seed}  (swarm {options.swarm!r}; e.g. zenoh --mode client --connect {seed} "
+            f"--cfg scouting/multicast/enabled:false subscribe -k 'swarm/**' --decoder msgpack)",
+            flush=True,
         )
-        if options.camera == "render":
-            children.spawn(
-                "camera",
-                [
-                    "camera",
-                    "--source",
-                    "render",
-                    "--calib",
-                    str(scenario_camera(scenario, out).resolve()),
-                    "--detector",
-                    "tags",
-                    # The obstacles are the world's surveyed map: the renderer draws them from it, so a
-                    # camera publishing them too would feed its own detections back into the picture.
-                    "--obstacles",
-                    "off",
-                    *common,
-                    "--listen",
-                    local_endpoint(options.port + 2 + len(ids) + 1),
-                ],
-            )
-        for i, rid in enumerate(ids):
-            children.spawn(
-                f"peer {rid}",
-                [
-                    "peer",
-                    "--id",
-                    str(rid),
-                    "--scenario",
-                    scenario_path,
-                    *common,
-                    "--listen",
-                    local_endpoint(options.port + 2 + i),
-                ],
-            )
-        if options.dashboard_port is not None:
-            children.spawn(
-                "dashboard",
-                [
-                    "dashboard",
-                    "--port",
-                    str(options.dashboard_port),
-                    "--swarm",
-                    options.swarm,
-                    "--scenario",
-                    scenario_path,
-                    "--connect",
-                    seed,
-                    "--listen",
-                    local_endpoint(options.port + 2 + len(ids)),
-                ],
-            )
-        _wait_ready(watch, lock, set(ids), children.procs)
-        start = time.time()
-        mission = replace(scenario.mission, seq=1, start_time_s=start)
-        mission_msg.append(MissionMsg.of(mission, start))
-        session.put(keys.mission, mission_msg[0].encode())
-        parts = "the world and the camera" if options.camera == "render" else "the world"
-        print(f"{len(ids)} peers and {parts} are up; mission published (logs in {out}/)", flush=True)
-        if options.dashboard_port is not None:
-            print(
-                f"dashboard: http://127.0.0.1:{options.dashboard_port}/  (the run lasts until Ctrl-C)",
-                flush=True,
-            )
-            duration = math.inf
-        _watch_run(watch, lock, ids, mission.goal, duration, options, children.procs)
-    except KeyboardInterrupt:
-        stopped_by_user = True
-        print("\ninterrupted: stopping the swarm", flush=True)
-    finally:
-        codes = children.stop(timeout_s=3.0)
-        for entity in declared:
-            entity.undeclare()  # type: ignore[attr-defined]
-        tap.close()
-        recorder.close()
-        session.close()
+        recorder = Recorder(recording, recording_metadata(scenario, options.swarm, "launch"))
+        program.defer(recorder.close)
+        tap = SampleTap(recorder)
+        program.defer(tap.close)
+        keys = Keys(options.swarm)
+        program.declare(program.session.declare_subscriber(keys.everything, tap))
+        observer = _Observer(program, keys)
+        children = Children(out)
+        try:
+            _run(program, observer, children, scenario, str(Path(scenario_path).resolve()), options)
+        except KeyboardInterrupt:
+            stopped_by_user = True
+            print("\ninterrupted: stopping the swarm", flush=True)
+        finally:
+            codes = children.stop(timeout_s=3.0)
     bad = {name: code for name, code in codes.items() if code not in (0, -signal.SIGTERM)}
     if bad:
         log.warning("children exited badly: %s (see the logs in %s)", bad, out)
     if not options.report:
         return {}
-    if stopped_by_user:  # the run so far, if it got as far as a control step
-        try:
-            return write_report_from_recording(recording, out)
-        except RecordingError as exc:
-            print(f"no report: {exc}", flush=True)
-            return {}
-    return write_report_from_recording(recording, out)
+    try:
+        return write_report_from_recording(recording, out)
+    except RecordingError as exc:
+        if not stopped_by_user:
+            raise
+        print(f"no report: {exc}", flush=True)  # stopped before a control step
+        return {}
+
+
+def _run(
+    program: Program,
+    observer: _Observer,
+    children: Children,
+    scenario: Scenario,
+    scenario_path: str,
+    options: LaunchOptions,
+) -> None:
+    """Start the children, wait until every robot is ready, publish the mission and watch the run."""
+    _spawn(children, scenario, scenario_path, options)
+    ids = scenario.robot_ids
+    _wait_ready(observer.watch, observer.lock, set(ids), children.procs)
+    start = time.time()
+    mission = replace(scenario.mission, seq=1, start_time_s=start)
+    observer.mission = MissionMsg.of(mission, start)
+    program.session.put(observer.keys.mission, observer.mission.encode())
+    parts = "the world and the camera" if options.camera == "render" else "the world"
+    print(f"{len(ids)} peers and {parts} are up; mission published (logs in {children.log_dir}/)", flush=True)
+    duration = options.duration_s if options.duration_s is not None else scenario.sim.duration_s
+    if options.dashboard_port is not None:
+        print(
+            f"dashboard: http://127.0.0.1:{options.dashboard_port}/  (the run lasts until Ctrl-C)", flush=True
+        )
+        duration = math.inf
+    _watch_run(observer.watch, observer.lock, ids, mission.goal, duration, options, children.procs)
+
+
+def _spawn(children: Children, scenario: Scenario, scenario_path: str, options: LaunchOptions) -> None:
+    """The world, the camera (with --camera render), one peer per robot and the dashboard (if asked),
+    each on its own loopback port after the launcher's seed."""
+    port, ids = options.port, scenario.robot_ids
+    common = ["--swarm", options.swarm, "--connect", local_endpoint(port)]
+
+    def listen(offset: int) -> list[str]:
+        return ["--listen", local_endpoint(port + offset)]
+
+    world_camera = "truth" if options.camera == "truth" else "none"
+    children.spawn("world", ["world", scenario_path, *common, "--camera", world_camera, *listen(1)])
+    if options.camera == "render":
+        calib = str(scenario_camera(scenario, children.log_dir).resolve())
+        # The obstacles are the world's surveyed map: the renderer draws them from it, so a camera
+        # publishing them too would feed its own detections back into the picture.
+        camera = [
+            "camera",
+            "--source",
+            "render",
+            "--calib",
+            calib,
+            "--detector",
+            "tags",
+            "--obstacles",
+            "off",
+        ]
+        children.spawn("camera", [*camera, *common, *listen(2 + len(ids) + 1)])
+    for i, rid in enumerate(ids):
+        peer = ["peer", "--id", str(rid), "--scenario", scenario_path]
+        children.spawn(f"peer {rid}", [*peer, *common, *listen(2 + i)])
+    if options.dashboard_port is not None:
+        dashboard = ["dashboard", "--port", str(options.dashboard_port), "--scenario", scenario_path]
+        children.spawn("dashboard", [*dashboard, *common, *listen(2 + len(ids))])
 
 
 CAMERA_RESOLUTION = (1280, 720)

@@ -21,15 +21,16 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import zenoh
+
+from runtime.net import add_net_args, net_options
+from runtime.program import Program
 from shared.protocol import Keys, Message, time_fields
 from tools.recording import Recorder, RecordingError, Sample, SampleTap, read_recording
 
 log = logging.getLogger(__name__)
 
 REPORT_EVERY_S = 5.0
-CONNECT_WAIT_S = 0.5
-"""A replay waits this long after opening its session, so that the subscribers of the network it joined
-are known before the first message goes out (Zenoh drops a put that no one has subscribed to yet)."""
 
 
 def _shifted(message: Message, shift: Callable[[float], float]) -> Message:
@@ -80,16 +81,8 @@ def replay(
     return sent
 
 
-def _session(args: argparse.Namespace):
-    from peers.net import net_options, open_session
-
-    return open_session(net_options(args))
-
-
 def run_record(args: argparse.Namespace) -> int:
     """`swarm record OUT.mcap`: until Ctrl-C, SIGTERM or --duration."""
-    from peers.net import close_session, stop_on_signals
-
     out = Path(args.out)
     if out.suffix != ".mcap":
         raise RecordingError(f"{out}: give the recording a .mcap name")
@@ -99,71 +92,55 @@ def run_record(args: argparse.Namespace) -> int:
     if args.swarm:
         metadata["swarm"] = args.swarm
     if args.scenario:
+        from runtime.files import load_scenario
         from tools.recording import recording_metadata
-        from tools.scenarios import load_scenario
 
         metadata = recording_metadata(load_scenario(args.scenario), args.swarm or "", "record")
         if not args.swarm:
             del metadata["swarm"]
-    stop = stop_on_signals()
-    session = _session(args)
-    recorder = Recorder(out, metadata)
-    tap = SampleTap(recorder)
-    subscriber = session.declare_subscriber(key, tap)
-    print(f"recording {key} to {out} (Ctrl-C stops)", flush=True)
-    started = time.monotonic()
-    try:
-        while not stop.wait(min(REPORT_EVERY_S, args.duration or REPORT_EVERY_S)):
+    with Program(net_options(args)) as program:
+        recorder = Recorder(out, metadata)
+        program.defer(recorder.close)
+        tap = SampleTap(recorder)
+        program.defer(tap.close)  # (before the recorder closes: the tap writes what it has queued)
+        program.declare(program.session.declare_subscriber(key, tap))
+        print(f"recording {key} to {out} (Ctrl-C stops)", flush=True)
+        started = time.monotonic()
+        while not program.stop.wait(min(REPORT_EVERY_S, args.duration or REPORT_EVERY_S)):
             elapsed = time.monotonic() - started
             log.info("%.0f s: %d samples, %d rejected", elapsed, recorder.written, recorder.rejected)
             if args.duration is not None and elapsed >= args.duration:
                 break
-    finally:
-        subscriber.undeclare()
-        tap.close()
-        recorder.close()
-        close_session(session)
     print(f"recorded {recorder.written} samples ({recorder.rejected} rejected) to {out}", flush=True)
     return 0
 
 
 def run_replay(args: argparse.Namespace) -> int:
     """`swarm replay IN.mcap`: to the end of the recording (or, with --loop, until a signal)."""
-    from peers.net import close_session, stop_on_signals
-
     if not args.speed > 0:
         raise RecordingError(f"--speed {args.speed:g}: give a positive factor, e.g. 2 for twice as fast")
     path = Path(args.recording)
     samples = load(path)
-    stop = stop_on_signals()
-    session = _session(args)
-    publishers: dict[str, object] = {}
+    with Program(net_options(args)) as program:
+        publishers: dict[str, zenoh.Publisher] = {}
 
-    def publish(key: str, payload: bytes) -> None:
-        pub = publishers.get(key)
-        if pub is None:
-            pub = publishers[key] = session.declare_publisher(key)
-        pub.put(payload)  # type: ignore[attr-defined]
+        def publish(key: str, payload: bytes) -> None:
+            pub = publishers.get(key)
+            if pub is None:
+                pub = publishers[key] = program.declare(program.session.declare_publisher(key))
+            pub.put(payload)
 
-    print(
-        f"replaying {path} at {args.speed:g}x{' in a loop' if args.loop else ''} (Ctrl-C stops)", flush=True
-    )
-    try:
-        sent = replay(
-            samples, publish, stop, speed=args.speed, loop=args.loop, retime=not args.original_times
-        )
-    finally:
-        for pub in publishers.values():
-            pub.undeclare()  # type: ignore[attr-defined]
-        close_session(session)
+        again = " in a loop" if args.loop else ""
+        print(f"replaying {path} at {args.speed:g}x{again} (Ctrl-C stops)", flush=True)
+        retime = not args.original_times
+        sent = replay(samples, publish, program.stop, speed=args.speed, loop=args.loop, retime=retime)
     print(f"replayed {sent} messages", flush=True)
     return 0
 
 
 def run_report(args: argparse.Namespace) -> int:
     """`swarm report IN.mcap --out DIR`: metrics.json, trajectory.csv and report.png of any recording."""
-    from tools.cli import summary
-    from tools.run_output import write_report_from_recording
+    from tools.run_output import summary, write_report_from_recording
 
     path = Path(args.recording)
     out = Path(args.out) if args.out else path.parent / f"{path.stem}_report"
@@ -174,8 +151,6 @@ def run_report(args: argparse.Namespace) -> int:
 
 
 def add_record_args(parser: argparse.ArgumentParser) -> None:
-    from peers.net import add_net_args
-
     parser.add_argument("out", help="the recording to write (.mcap)")
     parser.add_argument("--swarm", help="record only swarm/NAME/** (default: every swarm)")
     parser.add_argument(
@@ -186,8 +161,6 @@ def add_record_args(parser: argparse.ArgumentParser) -> None:
 
 
 def add_replay_args(parser: argparse.ArgumentParser) -> None:
-    from peers.net import add_net_args
-
     parser.add_argument("recording", help="an .mcap recording (swarm record, swarm launch or swarm sim)")
     parser.add_argument("--speed", type=float, default=1.0, help="time factor: 2 plays twice as fast")
     parser.add_argument("--loop", action="store_true", help="start again at the end, until Ctrl-C")

@@ -25,6 +25,36 @@ log = logging.getLogger(__name__)
 RECORDING_NAME = "recording.mcap"
 
 
+def _fmt_mm(value: float | None) -> str:
+    return "n/a" if value is None else f"{value * 1000:.1f} mm"
+
+
+def summary(metrics: dict) -> str:
+    """A few lines for a person: goal, formation, clearances."""
+    lines = [f"scenario {metrics['scenario']}: {metrics['robots']} robots, {metrics['duration_s']:.1f} s"]
+    if metrics["goal_error_m"] is not None:
+        reached = "reached" if metrics["reached_goal"] else "NOT reached"
+        when = f" at {metrics['time_to_goal_s']:.1f} s" if metrics["time_to_goal_s"] is not None else ""
+        lines.append(f"  goal {reached}{when}, error {_fmt_mm(metrics['goal_error_m'])}")
+    if metrics["formation_rms_error_m"] is not None:
+        lines.append(
+            f"  formation RMS {_fmt_mm(metrics['formation_rms_error_m'])}, "
+            f"max {_fmt_mm(metrics['formation_max_error_m'])}, "
+            f"shape error {_fmt_mm(metrics['formation_shape_error_m'])}"
+        )
+    if metrics["min_safety_clearance_m"] is not None:
+        lines.append(
+            f"  clearance to safety circles {_fmt_mm(metrics['min_safety_clearance_m'])}, to obstacle bodies "
+            f"{_fmt_mm(metrics['min_body_clearance_m'])}"
+        )
+    if metrics["min_inter_robot_distance_m"] is not None:
+        lines.append(f"  closest robots {_fmt_mm(metrics['min_inter_robot_distance_m'])} apart (centres)")
+    lines.append(
+        f"  collisions {metrics['collisions']}, wheel saturation {metrics['wheel_saturation_fraction']:.1%}"
+    )
+    return "\n".join(lines)
+
+
 def write_trajectory(record: RunRecord, path: Path) -> None:
     """trajectory.csv: one row per tick and robot with the true pose and the applied command."""
     with path.open("w", newline="", encoding="utf-8") as handle:

@@ -1,12 +1,19 @@
-"""The lockstep simulator: a fixed-step, deterministic run of the same agent step the peers run.
+"""The lockstep simulator: a fixed-step, deterministic run of the loop every robot runs.
 
-Per control tick (default 30 Hz): the camera measures every robot (noise, latency), each robot's
-estimator takes the pose, every robot runs `agent_step` on the estimates and the commands the others
-broadcast on the previous tick, and the plant integrates the wheel commands exactly over `substeps`
-zero-order-hold sub-steps (S-4).
+Per control tick (the scenario's `rate_hz`): the camera model measures every robot it sees (noise,
+latency, the faults that blind it), every running robot's `shared.loop.RobotLoop` steps on that frame
+(leader first, then the followers in slot order, so that with "current" feed-forward a follower
+hears the commands its parents broadcast this tick, as a peer waits for them), and the plant
+integrates the wheel commands exactly over `substeps` zero-order-hold sub-steps (S-4).  Every robot
+is handed the whole frame: a peer's frame callback drops the rows beyond its `Interest` unread, which
+the loop would not use (it reads only the rows near it, its needed robots' and the strays').  A robot's
+wheels keep its newest command until the motor driver's timeout halts them, as the virtual world
+does.  The simulator keeps only the plant and the camera model: the estimators, watchdogs, strays,
+roles and views are the robots' own.
 
-All robots see the same camera poses and the same broadcast commands, so the estimates every peer would
-hold of robot k are identical; one estimator per robot stands for all of them (O(N) filters, not N^2).
+Faults (`[[sim.faults]]`, docs/CONFIG.md) blind the camera, freeze or kill a robot's program, or put a
+robot without a program on the floor; liveliness follows them as Zenoh does (a frozen robot's token
+drops a lease later, a killed one's at once).
 """
 
 from __future__ import annotations
@@ -14,236 +21,330 @@ from __future__ import annotations
 import logging
 import math
 from collections import deque
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
-from shared.agent import AgentMemory, AgentOutput, AgentView, agent_step, robot_barrier_reach_m
-from shared.config import Scenario
+from shared.config import Fault, Scenario, SimOptions, robot_config_of
 from shared.control.limit_cycle import build_cycles
-from shared.estimation import make_bank
+from shared.control.tracking import sample_path
+from shared.estimation import Filters
 from shared.formations import assign_roles
-from shared.geometry import Pose
+from shared.geometry import Pose, unicycle_step, wheels_to_body, wrap
+from shared.kernels import zoh_substeps
+from shared.loop import KEEP, Heard, LoopInputs, LoopOutput, RobotLoop, Sighting, Sightings
 from shared.record import MODE_INDEX, LinkInfo, ObstacleInfo, RunRecord
 
 log = logging.getLogger(__name__)
 
-NEARBY_M = 0.45
-"""Robots closer than this along x and y are handed to an agent as collision candidates: beyond the
-barrier's reach (2 r_b + margin + activation band = 0.33 m) with room for one tick of motion.  The
-agent itself drops every candidate beyond the reach, so the simulator hands it only those within
-min(NEARBY_M, reach + NEARBY_SLACK_M): the same barriers, fewer candidates to look at."""
-NEARBY_SLACK_M = 0.01
 NOISE_BLOCK_TICKS = 64
 """Camera noise is drawn for this many ticks at once (the same numbers as one draw per tick)."""
-NEARBY_LOOP_MAX = 12
-"""Up to this many robots the nearby sets are found by a plain loop; beyond it numpy is cheaper."""
+VECTOR_MIN_ROBOTS = 16
+"""From this many robots the plant and the camera rows each loop reads are worked out with numpy."""
 
 
-@dataclass(frozen=True, slots=True)
-class Plant:
-    """Actuator mismatch of one robot: the true wheel speed is the commanded one times the gain."""
+@dataclass(slots=True)
+class _Wheels:
+    """The command a robot's wheels hold, since when, and the actuator mismatch of its wheels."""
 
+    v: float = 0.0
+    omega: float = 0.0
+    since_s: float = -math.inf
     left_gain: float = 1.0
     right_gain: float = 1.0
 
 
-def _nominal_path(scenario: Scenario) -> np.ndarray | None:
-    path = scenario.mission.path
-    if path is None:
-        return None
-    times = np.linspace(0.0, scenario.sim.duration_s, 400)
-    return np.array([[r.x, r.y] for r in (path.at(t) for t in times)])
+class _Faults:
+    """When each robot's program runs, when its token is up, and what the camera sees."""
+
+    def __init__(self, faults: tuple[Fault, ...], lease_s: float) -> None:
+        self.faults = faults
+        self.lease_s = lease_s
+        self.strays = {f.robots[0]: f for f in faults if f.kind == "stray"}
+
+    def running(self, rid: int, t: float) -> bool:
+        return not any(f.kind in ("freeze", "kill") and rid in f.robots and f.active(t) for f in self.faults)
+
+    def live(self, rid: int, t: float) -> bool:
+        for f in self.faults:
+            if rid not in f.robots:
+                continue
+            if f.kind == "kill" and f.active(t):
+                return False
+            if f.kind == "freeze" and f.from_s + self.lease_s <= t < f.until_s:
+                return False
+        return True
+
+    def blind(self, rid: int, t: float) -> bool:
+        return any(
+            f.kind == "blind" and (not f.robots or rid in f.robots) and f.active(t) for f in self.faults
+        )
 
 
-def _nearby(believed: list[Pose], ids: list[int], ids_arr: np.ndarray, box: float) -> list[list[int]]:
-    """Per robot (column order), the ids of the robots closer than `box` along x and y, itself
-    included, in column order."""
-    n = len(ids)
-    if n <= 1:
-        return [[]]
-    if n <= NEARBY_LOOP_MAX:
-        return [
-            [ids[j] for j, q in enumerate(believed) if abs(q.x - p.x) < box and abs(q.y - p.y) < box]
-            for p in believed
+class CameraModel:
+    """Camera-like poses of the truth, for the lockstep simulator and the virtual world's own camera:
+    Gaussian noise (drawn by the caller, N(0, 1) per robot and axis) and a latency of whole frames
+    (each frame's poses come out with its capture time, `latency_ticks` frames late)."""
+
+    def __init__(self, opts: SimOptions) -> None:
+        self.sigma = (opts.position_sigma_m, opts.heading_sigma_rad)
+        self.noisy = opts.position_sigma_m > 0.0 or opts.heading_sigma_rad > 0.0
+        self.history: deque[tuple[float, list[tuple[float, float, float]]]] = deque(
+            maxlen=opts.latency_ticks + 1
+        )
+
+    def measure(
+        self, truth: list[tuple[float, float, float]], t: float, noise: list[list[float]] | None
+    ) -> tuple[float, list[tuple[float, float, float]]]:
+        """(capture time, measured poses) of the frame that comes out now, the truth captured at t
+        going in.  Until the latency has passed, the first frame comes out again."""
+        self.history.append((t, truth))
+        stamp, measured = self.history[0]
+        if noise is None:
+            return stamp, measured
+        sp, sh = self.sigma
+        return stamp, [
+            (x + a * sp, y + b * sp, wrap(th + c * sh))
+            for (x, y, th), (a, b, c) in zip(measured, noise, strict=True)
         ]
-    xs = np.array([p.x for p in believed])
-    ys = np.array([p.y for p in believed])
-    close = (np.abs(xs[:, None] - xs[None, :]) < box) & (np.abs(ys[:, None] - ys[None, :]) < box)
-    rows, cols = np.nonzero(close)
-    found = ids_arr[cols].tolist()
-    ends = np.cumsum(np.bincount(rows, minlength=n)).tolist()
-    return [found[a:b] for a, b in zip([0, *ends[:-1]], ends, strict=True)]
+
+
+@dataclass(slots=True)
+class _Record:
+    """The run's arrays, kept as flat float lists (numpy converts those far faster than nested tuples)."""
+
+    estimate: list[float] = field(default_factory=list)
+    command: list[float] = field(default_factory=list)
+    flags: list[float] = field(default_factory=list)  # (saturated, mode, slot) per robot
+    reference: list[float] = field(default_factory=list)
+    fine: list[Any] = field(default_factory=list)  # per tick: the plant's sub-step poses
+
+
+class Sim:
+    """One lockstep run of a scenario (see the module docstring)."""
+
+    def __init__(self, scenario: Scenario, seed: int | None = None) -> None:
+        self.scenario = scenario
+        self.opts = scenario.sim if seed is None else replace(scenario.sim, seed=seed)
+        self.rng = np.random.default_rng(self.opts.seed)
+        self.period = scenario.agent.control_period_s
+        self.ids = scenario.robot_ids
+        self.faults = _Faults(self.opts.faults, scenario.timing.lease_s)
+        config = robot_config_of(scenario)
+        self.filters = Filters(config.estimator, config.estimator_params, shared=True)
+        self.loops = {rid: RobotLoop(rid, config, scenario.timing, self.filters) for rid in self.ids}
+        sigma = self.opts.wheel_gain_sigma
+        self.wheels = {
+            rid: _Wheels(
+                left_gain=1.0 + self.rng.normal(0.0, sigma), right_gain=1.0 + self.rng.normal(0.0, sigma)
+            )
+            if sigma > 0.0
+            else _Wheels()
+            for rid in self.ids
+        }
+        start = dict(scenario.robots)
+        self.truth = [(p.x, p.y, p.theta) for p in (start[rid] for rid in self.ids)]
+        self.camera = CameraModel(self.opts)
+        self.heard: dict[int, Heard] = {}
+        self.last: dict[int, LoopOutput] = {}
+        self.record = _Record()
+        self._block: list[list[list[float]]] = []
+        self._order_key: frozenset[int] | None = None
+        self._order: list[int] = []
+        # Big frames are binned for the robots' "who is near me" queries (`Sightings.near`).
+        self._cell_m = self.loops[self.ids[0]].enter_m if len(self.ids) >= VECTOR_MIN_ROBOTS else None
+        self._live = frozenset(self.ids)
+
+    # ----------------------------------------------------------------------------------------------
+
+    def run(self) -> RunRecord:
+        ticks = round(self.opts.duration_s / self.period) + 1
+        for k in range(ticks):
+            self.tick(k)
+        return self._run_record(ticks)
+
+    def tick(self, k: int) -> None:
+        t = k * self.period
+        stamp, measured = self.camera.measure(self.truth, t, self._noise(k))
+        rows = {
+            rid: Sighting(stamp, Pose(*m))
+            for rid, m in zip(self.ids, measured, strict=True)
+            if not self.faults.blind(rid, t)
+        }
+        for rid, fault in self.faults.strays.items():
+            if fault.active(t) and not self.faults.blind(rid, t):
+                assert fault.pose is not None
+                rows[rid] = Sighting(stamp, fault.pose)
+        sightings = Sightings(rows, self._cell_m)
+        live = self._live_at(t)
+        heard = self.heard if self.opts.feedforward == "current" else dict(self.heard)
+        mission, obstacles = self.scenario.mission, self.scenario.obstacles
+        for rid in self._step_order(live):
+            if not self.faults.running(rid, t):
+                continue
+            inputs = LoopInputs(sightings, heard, live, mission, obstacles)
+            out = self.loops[rid].step(inputs, t)
+            if out.action == KEEP:
+                continue  # the wheels keep the command; nothing is published
+            wheels = self.wheels[rid]
+            wheels.v, wheels.omega, wheels.since_s = out.v, out.omega, t
+            if out.estimate is not None:  # the state a peer publishes
+                assert out.pose_t is not None
+                self.heard[rid] = Heard(t, out.pose_t, out.v, out.omega, mission.seq, t)
+                self.last[rid] = out
+        self._keep(t)
+        self.truth = self._move(t)
+
+    def _live_at(self, t: float) -> frozenset[int]:
+        """The robots whose liveliness token is up at t: the same set object while it does not change
+        (the loops' role caches compare it by identity first)."""
+        live = (
+            frozenset(rid for rid in self.ids if self.faults.live(rid, t))
+            if self.faults.faults
+            else self._live
+        )
+        if live != self._live:
+            self._live = live
+        return self._live
+
+    def _step_order(self, live: frozenset[int]) -> list[int]:
+        """Leader first, then the followers in slot order, then the robots without a slot."""
+        if live != self._order_key:
+            roles = assign_roles(live, self.scenario.mission.formation)
+            n = len(self.ids)
+            self._order = sorted(self.ids, key=lambda rid: roles.slot_of.get(rid, n + self.ids.index(rid)))
+            self._order_key = live
+        return self._order
+
+    def _noise(self, k: int) -> list[list[float]] | None:
+        """This tick's camera noise, N(0, 1) per robot and axis (None without noise).  With wheel noise
+        the plant draws from the same generator every tick, so the camera draws tick by tick; otherwise
+        it takes the same stream in blocks."""
+        if not self.camera.noisy:
+            return None
+        n = len(self.ids)
+        if self.opts.wheel_noise_mps > 0.0:
+            return self.rng.normal(0.0, 1.0, size=(n, 3)).tolist()
+        if k % NOISE_BLOCK_TICKS == 0:
+            self._block = self.rng.normal(0.0, 1.0, size=(NOISE_BLOCK_TICKS, n, 3)).tolist()
+        return self._block[k % NOISE_BLOCK_TICKS]
+
+    def _keep(self, t: float) -> None:
+        """This tick's row of the record, as a recording of the run reads it: each robot's newest state
+        (idle and slot-less once it is older than the leader timeout), and the command its wheels hold."""
+        rec = self.record
+        reference = (math.nan,) * 5
+        timeout = self.scenario.timing.wheel_timeout_s
+        for rid in self.ids:
+            out, wheels = self.last.get(rid), self.wheels[rid]
+            held = t < wheels.since_s + timeout
+            rec.command += (wheels.v, wheels.omega) if held else (0.0, 0.0)
+            heard = self.heard.get(rid)
+            if out is None or heard is None or t - heard.t > self.scenario.timing.leader_timeout_s:
+                est = out.estimate if out is not None else None
+                rec.estimate += (est.x, est.y, est.theta) if est is not None else (math.nan,) * 3
+                rec.flags += (False, MODE_INDEX["idle"], -1)
+                continue
+            assert out.estimate is not None
+            rec.estimate += (out.estimate.x, out.estimate.y, out.estimate.theta)
+            rec.flags += (out.saturated, MODE_INDEX[out.mode], out.slot)
+            if out.reference is not None and heard.t == t:
+                r = out.reference
+                reference = (r.x, r.y, r.theta, r.v, r.omega)
+        rec.reference += reference
+
+    def _move(self, t: float) -> list[tuple[float, float, float]]:
+        """The plant over one period: each robot's wheels (its command scaled by the actuator mismatch,
+        plus wheel noise) held, exactly, until its motor driver's timeout."""
+        period, substeps = self.period, self.opts.substeps
+        h = period / substeps
+        timeout = self.scenario.timing.wheel_timeout_s
+        base = self.scenario.agent.robot.wheel_base_m
+        noise = self.opts.wheel_noise_mps
+        speeds, runs = [], []
+        for rid in self.ids:
+            w = self.wheels[rid]
+            half = 0.5 * w.omega * base
+            left, right = (w.v - half) * w.left_gain, (w.v + half) * w.right_gain
+            if noise > 0.0:
+                left += self.rng.normal(0.0, noise)
+                right += self.rng.normal(0.0, noise)
+            speeds.append(wheels_to_body(left, right, base))
+            runs.append(min(period, max(0.0, w.since_s + timeout - t)))
+        if len(self.ids) >= VECTOR_MIN_ROBOTS:
+            v, omega = np.array(speeds).T
+            fine = zoh_substeps(np.array(self.truth), v, omega, h, substeps, np.array(runs))
+            self.record.fine.append(fine)
+            return [(x, y, th) for x, y, th in fine[-1].tolist()]
+        by_robot = [
+            self._substeps(p, s, r, h, substeps) for p, s, r in zip(self.truth, speeds, runs, strict=True)
+        ]
+        self.record.fine.append(by_robot)
+        return [steps[-1] for steps in by_robot]
+
+    @staticmethod
+    def _substeps(
+        pose: tuple[float, float, float], speed: tuple[float, float], run_s: float, h: float, substeps: int
+    ) -> list[tuple[float, float, float]]:
+        """One robot's sub-steps with the reference ZOH step (small swarms: cheaper than numpy)."""
+        x, y, th = pose
+        v, omega = speed
+        out = []
+        for i in range(substeps):
+            dt = min(h, max(0.0, run_s - i * h))
+            x, y, th = unicycle_step(x, y, th, v, omega, dt)
+            out.append((x, y, th))
+        return out
+
+    # ----------------------------------------------------------------------------------------------
+
+    def _run_record(self, ticks: int) -> RunRecord:
+        scenario, ids, rec = self.scenario, self.ids, self.record
+        n, substeps = len(ids), self.opts.substeps
+        mission, params = scenario.mission, scenario.agent.robot
+        if len(ids) >= VECTOR_MIN_ROBOTS:  # (substeps, N, 3) per tick
+            fine = np.concatenate(rec.fine).reshape(ticks * substeps, n, 3)
+        else:  # (N, substeps, 3) per tick, as lists
+            fine = np.array(rec.fine).transpose(0, 2, 1, 3).reshape(ticks * substeps, n, 3)
+        start = np.array([(p.x, p.y, p.theta) for p in (dict(scenario.robots)[rid] for rid in ids)]).reshape(
+            1, n, 3
+        )
+        pose = np.concatenate([start, fine[substeps - 1 :: substeps][:-1]])  # truth at each tick's start
+        flags = np.array(rec.flags).reshape(ticks, n, 3)
+        formation = mission.formation
+        radius = formation.radius_m(n) if scenario.agent.inflate_cycles else 0.0
+        cycles = build_cycles(scenario.obstacles, radius, mission.goal) if mission.route else ()
+        return RunRecord(
+            scenario=scenario.name,
+            robot_ids=list(ids),
+            control_period_s=self.period,
+            t=np.arange(ticks) * self.period,
+            pose=pose,
+            estimate=np.array(rec.estimate).reshape(ticks, n, 3),
+            command=np.array(rec.command).reshape(ticks, n, 2),
+            saturated=flags[:, :, 0].astype(bool),
+            mode=flags[:, :, 1].astype(np.int8),
+            slot=flags[:, :, 2].astype(np.int16),
+            reference=np.array(rec.reference).reshape(ticks, 5),
+            fine_t=(np.arange(ticks * substeps) + 1) * (self.period / substeps),
+            fine_pose=fine,
+            offsets={s: formation.offsets[s] for s in range(min(n, formation.size))},
+            links=[
+                LinkInfo(k.slot, k.kind, k.parents, k.desired) for k in formation.links(n, params.off_axis_m)
+            ],
+            obstacles=[
+                ObstacleInfo(o.x, o.y, o.radius_m, o.safety_radius_m, o.robot_radius_m, o.cycle_radius_m)
+                for o in scenario.obstacles
+            ],
+            goal=mission.goal,
+            off_axis_m=params.off_axis_m,
+            body_radius_m=params.body_radius_m,
+            cycles=[(c.x, c.y, c.radius_m) for c in cycles],
+            path=sample_path(mission.path, 0.0, self.opts.duration_s) if mission.path is not None else None,
+        )
 
 
 def run(scenario: Scenario, seed: int | None = None) -> RunRecord:
     """Simulate `scenario` for its duration and return the record."""
-    opts = scenario.sim if seed is None else replace(scenario.sim, seed=seed)
-    rng = np.random.default_rng(opts.seed)
-    config = scenario.agent
-    params = config.robot
-    period = config.control_period_s
-    ticks = round(opts.duration_s / period) + 1
-    substeps = opts.substeps
-    h = period / substeps
-    ids = scenario.robot_ids
-    n = len(ids)
-    mission = scenario.mission
-    live = frozenset(ids)
-
-    start_pose = dict(scenario.robots)
-    # True poses as (x, y, theta) in column order; a new list every tick.
-    truth = [(p.x, p.y, p.theta) for p in (start_pose[rid] for rid in ids)]
-    plants = {
-        rid: Plant(1.0 + rng.normal(0.0, opts.wheel_gain_sigma), 1.0 + rng.normal(0.0, opts.wheel_gain_sigma))
-        if opts.wheel_gain_sigma > 0.0
-        else Plant()
-        for rid in ids
-    }
-    gains = [(plants[rid].left_gain, plants[rid].right_gain) for rid in ids]
-    bank = make_bank(scenario.estimator, n, scenario.estimator_params)
-    memories = [AgentMemory()] * n  # by column
-    commands: dict[int, tuple[float, float]] = {rid: (0.0, 0.0) for rid in ids}
-    history: deque[list[tuple[float, float, float]]] = deque(maxlen=opts.latency_ticks + 1)  # for latency
-
-    nan_ref = (math.nan,) * 5
-    # The record is kept in flat float lists (numpy converts those far faster than nested tuples).
-    est_flat: list[float] = []
-    cmd_flat: list[float] = []
-    flag_flat: list[float] = []  # (saturated, mode, slot) per robot
-    ref_flat: list[float] = []
-    fine_flat: list[float] = []  # per tick, robot, sub-step: x, y, theta
-    noisy = opts.position_sigma_m > 0.0 or opts.heading_sigma_rad > 0.0
-    sigma_xy, sigma_th = opts.position_sigma_m, opts.heading_sigma_rad
-    roles = assign_roles(live, mission.formation)
-    order = sorted(range(n), key=lambda col: roles.slot_of.get(ids[col], n + col))
-    wheel_base = params.wheel_base_m
-    wheel_noise = opts.wheel_noise_mps
-    current = opts.feedforward == "current"
-    obstacles = scenario.obstacles
-    ids_arr = np.array(ids)
-    box = min(NEARBY_M, robot_barrier_reach_m(config) + NEARBY_SLACK_M)
-    pi, two_pi = math.pi, 2.0 * math.pi
-    cos, sin = math.cos, math.sin
-    block: list[list[list[float]]] = []
-
-    for k in range(ticks):
-        t = k * period
-        history.append(truth)
-        measured = history[0]
-        stamp = t - (len(history) - 1) * period
-        if noisy:
-            if wheel_noise > 0.0:  # the plant draws from the same generator every tick
-                noise = rng.normal(0.0, 1.0, size=(n, 3)).tolist()
-            else:  # nothing else draws: take the same stream in blocks of ticks
-                if k % NOISE_BLOCK_TICKS == 0:
-                    block = rng.normal(0.0, 1.0, size=(NOISE_BLOCK_TICKS, n, 3)).tolist()
-                noise = block[k % NOISE_BLOCK_TICKS]
-            z = [
-                [x + a * sigma_xy, y + b * sigma_xy, (th + c * sigma_th + pi) % two_pi - pi]
-                for (x, y, th), (a, b, c) in zip(measured, noise, strict=True)
-            ]
-        else:
-            z = [list(p) for p in measured]
-        bank.update(z, stamp)
-        believed = bank.estimate(t)
-        estimates = dict(zip(ids, believed, strict=True))
-        nearby_of = _nearby(believed, ids, ids_arr, box)
-
-        # Leader first, then the followers in slot order (parents before children, section 4.6): with
-        # "current" feed-forward a follower sees the command its parents broadcast this tick.
-        new_commands = dict(commands)
-        seen = new_commands if current else commands
-        outs: list[AgentOutput] = [None] * n  # type: ignore[list-item]  # every column is in `order`
-        reference = nan_ref
-        for col in order:
-            rid = ids[col]
-            view = AgentView(rid, t, estimates, seen, obstacles, mission, live, nearby_of[col])
-            out = agent_step(memories[col], view, config)
-            memories[col] = out.memory
-            new_commands[rid] = (out.v, out.omega)
-            outs[col] = out
-            if out.reference is not None:
-                r = out.reference
-                reference = (r.x, r.y, r.theta, r.v, r.omega)
-        commands = new_commands
-        vs, omegas = [o.v for o in outs], [o.omega for o in outs]
-        bank.command(t, vs, omegas)
-        for p in believed:
-            est_flat += (p.x, p.y, p.theta)
-        for o in outs:
-            cmd_flat += (o.v, o.omega)
-            flag_flat += (o.saturated, MODE_INDEX[o.mode], o.slot)
-        ref_flat += reference
-
-        # Plant: the wheels get the command, scaled by the actuator mismatch, held over the period, and
-        # integrated exactly (S-4, `unicycle_step` written out) over the sub-steps.
-        moved: list[tuple[float, float, float]] = []
-        for (x, y, th), v, omega, (left_gain, right_gain) in zip(truth, vs, omegas, gains, strict=True):
-            half = 0.5 * omega * wheel_base
-            left, right = (v - half) * left_gain, (v + half) * right_gain
-            if wheel_noise > 0.0:
-                left += rng.normal(0.0, wheel_noise)
-                right += rng.normal(0.0, wheel_noise)
-            v_true, omega_true = 0.5 * (left + right), (right - left) / wheel_base
-            turn = omega_true * h
-            if abs(omega_true) < 1e-9:
-                run_h, half_turn = v_true * h, 0.5 * omega_true * h
-                for _ in range(substeps):
-                    mid = th + half_turn
-                    x, y, th = x + run_h * cos(mid), y + run_h * sin(mid), (th + turn + pi) % two_pi - pi
-                    fine_flat += (x, y, th)
-            else:
-                radius = v_true / omega_true
-                for _ in range(substeps):
-                    th_next = th + turn
-                    x = x + radius * (sin(th_next) - sin(th))
-                    y = y - radius * (cos(th_next) - cos(th))
-                    th = (th_next + pi) % two_pi - pi
-                    fine_flat += (x, y, th)
-            moved.append((x, y, th))
-        truth = moved
-
-    fine = (
-        np.array(fine_flat)
-        .reshape(ticks, n, substeps, 3)
-        .transpose(0, 2, 1, 3)
-        .reshape(ticks * substeps, n, 3)
-    )
-    start = np.array([(p.x, p.y, p.theta) for p in (start_pose[rid] for rid in ids)]).reshape(1, n, 3)
-    pose = np.concatenate([start, fine[substeps - 1 :: substeps][:-1]])  # truth at each tick's start
-    flags_arr = np.array(flag_flat).reshape(ticks, n, 3)
-    t_arr = np.arange(ticks) * period
-    occupied = n
-    formation = mission.formation
-    radius = formation.radius_m(occupied) if config.inflate_cycles else 0.0
-    cycles = build_cycles(scenario.obstacles, radius, mission.goal) if mission.route else ()
-    return RunRecord(
-        scenario=scenario.name,
-        robot_ids=list(ids),
-        control_period_s=period,
-        t=t_arr,
-        pose=pose,
-        estimate=np.array(est_flat).reshape(ticks, n, 3),
-        command=np.array(cmd_flat).reshape(ticks, n, 2),
-        saturated=flags_arr[:, :, 0].astype(bool),
-        mode=flags_arr[:, :, 1].astype(np.int8),
-        slot=flags_arr[:, :, 2].astype(np.int16),
-        reference=np.array(ref_flat).reshape(ticks, 5),
-        fine_t=(np.arange(ticks * substeps) + 1) * h,
-        fine_pose=fine,
-        offsets={s: formation.offsets[s] for s in range(min(occupied, formation.size))},
-        links=[
-            LinkInfo(link.slot, link.kind, link.parents, link.desired)
-            for link in formation.links(occupied, params.off_axis_m)
-        ],
-        obstacles=[
-            ObstacleInfo(o.x, o.y, o.radius_m, o.safety_radius_m, o.robot_radius_m, o.cycle_radius_m)
-            for o in scenario.obstacles
-        ],
-        goal=mission.goal,
-        off_axis_m=params.off_axis_m,
-        body_radius_m=params.body_radius_m,
-        cycles=[(c.x, c.y, c.radius_m) for c in cycles],
-        path=_nominal_path(scenario),
-    )
+    return Sim(scenario, seed).run()

@@ -2,15 +2,14 @@
 
 It integrates every robot from the wheel speeds its peer publishes, exactly: the speeds are constant
 between two commands (zero-order hold), so each robot moves on the S-4 arc from one event to the next
-(a new command, a camera frame, the stale-command halt) with no physics rate at all.  A fixed rate
-applied a command up to a step late and sampled the truth up to a step old (1 mm at 0.2 m/s and
-200 Hz), and cost a wake-up per step.  It halts a robot whose wheel commands go stale (as a real motor
-driver's timeout does), at the moment they do, and publishes:
+(a new command, a camera frame, the stale-command halt) with no physics rate at all.  It halts a robot
+whose wheel commands go stale (as a real motor driver's timeout does), at the moment they do.  Its
+camera runs at the scenario's rate (`Timing.period_s`), and it publishes:
 
 * ``robot/<id>/truth`` for every robot at each camera frame (what a report measures against);
 * ``obstacles`` once a second, and on request (a queryable) for late joiners;
-* ``robot/<id>/pose`` through a camera model (the `TruthCamera` adds the scenario's pose noise and
-  latency), and the same poses of all robots as one ``frame`` message.  `camera="none"` leaves the
+* ``robot/<id>/pose`` through a camera model (`tools.sim.CameraModel` adds the scenario's pose noise
+  and latency), and the same poses of all robots as one ``frame`` message.  `camera="none"` leaves the
   poses to a separate camera process (the synthetic renderer and detector of camera_node read the
   truth), which is the seam for the full vision path.
 """
@@ -22,25 +21,17 @@ import logging
 import math
 import threading
 import time
-from collections import deque
+from contextlib import ExitStack
 from dataclasses import dataclass
 
 import numpy as np
 import zenoh
 
-from peers.health import Rejections
+from runtime.health import Rejections
 from shared.config import Scenario
 from shared.geometry import Pose, unicycle_step, wheels_to_body
-from shared.protocol import (
-    FrameMsg,
-    Keys,
-    ObstaclesMsg,
-    PoseMsg,
-    ProtocolError,
-    TruthMsg,
-    WheelsMsg,
-    decode_robot,
-)
+from shared.protocol import FrameMsg, Keys, ObstaclesMsg, PoseMsg, TruthMsg, WheelsMsg
+from tools.sim import CameraModel
 
 log = logging.getLogger(__name__)
 
@@ -58,32 +49,6 @@ class _Robot:
     t: float = -math.inf  # monotonic time `pose` is at (-inf: not started)
 
 
-class TruthCamera:
-    """Camera-like poses from the truth: Gaussian noise, and a latency of whole frames."""
-
-    def __init__(self, scenario: Scenario, rng: np.random.Generator) -> None:
-        self._sigma = (scenario.sim.position_sigma_m, scenario.sim.heading_sigma_rad)
-        self._rng = rng
-        self._queue: deque[list[PoseMsg]] = deque()
-        self._latency = scenario.sim.latency_ticks
-
-    def frame(self, frame: int, t: float, truth: dict[int, Pose]) -> list[PoseMsg]:
-        """The poses of the frame captured at `t`; with latency, those of an earlier frame."""
-        sp, sh = self._sigma
-        noise = self._rng.normal(0.0, 1.0, size=(len(truth), 3)) if sp > 0 or sh > 0 else None
-        msgs = []
-        for i, (rid, p) in enumerate(truth.items()):
-            x, y, th = p.x, p.y, p.theta
-            if noise is not None:
-                x, y = x + sp * noise[i, 0], y + sp * noise[i, 1]
-                th = (th + sh * noise[i, 2] + math.pi) % (2.0 * math.pi) - math.pi
-            msgs.append(PoseMsg(rid, t, frame, x, y, th))
-        self._queue.append(msgs)
-        if len(self._queue) <= self._latency:
-            return []
-        return self._queue.popleft()
-
-
 class World:
     def __init__(
         self,
@@ -91,9 +56,7 @@ class World:
         scenario: Scenario,
         swarm: str,
         *,
-        camera_hz: float = 30.0,
         camera: str = "truth",
-        wheel_timeout_s: float = 0.25,
         seed: int | None = None,
     ) -> None:
         if camera not in CAMERAS:
@@ -101,8 +64,8 @@ class World:
         self.session = session
         self.scenario = scenario
         self.keys = Keys(swarm)
-        self.camera_dt = 1.0 / camera_hz
-        self.wheel_timeout_s = wheel_timeout_s
+        self.camera_dt = scenario.timing.period_s
+        self.wheel_timeout_s = scenario.timing.wheel_timeout_s
         rng = np.random.default_rng(scenario.sim.seed if seed is None else seed)
         sigma = scenario.sim.wheel_gain_sigma
         self.robots = {
@@ -111,30 +74,27 @@ class World:
             else _Robot(pose)
             for rid, pose in scenario.robots
         }
-        self.camera = TruthCamera(scenario, rng) if camera == "truth" else None
+        self.camera = CameraModel(scenario.sim) if camera == "truth" else None
+        self._rng = rng
         self.wheel_base = scenario.agent.robot.wheel_base_m
         self.rejections = Rejections(log)
         self.frames = 0
         self.halts = 0  # robots halted for stale wheel commands (counted once per stall)
         self._lock = threading.Lock()
-        self._declared: list[object] = []
+        self._entities = ExitStack()
 
     def start(self) -> None:
-        k, s = self.keys, self.session
+        k, s, declare = self.keys, self.session, self._entities.enter_context
         # Not express: the poses of one frame go out together, batched (ZENOH-NOTES.md: batching is what
         # keeps a big swarm's receive cost down).
-        self._pub_pose = {rid: s.declare_publisher(k.pose(rid)) for rid in self.robots}
-        self._pub_truth = {rid: s.declare_publisher(k.truth(rid)) for rid in self.robots}
-        self._pub_frame = s.declare_publisher(k.frame)
-        self._declared += [
-            s.declare_subscriber(k.all_robots("wheels"), self._on_wheels),
-            s.declare_queryable(k.obstacles, self._serve_obstacles),
-        ]
+        self._pub_pose = {rid: declare(s.declare_publisher(k.pose(rid))) for rid in self.robots}
+        self._pub_truth = {rid: declare(s.declare_publisher(k.truth(rid))) for rid in self.robots}
+        self._pub_frame = declare(s.declare_publisher(k.frame))
+        declare(s.declare_subscriber(k.all_robots("wheels"), self._on_wheels))
+        declare(s.declare_queryable(k.obstacles, self._serve_obstacles))
 
     def close(self) -> None:
-        for entity in self._declared:
-            entity.undeclare()  # type: ignore[attr-defined]
-        self._declared.clear()
+        self._entities.close()
 
     def _obstacles_msg(self) -> ObstaclesMsg:
         return ObstaclesMsg.of(time.time(), self.scenario.obstacles)
@@ -148,12 +108,9 @@ class World:
         if found is None or found[1] not in self.robots:
             self.rejections.reject("wheels", key, "no such robot in this world")
             return
-        try:
-            msg = decode_robot("wheels", sample.payload.to_bytes(), found[1])
-        except ProtocolError as exc:
-            self.rejections.reject("wheels", key, str(exc))
+        msg: WheelsMsg | None = self.rejections.decode(sample, "wheels", found[1])
+        if msg is None:
             return
-        assert isinstance(msg, WheelsMsg)
         with self._lock:
             robot = self.robots[msg.id]
             now = time.monotonic()
@@ -200,13 +157,21 @@ class World:
             if pub.matching_status.matching:
                 pub.put(TruthMsg(rid, t, p.x, p.y, p.theta).encode())
         if self.camera is not None:
-            poses = self.camera.frame(self.frames, t, truth)
-            for msg in poses:
-                pub = self._pub_pose[msg.id]
-                if pub.matching_status.matching:
-                    pub.put(msg.encode())
-            if poses:
-                self._pub_frame.put(FrameMsg.of("world", poses[0].t, poses[0].frame, poses).encode())
+            self._publish_poses(self.camera, t, truth)
+
+    def _publish_poses(self, camera: CameraModel, t: float, truth: dict[int, Pose]) -> None:
+        """The camera model's poses of this frame: each robot's key (to whom listens) and one frame."""
+        noise = self._rng.normal(0.0, 1.0, size=(len(truth), 3)).tolist() if camera.noisy else None
+        stamp, measured = camera.measure([(p.x, p.y, p.theta) for p in truth.values()], t, noise)
+        poses = [
+            PoseMsg(rid, stamp, self.frames, x, y, th)
+            for rid, (x, y, th) in zip(truth, measured, strict=True)
+        ]
+        for msg in poses:
+            pub = self._pub_pose[msg.id]
+            if pub.matching_status.matching:
+                pub.put(msg.encode())
+        self._pub_frame.put(FrameMsg.of("world", stamp, self.frames, poses).encode())
 
     def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
         """A camera frame every `camera_dt` and obstacles once a second, on an absolute schedule so
@@ -229,26 +194,17 @@ class World:
 
 def run_world(args: argparse.Namespace) -> int:
     """`swarm world SCENARIO`: until a signal, or --duration seconds."""
-    from peers.net import close_session, net_options, open_session, stop_on_signals
-    from tools.scenarios import load_scenario
+    from runtime.files import load_scenario
+    from runtime.net import net_options
+    from runtime.program import Program
 
     scenario = load_scenario(args.scenario)
-    stop = stop_on_signals()
-    session = open_session(net_options(args))
-    try:
-        world = World(
-            session,
-            scenario,
-            args.swarm,
-            camera=args.camera,
-            seed=args.seed,
-        )
+    with Program(net_options(args)) as program:
+        world = World(program.session, scenario, args.swarm, camera=args.camera, seed=args.seed)
+        program.defer(world.close)
         world.start()
         log.info(
             "world %r: %d robots, %d obstacles", scenario.name, len(world.robots), len(scenario.obstacles)
         )
-        world.run(stop, args.duration)
-        world.close()
-    finally:
-        close_session(session)
+        world.run(program.stop, args.duration)
     return 0

@@ -14,6 +14,9 @@ from shared.geometry import Pose, wrap
 
 LL_DAMPING = 0.1
 """|det| below which the l-l law switches to damped least squares (section 4.4)."""
+FORMED_M, FORMED_RAD = 0.02, math.radians(2.0)
+"""A link holds when its distances are within FORMED_M and its bearing within FORMED_RAD of the desired
+values: the "formed" band of the metrics (section 8), which the agent's safety filter also trusts."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -34,23 +37,6 @@ def lpsi_outputs(leader: Pose, follower: Pose, d: float) -> tuple[float, float]:
     return math.hypot(dx, dy), wrap(math.atan2(dy, dx) - leader.theta)
 
 
-def lpsi_point_velocity(
-    leader: Pose,
-    leader_v: float,
-    leader_omega: float,
-    follower: Pose,
-    l_desired: float,
-    psi_desired: float,
-    gains: FormationGains,
-    d: float,
-) -> tuple[float, float]:
-    """S-20: desired P_j velocity of the l-psi law.  Closed loop: l_dot = k_l (l^d - l),
-    psi_dot = k_psi (psi^d - psi)."""
-    px, py = follower.off_axis_point(d)
-    pdx, pdy, _, _ = lpsi_law(leader, leader_v, leader_omega, px, py, l_desired, psi_desired, gains)
-    return pdx, pdy
-
-
 def lpsi_law(
     leader: Pose,
     leader_v: float,
@@ -61,8 +47,9 @@ def lpsi_law(
     psi_desired: float,
     gains: FormationGains,
 ) -> tuple[float, float, float, float]:
-    """`lpsi_point_velocity` for a follower whose off-axis point P_j = (px, py) is already known.
-    Returns (P_j velocity x, y, l_ij, psi_ij): the agent step reuses the outputs."""
+    """S-20: desired velocity of the follower's off-axis point P_j = (px, py) under the l-psi law, with
+    the closed loop l_dot = k_l (l^d - l), psi_dot = k_psi (psi^d - psi).  Returns (P_j velocity x, y,
+    l_ij, psi_ij): the agent step reuses the outputs."""
     dx, dy = px - leader.x, py - leader.y
     length = math.hypot(dx, dy)
     leader_theta = leader.theta
@@ -79,27 +66,6 @@ def lpsi_law(
     )
 
 
-def ll_point_velocity(
-    first: Pose,
-    first_v: float,
-    second: Pose,
-    second_v: float,
-    follower: Pose,
-    l_first_desired: float,
-    l_second_desired: float,
-    gains: FormationGains,
-    d: float,
-) -> tuple[float, float]:
-    """S-21: desired P_k velocity of the l-l law that keeps |P_k - C_i| and |P_k - C_j|.
-
-    Singular when C_i, C_j and P_k are collinear; there it uses damped least squares."""
-    px, py = follower.off_axis_point(d)
-    pdx, pdy, _, _ = ll_law(
-        first, first_v, second, second_v, px, py, l_first_desired, l_second_desired, gains
-    )
-    return pdx, pdy
-
-
 def ll_law(
     first: Pose,
     first_v: float,
@@ -111,8 +77,9 @@ def ll_law(
     l_second_desired: float,
     gains: FormationGains,
 ) -> tuple[float, float, float, float]:
-    """`ll_point_velocity` for a follower whose off-axis point P_k = (px, py) is already known.
-    Returns (P_k velocity x, y, |P_k - C_i|, |P_k - C_j|)."""
+    """S-21: desired velocity of P_k = (px, py) under the l-l law that keeps |P_k - C_i| and |P_k - C_j|.
+    Singular when C_i, C_j and P_k are collinear; there it uses damped least squares.  Returns (P_k
+    velocity x, y, |P_k - C_i|, |P_k - C_j|)."""
     ax, ay = px - first.x, py - first.y
     bx, by = px - second.x, py - second.y
     la, lb = math.hypot(ax, ay), math.hypot(bx, by)

@@ -11,6 +11,7 @@ import math
 from dataclasses import dataclass
 from itertools import combinations
 
+from shared.control.limit_cycle import Obstacle
 from shared.geometry import Pose
 
 FEASIBILITY_TOL = 1e-9
@@ -26,48 +27,38 @@ class SafetyParams:
     robot_activation_m: float = 0.15
 
 
-@dataclass(frozen=True, slots=True)
-class HalfPlane:
-    """The constraint a . u >= b on the P velocity u."""
-
-    ax: float
-    ay: float
-    b: float
-
-    def slack(self, ux: float, uy: float) -> float:
-        return self.ax * ux + self.ay * uy - self.b
+Plane = tuple[float, float, float]
+"""(a_x, a_y, b): the constraint a . u >= b on the P velocity u."""
 
 
-def obstacle_constraint(
-    px: float, py: float, qx: float, qy: float, keep_out_m: float, alpha: float
-) -> HalfPlane | None:
-    """n . u >= -alpha (|P - Q| - R_P), n = (P - Q)/|P - Q|."""
-    dx, dy = px - qx, py - qy
+def obstacle_plane(px: float, py: float, obstacle: Obstacle, d: float, params: SafetyParams) -> Plane | None:
+    """The barrier of one obstacle on P = (px, py): n . u >= -alpha (|P - Q| - R_P) with n the unit
+    vector from Q to P and R_P = max(r_o, delta) + r_r + d + margin, which keeps the whole body (the
+    centre is d behind P) outside the safety circle.  None when P sits on Q (no direction)."""
+    body = max(obstacle.radius_m, obstacle.safety_radius_m)
+    keep_out = body + obstacle.robot_radius_m + d + params.obstacle_margin_m
+    dx, dy = px - obstacle.x, py - obstacle.y
     dist = math.hypot(dx, dy)
     if dist < 1e-9:
         return None
-    return HalfPlane(dx / dist, dy / dist, -alpha * (dist - keep_out_m))
+    return dx / dist, dy / dist, -params.alpha * (dist - keep_out)
 
 
-def robot_constraint(
-    me: Pose, other: Pose, other_v: float, min_distance_m: float, alpha: float
-) -> HalfPlane | None:
-    """((n . e_j) e_j) . u >= -alpha (|C_j - C_k| - D_min) + n . C_k_dot, n = (C_j - C_k)/|C_j - C_k|.
-
-    Only the centre's motion along the heading changes the distance (C_j_dot = (e_j . u) e_j)."""
+def robot_plane(
+    me: Pose, ex: float, ey: float, other: Pose, other_v: float, min_distance_m: float, alpha: float
+) -> Plane | None:
+    """The barrier of another robot k on robot j (centres C_j = me, C_k = other, e_j = (ex, ey)):
+    ((n . e_j) e_j) . u >= -alpha (|C_j - C_k| - D_min) + n . C_k_dot with n = (C_j - C_k)/|C_j - C_k|.
+    Only the centre's motion along the heading changes the distance (C_j_dot = (e_j . u) e_j), and the
+    other robot is taken to move along its heading at its broadcast speed."""
     dx, dy = me.x - other.x, me.y - other.y
     dist = math.hypot(dx, dy)
     if dist < 1e-9:
         return None
     nx, ny = dx / dist, dy / dist
-    ex, ey = math.cos(me.theta), math.sin(me.theta)
     along = nx * ex + ny * ey
     other_along = other_v * (nx * math.cos(other.theta) + ny * math.sin(other.theta))
-    return HalfPlane(along * ex, along * ey, -alpha * (dist - min_distance_m) + other_along)
-
-
-Plane = tuple[float, float, float]
-"""(a_x, a_y, b) of a `HalfPlane`: the agent step builds its constraints as plain tuples."""
+    return along * ex, along * ey, -alpha * (dist - min_distance_m) + other_along
 
 
 def _feasible(ux: float, uy: float, planes: list[Plane]) -> bool:
@@ -77,13 +68,8 @@ def _feasible(ux: float, uy: float, planes: list[Plane]) -> bool:
     return True
 
 
-def filter_velocity(ux: float, uy: float, constraints: list[HalfPlane]) -> tuple[float, float, bool]:
-    """Solve the QP exactly.  Returns (u_x, u_y, modified); (0, 0, True) when infeasible."""
-    return solve_planes(ux, uy, [(c.ax, c.ay, c.b) for c in constraints])
-
-
 def solve_planes(ux: float, uy: float, planes: list[Plane]) -> tuple[float, float, bool]:
-    """`filter_velocity` on constraints given as (a_x, a_y, b) tuples."""
+    """The QP solved exactly: (u_x, u_y, modified); (0, 0, True) when the constraints are infeasible."""
     for ax, ay, b in planes:  # _feasible(ux, uy, planes), written out: most calls end here
         if not ax * ux + ay * uy - b >= -FEASIBILITY_TOL:
             break

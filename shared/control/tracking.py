@@ -11,6 +11,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 from shared.control.limit_cycle import Cycle, field_turn_rate, is_disturbing, rotation_sign
 from shared.geometry import slot_init, wrap
 
@@ -131,6 +133,21 @@ class FigureEightReference:
 
 
 TimedReference = LineReference | CircleReference | FigureEightReference
+
+
+def lap_s(path: TimedReference) -> float | None:
+    """How long one lap of a closed path takes (None for a line, which never comes back)."""
+    if isinstance(path, CircleReference):
+        return 2.0 * math.pi * path.radius_m / path.speed_mps
+    if isinstance(path, FigureEightReference):  # phi runs at speed / (a sqrt 2); a lap is 2 pi of it
+        return 2.0 * math.pi * path.size_m * math.sqrt(2.0) / path.speed_mps
+    return None
+
+
+def sample_path(path: TimedReference, start_s: float, end_s: float, samples: int = 400) -> np.ndarray:
+    """(samples, 2): the reference's positions at evenly spaced mission times from start to end."""
+    times = np.linspace(start_s, end_s, samples)
+    return np.array([(r.x, r.y) for r in (path.at(float(t)) for t in times)])
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -16,7 +16,8 @@ import sys
 
 import zenoh
 
-from peers.net import add_net_args, net_options, open_session, stop_on_signals
+from runtime.net import add_net_args, net_options
+from runtime.program import Program
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -25,19 +26,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--key-out", required=True, help="key to republish on")
     add_net_args(parser)
     args = parser.parse_args(argv)
-    stop = stop_on_signals()
-    session = open_session(net_options(args))
-    try:
-        publisher = session.declare_publisher(args.key_out, express=True)
+    with Program(net_options(args)) as program:
+        publisher = program.declare(program.session.declare_publisher(args.key_out, express=True))
 
         def echo(sample: zenoh.Sample) -> None:
             publisher.put(sample.payload)
 
-        subscriber = session.declare_subscriber(args.key_in, echo)
-        stop.wait()
-        subscriber.undeclare()
-    finally:
-        session.close()
+        program.declare(program.session.declare_subscriber(args.key_in, echo))
+        program.stop.wait()
     return 0
 
 

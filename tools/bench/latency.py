@@ -40,7 +40,9 @@ from pathlib import Path
 
 import zenoh
 
-from peers.net import NetError, NetOptions, local_endpoint, open_session
+from runtime.files import load_scenario, resolve
+from runtime.net import NetError, NetOptions, local_endpoint
+from runtime.program import Program
 from shared.config import ConfigError, Scenario
 from shared.geometry import Pose, unicycle_step
 from shared.protocol import Keys, MissionMsg, ObstaclesMsg, PoseMsg, ProtocolError, StateMsg, decode
@@ -48,11 +50,9 @@ from tools.bench.procs import (
     BenchError,
     CpuWindow,
     check_port_block,
-    interrupt_on_sigterm,
     percentile,
 )
 from tools.procs import ChildError, Children
-from tools.scenarios import load_scenario, resolve
 
 TARGET_P50_MS = 1.0
 TARGET_P99_MS = 5.0
@@ -148,6 +148,45 @@ class _Plant:
             self.pose = Pose(*unicycle_step(self.pose.x, self.pose.y, self.pose.theta, v, omega, dt))
 
 
+@dataclass
+class _Bench:
+    """The bench's side of the run: its Zenoh entities and what it hears."""
+
+    keys: Keys
+    rid: int
+    scenario: Scenario
+    states: _Inbox = field(default_factory=lambda: _Inbox())
+    pongs: _Inbox = field(default_factory=lambda: _Inbox())
+    alive: threading.Event = field(default_factory=threading.Event)
+    mission: MissionMsg | None = None
+
+    def declare(
+        self, program: Program, ping_key: str, pong_key: str
+    ) -> tuple[zenoh.Publisher, zenoh.Publisher]:
+        """Subscribe to the robot's states, the echo's pongs and the robot's token; serve the mission and
+        obstacles; return the pose and ping publishers."""
+        s, keys = program.session, self.keys
+        program.declare(s.declare_subscriber(keys.state(self.rid), self.states))
+        program.declare(s.declare_subscriber(pong_key, self.pongs))
+        program.declare(s.liveliness().declare_subscriber(keys.alive(self.rid), self._on_alive, history=True))
+        program.declare(s.declare_queryable(keys.mission, self._serve_mission))
+        if self.scenario.obstacles:
+            program.declare(s.declare_queryable(keys.obstacles, self._serve_obstacles))
+        pose_pub = program.declare(s.declare_publisher(keys.pose(self.rid), express=True))
+        return pose_pub, program.declare(s.declare_publisher(ping_key, express=True))
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.alive.set()
+
+    def _serve_mission(self, query: zenoh.Query) -> None:
+        if self.mission is not None:
+            query.reply(self.keys.mission, self.mission.encode())
+
+    def _serve_obstacles(self, query: zenoh.Query) -> None:
+        query.reply(self.keys.obstacles, ObstaclesMsg.of(time.time(), self.scenario.obstacles).encode())
+
+
 def run(options: LatencyOptions) -> LatencyResult:
     """Start the peer and the echo, drive both for warm-up + `seconds`, and measure."""
     scenario = load_scenario(options.scenario)
@@ -157,86 +196,28 @@ def run(options: LatencyOptions) -> LatencyResult:
         raise BenchError(f"robot {rid} is not in {options.scenario} (ids {scenario.robot_ids})")
     check_port_block(options.port, 3)
     swarm = options.swarm or f"benchlat{os.getpid()}"
-    keys = Keys(swarm)
     ping_key, pong_key = f"bench/{swarm}/ping", f"bench/{swarm}/pong"
     seed = local_endpoint(options.port)
     log_dir = options.log_dir or Path(tempfile.mkdtemp(prefix="swarm-bench-latency-"))
-
-    session = open_session(NetOptions("peer", listen=(seed,)))
-    states, pongs = _Inbox(), _Inbox()
-    alive = threading.Event()
-    mission_box: list[MissionMsg] = []
-
-    def on_alive(sample: zenoh.Sample) -> None:
-        if sample.kind == zenoh.SampleKind.PUT:
-            alive.set()
-
-    def serve_mission(query: zenoh.Query) -> None:
-        if mission_box:
-            query.reply(keys.mission, mission_box[0].encode())
-
-    def serve_obstacles(query: zenoh.Query) -> None:
-        query.reply(keys.obstacles, ObstaclesMsg.of(time.time(), scenario.obstacles).encode())
-
-    declared: list[object] = [
-        session.declare_subscriber(keys.state(rid), states),
-        session.declare_subscriber(pong_key, pongs),
-        session.liveliness().declare_subscriber(keys.alive(rid), on_alive, history=True),
-        session.declare_queryable(keys.mission, serve_mission),
-    ]
-    if scenario.obstacles:
-        declared.append(session.declare_queryable(keys.obstacles, serve_obstacles))
-    pose_pub = session.declare_publisher(keys.pose(rid), express=True)
-    ping_pub = session.declare_publisher(ping_key, express=True)
-    try:
-        with Children(log_dir) as children:
-            children.spawn(
-                "peer",
-                [
-                    "peer",
-                    "--id",
-                    str(rid),
-                    "--swarm",
-                    swarm,
-                    "--scenario",
-                    str(resolve(options.scenario)),
-                    "--motors",
-                    options.motors,
-                    "--listen",
-                    local_endpoint(options.port + 1),
-                    "--connect",
-                    seed,
-                ],
-            )
-            children.spawn(
-                "echo",
-                [
-                    "--key-in",
-                    ping_key,
-                    "--key-out",
-                    pong_key,
-                    "--listen",
-                    local_endpoint(options.port + 2),
-                    "--connect",
-                    seed,
-                ],
-                module="tools.bench.echo",
-            )
-            _wait_up(children, alive, ping_pub, pongs)
-            pongs.items.clear()
-            now = time.time()
-            mission = MissionMsg.of(replace(scenario.mission, seq=1, start_time_s=now), now)
-            mission_box.append(mission)
-            session.put(keys.mission, mission.encode())
-            pids = {"peer": children.pid("peer"), "echo": children.pid("echo"), "bench": os.getpid()}
-            poses_sent, pings_sent, cpu = _drive(
-                options, scenario, rid, starts[rid], pose_pub, ping_pub, states, session, keys, children, pids
-            )
-    finally:
-        for entity in declared:
-            entity.undeclare()  # type: ignore[attr-defined]
-        session.close()
-    return _analyse(options, rid, poses_sent, pings_sent, states, pongs, cpu)
+    bench = _Bench(Keys(swarm), rid, scenario)
+    with Program(NetOptions("peer", listen=(seed,)), signals=False) as program, Children(log_dir) as children:
+        pose_pub, ping_pub = bench.declare(program, ping_key, pong_key)
+        peer = ["peer", "--id", str(rid), "--swarm", swarm, "--scenario", str(resolve(options.scenario))]
+        net = ["--listen", local_endpoint(options.port + 1), "--connect", seed]
+        children.spawn("peer", [*peer, "--motors", options.motors, *net])
+        echo = ["--key-in", ping_key, "--key-out", pong_key, "--connect", seed]
+        children.spawn(
+            "echo", [*echo, "--listen", local_endpoint(options.port + 2)], module="tools.bench.echo"
+        )
+        _wait_up(children, bench.alive, ping_pub, bench.pongs)
+        bench.pongs.items.clear()
+        now = time.time()
+        bench.mission = MissionMsg.of(replace(scenario.mission, seq=1, start_time_s=now), now)
+        program.session.put(bench.keys.mission, bench.mission.encode())
+        pids = {"peer": children.pid("peer"), "echo": children.pid("echo"), "bench": os.getpid()}
+        driver = _Driver(options, bench, starts[rid], pose_pub, ping_pub, program.session, children)
+        poses_sent, pings_sent, cpu = driver.drive(pids)
+    return _analyse(options, rid, poses_sent, pings_sent, bench.states, bench.pongs, cpu)
 
 
 def _wait_up(children: Children, alive: threading.Event, ping_pub: zenoh.Publisher, pongs: _Inbox) -> None:
@@ -255,71 +236,66 @@ def _wait_up(children: Children, alive: threading.Event, ping_pub: zenoh.Publish
     )
 
 
-def _drive(
-    options: LatencyOptions,
-    scenario: Scenario,
-    rid: int,
-    start: Pose,
-    pose_pub: zenoh.Publisher,
-    ping_pub: zenoh.Publisher,
-    states: _Inbox,
-    session: zenoh.Session,
-    keys: Keys,
-    children: Children,
-    pids: dict[str, int],
-) -> tuple[dict[float, float], dict[bytes, float], dict[str, float]]:
-    """The camera loop: a pose every period, a ping half a period later, obstacles once a second.
+@dataclass
+class _Driver:
+    """The camera loop: a pose every period, a ping half a period later, obstacles once a second."""
 
-    Returns the perf_counter time of every pose put (by capture time) and ping put (by payload) after
-    the warm-up, and the CPU use over the measured window."""
-    period = 1.0 / options.rate_hz
-    plant = _Plant(start)
-    poses_sent: dict[float, float] = {}
-    pings_sent: dict[bytes, float] = {}
-    t0 = time.perf_counter()
-    measure_from = t0 + options.warmup_s
-    end = measure_from + options.seconds
-    last_frame = t0
-    frame = 0
-    next_obstacles = t0
-    cpu = CpuWindow(pids)
-    measuring_cpu = False
-    while True:
-        frame_at = t0 + frame * period
-        if frame_at >= end:
-            break
-        _sleep_until(frame_at)
-        now = time.perf_counter()
-        plant.advance(states, now - last_frame)
-        last_frame = now
-        p = plant.pose
-        msg = PoseMsg(rid, time.time(), frame, p.x, p.y, p.theta)
-        payload = msg.encode()
-        sent_at = time.perf_counter()
-        pose_pub.put(payload)
-        if sent_at >= measure_from:
-            poses_sent[msg.t] = sent_at
-            if not measuring_cpu:
-                cpu.start()
-                measuring_cpu = True
-        # The baseline: a payload of the same size, half a period later.
-        _sleep_until(frame_at + 0.5 * period)
-        ping = PoseMsg(rid, time.time(), frame, p.x, p.y, p.theta).encode()
-        sent_at = time.perf_counter()
-        ping_pub.put(ping)
-        if sent_at >= measure_from:
-            pings_sent[ping] = sent_at
-        if scenario.obstacles and sent_at >= next_obstacles:
-            session.put(keys.obstacles, ObstaclesMsg.of(time.time(), scenario.obstacles).encode())
-            next_obstacles += 1.0
-        if frame % 30 == 0:
-            children.check()
-        frame += 1
-    _sleep_until(time.perf_counter() + 0.2)  # the last answers
-    if not measuring_cpu:
-        raise BenchError("nothing was measured: --seconds is too short")
-    cpu.stop()
-    return poses_sent, pings_sent, cpu.percent | {"machine": cpu.machine_percent}
+    options: LatencyOptions
+    bench: _Bench
+    start: Pose
+    pose_pub: zenoh.Publisher
+    ping_pub: zenoh.Publisher
+    session: zenoh.Session
+    children: Children
+
+    def drive(self, pids: dict[str, int]) -> tuple[dict[float, float], dict[bytes, float], dict[str, float]]:
+        """Returns the perf_counter time of every pose put (by capture time) and ping put (by payload)
+        after the warm-up, and the CPU use over the measured window."""
+        options, bench = self.options, self.bench
+        period = 1.0 / options.rate_hz
+        plant = _Plant(self.start)
+        poses_sent: dict[float, float] = {}
+        pings_sent: dict[bytes, float] = {}
+        t0 = last_frame = next_obstacles = time.perf_counter()
+        measure_from = t0 + options.warmup_s
+        end = measure_from + options.seconds
+        cpu = CpuWindow(pids)
+        measuring = False
+        frame = 0
+        while (frame_at := t0 + frame * period) < end:
+            _sleep_until(frame_at)
+            now = time.perf_counter()
+            plant.advance(bench.states, now - last_frame)
+            last_frame = now
+            p = plant.pose
+            msg = PoseMsg(bench.rid, time.time(), frame, p.x, p.y, p.theta)
+            payload = msg.encode()
+            sent_at = time.perf_counter()
+            self.pose_pub.put(payload)
+            if sent_at >= measure_from:
+                poses_sent[msg.t] = sent_at
+                if not measuring:
+                    cpu.start()
+                    measuring = True
+            _sleep_until(frame_at + 0.5 * period)  # the baseline: a payload of the same size
+            ping = PoseMsg(bench.rid, time.time(), frame, p.x, p.y, p.theta).encode()
+            sent_at = time.perf_counter()
+            self.ping_pub.put(ping)
+            if sent_at >= measure_from:
+                pings_sent[ping] = sent_at
+            if bench.scenario.obstacles and sent_at >= next_obstacles:
+                self.session.put(
+                    bench.keys.obstacles, ObstaclesMsg.of(time.time(), bench.scenario.obstacles).encode()
+                )
+                next_obstacles += 1.0
+            if frame % 30 == 0:
+                self.children.check()
+            frame += 1
+        _sleep_until(time.perf_counter() + 0.2)  # the last answers
+        if not measuring:
+            raise BenchError("nothing was measured: --seconds is too short")
+        cpu.stop()
+        return poses_sent, pings_sent, cpu.percent | {"machine": cpu.machine_percent}
 
 
 def _sleep_until(when: float) -> None:
@@ -463,7 +439,7 @@ def main(argv: list[str] | None = None) -> int:
         log_dir=args.log_dir,
     )
     try:
-        with interrupt_on_sigterm():
+        with Program(interrupt=True):
             result = run(options)
     except (ChildError, ConfigError, NetError) as exc:
         print(f"swarm bench latency: {exc}", file=sys.stderr)

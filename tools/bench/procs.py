@@ -11,11 +11,8 @@ that run the subscriber callbacks, and the Rust runtime threads of the session (
 from __future__ import annotations
 
 import os
-import signal
-import threading
 import time
-from collections.abc import Iterable, Iterator
-from contextlib import contextmanager
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 from tools.procs import ChildError
@@ -121,25 +118,6 @@ class CpuWindow:
             }
         busy0, total0 = self._machine0
         self.machine_percent = 100.0 * (busy1 - busy0) / max(1, total1 - total0)
-
-
-@contextmanager
-def interrupt_on_sigterm() -> Iterator[None]:
-    """Turn SIGTERM into KeyboardInterrupt inside the block, so that a bench stopped by a signal still
-    runs its `finally` clauses and stops its children (they run in their own sessions and would not
-    get the signal).  Only in the main thread; elsewhere it does nothing."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(_signum: int, _frame: object) -> None:
-        raise KeyboardInterrupt
-
-    previous = signal.signal(signal.SIGTERM, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -42,7 +42,9 @@ from pathlib import Path
 
 import zenoh
 
-from peers.net import NetError, NetOptions, local_endpoint, open_session
+from runtime.files import load_scenario
+from runtime.net import NetError, NetOptions, local_endpoint
+from runtime.program import Program
 from shared.config import ConfigError
 from shared.protocol import Keys, MissionMsg, PoseMsg, ProtocolError, StateMsg, decode
 from tools.bench.procs import (
@@ -50,11 +52,9 @@ from tools.bench.procs import (
     BenchError,
     CpuWindow,
     check_port_block,
-    interrupt_on_sigterm,
     percentile,
 )
 from tools.procs import ChildError, Children
-from tools.scenarios import load_scenario
 
 PORT_BLOCK = 100  # ports per configuration: seed, world, router, then one per peer
 TARGETS = {("mesh", 20), ("router", 50)}
@@ -221,66 +221,73 @@ def run_config(mode: str, peers: int, port: int, options: ScaleOptions, log_root
         if mode == "router":
             children.spawn("router", ["router", "--listen", router_ep])
             _wait_for_log(children, "router", "listening", 15.0)
-        session = open_session(session_opts)
-        mission_box: list[MissionMsg] = []
+        with Program(session_opts, signals=False) as program:
+            mission_box: list[MissionMsg] = []
 
-        def serve_mission(query: zenoh.Query) -> None:
-            if mission_box:
-                query.reply(keys.mission, mission_box[0].encode())
+            def serve_mission(query: zenoh.Query) -> None:
+                if mission_box:
+                    query.reply(keys.mission, mission_box[0].encode())
 
-        declared: list[object] = [
-            session.declare_subscriber(keys.all_robots("state"), collector.on_state),
-            session.declare_subscriber(collector.reference_pose_key, collector.on_pose),
-            session.liveliness().declare_subscriber(keys.all_alive, collector.on_alive, history=True),
-            session.declare_queryable(keys.mission, serve_mission),
-        ]
-        try:
-            world_net = [*net, "--listen", local_endpoint(port + 1)] if mode == "mesh" else net
-            children.spawn(
-                "world", ["world", str(scenario_path), "--swarm", swarm, *world_net], nice=options.world_nice
+            s = program.session
+            program.declare(s.declare_subscriber(keys.all_robots("state"), collector.on_state))
+            program.declare(s.declare_subscriber(collector.reference_pose_key, collector.on_pose))
+            program.declare(
+                s.liveliness().declare_subscriber(keys.all_alive, collector.on_alive, history=True)
             )
-            for i, rid in enumerate(sorted(ids)):
-                listen = ["--listen", local_endpoint(port + 3 + i)] if mode == "mesh" else []
-                children.spawn(
-                    f"peer {rid}",
-                    [
-                        "peer",
-                        "--id",
-                        str(rid),
-                        "--swarm",
-                        swarm,
-                        "--scenario",
-                        str(scenario_path),
-                        "--motors",
-                        "virtual",
-                        *net,
-                        *listen,
-                    ],
-                )
+            program.declare(s.declare_queryable(keys.mission, serve_mission))
+            _spawn_swarm(children, mode, sorted(ids), str(scenario_path), swarm, net, port, options)
             _wait_alive(children, collector, ids, 20.0 + options.startup_s_per_peer * peers)
             now = time.time()
-            mission = MissionMsg.of(replace(scenario.mission, seq=1, start_time_s=now), now)
-            mission_box.append(mission)
-            session.put(keys.mission, mission.encode())
+            mission_box.append(MissionMsg.of(replace(scenario.mission, seq=1, start_time_s=now), now))
+            s.put(keys.mission, mission_box[0].encode())
             _watch(children, options.warmup_s)
-            pids = {f"peer {rid}": children.pid(f"peer {rid}") for rid in sorted(ids)}
-            pids["world"] = children.pid("world")
-            if mode == "router":
-                pids["router"] = children.pid("router")
-            pids["bench"] = os.getpid()
-            cpu = CpuWindow(pids, threads=options.threads)
+            cpu = CpuWindow(_pids(children, mode, sorted(ids)), threads=options.threads)
             cpu.start()
             t_start = time.time()
             _watch(children, options.seconds)
             t_end = time.time()
             cpu.stop()
             time.sleep(0.3)  # the states of the window's last frames
-        finally:
-            for entity in declared:
-                entity.undeclare()  # type: ignore[attr-defined]
-            session.close()
     _analyse(result, collector, ids, cpu, t_start, t_end)
     return result
+
+
+def _spawn_swarm(
+    children: Children,
+    mode: str,
+    ids: list[int],
+    scenario_path: str,
+    swarm: str,
+    net: list[str],
+    port: int,
+    options: ScaleOptions,
+) -> None:
+    """The world (at a higher priority: it is the camera) and one peer per robot."""
+    world_net = [*net, "--listen", local_endpoint(port + 1)] if mode == "mesh" else net
+    children.spawn("world", ["world", scenario_path, "--swarm", swarm, *world_net], nice=options.world_nice)
+    for i, rid in enumerate(ids):
+        listen = ["--listen", local_endpoint(port + 3 + i)] if mode == "mesh" else []
+        peer = [
+            "peer",
+            "--id",
+            str(rid),
+            "--swarm",
+            swarm,
+            "--scenario",
+            scenario_path,
+            "--motors",
+            "virtual",
+        ]
+        children.spawn(f"peer {rid}", [*peer, *net, *listen])
+
+
+def _pids(children: Children, mode: str, ids: list[int]) -> dict[str, int]:
+    pids = {f"peer {rid}": children.pid(f"peer {rid}") for rid in ids}
+    pids["world"] = children.pid("world")
+    if mode == "router":
+        pids["router"] = children.pid("router")
+    pids["bench"] = os.getpid()
+    return pids
 
 
 def _wait_for_log(children: Children, name: str, text: str, timeout_s: float) -> None:
@@ -507,7 +514,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(HEADER, flush=True)
     results = []
-    with interrupt_on_sigterm():
+    with Program(interrupt=True):
         for index, (mode, peers) in enumerate(configs):
             try:
                 result = run_config(mode, peers, options.port + PORT_BLOCK * index, options, log_root)

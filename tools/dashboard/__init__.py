@@ -13,17 +13,8 @@ import logging
 import math
 import sys
 
-from peers.net import (
-    DEFAULT_PORT,
-    NetError,
-    NetOptions,
-    add_net_args,
-    close_session,
-    local_endpoint,
-    net_options,
-    open_session,
-    stop_on_signals,
-)
+from runtime.net import DEFAULT_PORT, NetError, NetOptions, add_net_args, local_endpoint, net_options
+from runtime.program import Program
 from shared.config import Arena, ConfigError
 from shared.protocol import Keys
 
@@ -89,9 +80,9 @@ def _net(args: argparse.Namespace) -> NetOptions:
 
 def run(args: argparse.Namespace) -> int:
     """Serve until SIGINT or SIGTERM, then close the HTTP server and the Zenoh session."""
+    from runtime.files import load_scenario
     from tools.dashboard.live import SwarmView
     from tools.dashboard.server import DashboardServer
-    from tools.scenarios import load_scenario
 
     if not 5.0 <= args.rate <= 30.0:
         raise ConfigError("--rate", "", f"{args.rate:g} is outside 5..30", "give snapshots per second")
@@ -101,10 +92,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--swarm", "", str(exc), "") from None
     scenario = load_scenario(args.scenario)
     arena = _arena(args, scenario.arena)
-    stop = stop_on_signals()
-    session = open_session(_net(args))
-    try:
-        view = SwarmView(session, keys, scenario.agent.robot, scenario.mission.cruise_speed_mps)
+    with Program(_net(args)) as program:
+        view = SwarmView(program.session, keys, scenario.agent.robot, scenario.mission.cruise_speed_mps)
         view.catalog(len(scenario.robots))  # a broken formation file fails here, not on a click
         try:
             server = DashboardServer((args.host, args.port), view, arena, args.rate)
@@ -115,18 +104,16 @@ def run(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
             return 2
+        program.defer(view.close)
         view.start()
+        program.defer(server.close)
         server.serve()
         host = f"[{args.host}]" if ":" in args.host else args.host
         print(
             f"dashboard for swarm {keys.swarm!r} on http://{host}:{server.port}/ (Ctrl-C stops it)",
             flush=True,
         )
-        stop.wait()
-        server.close()
-        view.close()
-    finally:
-        close_session(session)
+        program.stop.wait()
     return 0
 
 

@@ -17,12 +17,14 @@ import logging
 import math
 import threading
 import time
+from contextlib import ExitStack
 from dataclasses import dataclass, replace
 from typing import Any
 
 import zenoh
 
-from peers.health import Rejections
+from runtime.files import formation_catalog
+from runtime.health import Rejections
 from shared.config import FormationFile
 from shared.control.limit_cycle import Obstacle
 from shared.control.tracking import CircleReference, FigureEightReference, LineReference
@@ -35,14 +37,10 @@ from shared.protocol import (
     MissionMsg,
     ObstaclesMsg,
     PoseMsg,
-    ProtocolError,
     StateMsg,
     TruthMsg,
     WheelsMsg,
-    decode,
-    decode_robot,
 )
-from tools.scenarios import formation_catalog
 
 log = logging.getLogger(__name__)
 
@@ -125,7 +123,6 @@ class SwarmView:
         self.default_cruise_mps = default_cruise_mps
         self.query_timeout_s = query_timeout_s
         self.rejections = Rejections(log)
-        self.last_rejection = ""
         self.action_lock = threading.Lock()
         """Held while an action picks its `seq` and publishes, so two clicks never share a seq."""
         self._lock = threading.Lock()
@@ -143,18 +140,16 @@ class SwarmView:
         self._camera_rx = -math.inf
         self._catalogs: dict[int, dict[str, FormationFile]] = {}
         self._path_cache: tuple[int, list[list[float]]] | None = None
-        self._declared: list[Any] = []
+        self._entities = ExitStack()
 
     # Zenoh side ------------------------------------------------------------------------------------
 
     def start(self) -> None:
         """Subscribe, then ask the peers (and the world) for what they hold: the mission, estop and
         obstacles are published only on change or once a second, and the page needs them now."""
-        s, k = self.session, self.keys
-        self._declared += [
-            s.declare_subscriber(f"{k.root}/**", self._on_sample),
-            s.liveliness().declare_subscriber(k.all_alive, self._on_alive, history=True),
-        ]
+        s, k, declare = self.session, self.keys, self._entities.enter_context
+        declare(s.declare_subscriber(f"{k.root}/**", self._on_sample))
+        declare(s.liveliness().declare_subscriber(k.all_alive, self._on_alive, history=True))
         for key in (k.mission, k.estop, k.obstacles):
             replies = s.get(key, timeout=self.query_timeout_s, consolidation=zenoh.ConsolidationMode.NONE)
             for reply in replies:
@@ -162,28 +157,18 @@ class SwarmView:
                     self._on_sample(reply.ok)
 
     def close(self) -> None:
-        for entity in self._declared:
-            entity.undeclare()
-        self._declared.clear()
+        self._entities.close()
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         found = self.keys.topic_of(key)
         if found is None or found[0] == "alive":
-            self._reject("unknown", key, "not a key of this swarm")
+            self.rejections.reject("unknown", key, "not a key of this swarm")
             return
         topic, robot_id = found
-        try:
-            payload = sample.payload.to_bytes()
-            message = decode(topic, payload) if robot_id is None else decode_robot(topic, payload, robot_id)
-        except ProtocolError as exc:
-            self._reject(topic, key, str(exc))
-            return
-        self.ingest(message, time.monotonic())
-
-    def _reject(self, topic: str, key: str, problem: str) -> None:
-        self.rejections.reject(topic, key, problem)
-        self.last_rejection = f"{key}: {problem}"[:200]
+        message = self.rejections.decode(sample, topic, robot_id)
+        if message is not None:
+            self.ingest(message, time.monotonic())
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         found = self.keys.topic_of(str(sample.key_expr))
@@ -316,7 +301,7 @@ class SwarmView:
             else {"active": estop.active, "source": estop.source, "age_s": _age(estop_rx, now)},
             "camera": None if camera is None else {**camera.to_wire(), "age_s": _age(camera_rx, now)},
             "dropped": self.rejections.total,
-            "last_dropped": self.last_rejection,
+            "last_dropped": self.rejections.last[:200],
         }
 
     @staticmethod

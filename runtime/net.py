@@ -1,14 +1,12 @@
 """Zenoh sessions for every swarm program: one set of options (--zenoh-config, --listen, --connect,
 --mode) and one way to open a session with safe defaults (ZENOH-NOTES.md: explicit listen endpoints,
-multicast scouting off, gossip on, a 1 s lease)."""
+multicast scouting off, gossip on, a 1 s lease).  `runtime.program.Program` opens it for a program."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import logging
-import signal
-import threading
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -115,66 +113,3 @@ def open_session(opts: NetOptions) -> zenoh.Session:
 
 def local_endpoint(port: int) -> str:
     return f"tcp/127.0.0.1:{port}"
-
-
-SIGNAL_POLL_S = 0.2
-
-
-class StopEvent(threading.Event):
-    """An Event whose untimed `wait` wakes every `SIGNAL_POLL_S`.  Python runs signal handlers in the
-    main thread only; a signal the kernel hands to one of the Zenoh runtime's threads cannot interrupt
-    a main thread asleep in an untimed wait, and the handler would run only when it next woke, i.e.
-    never (a likely cause of the router that once outlasted a 5 s SIGTERM grace)."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self._also: list[threading.Event] = []
-
-    def wait(self, timeout: float | None = None) -> bool:
-        if timeout is not None:
-            return super().wait(timeout)
-        while not super().wait(SIGNAL_POLL_S):
-            pass
-        return True
-
-    def also_set(self, event: threading.Event) -> None:
-        """Set `event` too when this one is set (a loop that sleeps on its own event wakes at once)."""
-        self._also.append(event)
-        if self.is_set():
-            event.set()
-
-    def set(self) -> None:
-        super().set()
-        for event in self._also:
-            event.set()
-
-
-def stop_on_signals() -> StopEvent:
-    """An Event set by SIGINT or SIGTERM.  The main loop watches it and then closes its session: a
-    process with Zenoh callbacks that never calls `close()` hangs at exit (ZENOH-NOTES.md)."""
-    stop = StopEvent()
-
-    def handler(signum: int, _frame: object) -> None:
-        log.info("%s: stopping", signal.Signals(signum).name)
-        stop.set()
-
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
-    return stop
-
-
-CLOSE_TIMEOUT_S = 1.0
-
-
-def close_session(session: zenoh.Session, timeout_s: float = CLOSE_TIMEOUT_S) -> bool:
-    """Close a session, waiting at most `timeout_s`: a program that is exiting (its motors already
-    stopped) must not hang on a close that waits for the network; `swarm bench scale` once saw a router
-    outlast a 5 s SIGTERM grace.  False when the close did not finish (the caller exits anyway; the
-    closing thread is a daemon)."""
-    closer = threading.Thread(target=session.close, name="zenoh-close", daemon=True)
-    closer.start()
-    closer.join(timeout_s)
-    if closer.is_alive():
-        log.warning("the Zenoh session did not close within %.1f s; exiting anyway", timeout_s)
-        return False
-    return True

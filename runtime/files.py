@@ -1,11 +1,21 @@
-"""Reading scenario files from disk (the parsing and validation is in shared.config)."""
+"""Reading the project's files from disk: scenarios, robot files and formation files (the parsing and
+validation is in shared.config, which does no I/O)."""
 
 from __future__ import annotations
 
 import tomllib
 from pathlib import Path
+from typing import Any
 
-from shared.config import ConfigError, FormationFile, Scenario, parse_formation_file, parse_scenario
+from shared.config import (
+    ConfigError,
+    FormationFile,
+    RobotConfig,
+    Scenario,
+    parse_formation_file,
+    parse_robot_config,
+    parse_scenario,
+)
 from shared.formations import BUILTIN_SHAPES, builtin
 from shared.geometry import RobotParams
 
@@ -35,7 +45,14 @@ def bundled_scenarios() -> list[str]:
     return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
 
 
-def _read_toml(path: Path) -> dict:
+def load_robot_config(path: Path | None) -> RobotConfig:
+    """A robot file (`swarm peer --robot-config`); None gives the defaults (a JetBot)."""
+    if path is None:
+        return parse_robot_config({}, "<defaults>")
+    return parse_robot_config(_read_toml(path), str(path))
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
     source = str(path)
     try:
         return tomllib.loads(path.read_text(encoding="utf-8"))

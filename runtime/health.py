@@ -1,4 +1,5 @@
-"""Small bookkeeping for the shells: message rates and rate-limited rejection logging."""
+"""Small bookkeeping for the shells: message rates, and decoding samples with rate-limited logging of
+what is rejected."""
 
 from __future__ import annotations
 
@@ -6,6 +7,11 @@ import logging
 import threading
 import time
 from collections import deque
+from typing import Any
+
+import zenoh
+
+from shared.protocol import ProtocolError, decode, decode_robot
 
 
 class RateMeter:
@@ -45,10 +51,12 @@ class Rejections:
         self.by_topic: dict[str, int] = {}
         self._last_log: dict[str, float] = {}
         self._suppressed: dict[str, int] = {}
+        self.last = ""  # the newest rejection, "key: problem"
 
     def reject(self, topic: str, key: str, problem: str) -> None:
         now = time.monotonic()
         with self._lock:
+            self.last = f"{key}: {problem}"
             self.total += 1
             self.by_topic[topic] = self.by_topic.get(topic, 0) + 1
             if now - self._last_log.get(topic, -1e9) < self._interval:
@@ -58,3 +66,16 @@ class Rejections:
             suppressed = self._suppressed.pop(topic, 0)
         more = f" (and {suppressed} more {topic} messages dropped)" if suppressed else ""
         self._log.warning("dropped a message on %s: %s%s", key, problem, more)
+
+    def decode(self, sample: zenoh.Sample, topic: str, robot_id: int | None = None) -> Any:
+        """The message of a sample on a key whose topic (and robot) the subscription knows, or None when
+        it is malformed: counted and logged, never raised.  Typed Any: the caller knows the topic's
+        message class."""
+        try:
+            payload = sample.payload.to_bytes()
+            if robot_id is None:
+                return decode(topic, payload)
+            return decode_robot(topic, payload, robot_id)
+        except ProtocolError as exc:
+            self.reject(topic, str(sample.key_expr), str(exc))
+            return None

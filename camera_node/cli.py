@@ -203,7 +203,7 @@ def cmd_camera(args: argparse.Namespace) -> int:
     return run_camera(args)
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add `camera`, `calibrate` and `detect` to the swarm CLI's subparsers."""
     from runtime.net import add_net_args
 

@@ -290,6 +290,57 @@ def _robot_params(t: _Table) -> RobotParams:
     return params
 
 
+def _paper_formation(t: _Table, robot: RobotParams) -> Formation:
+    value = t.raw("paper")
+    if not (isinstance(value, list) and len(value) == 4):
+        raise t.error(
+            "paper", f"must be [l12_m, psi12_deg, l13_m, l23_m], got {value!r}", "give four numbers"
+        )
+    l12, psi12, l13, l23 = (t._check_number("paper", v, None, None, False) for v in value)
+    for label, length in (("l12", l12), ("l13", l13), ("l23", l23)):
+        if length <= 0.0:
+            raise t.error("paper", f"{label} must be > 0, got {length:g}", "use positive link lengths")
+    return from_paper(l12, math.radians(psi12), l13, l23, robot.off_axis_m, 2.0 * robot.body_radius_m)
+
+
+def _offsets_formation(t: _Table, robot: RobotParams) -> Formation:
+    value = t.raw("offsets")
+    if not isinstance(value, list) or not value:
+        raise t.error("offsets", "must be a list of [x, y] slot offsets", "write e.g. [[0, 0], [-0.4, 0]]")
+    offsets = [t.point("offsets", v) for v in value]
+    parents = t.raw("parents")
+    if parents is not None and not isinstance(parents, list):
+        raise t.error(
+            "parents",
+            f"must be a list with one entry per slot, got {parents!r}",
+            "write e.g. [[], [0], [0, 1]]",
+        )
+    return from_offsets("custom", offsets, parents, 2.0 * robot.body_radius_m, robot.off_axis_m)
+
+
+def _shape_formation(t: _Table, count: int, robot: RobotParams) -> Formation:
+    min_spacing = 2.0 * robot.body_radius_m
+    shape = t.text("shape", "triangle", BUILTIN_SHAPES)
+    spacing = t.number("spacing_m", 0.4, positive=True)
+    if spacing < min_spacing:
+        raise t.error(
+            "spacing_m",
+            f"{spacing:g} m is less than two robot bodies ({min_spacing:g} m)",
+            "spread the formation",
+        )
+    return builtin(shape, max(count, 1), spacing, min_spacing)
+
+
+def _relinked(formation: Formation, links: str) -> Formation:
+    """The formation with every follower linked to the leader ("star") or to the slot before ("chain")."""
+    if links == "star":
+        return Formation(formation.name, formation.offsets, ((),) + ((0,),) * (formation.size - 1))
+    if links == "chain":
+        chain = ((),) + tuple((j - 1,) for j in range(1, formation.size))
+        return Formation(formation.name, formation.offsets, chain)
+    return formation
+
+
 def _formation(t: _Table, count: int, robot: RobotParams, check_size: bool = True) -> tuple[Formation, bool]:
     _expect(t, "shape", "spacing_m", "paper", "offsets", "parents", "links", "start_in_formation")
     start_in_formation = t.boolean("start_in_formation", False)
@@ -298,54 +349,14 @@ def _formation(t: _Table, count: int, robot: RobotParams, check_size: bool = Tru
         raise t.error(
             given[1], f"conflicts with {t.key(given[0])}", "give exactly one of shape, paper, offsets"
         )
-    min_spacing = 2.0 * robot.body_radius_m
-    d = robot.off_axis_m
     try:
         if t.has("paper"):
-            value = t.raw("paper")
-            if not (isinstance(value, list) and len(value) == 4):
-                raise t.error(
-                    "paper", f"must be [l12_m, psi12_deg, l13_m, l23_m], got {value!r}", "give four numbers"
-                )
-            l12, psi12, l13, l23 = (t._check_number("paper", v, None, None, False) for v in value)
-            for label, length in (("l12", l12), ("l13", l13), ("l23", l23)):
-                if length <= 0.0:
-                    raise t.error(
-                        "paper", f"{label} must be > 0, got {length:g}", "use positive link lengths"
-                    )
-            formation = from_paper(l12, math.radians(psi12), l13, l23, d, min_spacing)
+            formation = _paper_formation(t, robot)
         elif t.has("offsets"):
-            value = t.raw("offsets")
-            if not isinstance(value, list) or not value:
-                raise t.error(
-                    "offsets", "must be a list of [x, y] slot offsets", "write e.g. [[0, 0], [-0.4, 0]]"
-                )
-            offsets = [t.point("offsets", v) for v in value]
-            parents = t.raw("parents")
-            if parents is not None and not isinstance(parents, list):
-                raise t.error(
-                    "parents",
-                    f"must be a list with one entry per slot, got {parents!r}",
-                    "write e.g. [[], [0], [0, 1]]",
-                )
-            formation = from_offsets("custom", offsets, parents, min_spacing, d)
+            formation = _offsets_formation(t, robot)
         else:
-            shape = t.text("shape", "triangle", BUILTIN_SHAPES)
-            spacing = t.number("spacing_m", 0.4, positive=True)
-            if spacing < min_spacing:
-                raise t.error(
-                    "spacing_m",
-                    f"{spacing:g} m is less than two robot bodies ({min_spacing:g} m)",
-                    "spread the formation",
-                )
-            formation = builtin(shape, max(count, 1), spacing, min_spacing)
-        links = t.text("links", "default", ("default", "star", "chain"))
-        if links == "star":
-            formation = Formation(formation.name, formation.offsets, ((),) + ((0,),) * (formation.size - 1))
-        elif links == "chain":
-            formation = Formation(
-                formation.name, formation.offsets, ((),) + tuple((j - 1,) for j in range(1, formation.size))
-            )
+            formation = _shape_formation(t, count, robot)
+        formation = _relinked(formation, t.text("links", "default", ("default", "star", "chain")))
     except FormationError as exc:
         raise ConfigError(t.source, t.path, str(exc)) from None
     if check_size and formation.size < count:
@@ -446,37 +457,15 @@ def _estimator_noise(t: _Table) -> EstimatorParams:
     return params
 
 
-def _control(t: _Table, robot: RobotParams) -> Control:
-    tg, fg, sp, dt = TrackingGains(), FormationGains(), SafetyParams(), Timing()
-    _expect(
-        t,
-        "rate_hz",
-        "k_x",
-        "k_y",
-        "k_theta",
-        "k_l",
-        "k_psi",
-        "k_rho",
-        "k_alpha",
-        "k_beta",
-        "deceleration_mps2",
-        "inflate_cycles",
-        "safety_filter",
-        "scale_free_field",
-        "docking",
-        "dock_at_goal",
-        "cbf_alpha",
-        "estimator",
-        "estimator_noise",
-        "pose_timeout_s",
-        "leader_timeout_s",
-    )
-    rate = t.number("rate_hz", 30.0, low=1.0, high=1000.0)
-    timing = Timing(
-        period_s=1.0 / rate,
-        pose_timeout_s=t.number("pose_timeout_s", dt.pose_timeout_s, low=2.0 / rate, high=10.0),
-        leader_timeout_s=t.number("leader_timeout_s", dt.leader_timeout_s, low=2.0 / rate, high=10.0),
-    )
+_CONTROL_KEYS = (
+    *("rate_hz", "k_x", "k_y", "k_theta", "k_l", "k_psi", "k_rho", "k_alpha", "k_beta", "cbf_alpha"),
+    *("deceleration_mps2", "inflate_cycles", "safety_filter", "scale_free_field", "docking", "dock_at_goal"),
+    *("estimator", "estimator_noise", "pose_timeout_s", "leader_timeout_s"),
+)
+
+
+def _gains(t: _Table) -> tuple[TrackingGains, FormationGains]:
+    tg, fg = TrackingGains(), FormationGains()
     k_alpha = t.number("k_alpha", fg.k_alpha, positive=True)
     k_rho = t.number("k_rho", fg.k_rho, positive=True)
     k_beta = t.number("k_beta", fg.k_beta, high=-1e-9)
@@ -484,22 +473,37 @@ def _control(t: _Table, robot: RobotParams) -> Control:
         raise t.error(
             "k_alpha", f"must exceed k_rho ({k_rho:g}) for the docking law to be stable", "raise k_alpha"
         )
+    tracking = TrackingGains(
+        t.number("k_x", tg.k_x, positive=True),
+        t.number("k_y", tg.k_y, positive=True),
+        t.number("k_theta", tg.k_theta, positive=True),
+    )
+    formation = FormationGains(
+        t.number("k_l", fg.k_l, positive=True),
+        t.number("k_psi", fg.k_psi, positive=True),
+        k_rho,
+        k_alpha,
+        k_beta,
+    )
+    return tracking, formation
+
+
+def _control(t: _Table, robot: RobotParams) -> Control:
+    _expect(t, *_CONTROL_KEYS)
+    rate = t.number("rate_hz", 30.0, low=1.0, high=1000.0)
+    default = Timing()
+    timing = Timing(
+        period_s=1.0 / rate,
+        pose_timeout_s=t.number("pose_timeout_s", default.pose_timeout_s, low=2.0 / rate, high=10.0),
+        leader_timeout_s=t.number("leader_timeout_s", default.leader_timeout_s, low=2.0 / rate, high=10.0),
+    )
+    tracking, formation = _gains(t)
     config = AgentConfig(
         robot=robot,
-        tracking=TrackingGains(
-            t.number("k_x", tg.k_x, positive=True),
-            t.number("k_y", tg.k_y, positive=True),
-            t.number("k_theta", tg.k_theta, positive=True),
-        ),
-        formation=FormationGains(
-            t.number("k_l", fg.k_l, positive=True),
-            t.number("k_psi", fg.k_psi, positive=True),
-            k_rho,
-            k_alpha,
-            k_beta,
-        ),
-        safety=SafetyParams(alpha=t.number("cbf_alpha", sp.alpha, positive=True)),
-        control_period_s=1.0 / rate,
+        tracking=tracking,
+        formation=formation,
+        safety=SafetyParams(alpha=t.number("cbf_alpha", SafetyParams().alpha, positive=True)),
+        control_period_s=timing.period_s,
         deceleration_mps2=t.number("deceleration_mps2", 0.02, positive=True),
         inflate_cycles=t.boolean("inflate_cycles", True),
         safety_filter=t.boolean("safety_filter", True),
@@ -580,11 +584,44 @@ def _robots(entries: list[_Table]) -> list[tuple[int, Pose | None, _Table]]:
     return out
 
 
-def parse_scenario(data: dict[str, Any], source: str, default_name: str = "scenario") -> Scenario:
-    """Validate a scenario table read from `source` (used in every message)."""
-    top = _Table(data, "", source)
-    _expect(
-        top,
+def _obstacle(t: _Table, robot: RobotParams) -> Obstacle:
+    _expect(t, "x", "y", "radius_m", "safety_radius_m", "robot_radius_m")
+    radius = t.number("radius_m", positive=True)
+    safety = t.number("safety_radius_m", positive=True)
+    if safety <= radius:
+        raise t.error(
+            "safety_radius_m",
+            f"{safety:g} m must exceed the body radius_m {radius:g} m",
+            "the safety circle (delta) encloses the obstacle",
+        )
+    x, y = t.number("x"), t.number("y")
+    obstacle = Obstacle(x, y, radius, safety, t.number("robot_radius_m", robot.body_radius_m, positive=True))
+    t.done()
+    return obstacle
+
+
+def _start_poses(
+    entries: list[tuple[int, Pose | None, _Table]], formation: Formation, start_in_formation: bool
+) -> list[tuple[int, Pose]]:
+    """Every robot's start pose, in id order: as given, or its slot around the leader's."""
+    ordered = sorted(entries, key=lambda e: e[0])
+    _, leader_pose, leader_table = ordered[0]
+    if leader_pose is None:
+        raise leader_table.error("x", "the leader (lowest id) needs a start pose", "add x, y and theta_deg")
+    robots: list[tuple[int, Pose]] = []
+    for slot, (rid, pose, t) in enumerate(ordered):
+        if pose is None:
+            if not start_in_formation:
+                fix = "add x, y and theta_deg, or set formation.start_in_formation = true"
+                raise t.error("x", f"robot {rid} has no start pose", fix)
+            ox, oy = rotate(*formation.offsets[slot], leader_pose.theta)
+            pose = Pose(leader_pose.x + ox, leader_pose.y + oy, leader_pose.theta)
+        robots.append((rid, pose))
+    return robots
+
+
+_SCENARIO_KEYS = (
+    *(
         "name",
         "description",
         "robot",
@@ -595,7 +632,13 @@ def parse_scenario(data: dict[str, Any], source: str, default_name: str = "scena
         "control",
         "sim",
         "arena",
-    )
+    ),
+)
+
+
+def parse_scenario(data: dict[str, Any], source: str, default_name: str = "scenario") -> Scenario:
+    """Validate a scenario table read from `source` (used in every message)."""
+    top = _expect(_Table(data, "", source), *_SCENARIO_KEYS)
     name = top.text("name", default_name)
     if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", name):
         raise top.error("name", f"{name!r} is not a plain name", "use letters, digits, '_', '-' and '.' only")
@@ -618,55 +661,18 @@ def parse_scenario(data: dict[str, Any], source: str, default_name: str = "scena
     control = _control(top.table("control"), robot)
     sim = _sim(top.table("sim"), {rid for rid, _, _ in entries})
     arena_table = top.table("arena")
-
-    obstacles = []
-    for t in top.tables("obstacles"):
-        _expect(t, "x", "y", "radius_m", "safety_radius_m", "robot_radius_m")
-        radius = t.number("radius_m", positive=True)
-        safety = t.number("safety_radius_m", positive=True)
-        if safety <= radius:
-            raise t.error(
-                "safety_radius_m",
-                f"{safety:g} m must exceed the body radius_m {radius:g} m",
-                "the safety circle (delta) encloses the obstacle",
-            )
-        obstacles.append(
-            Obstacle(
-                t.number("x"),
-                t.number("y"),
-                radius,
-                safety,
-                t.number("robot_radius_m", robot.body_radius_m, positive=True),
-            )
-        )
-        t.done()
+    obstacles = tuple(_obstacle(t, robot) for t in top.tables("obstacles"))
     top.done()
-
-    ordered = sorted(entries, key=lambda e: e[0])
-    _, leader_pose, leader_table = ordered[0]
-    if leader_pose is None:
-        raise leader_table.error("x", "the leader (lowest id) needs a start pose", "add x, y and theta_deg")
-    robots: list[tuple[int, Pose]] = []
-    for slot, (rid, pose, t) in enumerate(ordered):
-        if pose is None:
-            if not start_in_formation:
-                raise t.error(
-                    "x",
-                    f"robot {rid} has no start pose",
-                    "add x, y and theta_deg, or set formation.start_in_formation = true",
-                )
-            ox, oy = rotate(*formation.offsets[slot], leader_pose.theta)
-            pose = Pose(leader_pose.x + ox, leader_pose.y + oy, leader_pose.theta)
-        robots.append((rid, pose))
-    _check_start(source, robots, tuple(obstacles))
-    arena = _arena(arena_table, robots, mission, tuple(obstacles), sim)
+    robots = _start_poses(entries, formation, start_in_formation)
+    _check_start(source, robots, obstacles)
+    arena = _arena(arena_table, robots, mission, obstacles, sim)
     return Scenario(
         name,
         source,
         description,
         tuple(robots),
         mission,
-        tuple(obstacles),
+        obstacles,
         control.agent,
         control.estimator,
         control.estimator_params,

@@ -153,41 +153,56 @@ def _check_ll(
         )
 
 
+def _line(count: int, s: float) -> list[tuple[float, float]]:
+    """Line abreast: alternately right and left of the leader."""
+    return [(0.0, -((k + 1) // 2) * s if k % 2 else ((k + 1) // 2) * s) for k in range(1, count)]
+
+
+def _column(count: int, s: float) -> list[tuple[float, float]]:
+    return [(-k * s, 0.0) for k in range(1, count)]
+
+
+def _wedge(count: int, s: float) -> list[tuple[float, float]]:
+    """A V opening backwards, arms at 45 degrees."""
+    out = []
+    for k in range(1, count):
+        rank, side = (k + 1) // 2, -1.0 if k % 2 else 1.0
+        out.append((-rank * s / math.sqrt(2.0), side * rank * s / math.sqrt(2.0)))
+    return out
+
+
+def _triangle(count: int, s: float) -> list[tuple[float, float]]:
+    """Rows of 2, 3, ... robots behind the leader at equilateral spacing, each row filled from the
+    right, so that the paper's 3-robot triangle has R2 on the right."""
+    out: list[tuple[float, float]] = []
+    row = 1
+    while len(out) < count - 1:
+        x = -row * s * math.sqrt(3.0) / 2.0
+        out += [(x, (k - row / 2.0) * s) for k in range(row + 1)][: count - 1 - len(out)]
+        row += 1
+    return sorted(out, key=lambda o: (-o[0], o[1]))
+
+
+def _circle(count: int, s: float) -> list[tuple[float, float]]:
+    """The leader at the front of a ring of `count` equally spaced robots."""
+    if count < 2:
+        return []
+    radius = s / (2.0 * math.sin(math.pi / count))
+    angles = [2.0 * math.pi * k / count for k in range(1, count)]
+    return [(-radius + radius * math.cos(phi), -radius * math.sin(phi)) for phi in angles]
+
+
+_SHAPES = {"triangle": _triangle, "line": _line, "column": _column, "wedge": _wedge, "circle": _circle}
+
+
 def builtin(shape: str, count: int, spacing_m: float = 0.4, min_spacing_m: float = 0.16) -> Formation:
     """Built-in shapes for any number of robots, `spacing_m` between neighbours."""
     if count < 1:
         raise FormationError("a formation needs at least one robot")
-    s = spacing_m
-    offsets: list[tuple[float, float]] = [(0.0, 0.0)]
-    if shape == "line":  # line abreast: alternately right and left of the leader
-        for k in range(1, count):
-            rank = (k + 1) // 2
-            offsets.append((0.0, -rank * s if k % 2 else rank * s))
-    elif shape == "column":
-        offsets += [(-k * s, 0.0) for k in range(1, count)]
-    elif shape == "wedge":  # a V opening backwards, arms at 45 degrees
-        for k in range(1, count):
-            rank = (k + 1) // 2
-            side = -1.0 if k % 2 else 1.0
-            offsets.append((-rank * s / math.sqrt(2.0), side * rank * s / math.sqrt(2.0)))
-    elif shape == "triangle":  # rows of 2, 3, ... robots behind the leader, equilateral spacing
-        row = 1
-        while len(offsets) < count:
-            x = -row * s * math.sqrt(3.0) / 2.0
-            for k in range(row + 1):
-                if len(offsets) < count:
-                    offsets.append((x, (k - row / 2.0) * s))
-            row += 1
-        # Fill each row from the right so the paper's 3-robot triangle has R2 on the right.
-        offsets = [offsets[0]] + sorted(offsets[1:], key=lambda o: (-o[0], o[1]))
-    elif shape == "circle":  # leader at the front of a ring of `count` equally spaced robots
-        if count > 1:
-            radius = s / (2.0 * math.sin(math.pi / count))
-            for k in range(1, count):
-                phi = 2.0 * math.pi * k / count
-                offsets.append((-radius + radius * math.cos(phi), -radius * math.sin(phi)))
-    else:
+    followers = _SHAPES.get(shape)
+    if followers is None:
         raise FormationError(f"unknown formation shape {shape!r}; choose one of {', '.join(BUILTIN_SHAPES)}")
+    offsets = [(0.0, 0.0), *followers(count, spacing_m)]
     offsets = [(round(a, 12) + 0.0, round(b, 12) + 0.0) for a, b in offsets]
     return from_offsets(shape, offsets, min_spacing_m=min_spacing_m)
 

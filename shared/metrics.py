@@ -2,16 +2,27 @@
 
 `compute_metrics` returns the exact keys of metrics.json (None where a metric does not apply) and a
 `details` table with per-robot figures that the tests and reports also use.
+
+The derived series the metrics are taken from (slot columns, leader pose, tracking errors, link outputs,
+obstacle clearance, inter-robot separation) are public here, so that a report draws the very series the
+metrics were computed on: the minimum it plots is the number in metrics.json.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
-from shared.record import RunRecord
+from shared.control.formation import FORMED_M, FORMED_RAD
+from shared.record import LinkInfo, ObstacleInfo, RunRecord
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
 
 METRIC_KEYS = (
     "scenario",
@@ -35,34 +46,45 @@ METRIC_KEYS = (
 GOAL_TOLERANCE_M = 0.01
 TRACK_POSITION_TOL_M = 0.01
 TRACK_HEADING_TOL_RAD = math.radians(1.0)
-FORM_DISTANCE_TOL_M = 0.02
-FORM_BEARING_TOL_RAD = math.radians(2.0)
+FORM_DISTANCE_TOL_M = FORMED_M  # the band the agent's safety filter trusts as "in formation"
+FORM_BEARING_TOL_RAD = FORMED_RAD
 
 
-def wrap_array(a: np.ndarray) -> np.ndarray:
-    return (a + np.pi) % (2.0 * np.pi) - np.pi
+# --------------------------------------------------------------------------------------------------------
+# Derived series
+# --------------------------------------------------------------------------------------------------------
 
 
-def _holds_from(times: np.ndarray, ok: np.ndarray) -> float | None:
-    """First time after which `ok` holds to the end (None if it does not hold at the end)."""
-    if len(ok) == 0 or not ok[-1]:
-        return None
-    bad = np.flatnonzero(~ok)
-    return float(times[0] if len(bad) == 0 else times[min(bad[-1] + 1, len(times) - 1)])
+def wrap_array(a: FloatArray) -> FloatArray:
+    """Wrap angles to [-pi, pi) element-wise (NaN stays NaN); the array form of `shared.geometry.wrap`."""
+    wrapped: FloatArray = (a + np.pi) % (2.0 * np.pi) - np.pi
+    return wrapped
 
 
-def _onsets(contact: np.ndarray) -> int:
-    """Number of times a boolean series (along axis 0) switches on."""
-    if contact.size == 0:
-        return 0
-    started = contact[0].astype(int).sum()
-    return int(started + np.logical_and(contact[1:], ~contact[:-1]).sum())
+def off_axis_points(pose: FloatArray, d: float) -> FloatArray:
+    """The off-axis point P = C + d (cos theta, sin theta) of poses (..., 3). Shape (..., 2)."""
+    heading = np.stack((np.cos(pose[..., 2]), np.sin(pose[..., 2])), axis=-1)
+    points: FloatArray = pose[..., 0:2] + d * heading
+    return points
 
 
-def slot_columns(record: RunRecord) -> np.ndarray:
-    """(K, S) robot column holding each slot at each tick, -1 where empty."""
-    slots = max(record.offsets) + 1 if record.offsets else 1
-    cols = np.full((len(record.t), slots), -1, dtype=int)
+def _slot_count(record: RunRecord) -> int:
+    """One more than the highest slot the record mentions (held, given an offset or in a link)."""
+    highest = [0, *record.offsets]
+    if record.slot.size:
+        highest.append(int(np.max(record.slot)))
+    for link in record.links:
+        highest += [link.slot, *link.parents]
+    return max(highest) + 1
+
+
+def slot_columns(record: RunRecord) -> IntArray:
+    """(K, S) robot column holding each slot at each tick, -1 where empty.
+
+    S covers every slot the record mentions; if two robots claim one slot, the later column wins.
+    """
+    slots = _slot_count(record)
+    cols = np.full((len(record.t), slots), -1, dtype=np.int64)
     for col in range(len(record.robot_ids)):
         s = record.slot[:, col].astype(int)
         ok = (s >= 0) & (s < slots)
@@ -70,35 +92,174 @@ def slot_columns(record: RunRecord) -> np.ndarray:
     return cols
 
 
-def link_errors(record: RunRecord) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """Distance errors and bearing errors (K,) of every link (NaN where a slot is empty)."""
-    cols = slot_columns(record)
-    pose = record.pose
-    k_idx = np.arange(len(record.t))
-    d = record.off_axis_m
-    distances: list[np.ndarray] = []
-    bearings: list[np.ndarray] = []
+def slot_pose(record: RunRecord, slot: int, cols: IntArray | None = None) -> FloatArray:
+    """(K, 3) tick pose of the robot holding `slot`, NaN where nobody holds it.
 
-    def centre(slot: int) -> np.ndarray:
-        c = cols[:, slot]
-        out = pose[k_idx, np.maximum(c, 0)].copy()
-        out[c < 0] = np.nan
-        return out
+    `cols` is `slot_columns(record)` when the caller already has it.
+    """
+    column = (slot_columns(record) if cols is None else cols)[:, slot]
+    pose = np.asarray(record.pose, dtype=np.float64)
+    out: FloatArray = pose[np.arange(len(column)), np.maximum(column, 0)].copy()
+    out[column < 0] = np.nan
+    return out
 
+
+def leader_pose(record: RunRecord, cols: IntArray | None = None) -> FloatArray:
+    """(K, 3) tick pose of whichever robot holds slot 0 (the leader), NaN where none does."""
+    return slot_pose(record, 0, cols)
+
+
+def goal_distance(record: RunRecord, cols: IntArray | None = None) -> FloatArray | None:
+    """(K,) distance of the leader's centre to the goal; None without a goal."""
+    if record.goal is None:
+        return None
+    leader = leader_pose(record, cols)
+    gap: FloatArray = np.hypot(leader[:, 0] - record.goal[0], leader[:, 1] - record.goal[1])
+    return gap
+
+
+def tracking_errors(record: RunRecord, cols: IntArray | None = None) -> FloatArray:
+    """(K, 3) the leader's tracking errors (e1, e2, e3) in its own frame, NaN without a reference.
+
+    e1 is the reference's lead along the leader's heading, e2 its offset to the leader's left, and
+    e3 = wrap(theta_r - theta); the tracking tolerance applies to |(e1, e2)| and |e3|.
+    """
+    ref = np.asarray(record.reference, dtype=np.float64)
+    leader = leader_pose(record, cols)
+    dx, dy = ref[:, 0] - leader[:, 0], ref[:, 1] - leader[:, 1]
+    c, s = np.cos(leader[:, 2]), np.sin(leader[:, 2])
+    e1, e2 = c * dx + s * dy, -s * dx + c * dy
+    e3 = wrap_array(ref[:, 2] - leader[:, 2])
+    return np.stack((e1, e2, e3), axis=1)
+
+
+def link_outputs(
+    record: RunRecord, link: LinkInfo, cols: IntArray | None = None
+) -> tuple[FloatArray, FloatArray]:
+    """Measured outputs of one link at each tick, NaN where a slot is empty. Each (K,).
+
+    kind "lpsi": (l, psi), the distance |P - C_i| and the bearing of P in the parent's frame.
+    kind "ll": (l_ik, l_jk), the distances of P to both parents' centres.
+    """
+    if link.kind not in ("lpsi", "ll"):
+        raise ValueError(f"unknown link kind {link.kind!r}")
+    cols = slot_columns(record) if cols is None else cols
+    p = off_axis_points(slot_pose(record, link.slot, cols), record.off_axis_m)
+    first = slot_pose(record, link.parents[0], cols)
+    l1: FloatArray = np.hypot(p[:, 0] - first[:, 0], p[:, 1] - first[:, 1])
+    if link.kind == "lpsi":
+        return l1, wrap_array(np.arctan2(p[:, 1] - first[:, 1], p[:, 0] - first[:, 0]) - first[:, 2])
+    second = slot_pose(record, link.parents[1], cols)
+    l2: FloatArray = np.hypot(p[:, 0] - second[:, 0], p[:, 1] - second[:, 1])
+    return l1, l2
+
+
+def link_errors(record: RunRecord, cols: IntArray | None = None) -> tuple[list[FloatArray], list[FloatArray]]:
+    """Distance errors and bearing errors (K,) of every link (NaN where a slot is empty).
+
+    An "lpsi" link gives one distance and one bearing error, an "ll" link two distance errors.
+    """
+    cols = slot_columns(record) if cols is None else cols
+    distances: list[FloatArray] = []
+    bearings: list[FloatArray] = []
     for link in record.links:
-        child = centre(link.slot)
-        px = child[:, 0] + d * np.cos(child[:, 2])
-        py = child[:, 1] + d * np.sin(child[:, 2])
-        first = centre(link.parents[0])
-        l1 = np.hypot(px - first[:, 0], py - first[:, 1])
-        distances.append(l1 - link.desired[0])
+        first, second = link_outputs(record, link, cols)
+        distances.append(first - link.desired[0])
         if link.kind == "lpsi":
-            psi = wrap_array(np.arctan2(py - first[:, 1], px - first[:, 0]) - first[:, 2])
-            bearings.append(wrap_array(psi - link.desired[1]))
+            bearings.append(wrap_array(second - link.desired[1]))
         else:
-            second = centre(link.parents[1])
-            distances.append(np.hypot(px - second[:, 0], py - second[:, 1]) - link.desired[1])
+            distances.append(second - link.desired[1])
     return distances, bearings
+
+
+def obstacle_distances(record: RunRecord) -> list[FloatArray]:
+    """Per obstacle, (F, N) distance |C - Q| of each robot's centre at each plant sub-step."""
+    fine = np.asarray(record.fine_pose, dtype=np.float64)
+    return [np.hypot(fine[:, :, 0] - ob.x, fine[:, :, 1] - ob.y) for ob in record.obstacles]
+
+
+def _safety_margin(ob: ObstacleInfo) -> float:
+    """Clearance zero on the safety circle: delta + r_r from the obstacle's centre Q."""
+    return ob.safety_radius_m + ob.robot_radius_m
+
+
+def _body_margin(ob: ObstacleInfo) -> float:
+    """Clearance zero when the robot's body touches the obstacle's: r_o + r_r."""
+    return ob.radius_m + ob.robot_radius_m
+
+
+def _cycle_margin(ob: ObstacleInfo) -> float:
+    """Clearance zero on the obstacle's limit cycle: r_v."""
+    return ob.cycle_radius_m
+
+
+def _nearest_clearance(
+    distances: list[FloatArray], obstacles: list[ObstacleInfo], margin: Callable[[ObstacleInfo], float]
+) -> FloatArray:
+    """Min over obstacles of |C - Q| - margin(obstacle), from `obstacle_distances`."""
+    out: FloatArray = np.full_like(distances[0], np.inf)
+    for dist, ob in zip(distances, obstacles, strict=True):
+        out = np.minimum(out, dist - margin(ob))
+    return out
+
+
+def obstacle_clearance(record: RunRecord) -> FloatArray | None:
+    """(F, N) min over obstacles of |C - Q| - (safety_radius + robot_radius) at each plant sub-step.
+
+    Zero is on the safety circle; its minimum is min_safety_clearance_m. None without obstacles.
+    """
+    if not record.obstacles:
+        return None
+    return _nearest_clearance(obstacle_distances(record), record.obstacles, _safety_margin)
+
+
+def pair_distances(record: RunRecord) -> FloatArray:
+    """(F, P) centre distance of every robot pair at each plant sub-step, pairs in np.triu_indices order."""
+    fine = np.asarray(record.fine_pose, dtype=np.float64)
+    a, b = np.triu_indices(len(record.robot_ids), 1)
+    gaps: FloatArray = np.hypot(fine[:, a, 0] - fine[:, b, 0], fine[:, a, 1] - fine[:, b, 1])
+    return gaps
+
+
+def nearest_neighbour_distance(record: RunRecord) -> FloatArray | None:
+    """(F, N) distance of each robot's centre to the nearest other robot's at each plant sub-step.
+
+    Its minimum is min_inter_robot_distance_m. An absent robot (NaN pose) is nobody's neighbour; NaN
+    where a robot has no neighbour present. None for a single robot.
+    """
+    n = len(record.robot_ids)
+    if n < 2:
+        return None
+    a, b = np.triu_indices(n, 1)
+    gaps = pair_distances(record)
+    matrix = np.full((gaps.shape[0], n, n), np.inf)
+    matrix[:, a, b] = gaps
+    matrix[:, b, a] = gaps
+    matrix[np.isnan(matrix)] = np.inf
+    near: FloatArray = np.min(matrix, axis=2)
+    near[~np.isfinite(near)] = np.nan
+    return near
+
+
+# --------------------------------------------------------------------------------------------------------
+# Metrics
+# --------------------------------------------------------------------------------------------------------
+
+
+def _holds_from(times: FloatArray, ok: BoolArray) -> float | None:
+    """First time after which `ok` holds to the end (None if it does not hold at the end)."""
+    if len(ok) == 0 or not ok[-1]:
+        return None
+    bad = np.flatnonzero(~ok)
+    return float(times[0] if len(bad) == 0 else times[min(bad[-1] + 1, len(times) - 1)])
+
+
+def _onsets(contact: BoolArray) -> int:
+    """Number of times a boolean series (along axis 0) switches on."""
+    if contact.size == 0:
+        return 0
+    started = contact[0].astype(int).sum()
+    return int(started + np.logical_and(contact[1:], ~contact[:-1]).sum())
 
 
 def _reflect(
@@ -114,125 +275,158 @@ def _reflect(
     return 2.0 * fx - point[0], 2.0 * fy - point[1]
 
 
-def compute_metrics(record: RunRecord) -> tuple[dict[str, Any], dict[str, Any]]:
+def _goal_metrics(record: RunRecord, cols: IntArray, metrics: dict[str, Any]) -> None:
+    """goal_error_m, reached_goal and time_to_goal_s of the leader's final and settled distance."""
+    gap = goal_distance(record, cols)
+    if gap is None:
+        return
+    metrics["goal_error_m"] = float(gap[-1])
+    metrics["reached_goal"] = bool(gap[-1] < GOAL_TOLERANCE_M)
+    metrics["time_to_goal_s"] = _holds_from(record.t, gap < GOAL_TOLERANCE_M)
+
+
+def _tracking_metrics(
+    record: RunRecord, cols: IntArray, metrics: dict[str, Any], details: dict[str, Any]
+) -> None:
+    """Final tracking errors and the time from which the leader stays within tolerance."""
+    has_ref = np.isfinite(record.reference[:, 0])
+    if not has_ref.any():
+        return
+    err = tracking_errors(record, cols)
+    position = np.hypot(err[:, 0], err[:, 1])
+    heading = err[:, 2]
+    last = np.flatnonzero(has_ref)[-1]
+    metrics["tracking_final_error_m"] = float(position[last])
+    ok = has_ref & (position < TRACK_POSITION_TOL_M) & (np.abs(heading) < TRACK_HEADING_TOL_RAD)
+    metrics["tracking_time_to_converge_s"] = _holds_from(record.t, ok)
+    details["tracking_final_heading_error_deg"] = math.degrees(abs(float(heading[last])))
+
+
+def _slot_gap(
+    record: RunRecord, slot: int, lead: FloatArray, centre: FloatArray, parents: tuple[int, ...] | None
+) -> float:
+    """Distance of `centre` to the world position of `slot` about the leader pose `lead`.
+
+    An l-l link (to `parents`) fixes two distances of P only: its slot is equally met with P mirrored
+    across the line through the parents' centres (section 4.4), so the nearer of the two counts.
+    """
+    a, b = record.offsets[slot]
+    candidates = [(a, b)]
+    if parents is not None:
+        d = record.off_axis_m
+        pa, pb = _reflect((a + d, b), *(record.offsets[p] for p in parents))
+        candidates.append((pa - d, pb))
+    gaps = []
+    for ca, cb in candidates:
+        cx = lead[0] + math.cos(lead[2]) * ca - math.sin(lead[2]) * cb
+        cy = lead[1] + math.sin(lead[2]) * ca + math.cos(lead[2]) * cb
+        gaps.append(math.hypot(centre[0] - cx, centre[1] - cy))
+    return min(gaps)
+
+
+def _final_shape(record: RunRecord, cols: IntArray) -> tuple[float, float]:
+    """Shape error (m) and heading spread (deg) at the last tick, centres against the leader's slots."""
+    final = np.asarray(record.pose[-1], dtype=np.float64)
+    lead = final[cols[-1, 0]]
+    mirrored = {link.slot: link.parents for link in record.links if link.kind == "ll"}
+    worst = 0.0
+    spread: list[float] = []
+    for slot in record.offsets:
+        col = cols[-1, slot]
+        if col < 0:
+            continue
+        worst = max(worst, _slot_gap(record, slot, lead, final[col], mirrored.get(slot)))
+        spread.append(float(final[col, 2]))
+    headings = np.array(spread)
+    mean = math.atan2(np.sin(headings).mean(), np.cos(headings).mean())
+    return worst, math.degrees(float(np.max(np.abs(wrap_array(headings - mean)))))
+
+
+def _formation_metrics(
+    record: RunRecord, cols: IntArray, metrics: dict[str, Any], details: dict[str, Any]
+) -> None:
+    """Link errors after the formation first forms, its settling time, the final shape and jitter."""
     t = record.t
-    n = len(record.robot_ids)
+    distances, bearings = link_errors(record, cols)
+    dist = np.stack(distances, axis=1)
+    formed = np.all(np.abs(dist) < FORM_DISTANCE_TOL_M, axis=1)
+    if bearings:
+        formed &= np.all(np.abs(np.stack(bearings, axis=1)) < FORM_BEARING_TOL_RAD, axis=1)
+    start = np.flatnonzero(formed)
+    window = dist[start[0] :] if len(start) else dist
+    window = window[np.isfinite(window)]
+    metrics["formation_time_to_form_s"] = float(t[start[0]]) if len(start) else None
+    metrics["formation_rms_error_m"] = float(np.sqrt(np.mean(window**2))) if window.size else None
+    metrics["formation_max_error_m"] = float(np.max(np.abs(window))) if window.size else None
+    details["formation_time_to_settle_s"] = _holds_from(t, formed)
+    metrics["formation_shape_error_m"], details["heading_spread_deg"] = _final_shape(record, cols)
+    followers = record.slot > 0
+    if followers.any() and len(t) > 2:
+        dw = np.diff(record.command[:, :, 1], axis=0)[followers[1:]]
+        details["follower_command_jitter_rps"] = float(np.std(dw))
+
+
+def _leader_own_cycle_clearance(record: RunRecord, cols: IntArray) -> float:
+    """Least clearance of the leader's centre from its own limit cycles over the plant sub-steps."""
+    fine = np.asarray(record.fine_pose, dtype=np.float64)
+    steps = np.arange(len(record.fine_t))
+    fine_leader = cols[steps * len(record.t) // len(steps), 0]  # the tick each sub-step belongs to
+    lead_pose = fine[steps, np.maximum(fine_leader, 0)]
+    own = np.full(len(record.fine_t), np.inf)
+    for cx, cy, radius in record.cycles:
+        own = np.minimum(own, np.hypot(lead_pose[:, 0] - cx, lead_pose[:, 1] - cy) - radius)
+    return float(own.min())
+
+
+def _obstacle_metrics(
+    record: RunRecord, cols: IntArray, metrics: dict[str, Any], details: dict[str, Any]
+) -> int:
+    """Obstacle clearances on the plant sub-steps, per robot in `details`; returns the body contacts."""
+    if not record.obstacles:
+        return 0
+    distances = obstacle_distances(record)
+    safety = _nearest_clearance(distances, record.obstacles, _safety_margin)
+    body = _nearest_clearance(distances, record.obstacles, _body_margin)
+    cycle = _nearest_clearance(distances, record.obstacles, _cycle_margin)
+    metrics["min_safety_clearance_m"] = float(safety.min())
+    metrics["min_body_clearance_m"] = float(body.min())
+    for col, rid in enumerate(record.robot_ids):
+        details["robots"][str(rid)].update(
+            min_safety_clearance_m=float(safety[:, col].min()),
+            min_body_clearance_m=float(body[:, col].min()),
+            min_cycle_clearance_m=float(cycle[:, col].min()),
+        )
+    if record.cycles:
+        details["leader_min_own_cycle_clearance_m"] = _leader_own_cycle_clearance(record, cols)
+    return sum(
+        _onsets(dist - _body_margin(ob) < 0.0) for dist, ob in zip(distances, record.obstacles, strict=True)
+    )
+
+
+def _separation_metrics(record: RunRecord, metrics: dict[str, Any]) -> int:
+    """The least centre distance between robots on the plant sub-steps; returns the body contacts."""
+    if len(record.robot_ids) < 2:
+        return 0
+    gaps = pair_distances(record)
+    metrics["min_inter_robot_distance_m"] = float(gaps.min())
+    return _onsets(gaps < 2.0 * record.body_radius_m)
+
+
+def compute_metrics(record: RunRecord) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The metrics.json values of `record` (keys METRIC_KEYS, None where one does not apply) and details."""
+    t = record.t
     cols = slot_columns(record)
-    k_idx = np.arange(len(t))
-    leader_col = cols[:, 0]
-    leader = record.pose[k_idx, np.maximum(leader_col, 0)]
     metrics: dict[str, Any] = dict.fromkeys(METRIC_KEYS)
-    details: dict[str, Any] = {"robots": {}}
+    details: dict[str, Any] = {"robots": {str(rid): {} for rid in record.robot_ids}}
     metrics["scenario"] = record.scenario
-    metrics["robots"] = n
+    metrics["robots"] = len(record.robot_ids)
     metrics["duration_s"] = float(t[-1] - t[0]) if len(t) else 0.0
-
-    if record.goal is not None:
-        gap = np.hypot(leader[:, 0] - record.goal[0], leader[:, 1] - record.goal[1])
-        metrics["goal_error_m"] = float(gap[-1])
-        metrics["reached_goal"] = bool(gap[-1] < GOAL_TOLERANCE_M)
-        metrics["time_to_goal_s"] = _holds_from(t, gap < GOAL_TOLERANCE_M)
-
-    ref = record.reference
-    has_ref = np.isfinite(ref[:, 0])
-    if has_ref.any():
-        dx, dy = ref[:, 0] - leader[:, 0], ref[:, 1] - leader[:, 1]
-        c, s = np.cos(leader[:, 2]), np.sin(leader[:, 2])
-        e1, e2 = c * dx + s * dy, -s * dx + c * dy
-        e3 = wrap_array(ref[:, 2] - leader[:, 2])
-        position = np.hypot(e1, e2)
-        last = np.flatnonzero(has_ref)[-1]
-        metrics["tracking_final_error_m"] = float(position[last])
-        ok = has_ref & (position < TRACK_POSITION_TOL_M) & (np.abs(e3) < TRACK_HEADING_TOL_RAD)
-        metrics["tracking_time_to_converge_s"] = _holds_from(t, ok)
-        details["tracking_final_heading_error_deg"] = math.degrees(abs(float(e3[last])))
-
+    _goal_metrics(record, cols, metrics)
+    _tracking_metrics(record, cols, metrics, details)
     if record.links:
-        distances, bearings = link_errors(record)
-        dist = np.stack(distances, axis=1)
-        formed = np.all(np.abs(dist) < FORM_DISTANCE_TOL_M, axis=1)
-        if bearings:
-            formed &= np.all(np.abs(np.stack(bearings, axis=1)) < FORM_BEARING_TOL_RAD, axis=1)
-        start = np.flatnonzero(formed)
-        t_form = float(t[start[0]]) if len(start) else None
-        window = dist[start[0] :] if len(start) else dist
-        window = window[np.isfinite(window)]
-        metrics["formation_time_to_form_s"] = t_form
-        metrics["formation_rms_error_m"] = float(np.sqrt(np.mean(window**2))) if window.size else None
-        metrics["formation_max_error_m"] = float(np.max(np.abs(window))) if window.size else None
-        details["formation_time_to_settle_s"] = _holds_from(t, formed)
-        # Shape error at the end: world-frame centres against the slots around the leader.
-        final = record.pose[-1]
-        lead = final[leader_col[-1]]
-        worst = 0.0
-        spread = []
-        mirrored = {link.slot: link.parents for link in record.links if link.kind == "ll"}
-        for slot, (a, b) in record.offsets.items():
-            col = cols[-1, slot]
-            if col < 0:
-                continue
-            # An l-l link fixes two distances of P only: its slot is equally met with P mirrored across
-            # the line through the parents' centres (section 4.4), so the nearer of the two counts.
-            candidates = [(a, b)]
-            if slot in mirrored:
-                d = record.off_axis_m
-                pa, pb = _reflect((a + d, b), *(record.offsets[p] for p in mirrored[slot]))
-                candidates.append((pa - d, pb))
-            gaps = []
-            for ca, cb in candidates:
-                cx = lead[0] + math.cos(lead[2]) * ca - math.sin(lead[2]) * cb
-                cy = lead[1] + math.sin(lead[2]) * ca + math.cos(lead[2]) * cb
-                gaps.append(math.hypot(final[col, 0] - cx, final[col, 1] - cy))
-            worst = max(worst, min(gaps))
-            spread.append(final[col, 2])
-        metrics["formation_shape_error_m"] = worst
-        headings = np.array(spread)
-        mean = math.atan2(np.sin(headings).mean(), np.cos(headings).mean())
-        details["heading_spread_deg"] = math.degrees(float(np.max(np.abs(wrap_array(headings - mean)))))
-        followers = record.slot > 0
-        if followers.any() and len(t) > 2:
-            dw = np.diff(record.command[:, :, 1], axis=0)[followers[1:]]
-            details["follower_command_jitter_rps"] = float(np.std(dw))
-
-    fine = record.fine_pose
-    per_robot: dict[int, dict[str, float]] = {rid: {} for rid in record.robot_ids}
-    if record.obstacles:
-        safety = np.full((len(record.fine_t), n), np.inf)
-        body = np.full_like(safety, np.inf)
-        cycle = np.full_like(safety, np.inf)
-        contacts = 0
-        for ob in record.obstacles:
-            dist = np.hypot(fine[:, :, 0] - ob.x, fine[:, :, 1] - ob.y)
-            safety = np.minimum(safety, dist - (ob.safety_radius_m + ob.robot_radius_m))
-            ob_body = dist - (ob.radius_m + ob.robot_radius_m)
-            body = np.minimum(body, ob_body)
-            cycle = np.minimum(cycle, dist - ob.cycle_radius_m)
-            contacts += _onsets(ob_body < 0.0)
-        metrics["min_safety_clearance_m"] = float(safety.min())
-        metrics["min_body_clearance_m"] = float(body.min())
-        for col, rid in enumerate(record.robot_ids):
-            per_robot[rid].update(
-                min_safety_clearance_m=float(safety[:, col].min()),
-                min_body_clearance_m=float(body[:, col].min()),
-                min_cycle_clearance_m=float(cycle[:, col].min()),
-            )
-        if record.cycles:
-            own = np.full(len(record.fine_t), np.inf)
-            steps = np.arange(len(record.fine_t))
-            fine_leader = leader_col[steps * len(t) // len(steps)]  # the tick each sub-step belongs to
-            lead_pose = fine[steps, np.maximum(fine_leader, 0)]
-            for cx, cy, radius in record.cycles:
-                own = np.minimum(own, np.hypot(lead_pose[:, 0] - cx, lead_pose[:, 1] - cy) - radius)
-            details["leader_min_own_cycle_clearance_m"] = float(own.min())
-    else:
-        contacts = 0
-
-    if n > 1:
-        a, b = np.triu_indices(n, 1)
-        gaps = np.hypot(fine[:, a, 0] - fine[:, b, 0], fine[:, a, 1] - fine[:, b, 1])
-        metrics["min_inter_robot_distance_m"] = float(gaps.min())
-        contacts += _onsets(gaps < 2.0 * record.body_radius_m)
+        _formation_metrics(record, cols, metrics, details)
+    contacts = _obstacle_metrics(record, cols, metrics, details)
+    contacts += _separation_metrics(record, metrics)
     metrics["collisions"] = contacts
     metrics["wheel_saturation_fraction"] = float(record.saturated.mean()) if record.saturated.size else 0.0
-    details["robots"] = {str(rid): v for rid, v in per_robot.items()}
     return metrics, details

@@ -80,3 +80,6 @@ class RunRecord:
     # robot did not step; and a watchdog warning (stale own pose, leader or estop) at that tick (K, N).
     latency: np.ndarray | None = None
     warning: np.ndarray | None = None
+    # Lockstep runs: whether each robot published a state at each tick (K, N) (not while its program was
+    # frozen or dead, nor between camera frames it was not in); None: at every tick.
+    published: np.ndarray | None = None

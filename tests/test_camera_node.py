@@ -263,7 +263,8 @@ def stop_camera(proc: subprocess.Popen[str]) -> str:
             proc.wait(timeout=5.0)
             raise AssertionError("swarm camera did not stop on SIGTERM") from None
         assert time.monotonic() - started < 3.0  # generous: the suite runs two workers on two cores
-    return proc.stderr.read() if proc.stderr else ""
+    _, err = proc.communicate()  # (the rest of its output, and the pipes closed)
+    return err or ""
 
 
 def test_camera_publishes_poses_frames_and_health_with_frame_numbers(port_block, scene_files):
@@ -335,11 +336,11 @@ def test_camera_exits_with_code_2_on_a_video_that_cannot_be_opened(port_block, t
         port_block, "--source", f"video:{tmp_path / 'gone.mkv'}", "--calib", str(tmp_path / "cam.json")
     )
     try:
-        proc.wait(timeout=30)
+        _, err = proc.communicate(timeout=30)
     finally:
         if proc.poll() is None:
             proc.kill()
-            proc.wait(timeout=5)
+            proc.communicate(timeout=5)
     assert proc.returncode == 2
-    lines = proc.stderr.read().strip().splitlines()
+    lines = err.strip().splitlines()
     assert len(lines) == 1 and "gone.mkv" in lines[0]

@@ -246,7 +246,7 @@ def test_the_dashboard_watches_a_replay_as_it_would_a_live_swarm(tmp_path: Path,
     finally:
         if replay is not None:
             replay.send_signal(signal.SIGTERM)
-            replay.wait(5.0)
+            replay.communicate(timeout=5.0)  # (reaps it and closes its stderr pipe)
         dashboard.send_signal(signal.SIGTERM)
         assert dashboard.wait(5.0) == 0
         log.close()

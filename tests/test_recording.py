@@ -242,7 +242,7 @@ def test_a_killed_recorder_leaves_a_file_readable_to_within_a_second(tmp_path: P
         killed_ns = time.time_ns()
     finally:
         proc.kill()  # SIGKILL, to our own child by its pid
-        proc.wait()
+        proc.communicate()  # (reaps it and closes the pipes)
     assert proc.returncode == -9
     data = path.read_bytes()
     assert not data.endswith(MCAP_MAGIC)  # no summary: the writer really died mid-recording

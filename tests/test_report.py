@@ -1,4 +1,4 @@
-"""Tests of tools/report.py on small synthetic run records built with numpy only."""
+"""Tests of tools/report.py, and of the shared.metrics series it draws, on small synthetic run records."""
 
 from __future__ import annotations
 
@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 from matplotlib.image import imread
 
+from shared.metrics import link_outputs, nearest_neighbour_distance, obstacle_clearance, tracking_errors
 from shared.record import MODE_INDEX, LinkInfo, ObstacleInfo, RunRecord
-from tools.report import link_outputs, obstacle_clearance, tracking_errors, write_report
+from tools.report import write_report
 
 SUBSTEPS = 4
 BODY_R = 0.08
@@ -171,14 +172,23 @@ def test_write_report_empty_metrics_and_str_path(tmp_path: pathlib.Path) -> None
     _check_png(out)
 
 
+def _leader_frame(reference: np.ndarray, leader: np.ndarray) -> tuple[float, float]:
+    """(e1, e2): reference minus leader position, rotated into the leader's frame, by hand."""
+    dx, dy = reference[0] - leader[0], reference[1] - leader[1]
+    c, s = math.cos(leader[2]), math.sin(leader[2])
+    return c * dx + s * dy, -s * dx + c * dy
+
+
 def test_derived_series() -> None:
     record = make_line_formation(k_count=50)
-    # Tracking error = reference - leader pose, NaN where the reference is absent.
+    # Tracking error = reference - leader pose in the leader's frame, NaN where the reference is absent.
     err = tracking_errors(record)
     assert np.isnan(err[-1]).all()
-    np.testing.assert_allclose(err[:-10, 0], record.reference[:-10, 0] - record.pose[:-10, 0, 0])
-    # lpsi link output recomputed by hand at one tick.
     k = 20
+    e1, e2 = _leader_frame(record.reference[k], record.pose[k, 0])
+    assert err[k, 0] == pytest.approx(e1) and err[k, 1] == pytest.approx(e2)
+    assert err[k, 2] == pytest.approx(record.reference[k, 2] - record.pose[k, 0, 2])
+    # lpsi link output recomputed by hand at one tick.
     dist, psi = link_outputs(record, record.links[0])
     leader, follower = record.pose[k, 0], record.pose[k, 1]
     p = follower[0:2] + OFF_AXIS * np.array([math.cos(follower[2]), math.sin(follower[2])])
@@ -187,15 +197,23 @@ def test_derived_series() -> None:
         2 * math.pi
     ) - math.pi
     assert psi[k] == pytest.approx(expected_psi)
-    # Clearance: one obstacle, so it is |C - Q| - (delta + r_r).
+    # Clearance: one obstacle, so it is |C - Q| - (delta + r_r), on the plant sub-steps.
     clearance = obstacle_clearance(record)
-    assert clearance is not None and clearance.shape == (50, 3)
+    assert clearance is not None and clearance.shape == (50 * SUBSTEPS, 3)
     o = record.obstacles[0]
-    c = record.pose[k, 2, 0:2]
-    assert clearance[k, 2] == pytest.approx(
+    f = k * SUBSTEPS + 1
+    c = record.fine_pose[f, 2, 0:2]
+    assert clearance[f, 2] == pytest.approx(
         math.hypot(c[0] - o.x, c[1] - o.y) - (o.safety_radius_m + o.robot_radius_m)
     )
     assert obstacle_clearance(make_single_robot()) is None
+    # Separation: the nearer of the two other robots, on the plant sub-steps.
+    near = nearest_neighbour_distance(record)
+    assert near is not None and near.shape == (50 * SUBSTEPS, 3)
+    centres = record.fine_pose[f, :, 0:2]
+    gaps = [math.hypot(*(centres[1] - centres[j])) for j in (0, 2)]
+    assert near[f, 1] == pytest.approx(min(gaps))
+    assert nearest_neighbour_distance(make_single_robot()) is None
 
 
 def test_slot_reassignment_follows_slots(tmp_path: pathlib.Path) -> None:
@@ -203,7 +221,7 @@ def test_slot_reassignment_follows_slots(tmp_path: pathlib.Path) -> None:
     record = make_line_formation(k_count=40)
     record.slot[20:, 0], record.slot[20:, 1] = 1, 0
     err = tracking_errors(record)
-    np.testing.assert_allclose(err[25, 0], record.reference[25, 0] - record.pose[25, 1, 0])
+    np.testing.assert_allclose(err[25, 0:2], _leader_frame(record.reference[25], record.pose[25, 1]))
     write_report(record, METRICS, tmp_path / "swap.png")
     _check_png(tmp_path / "swap.png")
 

@@ -476,7 +476,7 @@ def test_sigterm_taken_by_a_zenoh_thread_still_stops_the_router(tmp_path: Path, 
     finally:
         if proc.poll() is None:
             proc.kill()
-            proc.wait()
+        proc.communicate()  # (reaps it and closes its stdout pipe)
         log.close()
     print(f"router exited {took * 1000:.0f} ms after a SIGTERM to thread {others[0]}")
     assert code == 0

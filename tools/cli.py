@@ -185,11 +185,8 @@ def _add_live_args(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="swarm", description=__doc__.split("\n\n")[0])
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    sub = parser.add_subparsers(dest="command", required=True)
-
+def _add_run_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """sim, demo, launch: whole runs, lockstep or live."""
     sim = sub.add_parser("sim", help="run a scenario in the lockstep simulator")
     sim.add_argument("scenario", help="a scenario file, or the name of a bundled one (see `swarm scenarios`)")
     sim.add_argument("--out", help="run folder (default runs/NAME)")
@@ -211,8 +208,14 @@ def build_parser() -> argparse.ArgumentParser:
     launch.add_argument("--no-report", action="store_true", help="record only")
     launch.set_defaults(func=_cmd_launch)
 
+
+def _add_program_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """peer, world, router, camera, calibrate, detect, dashboard: the programs of a swarm."""
+    from camera_node.cli import register as register_camera
     from peers.main import add_peer_args
     from runtime.net import add_net_args
+    from tools.dashboard import add_args as add_dashboard_args
+    from tools.dashboard import run as run_dashboard
 
     peer = sub.add_parser("peer", help="one robot's program")
     add_peer_args(peer)
@@ -236,6 +239,17 @@ def build_parser() -> argparse.ArgumentParser:
     add_net_args(router, mode="router")
     router.set_defaults(func=_cmd_router, fast_exit=True)
 
+    register_camera(sub)
+
+    dashboard = sub.add_parser("dashboard", help="the operator's web page over Zenoh (127.0.0.1:8080)")
+    add_dashboard_args(dashboard)
+    dashboard.set_defaults(func=run_dashboard, fast_exit=True)
+
+
+def _add_tool_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """bench, record, replay, report, scenarios."""
+    from tools.record_replay import add_record_args, add_replay_args, add_report_args
+
     bench = sub.add_parser("bench", help="benchmarks")
     bench_sub = bench.add_subparsers(dest="bench", required=True)
     bench_sim = bench_sub.add_parser("sim", help="lockstep simulator speed for several swarm sizes")
@@ -250,19 +264,6 @@ def build_parser() -> argparse.ArgumentParser:
         live = bench_sub.add_parser(name, help=text, add_help=False)
         live.set_defaults(func=_cmd_bench_live)
 
-    from camera_node.cli import register as register_camera
-
-    register_camera(sub)
-
-    from tools.dashboard import add_args as add_dashboard_args
-    from tools.dashboard import run as run_dashboard
-
-    dashboard = sub.add_parser("dashboard", help="the operator's web page over Zenoh (127.0.0.1:8080)")
-    add_dashboard_args(dashboard)
-    dashboard.set_defaults(func=run_dashboard, fast_exit=True)
-
-    from tools.record_replay import add_record_args, add_replay_args, add_report_args
-
     record = sub.add_parser("record", help="record every swarm sample on Zenoh to an MCAP file")
     add_record_args(record)
     record.set_defaults(func=_cmd_record, fast_exit=True)
@@ -275,6 +276,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     scenarios = sub.add_parser("scenarios", help="list the bundled scenarios")
     scenarios.set_defaults(func=_cmd_scenarios)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="swarm", description=__doc__.split("\n\n")[0])
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True)
+    _add_run_commands(sub)
+    _add_program_commands(sub)
+    _add_tool_commands(sub)
     return parser
 
 

@@ -33,7 +33,8 @@ from mcap.writer import Writer
 
 from shared.agent import Mission
 from shared.control.limit_cycle import build_cycles
-from shared.geometry import RobotParams
+from shared.control.tracking import sample_path
+from shared.geometry import RobotParams, wrap
 from shared.metrics import wrap_array
 from shared.protocol import (
     MESSAGES,
@@ -48,6 +49,7 @@ from shared.protocol import (
     unpack,
 )
 from shared.record import MODE_INDEX, MODES, LinkInfo, ObstacleInfo, RunRecord
+from shared.timing import Timing
 
 if TYPE_CHECKING:  # shared.config pulls in the estimators (filterpy, scipy): seconds a recorder need not wait
     import zenoh
@@ -65,11 +67,10 @@ FLUSH_PERIOD_S = 0.5
 """How often the open chunk goes to the file: at most this much (plus one write) is lost to a kill."""
 SIM_EPOCH_S = 1.7e9
 """Lockstep time 0 in a recording: wire times are seconds since the Unix epoch and must be positive."""
-STALE_S = 0.5
+STALE_S = Timing().leader_timeout_s
 """A robot whose newest state is older than this holds no slot (the peers' own leader-stale limit)."""
 EDGE_S = 1e-4
 """Slack when comparing frame times that went through different sums (far below a 30 Hz frame)."""
-NOMINAL_PATH_SAMPLES = 400
 _JSON = json.JSONEncoder(separators=(",", ":"), allow_nan=False)
 
 
@@ -321,7 +322,8 @@ def write_sim_recording(record: RunRecord, scenario: Scenario, path: str | Path,
         put_truth(ticks[0], record.pose[0].tolist())
         for k, (t, start, end) in enumerate(zip(ticks, [0, *bounds], [*bounds, len(fine_t)], strict=True)):
             for col, rid in enumerate(ids):
-                put(keys.state(rid), states.at(k, col, t), t)
+                if states.published(k, col):
+                    put(keys.state(rid), states.at(k, col, t), t)
             for i in range(start, end):
                 put_truth(fine_t[i], fine_pose[i])
     return path
@@ -329,7 +331,7 @@ def write_sim_recording(record: RunRecord, scenario: Scenario, path: str | Path,
 
 def _wrap(theta: float) -> float:
     """The heading in [-pi, pi], untouched (to the bit) when it already is."""
-    return theta if -math.pi <= theta <= math.pi else (theta + math.pi) % (2.0 * math.pi) - math.pi
+    return theta if -math.pi <= theta <= math.pi else wrap(theta)
 
 
 class _SimStates:
@@ -350,6 +352,10 @@ class _SimStates:
         self.seq = seq
         self.latency_s = latency_s
         self.rate = 1.0 / record.control_period_s
+        self._published = None if record.published is None else record.published.tolist()
+
+    def published(self, k: int, col: int) -> bool:
+        return self._published is None or bool(self._published[k][col])
 
     def at(self, k: int, col: int, t: float) -> StateMsg:
         slot = self.slot[k][col]
@@ -668,8 +674,7 @@ def _nominal_path(mission: Mission, start: float, end: float) -> np.ndarray | No
     """The path the leader was asked to follow over the run (epoch times, relative to the start)."""
     if mission.path is None:
         return None
-    times = np.linspace(start - mission.start_time_s, end - mission.start_time_s, NOMINAL_PATH_SAMPLES)
-    return np.array([[r.x, r.y] for r in (mission.path.at(t) for t in times)])
+    return sample_path(mission.path, start - mission.start_time_s, end - mission.start_time_s)
 
 
 def record_from_recording(path: str | Path) -> RunRecord:

@@ -29,14 +29,21 @@ from matplotlib.figure import Figure
 from matplotlib.gridspec import GridSpec, SubplotSpec
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Patch
-from numpy.typing import NDArray
 
+from shared.metrics import (
+    FloatArray,
+    IntArray,
+    goal_distance,
+    link_outputs,
+    nearest_neighbour_distance,
+    obstacle_clearance,
+    slot_columns,
+    tracking_errors,
+    wrap_array,
+)
 from shared.record import MODES, LinkInfo, RunRecord
 
 logger = logging.getLogger(__name__)
-
-FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.int64]
 
 FIGSIZE_IN: tuple[float, float] = (16.0, 10.0)
 DPI: int = 150
@@ -77,13 +84,8 @@ LEGEND_SIZE = 7
 
 
 # --------------------------------------------------------------------------------------------------------
-# Derived series (vectorised over ticks)
+# Drawing helpers (the derived series themselves come from shared.metrics)
 # --------------------------------------------------------------------------------------------------------
-
-
-def wrap_array(angle: FloatArray) -> FloatArray:
-    """Wrap angles to [-pi, pi) element-wise (NaN stays NaN)."""
-    return np.mod(angle + np.pi, 2.0 * np.pi) - np.pi
 
 
 def robot_colour(column: int) -> str:
@@ -97,94 +99,12 @@ def _lighten(colour: str, amount: float = 0.45) -> tuple[float, float, float]:
     return (r + (1.0 - r) * amount, g + (1.0 - g) * amount, b + (1.0 - b) * amount)
 
 
-def slot_columns(slot: NDArray[np.integer[Any]], s: int) -> IntArray:
-    """Column of the robot holding slot `s` at each tick, -1 where nobody holds it. Shape (K,)."""
-    mask = np.asarray(slot) == s
-    has = mask.any(axis=1)
-    return np.where(has, mask.argmax(axis=1), -1).astype(np.int64)
-
-
-def gather_rows(values: FloatArray, columns: IntArray) -> FloatArray:
-    """values[k, columns[k], :] for each tick k, NaN where columns[k] == -1. Shape (K, D)."""
-    k_count = values.shape[0]
-    out = np.full((k_count, values.shape[2]), np.nan)
-    valid = columns >= 0
-    ticks = np.nonzero(valid)[0]
-    out[ticks] = values[ticks, columns[valid]]
-    return out
-
-
 def majority_column(columns: IntArray) -> int:
     """The column that held a slot for the most ticks (-1 if nobody ever held it)."""
     held = columns[columns >= 0]
     if held.size == 0:
         return -1
     return int(np.bincount(held).argmax())
-
-
-def off_axis_points(pose: FloatArray, d: float) -> FloatArray:
-    """P = C + d (cos theta, sin theta) for poses (..., 3). Shape (..., 2)."""
-    return pose[..., 0:2] + d * np.stack((np.cos(pose[..., 2]), np.sin(pose[..., 2])), axis=-1)
-
-
-def link_outputs(record: RunRecord, link: LinkInfo) -> tuple[FloatArray, FloatArray]:
-    """Measured outputs of one link over time: (l, psi) for "lpsi", (l_ik, l_jk) for "ll". Each (K,)."""
-    pose = np.asarray(record.pose, dtype=float)
-    child = gather_rows(pose, slot_columns(record.slot, link.slot))
-    p_child = off_axis_points(child, record.off_axis_m)
-    parents = [gather_rows(pose, slot_columns(record.slot, p)) for p in link.parents]
-    if link.kind == "lpsi":
-        parent = parents[0]
-        rel = p_child - parent[:, 0:2]
-        dist = np.hypot(rel[:, 0], rel[:, 1])
-        psi = wrap_array(np.arctan2(rel[:, 1], rel[:, 0]) - parent[:, 2])
-        return dist, psi
-    if link.kind == "ll":
-        rel_i = p_child - parents[0][:, 0:2]
-        rel_j = p_child - parents[1][:, 0:2]
-        return np.hypot(rel_i[:, 0], rel_i[:, 1]), np.hypot(rel_j[:, 0], rel_j[:, 1])
-    raise ValueError(f"unknown link kind {link.kind!r}")
-
-
-def leader_pose(record: RunRecord) -> FloatArray:
-    """Pose of whichever robot holds slot 0 at each tick, NaN where none. Shape (K, 3)."""
-    return gather_rows(np.asarray(record.pose, dtype=float), slot_columns(record.slot, 0))
-
-
-def tracking_errors(record: RunRecord) -> FloatArray:
-    """Leader errors (x_r - x, y_r - y, wrap(theta_r - theta)). Shape (K, 3), NaN without a reference."""
-    ref = np.asarray(record.reference, dtype=float)[:, 0:3]
-    lead = leader_pose(record)
-    err = ref - lead
-    err[:, 2] = wrap_array(err[:, 2])
-    return err
-
-
-def obstacle_clearance(record: RunRecord) -> FloatArray | None:
-    """Min over obstacles of |C - Q| - (safety_radius + robot_radius). Shape (K, N); None if no obstacles."""
-    if not record.obstacles:
-        return None
-    centres = np.asarray(record.pose, dtype=float)[:, :, 0:2]  # (K, N, 2)
-    q = np.array([(o.x, o.y) for o in record.obstacles], dtype=float)  # (M, 2)
-    margin = np.array([o.safety_radius_m + o.robot_radius_m for o in record.obstacles], dtype=float)
-    diff = centres[:, :, None, :] - q[None, None, :, :]
-    dist = np.hypot(diff[..., 0], diff[..., 1]) - margin  # (K, N, M)
-    return np.min(dist, axis=2)
-
-
-def nearest_neighbour_distance(record: RunRecord) -> FloatArray | None:
-    """Distance from each robot's centre to the nearest other robot's centre. Shape (K, N); None if N < 2."""
-    centres = np.asarray(record.pose, dtype=float)[:, :, 0:2]
-    if centres.shape[1] < 2:
-        return None
-    diff = centres[:, :, None, :] - centres[:, None, :, :]
-    dist = np.hypot(diff[..., 0], diff[..., 1])
-    n = centres.shape[1]
-    dist[:, np.arange(n), np.arange(n)] = np.inf
-    dist[np.isnan(dist)] = np.inf  # an absent robot (NaN pose) is nobody's neighbour
-    out = np.min(dist, axis=2)
-    out[~np.isfinite(out)] = np.nan
-    return out
 
 
 def time_edges(t: FloatArray, period: float) -> FloatArray:
@@ -294,16 +214,9 @@ def _trajectory_series(record: RunRecord) -> FloatArray:
     return pose
 
 
-def _draw_trajectories(ax: Axes, record: RunRecord, leader_col: int, wide: bool = False) -> None:
-    """Panel 1: floor-plane paths, obstacles, cycles, goal, references and formation snapshots.
-
-    `wide` puts the legend to the right of the panel (wide layout) instead of below it.
-    """
-    pose = np.asarray(record.pose, dtype=float)
-    k_count, n_robots, _ = pose.shape
+def _draw_obstacles(ax: Axes, record: RunRecord) -> list[Any]:
+    """Each obstacle's body, safety circle and limit cycle, and the leader's own cycles; legend handles."""
     handles: list[Any] = []
-
-    # Obstacles: body, safety circle, limit cycle.
     for o in record.obstacles:
         ax.add_patch(
             Circle((o.x, o.y), o.radius_m, facecolor=OBSTACLE_BODY, edgecolor="0.2", lw=0.8, zorder=2)
@@ -339,8 +252,12 @@ def _draw_trajectories(ax: Axes, record: RunRecord, leader_col: int, wide: bool 
         handles.append(
             Line2D([], [], color=LEADER_CYCLE_COLOUR, ls="-.", lw=0.7, alpha=0.7, label="leader's cycle")
         )
+    return handles
 
-    # Nominal path and the leader's reference.
+
+def _draw_path_and_reference(ax: Axes, record: RunRecord) -> list[Any]:
+    """The nominal path and the leader's reference; legend handles."""
+    handles: list[Any] = []
     if record.path is not None and np.size(record.path) >= 2:
         path = np.asarray(record.path, dtype=float).reshape(-1, 2)
         ax.plot(path[:, 0], path[:, 1], color=PATH_COLOUR, ls="--", lw=1.2, zorder=1)
@@ -349,55 +266,62 @@ def _draw_trajectories(ax: Axes, record: RunRecord, leader_col: int, wide: bool 
     if ref.size and np.isfinite(ref[:, 0:2]).all(axis=1).any():
         ax.plot(ref[:, 0], ref[:, 1], color=REFERENCE_COLOUR, lw=0.8, zorder=3)
         handles.append(Line2D([], [], color=REFERENCE_COLOUR, lw=0.8, label="leader reference"))
+    return handles
 
-    # Robot paths with start and end markers.
+
+def _draw_robot_paths(ax: Axes, record: RunRecord, leader_col: int) -> list[Any]:
+    """Each robot's path (the leader's thicker) with start and end markers; one legend handle per robot."""
+    pose = np.asarray(record.pose, dtype=float)
     series = _trajectory_series(record)
-    robot_handles: list[Any] = []
+    handles: list[Any] = []
     for n, rid in enumerate(record.robot_ids):
         colour = robot_colour(n)
         is_leader = n == leader_col
         xy = series[:, n, 0:2]
         ax.plot(xy[:, 0], xy[:, 1], color=colour, lw=2.0 if is_leader else 1.4, zorder=4)
         label = f"R{rid} (leader)" if is_leader else f"R{rid}"
-        robot_handles.append(Line2D([], [], color=colour, lw=2.0 if is_leader else 1.4, label=label))
+        handles.append(Line2D([], [], color=colour, lw=2.0 if is_leader else 1.4, label=label))
         finite = np.nonzero(np.isfinite(pose[:, n, 0:2]).all(axis=1))[0]
         if finite.size:
             x0, y0 = pose[finite[0], n, 0:2]
             x1, y1 = pose[finite[-1], n, 0:2]
             ax.plot(x0, y0, marker="o", ms=7, mfc="white", mec=colour, mew=1.6, ls="none", zorder=6)
             ax.plot(x1, y1, marker="s", ms=6, mfc=colour, mec="black", mew=0.6, ls="none", zorder=6)
-    handles = robot_handles + handles
-    handles += [
+    return handles
+
+
+def _start_end_goal_handles(ax: Axes, record: RunRecord) -> list[Any]:
+    """Legend handles of the start and end markers; draws the goal star and adds its handle."""
+    handles: list[Any] = [
         Line2D([], [], marker="o", ms=7, mfc="white", mec="0.3", mew=1.4, ls="none", label="start"),
         Line2D([], [], marker="s", ms=6, mfc="0.5", mec="black", mew=0.6, ls="none", label="end"),
     ]
-
     if record.goal is not None:
         ax.plot(*record.goal, marker="*", ms=18, mfc="gold", mec="black", mew=0.8, ls="none", zorder=7)
         handles.append(
             Line2D([], [], marker="*", ms=13, mfc="gold", mec="black", mew=0.8, ls="none", label="goal")
         )
+    return handles
 
-    # Formation snapshots: robot bodies, headings, links and desired slot positions.
-    if n_robots and k_count:
-        _draw_snapshots(ax, record)
-        handles += [
-            Line2D(
-                [], [], marker="o", ms=8, mfc=(0.5, 0.5, 0.5, 0.25), mec="0.3", ls="none", label="snapshot"
-            ),
-        ]
-        if record.links:
-            handles.append(Line2D([], [], color="0.25", lw=0.8, label="formation link"))
-        if len(record.offsets) > 1:
-            handles.append(Line2D([], [], marker="x", ms=6, color="0.3", ls="none", label="desired slot"))
 
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.margins(0.06)
-    _ensure_min_span(ax, max(12.0 * record.body_radius_m, 0.5))
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.set_title("Trajectories in the floor plane", fontsize=PANEL_TITLE_SIZE + 1, loc="left")
-    ax.grid(True, alpha=0.3, linewidth=0.6)
+def _draw_snapshot_layer(ax: Axes, record: RunRecord) -> list[Any]:
+    """Formation snapshots (bodies, headings, links, desired slots) if there are any; legend handles."""
+    k_count, n_robots = np.shape(record.pose)[0:2]
+    if not (n_robots and k_count):
+        return []
+    _draw_snapshots(ax, record)
+    handles: list[Any] = [
+        Line2D([], [], marker="o", ms=8, mfc=(0.5, 0.5, 0.5, 0.25), mec="0.3", ls="none", label="snapshot"),
+    ]
+    if record.links:
+        handles.append(Line2D([], [], color="0.25", lw=0.8, label="formation link"))
+    if len(record.offsets) > 1:
+        handles.append(Line2D([], [], marker="x", ms=6, color="0.3", ls="none", label="desired slot"))
+    return handles
+
+
+def _trajectory_legend(ax: Axes, handles: list[Any], wide: bool) -> None:
+    """The trajectory legend: right of the panel in the wide layout, below it otherwise."""
     if wide:
         ax.legend(
             handles=handles,
@@ -422,6 +346,24 @@ def _draw_trajectories(ax: Axes, record: RunRecord, leader_col: int, wide: bool 
         )
 
 
+def _draw_trajectories(ax: Axes, record: RunRecord, leader_col: int, wide: bool = False) -> None:
+    """Panel 1: floor-plane paths, obstacles, cycles, goal, references and formation snapshots.
+
+    `wide` puts the legend to the right of the panel (wide layout) instead of below it.
+    """
+    scenery = _draw_obstacles(ax, record) + _draw_path_and_reference(ax, record)
+    robots = _draw_robot_paths(ax, record, leader_col)
+    handles = robots + scenery + _start_end_goal_handles(ax, record) + _draw_snapshot_layer(ax, record)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.margins(0.06)
+    _ensure_min_span(ax, max(12.0 * record.body_radius_m, 0.5))
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title("Trajectories in the floor plane", fontsize=PANEL_TITLE_SIZE + 1, loc="left")
+    ax.grid(True, alpha=0.3, linewidth=0.6)
+    _trajectory_legend(ax, handles, wide)
+
+
 def _ensure_min_span(ax: Axes, span: float) -> None:
     """Grow the data limits about their centre to at least `span` metres each way (a static robot)."""
     lim = ax.dataLim
@@ -433,69 +375,93 @@ def _ensure_min_span(ax: Axes, span: float) -> None:
     ax.autoscale_view()
 
 
+Segment = tuple[tuple[float, float], tuple[float, float]]
+
+
+def _draw_bodies(ax: Axes, pose_k: FloatArray, r: float, headings: list[Segment], colours: list[str]) -> None:
+    """Every robot's body at one tick; its heading tick is appended to `headings` and `colours`."""
+    for n in range(pose_k.shape[0]):
+        x, y, th = pose_k[n]
+        if not (math.isfinite(x) and math.isfinite(y)):
+            continue
+        colour = robot_colour(n)
+        ax.add_patch(Circle((x, y), r, facecolor=colour, alpha=0.22, edgecolor="none", zorder=5))
+        ax.add_patch(Circle((x, y), r, fill=False, edgecolor=colour, lw=1.0, zorder=5))
+        if math.isfinite(th):
+            tip = (x + 1.7 * r * math.cos(th), y + 1.7 * r * math.sin(th))
+            headings.append(((x, y), tip))
+            colours.append(colour)
+
+
+def _link_segments(record: RunRecord, cols: IntArray, k: int) -> list[Segment]:
+    """Centre-to-centre segments of the formation links held at tick k."""
+    pose = record.pose
+    segments: list[Segment] = []
+    for link in record.links:
+        child = cols[k, link.slot]
+        if child < 0:
+            continue
+        c = pose[k, child, 0:2]
+        for p in link.parents:
+            parent = cols[k, p]
+            if parent < 0:
+                continue
+            q = pose[k, parent, 0:2]
+            segments.append(((float(c[0]), float(c[1])), (float(q[0]), float(q[1]))))
+    return segments
+
+
+def _draw_slot_targets(ax: Axes, record: RunRecord, cols: IntArray, k: int) -> None:
+    """Desired slot centres relative to the leader at tick k, in the colour of the robot holding each."""
+    lead = cols[k, 0]
+    if lead < 0 or len(record.offsets) <= 1:
+        return
+    lx, ly, lth = record.pose[k, lead]
+    rot = np.array([[math.cos(lth), -math.sin(lth)], [math.sin(lth), math.cos(lth)]])
+    origin = np.asarray(record.offsets.get(0, (0.0, 0.0)), dtype=float)
+    for s, off in record.offsets.items():
+        if s == 0:
+            continue
+        colour = robot_colour(int(cols[k, s])) if cols[k, s] >= 0 else "0.3"
+        dx, dy = rot @ (np.asarray(off, dtype=float) - origin)
+        ax.plot(lx + dx, ly + dy, marker="x", ms=5, mew=1.0, color=colour, alpha=0.8, zorder=6)
+
+
+def _label_snapshot_time(ax: Axes, record: RunRecord, cols: IntArray, k: int, r: float) -> None:
+    """The snapshot's time since the start, above the leader."""
+    t = np.asarray(record.t, dtype=float)
+    lead = cols[k, 0]
+    if lead < 0:
+        return
+    duration = float(t[-1] - t[0]) if t.size else 0.0
+    time_format = "{:.0f} s" if duration >= 20.0 else "{:.1f} s"
+    lx, ly = record.pose[k, lead, 0:2]
+    ax.annotate(
+        time_format.format(t[k] - t[0]) if t.size else "",
+        (lx, ly + 1.8 * r),
+        xytext=(0, 2),
+        textcoords="offset points",
+        ha="center",
+        va="bottom",
+        fontsize=7,
+        color="0.3",
+        zorder=8,
+    )
+
+
 def _draw_snapshots(ax: Axes, record: RunRecord) -> None:
     """Robots drawn as bodies with heading ticks at a few times, joined along the formation links."""
     pose = np.asarray(record.pose, dtype=float)
-    slot = np.asarray(record.slot)
-    t = np.asarray(record.t, dtype=float)
     r = float(record.body_radius_m) if record.body_radius_m > 0 else 0.05
-    ticks = _distinct_snapshots(pose, _snapshot_ticks(pose.shape[0]), r)
-    duration = float(t[-1] - t[0]) if t.size else 0.0
-    time_format = "{:.0f} s" if duration >= 20.0 else "{:.1f} s"
-    cols_by_slot = {s: slot_columns(slot, s) for s in _all_slots(record)}
-    origin = np.asarray(record.offsets.get(0, (0.0, 0.0)), dtype=float)
-    link_segments: list[tuple[tuple[float, float], tuple[float, float]]] = []
-    heading_segments: list[tuple[tuple[float, float], tuple[float, float]]] = []
+    cols = slot_columns(record)
+    link_segments: list[Segment] = []
+    heading_segments: list[Segment] = []
     heading_colours: list[str] = []
-    for k in ticks:
-        for n in range(pose.shape[1]):
-            x, y, th = pose[k, n]
-            if not (math.isfinite(x) and math.isfinite(y)):
-                continue
-            colour = robot_colour(n)
-            ax.add_patch(Circle((x, y), r, facecolor=colour, alpha=0.22, edgecolor="none", zorder=5))
-            ax.add_patch(Circle((x, y), r, fill=False, edgecolor=colour, lw=1.0, zorder=5))
-            if math.isfinite(th):
-                tip = (x + 1.7 * r * math.cos(th), y + 1.7 * r * math.sin(th))
-                heading_segments.append(((x, y), tip))
-                heading_colours.append(colour)
-        for link in record.links:
-            child = cols_by_slot.get(link.slot)
-            if child is None or child[k] < 0:
-                continue
-            c = pose[k, child[k], 0:2]
-            for p in link.parents:
-                parent = cols_by_slot.get(p)
-                if parent is None or parent[k] < 0:
-                    continue
-                q = pose[k, parent[k], 0:2]
-                link_segments.append(((float(c[0]), float(c[1])), (float(q[0]), float(q[1]))))
-        # Desired slot centres relative to the leader at this tick.
-        lead_cols = cols_by_slot.get(0)
-        if lead_cols is not None and lead_cols[k] >= 0 and len(record.offsets) > 1:
-            lx, ly, lth = pose[k, lead_cols[k]]
-            rot = np.array([[math.cos(lth), -math.sin(lth)], [math.sin(lth), math.cos(lth)]])
-            for s, off in record.offsets.items():
-                if s == 0:
-                    continue
-                col = cols_by_slot.get(s)
-                colour = robot_colour(int(col[k])) if col is not None and col[k] >= 0 else "0.3"
-                dx, dy = rot @ (np.asarray(off, dtype=float) - origin)
-                ax.plot(lx + dx, ly + dy, marker="x", ms=5, mew=1.0, color=colour, alpha=0.8, zorder=6)
-        lead = cols_by_slot.get(0)
-        if lead is not None and lead[k] >= 0:
-            lx, ly = pose[k, lead[k], 0:2]
-            ax.annotate(
-                time_format.format(t[k] - t[0]) if t.size else "",
-                (lx, ly + 1.8 * r),
-                xytext=(0, 2),
-                textcoords="offset points",
-                ha="center",
-                va="bottom",
-                fontsize=7,
-                color="0.3",
-                zorder=8,
-            )
+    for k in _distinct_snapshots(pose, _snapshot_ticks(pose.shape[0]), r):
+        _draw_bodies(ax, pose[k], r, heading_segments, heading_colours)
+        link_segments += _link_segments(record, cols, k)
+        _draw_slot_targets(ax, record, cols, k)
+        _label_snapshot_time(ax, record, cols, k, r)
     if link_segments:
         ax.add_collection(LineCollection(link_segments, colors="0.25", linewidths=0.8, alpha=0.8, zorder=5))
     if heading_segments:
@@ -519,19 +485,8 @@ def _distinct_snapshots(pose: FloatArray, ticks: list[int], r: float) -> list[in
     return kept
 
 
-def _all_slots(record: RunRecord) -> set[int]:
-    """Every slot index the record mentions (held, offset or in a link)."""
-    slots = {int(s) for s in np.unique(np.asarray(record.slot)) if s >= 0}
-    slots |= set(record.offsets)
-    for link in record.links:
-        slots.add(link.slot)
-        slots.update(link.parents)
-    slots.add(0)
-    return slots
-
-
 def _draw_tracking(ax_xy: Axes, ax_th: Axes | None, record: RunRecord) -> None:
-    """Panel 2: the leader's tracking errors against its reference."""
+    """Panel 2: the leader's tracking errors e1, e2 (in its own frame) and e3 against its reference."""
     t = np.asarray(record.t, dtype=float)
     ref = np.asarray(record.reference, dtype=float)
     has_ref = ref.size > 0 and np.isfinite(ref[:, 0:3]).all(axis=1).any()
@@ -542,63 +497,67 @@ def _draw_tracking(ax_xy: Axes, ax_th: Axes | None, record: RunRecord) -> None:
         return
     err = tracking_errors(record)
     ax_xy.axhline(0.0, color="0.3", lw=0.7)
-    ax_xy.plot(t, err[:, 0], color="#1f77b4", lw=1.3, label="$e_x$")
-    ax_xy.plot(t, err[:, 1], color="#d62728", lw=1.3, label="$e_y$")
-    _time_axis(ax_xy, t, "Leader position error (reference − leader)", "position error (m)", xlabel=False)
+    ax_xy.plot(t, err[:, 0], color="#1f77b4", lw=1.3, label="$e_1$ (along heading)")
+    ax_xy.plot(t, err[:, 1], color="#d62728", lw=1.3, label="$e_2$ (to the left)")
+    _time_axis(ax_xy, t, "Leader error in its own frame (reference − leader)", "position error (m)", False)
     ax_xy.legend(fontsize=LEGEND_SIZE, loc="best", ncol=2)
     if ax_th is not None:
         ax_th.axhline(0.0, color="0.3", lw=0.7)
-        ax_th.plot(t, np.degrees(err[:, 2]), color="#9467bd", lw=1.3, label=r"$e_\theta$")
-        _time_axis(ax_th, t, "Leader heading error", r"$e_\theta$ (deg)")
+        ax_th.plot(t, np.degrees(err[:, 2]), color="#9467bd", lw=1.3, label=r"$e_3 = \theta_r - \theta$")
+        _time_axis(ax_th, t, "Leader heading error", r"$e_3$ (deg)")
         ax_th.legend(fontsize=LEGEND_SIZE, loc="best")
 
 
-def _link_label(record: RunRecord, link: LinkInfo, name: str, parent: int) -> str:
+def _link_label(record: RunRecord, link: LinkInfo, cols: IntArray, name: str, parent: int) -> str:
     """'R2: l to S0' with the robot that held the link's slot the longest."""
-    col = majority_column(slot_columns(record.slot, link.slot))
+    col = majority_column(cols[:, link.slot])
     who = f"R{record.robot_ids[col]}" if col >= 0 else f"S{link.slot}"
     return f"{who}: {name} to S{parent}"
+
+
+def _draw_link(
+    ax_l: Axes, ax_psi: Axes | None, record: RunRecord, link: LinkInfo, cols: IntArray
+) -> tuple[list[Any], list[Any]]:
+    """One link's outputs against its desired values; its (distance, bearing) legend handles."""
+    t = np.asarray(record.t, dtype=float)
+    col = majority_column(cols[:, link.slot])
+    colour = robot_colour(col if col >= 0 else link.slot)
+    try:
+        first, second = link_outputs(record, link, cols)
+    except (ValueError, IndexError) as exc:
+        logger.warning("skipping link %s in the report: %s", link, exc)
+        return [], []
+    ax_l.plot(t, first, color=colour, lw=1.4)
+    ax_l.axhline(link.desired[0], color=colour, ls="--", lw=1.0)
+    name = "l" if link.kind == "lpsi" else "$l_{ik}$"
+    label = _link_label(record, link, cols, name, link.parents[0])
+    dist_handles: list[Any] = [Line2D([], [], color=colour, lw=1.4, label=label)]
+    if link.kind != "lpsi":
+        light = _lighten(colour)
+        ax_l.plot(t, second, color=light, lw=1.4)
+        ax_l.axhline(link.desired[1], color=light, ls="--", lw=1.0)
+        label = _link_label(record, link, cols, "$l_{jk}$", link.parents[1])
+        return [*dist_handles, Line2D([], [], color=light, lw=1.4, label=label)], []
+    if ax_psi is None:
+        return dist_handles, []
+    # Shown as psi_d + wrap(psi - psi_d) so a bearing near +-180 deg does not jump.
+    psi_d = float(link.desired[1])
+    ax_psi.plot(t, np.degrees(psi_d + wrap_array(second - psi_d)), color=colour, lw=1.4)
+    ax_psi.axhline(math.degrees(psi_d), color=colour, ls="--", lw=1.0)
+    label = _link_label(record, link, cols, "ψ", link.parents[0])
+    return dist_handles, [Line2D([], [], color=colour, lw=1.4, label=label)]
 
 
 def _draw_links(ax_l: Axes, ax_psi: Axes | None, record: RunRecord) -> None:
     """Panel 3: each link's measured outputs with its desired values dashed in the same colour."""
     t = np.asarray(record.t, dtype=float)
+    cols = slot_columns(record)
     dist_handles: list[Any] = []
     psi_handles: list[Any] = []
     for link in record.links:
-        col = majority_column(slot_columns(record.slot, link.slot))
-        colour = robot_colour(col if col >= 0 else link.slot)
-        try:
-            first, second = link_outputs(record, link)
-        except (ValueError, IndexError) as exc:
-            logger.warning("skipping link %s in the report: %s", link, exc)
-            continue
-        ax_l.plot(t, first, color=colour, lw=1.4)
-        ax_l.axhline(link.desired[0], color=colour, ls="--", lw=1.0)
-        name = "l" if link.kind == "lpsi" else "$l_{ik}$"
-        dist_handles.append(
-            Line2D([], [], color=colour, lw=1.4, label=_link_label(record, link, name, link.parents[0]))
-        )
-        if link.kind == "lpsi":
-            if ax_psi is not None:
-                # Shown as psi_d + wrap(psi - psi_d) so a bearing near +-180 deg does not jump.
-                psi_d = float(link.desired[1])
-                ax_psi.plot(t, np.degrees(psi_d + wrap_array(second - psi_d)), color=colour, lw=1.4)
-                ax_psi.axhline(math.degrees(psi_d), color=colour, ls="--", lw=1.0)
-                psi_handles.append(
-                    Line2D(
-                        [], [], color=colour, lw=1.4, label=_link_label(record, link, "ψ", link.parents[0])
-                    )
-                )
-        else:
-            light = _lighten(colour)
-            ax_l.plot(t, second, color=light, lw=1.4)
-            ax_l.axhline(link.desired[1], color=light, ls="--", lw=1.0)
-            dist_handles.append(
-                Line2D(
-                    [], [], color=light, lw=1.4, label=_link_label(record, link, "$l_{jk}$", link.parents[1])
-                )
-            )
+        dist, psi = _draw_link(ax_l, ax_psi, record, link, cols)
+        dist_handles += dist
+        psi_handles += psi
     desired = Line2D([], [], color="0.3", ls="--", lw=1.0, label="desired")
     _time_axis(ax_l, t, "Formation link distances |P − C|", "distance (m)", xlabel=False)
     ax_l.legend(
@@ -614,13 +573,13 @@ def _draw_links(ax_l: Axes, ax_psi: Axes | None, record: RunRecord) -> None:
 
 def _draw_goal_distance(ax: Axes, record: RunRecord) -> None:
     """Panel 3 for a single robot: the leader's distance to the goal, or a note."""
-    if record.goal is None:
+    cols = slot_columns(record)
+    dist = goal_distance(record, cols)
+    if dist is None:
         _text_panel(ax, "Formation", "no formation links (single robot, no goal)")
         return
     t = np.asarray(record.t, dtype=float)
-    lead = leader_pose(record)
-    dist = np.hypot(lead[:, 0] - record.goal[0], lead[:, 1] - record.goal[1])
-    ax.plot(t, dist, color=robot_colour(max(majority_column(slot_columns(record.slot, 0)), 0)), lw=1.4)
+    ax.plot(t, dist, color=robot_colour(max(majority_column(cols[:, 0]), 0)), lw=1.4)
     ax.axhline(0.0, color="0.3", lw=0.7)
     _time_axis(ax, t, "Leader distance to goal (no formation links)", "distance (m)")
 
@@ -682,32 +641,48 @@ def _draw_health(ax: Axes, record: RunRecord) -> None:
     ax.legend(fontsize=LEGEND_SIZE, loc="upper right", ncol=min(len(record.robot_ids) + 1, 4))
 
 
+def _substep_span(record: RunRecord) -> FloatArray:
+    """First and last time of the ticks and sub-steps together: the sub-step panels' time axis.
+
+    The sub-steps run from one step after the first tick to one period after the last, so on their own
+    they would shift the axis against the tick panels.
+    """
+    times = np.concatenate((np.asarray(record.t, dtype=float), np.asarray(record.fine_t, dtype=float)))
+    return np.array([times.min(), times.max()]) if times.size else times
+
+
 def _draw_clearance(ax: Axes, record: RunRecord) -> None:
-    """Panel 4b: min obstacle clearance per robot, zero = on the safety circle."""
+    """Panel 4b: min obstacle clearance per robot on the plant sub-steps, zero = on the safety circle.
+
+    The series is the one min_safety_clearance_m is taken from, so its minimum is the metric.
+    """
     clearance = obstacle_clearance(record)
     if clearance is None:
         _text_panel(ax, "Obstacle clearance", "no obstacles")
         return
-    t = np.asarray(record.t, dtype=float)
+    fine_t = np.asarray(record.fine_t, dtype=float)
     for n, rid in enumerate(record.robot_ids):
-        ax.plot(t, clearance[:, n], color=robot_colour(n), lw=1.3, label=f"R{rid}")
+        ax.plot(fine_t, clearance[:, n], color=robot_colour(n), lw=1.3, label=f"R{rid}")
     ax.axhline(0.0, color=SAFETY_COLOUR, ls="--", lw=1.0, label="safety limit")
-    _time_axis(ax, t, r"Obstacle clearance  $|C-Q| - (\delta + r_r)$", "clearance (m)")
+    _time_axis(ax, _substep_span(record), r"Obstacle clearance  $|C-Q| - (\delta + r_r)$", "clearance (m)")
     ax.legend(fontsize=LEGEND_SIZE, loc="best", ncol=2 if len(record.robot_ids) > 3 else 1)
 
 
 def _draw_separation(ax: Axes, record: RunRecord) -> None:
-    """Panel 4c: distance to the nearest other robot, with the body-contact distance."""
+    """Panel 4c: distance to the nearest other robot on the plant sub-steps, with the contact distance.
+
+    The series is the one min_inter_robot_distance_m is taken from, so its minimum is the metric.
+    """
     near = nearest_neighbour_distance(record)
     if near is None:
         _text_panel(ax, "Inter-robot separation", "single robot")
         return
-    t = np.asarray(record.t, dtype=float)
+    fine_t = np.asarray(record.fine_t, dtype=float)
     for n, rid in enumerate(record.robot_ids):
-        ax.plot(t, near[:, n], color=robot_colour(n), lw=1.3, label=f"R{rid}")
+        ax.plot(fine_t, near[:, n], color=robot_colour(n), lw=1.3, label=f"R{rid}")
     ax.axhline(2.0 * record.body_radius_m, color="black", ls="--", lw=1.0, label="contact (2 r)")
     ax.set_ylim(bottom=0.0)
-    _time_axis(ax, t, "Distance to the nearest other robot", "distance (m)")
+    _time_axis(ax, _substep_span(record), "Distance to the nearest other robot", "distance (m)")
     ax.legend(fontsize=LEGEND_SIZE, loc="best", ncol=2 if len(record.robot_ids) > 3 else 1)
 
 
@@ -768,6 +743,39 @@ WIDE_LAYOUT_ASPECT = 1.7
 """Floor extents wider than this (width / height) get the trajectory panel across the top of the page."""
 
 
+def _wide_cells(fig: Figure, has_ref: bool, has_psi: bool, right: list[str]) -> dict[str, SubplotSpec]:
+    """Wide layout: trajectories across the top, tracking and links below, the rest along the bottom."""
+    gs: GridSpec = fig.add_gridspec(3, 1, height_ratios=[1.45, 1.0, 1.0])
+    row = gs[1, 0].subgridspec(1, 4)
+    cells = {
+        "traj": gs[0, 0],
+        "track": row[0, 0] if has_ref else row[0, 0:2],
+        "theta": row[0, 1],
+        "links": row[0, 2] if has_psi else row[0, 2:4],
+        "psi": row[0, 3],
+    }
+    bottom = gs[2, 0].subgridspec(1, len(right))
+    cells.update({name: bottom[0, i] for i, name in enumerate(right)})
+    return cells
+
+
+def _tall_cells(fig: Figure, has_ref: bool, has_psi: bool, right: list[str]) -> dict[str, SubplotSpec]:
+    """Tall layout: trajectories as the left column, tracking and links in the middle, the rest right."""
+    gs: GridSpec = fig.add_gridspec(1, 3, width_ratios=[1.55, 1.0, 1.0])
+    middle = gs[0, 1].subgridspec(4, 1)
+    cells = {
+        "traj": gs[0, 0],
+        "track": middle[0, 0] if has_ref else middle[0:2, 0],
+        "theta": middle[1, 0],
+        "links": middle[2, 0] if has_psi else middle[2:4, 0],
+        "psi": middle[3, 0],
+    }
+    ratios = {"modes": 0.75, "health": 0.85, "clearance": 1.0, "separation": 1.0, "metrics": 1.95}
+    column = gs[0, 2].subgridspec(len(right), 1, height_ratios=[ratios[n] for n in right])
+    cells.update({name: column[i, 0] for i, name in enumerate(right)})
+    return cells
+
+
 def build_figure(record: RunRecord, metrics: Mapping[str, object]) -> Figure:
     """Lay out every panel of the report on a fresh Figure (not yet saved).
 
@@ -775,8 +783,7 @@ def build_figure(record: RunRecord, metrics: Mapping[str, object]) -> Figure:
     on the right; wide runs (a long straight pass) get it across the top with the time series below.
     """
     fig = Figure(figsize=FIGSIZE_IN, dpi=DPI, layout="constrained")
-    pose = np.asarray(record.pose, dtype=float)
-    leader_col = majority_column(slot_columns(record.slot, 0)) if pose.shape[0] else -1
+    leader_col = majority_column(slot_columns(record)[:, 0])
     width, height = floor_extent(record)
     wide = width / height > WIDE_LAYOUT_ASPECT
 
@@ -786,34 +793,9 @@ def build_figure(record: RunRecord, metrics: Mapping[str, object]) -> Figure:
 
     health = record.latency is not None and record.warning is not None  # known for recorded runs
     right = ["modes", *(["health"] if health else []), "clearance", "separation", "metrics"]
-    cells: dict[str, SubplotSpec]
-    if wide:
-        gs: GridSpec = fig.add_gridspec(3, 1, height_ratios=[1.45, 1.0, 1.0])
-        traj = gs[0, 0]
-        row = gs[1, 0].subgridspec(1, 4)
-        cells = {
-            "track": row[0, 0] if has_ref else row[0, 0:2],
-            "theta": row[0, 1],
-            "links": row[0, 2] if has_psi else row[0, 2:4],
-            "psi": row[0, 3],
-        }
-        bottom = gs[2, 0].subgridspec(1, len(right))
-        cells.update({name: bottom[0, i] for i, name in enumerate(right)})
-    else:
-        gs = fig.add_gridspec(1, 3, width_ratios=[1.55, 1.0, 1.0])
-        traj = gs[0, 0]
-        middle = gs[0, 1].subgridspec(4, 1)
-        cells = {
-            "track": middle[0, 0] if has_ref else middle[0:2, 0],
-            "theta": middle[1, 0],
-            "links": middle[2, 0] if has_psi else middle[2:4, 0],
-            "psi": middle[3, 0],
-        }
-        ratios = {"modes": 0.75, "health": 0.85, "clearance": 1.0, "separation": 1.0, "metrics": 1.95}
-        column = gs[0, 2].subgridspec(len(right), 1, height_ratios=[ratios[n] for n in right])
-        cells.update({name: column[i, 0] for i, name in enumerate(right)})
+    cells = (_wide_cells if wide else _tall_cells)(fig, has_ref, has_psi, right)
 
-    _draw_trajectories(fig.add_subplot(traj), record, leader_col, wide=wide)
+    _draw_trajectories(fig.add_subplot(cells["traj"]), record, leader_col, wide=wide)
     _draw_tracking(
         fig.add_subplot(cells["track"]), fig.add_subplot(cells["theta"]) if has_ref else None, record
     )

@@ -118,6 +118,7 @@ class _Record:
     command: list[float] = field(default_factory=list)
     flags: list[float] = field(default_factory=list)  # (saturated, mode, slot) per robot
     reference: list[float] = field(default_factory=list)
+    published: list[bool] = field(default_factory=list)
     fine: list[Any] = field(default_factory=list)  # per tick: the plant's sub-step poses
 
 
@@ -241,6 +242,7 @@ class Sim:
             held = t < wheels.since_s + timeout
             rec.command += (wheels.v, wheels.omega) if held else (0.0, 0.0)
             heard = self.heard.get(rid)
+            rec.published.append(heard is not None and heard.t == t)
             if out is None or heard is None or t - heard.t > self.scenario.timing.leader_timeout_s:
                 est = out.estimate if out is not None else None
                 rec.estimate += (est.x, est.y, est.theta) if est is not None else (math.nan,) * 3
@@ -342,6 +344,7 @@ class Sim:
             body_radius_m=params.body_radius_m,
             cycles=[(c.x, c.y, c.radius_m) for c in cycles],
             path=sample_path(mission.path, 0.0, self.opts.duration_s) if mission.path is not None else None,
+            published=np.array(rec.published, dtype=bool).reshape(ticks, n),
         )
 
 

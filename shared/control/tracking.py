@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.control.limit_cycle import Cycle, field_turn_rate, is_disturbing, rotation_sign
+from shared.control.limit_cycle import Cycle, field, field_turn_rate, is_disturbing, rotation_sign
 from shared.geometry import slot_init, wrap
 
 
@@ -218,68 +218,75 @@ def goal_reference_step(
     "arrived").  p_r is integrated with RK4 along the normalised field (S-15)."""
     if state.arrived:
         return ReferenceState(state.x, state.y, state.theta, 0.0, 0.0), state, "arrived"
+    index = state.waypoint
+    gx, gy = waypoints[index]
+    if index < len(waypoints) - 1 and math.hypot(gx - state.x, gy - state.y) < params.cruise_speed_mps * dt:
+        index += 1
+        gx, gy = waypoints[index]
+        state = GoalReferenceState(state.x, state.y, state.theta, index, -1, 0, state.arrived)
+    active, sign = _choose_cycle(state, cycles, gx, gy)
+    if active < 0:
+        return _straight_step(state, waypoints, params, dt)
+    return _cycle_step(state, waypoints, cycles[active], active, sign, params, dt)
 
+
+def _straight_step(
+    state: GoalReferenceState,
+    waypoints: tuple[tuple[float, float], ...],
+    params: GoalReferenceParams,
+    dt: float,
+) -> tuple[ReferenceState, GoalReferenceState, str]:
+    """Straight to the (way)point: RK4 on the 1-D distance left, so that p_r stops exactly at G."""
     index = state.waypoint
     gx, gy = waypoints[index]
     last = index == len(waypoints) - 1
-    if not last and math.hypot(gx - state.x, gy - state.y) < params.cruise_speed_mps * dt:
-        index += 1
-        gx, gy = waypoints[index]
-        last = index == len(waypoints) - 1
-        state = GoalReferenceState(state.x, state.y, state.theta, index, -1, 0, state.arrived)
-
-    active, sign = _choose_cycle(state, cycles, gx, gy)
     remaining = _remaining_path(waypoints, index, state.x, state.y)
-    speed = _speed(params, remaining)
+    to_goal = math.hypot(gx - state.x, gy - state.y)
+    if last and to_goal < 1e-9:
+        parked = GoalReferenceState(gx, gy, state.theta, state.waypoint, -1, 0, True)
+        return ReferenceState(gx, gy, state.theta, 0.0, 0.0), parked, "arrived"
+    theta = math.atan2(gy - state.y, gx - state.x) if to_goal > 1e-9 else state.theta
+    ref = ReferenceState(state.x, state.y, theta, _speed(params, remaining), 0.0)
+    tail = remaining - to_goal
 
-    if active < 0:
-        # Straight to the (way)point: integrate the 1-D distance so p_r stops exactly at G.
-        to_goal = math.hypot(gx - state.x, gy - state.y)
-        if last and to_goal < 1e-9:
-            parked = GoalReferenceState(gx, gy, state.theta, state.waypoint, -1, 0, True)
-            return ReferenceState(gx, gy, state.theta, 0.0, 0.0), parked, "arrived"
-        theta = math.atan2(gy - state.y, gx - state.x) if to_goal > 1e-9 else state.theta
-        ref = ReferenceState(state.x, state.y, theta, speed, 0.0)
-        tail = remaining - to_goal
+    def rate(s: float) -> float:
+        return -_speed(params, s + tail)
 
-        cruise, two_dec = params.cruise_speed_mps, 2.0 * params.deceleration_mps2
+    s = to_goal
+    k1 = rate(s)
+    k2 = rate(max(s + 0.5 * dt * k1, 0.0))
+    k3 = rate(max(s + 0.5 * dt * k2, 0.0))
+    k4 = rate(max(s + dt * k3, 0.0))
+    s_next = max(s + dt * (k1 + 2.0 * k2 + 2.0 * k3 + k4) / 6.0, 0.0)
+    if last and s_next < 1e-6:
+        s_next = 0.0
+    ux, uy = math.cos(theta), math.sin(theta)
+    advanced = GoalReferenceState(gx - s_next * ux, gy - s_next * uy, theta, index, -1, 0, state.arrived)
+    return ref, advanced, "goal"
 
-        def rate(s: float) -> float:  # -_speed(params, s + tail), written out
-            left = s + tail
-            v = math.sqrt(two_dec * (0.0 if left < 0.0 else left))
-            return -(v if v < cruise else cruise)
 
-        s = to_goal
-        k1 = rate(s)
-        k2 = rate(max(s + 0.5 * dt * k1, 0.0))
-        k3 = rate(max(s + 0.5 * dt * k2, 0.0))
-        k4 = rate(max(s + dt * k3, 0.0))
-        s_next = max(s + dt * (k1 + 2.0 * k2 + 2.0 * k3 + k4) / 6.0, 0.0)
-        if last and s_next < 1e-6:
-            s_next = 0.0
-        ux, uy = math.cos(theta), math.sin(theta)
-        advanced = GoalReferenceState(gx - s_next * ux, gy - s_next * uy, theta, index, -1, 0, state.arrived)
-        return ref, advanced, "goal"
-
-    cycle = cycles[active]
+def _cycle_step(
+    state: GoalReferenceState,
+    waypoints: tuple[tuple[float, float], ...],
+    cycle: Cycle,
+    active: int,
+    sign: int,
+    params: GoalReferenceParams,
+    dt: float,
+) -> tuple[ReferenceState, GoalReferenceState, str]:
+    """Along the limit-cycle field of the active obstacle (S-12 to S-15), at the reference speed."""
+    index = state.waypoint
+    gx, gy = waypoints[index]
+    last = index == len(waypoints) - 1
+    speed = _speed(params, _remaining_path(waypoints, index, state.x, state.y))
     theta, omega, _ = field_turn_rate(cycle, state.x, state.y, sign, speed, params.scale_free_field)
     ref = ReferenceState(state.x, state.y, theta, speed, omega)
 
-    # The normalised field at the reference speed: `field` and `_speed(_remaining_path(...))` written out,
-    # with what is constant over the four RK4 stages hoisted.
-    cx, cy = cycle.x, cycle.y
-    scale = cycle.radius_m if params.scale_free_field else 1.0
-    r2 = (cycle.radius_m / scale) ** 2
-    cruise, two_dec = params.cruise_speed_mps, 2.0 * params.deceleration_mps2
-
     def flow(x: float, y: float) -> tuple[float, float]:
-        xs, ys = (x - cx) / scale, (y - cy) / scale
-        g = r2 - xs * xs - ys * ys
-        fx, fy = sign * ys + xs * g, -sign * xs + ys * g
+        fx, fy = field(cycle, x, y, sign, params.scale_free_field)
         norm = math.hypot(fx, fy)
         left = math.hypot(gx - x, gy - y) if last else _remaining_path(waypoints, index, x, y)
-        v = math.sqrt(two_dec * (0.0 if left < 0.0 else left))
-        v = v if v < cruise else cruise
+        v = _speed(params, left)
         return (v * fx / norm, v * fy / norm) if norm > 0.0 else (0.0, 0.0)
 
     x, y = state.x, state.y

@@ -39,6 +39,7 @@ import threading
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import TypeVar
 
 import zenoh
 
@@ -56,6 +57,7 @@ from tools.bench.procs import (
 )
 from tools.procs import ChildError, Children
 
+_M = TypeVar("_M")
 PORT_BLOCK = 100  # ports per configuration: seed, world, router, then one per peer
 TARGETS = {("mesh", 20), ("router", 50)}
 TARGET_CPU_PER_PEER = 100.0 * CORES / 50  # 50 peers on the machine's cores: 4 % of a core on 2 cores
@@ -337,18 +339,30 @@ def _analyse(
             for kind, pct in split.items():
                 kinds[kind] = kinds.get(kind, 0.0) + pct / len(ids)
     result.thread_cpu = kinds
-
-    frame_times: set[float] = set()
-    for payload in collector.frames:
-        try:
-            pose = decode("pose", payload)
-        except ProtocolError:
-            continue
-        assert isinstance(pose, PoseMsg)
-        if t_start <= pose.t < t_end:
-            frame_times.add(pose.t)
+    poses = [_decode_as(payload, "pose", PoseMsg) for payload in collector.frames]
+    frame_times = {pose.t for pose in poses if pose is not None and t_start <= pose.t < t_end}
     result.frames = len(frame_times)
+    _analyse_states(result, collector, ids, frame_times, t_start, t_end)
 
+
+def _decode_as(payload: bytes, topic: str, kind: type[_M]) -> _M | None:
+    """The message of `payload` if it decodes as `kind`, else None."""
+    try:
+        message = decode(topic, payload)
+    except ProtocolError:
+        return None
+    return message if isinstance(message, kind) else None
+
+
+def _analyse_states(
+    result: ScaleResult,
+    collector: _Collector,
+    ids: set[int],
+    frame_times: set[float],
+    t_start: float,
+    t_end: float,
+) -> None:
+    """Delivery, latency, stops and the health counters, from the states of the window's frames."""
     answered: dict[int, set[float]] = {rid: set() for rid in ids}
     first: dict[int, dict[str, int]] = {}
     last: dict[int, dict[str, int]] = {}
@@ -356,12 +370,8 @@ def _analyse(
     window_states = stopped = 0
     reasons: dict[str, int] = {}
     for rx, payload in collector.states:
-        try:
-            state = decode("state", payload)
-        except ProtocolError:
-            continue
-        assert isinstance(state, StateMsg)
-        if state.id not in answered or not t_start <= state.pose_t < t_end:
+        state = _decode_as(payload, "state", StateMsg)
+        if state is None or state.id not in answered or not t_start <= state.pose_t < t_end:
             continue
         window_states += 1
         if state.mode == "stopped":
@@ -376,8 +386,7 @@ def _analyse(
             result.latencies_ms.append(1e3 * (rx - state.pose_t))
     result.delivered = {rid: len(times) for rid, times in answered.items()}
     for key in ("overruns", "rejected", "errors"):
-        total = sum(last[rid][key] - first[rid][key] for rid in last)
-        setattr(result, key, total)
+        setattr(result, key, sum(last[rid][key] - first[rid][key] for rid in last))
     result.stopped_fraction = stopped / window_states if window_states else 0.0
     result.stop_reasons = reasons
     result.pose_hz_min = min((percentile(v, 50) for v in pose_hz.values() if v), default=0.0)

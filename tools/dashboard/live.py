@@ -27,7 +27,7 @@ from runtime.files import formation_catalog
 from runtime.health import Rejections
 from shared.config import FormationFile
 from shared.control.limit_cycle import Obstacle
-from shared.control.tracking import CircleReference, FigureEightReference, LineReference
+from shared.control.tracking import lap_s, sample_path
 from shared.geometry import RobotParams
 from shared.protocol import (
     CameraMsg,
@@ -41,11 +41,12 @@ from shared.protocol import (
     TruthMsg,
     WheelsMsg,
 )
+from shared.timing import Timing
 
 log = logging.getLogger(__name__)
 
-FRESH_S = 0.5
-"""A robot message older than this is shown as stale (the peers' own watchdogs use 0.3-1.0 s)."""
+FRESH_S = Timing().leader_timeout_s
+"""A robot message older than this is shown as stale: a follower would stop for a leader that quiet."""
 FORGET_S = 30.0
 """A robot without a token that has sent nothing for this long leaves the map."""
 PRESENT_S = 2.0
@@ -90,19 +91,11 @@ def path_points(mission: MissionMsg) -> list[list[float]]:
     path = mission.to_mission().path
     if path is None:
         return []
-    if isinstance(path, CircleReference):
-        span = 2.0 * math.pi * path.radius_m / path.speed_mps
-    elif isinstance(path, FigureEightReference):
-        span = 2.0 * math.pi * path.size_m * math.sqrt(2.0) / path.speed_mps
-    else:
-        assert isinstance(path, LineReference)
-        span = LINE_SPAN_S
-    steps = 1 if isinstance(path, LineReference) else PATH_SAMPLES
-    points = []
-    for i in range(steps + 1):
-        ref = path.at(span * i / steps)
-        points.append([round(ref.x, 4), round(ref.y, 4)])
-    return points
+    lap = lap_s(path)
+    points = sample_path(
+        path, 0.0, LINE_SPAN_S if lap is None else lap, 2 if lap is None else PATH_SAMPLES + 1
+    )
+    return [[round(x, 4), round(y, 4)] for x, y in points.tolist()]
 
 
 class SwarmView:
@@ -185,31 +178,38 @@ class SwarmView:
         """Keep `message` if it is the newest of its kind (also used for what the dashboard itself
         publishes, so its own action shows at once)."""
         with self._lock:
+            if isinstance(message, StateMsg | PoseMsg | FrameMsg | TruthMsg | WheelsMsg):
+                self._ingest_robot(message, rx)
+            else:
+                self._ingest_swarm(message, rx)
+
+    def _ingest_robot(self, message: StateMsg | PoseMsg | FrameMsg | TruthMsg | WheelsMsg, rx: float) -> None:
+        if isinstance(message, PoseMsg):
+            self._take_pose(message, rx)
+        elif isinstance(message, FrameMsg):
+            for pose in message.pose_msgs():
+                self._take_pose(pose, rx)
+        else:
+            robot = self._robots.setdefault(message.id, _Robot())
             if isinstance(message, StateMsg):
-                robot = self._robots.setdefault(message.id, _Robot())
                 robot.state, robot.state_rx = message, rx
                 self._max_state_seq = max(self._max_state_seq, message.mission_seq)
-            elif isinstance(message, PoseMsg):
-                self._take_pose(message, rx)
-            elif isinstance(message, FrameMsg):
-                for pose in message.pose_msgs():
-                    self._take_pose(pose, rx)
             elif isinstance(message, TruthMsg):
-                robot = self._robots.setdefault(message.id, _Robot())
                 robot.truth, robot.truth_rx = message, rx
-            elif isinstance(message, WheelsMsg):
-                robot = self._robots.setdefault(message.id, _Robot())
+            else:
                 robot.wheels, robot.wheels_rx = message, rx
-            elif isinstance(message, MissionMsg):
-                if self._mission is None or message.seq > self._mission.seq:
-                    self._mission, self._mission_rx = message, rx
-            elif isinstance(message, EstopMsg):
-                if self._estop is None or message.t >= self._estop.t:
-                    self._estop, self._estop_rx = message, rx
-            elif isinstance(message, ObstaclesMsg):
-                self._obstacles, self._obstacles_rx = message.to_obstacles(), rx
-            elif isinstance(message, CameraMsg):
-                self._camera, self._camera_rx = message, rx
+
+    def _ingest_swarm(self, message: Any, rx: float) -> None:
+        if isinstance(message, MissionMsg):
+            if self._mission is None or message.seq > self._mission.seq:
+                self._mission, self._mission_rx = message, rx
+        elif isinstance(message, EstopMsg):
+            if self._estop is None or message.t >= self._estop.t:
+                self._estop, self._estop_rx = message, rx
+        elif isinstance(message, ObstaclesMsg):
+            self._obstacles, self._obstacles_rx = message.to_obstacles(), rx
+        elif isinstance(message, CameraMsg):
+            self._camera, self._camera_rx = message, rx
 
     def _take_pose(self, pose: PoseMsg, rx: float) -> None:
         robot = self._robots.setdefault(pose.id, _Robot())

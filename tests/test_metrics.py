@@ -1,0 +1,67 @@
+"""The report draws the series shared/metrics.py computes: its plotted minima are the metrics.json values."""
+
+from __future__ import annotations
+
+import numpy as np
+from conftest import simulated
+from matplotlib.axes import Axes
+
+from shared.metrics import nearest_neighbour_distance, obstacle_clearance, slot_columns, tracking_errors
+from tools.report import build_figure
+
+SCENARIO = "swarm_obstacle"
+
+
+def _panel(axes: list[Axes], title_start: str) -> Axes:
+    """The report panel whose title starts with `title_start`."""
+    found = [ax for ax in axes if ax.get_title(loc="left").startswith(title_start)]
+    assert len(found) == 1, [ax.get_title(loc="left") for ax in axes]
+    return found[0]
+
+
+def _robot_curves(ax: Axes, robot_ids: list[int]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(x, y) data of the per-robot lines of a panel (not its reference lines)."""
+    labels = {f"R{rid}" for rid in robot_ids}
+    curves = [
+        (np.asarray(line.get_xdata(), dtype=float), np.asarray(line.get_ydata(), dtype=float))
+        for line in ax.get_lines()
+        if line.get_label() in labels
+    ]
+    assert len(curves) == len(robot_ids)
+    return curves
+
+
+def test_clearance_and_separation_are_computed_on_the_plant_substeps() -> None:
+    record, metrics, _ = simulated(SCENARIO)
+    assert len(record.fine_t) > len(record.t)  # the scenario has several sub-steps per tick
+    clearance = obstacle_clearance(record)
+    near = nearest_neighbour_distance(record)
+    assert clearance is not None and near is not None
+    assert clearance.shape == near.shape == (len(record.fine_t), len(record.robot_ids))
+    assert float(clearance.min()) == metrics["min_safety_clearance_m"]
+    assert float(np.nanmin(near)) == metrics["min_inter_robot_distance_m"]
+
+
+def test_the_report_plots_the_metric_minima_against_the_substep_times() -> None:
+    record, metrics, _ = simulated(SCENARIO)
+    axes = build_figure(record, metrics).axes
+    expected = {
+        "Obstacle clearance": metrics["min_safety_clearance_m"],
+        "Distance to the nearest other robot": metrics["min_inter_robot_distance_m"],
+    }
+    for title, value in expected.items():
+        curves = _robot_curves(_panel(axes, title), record.robot_ids)
+        for x, y in curves:
+            assert len(x) == len(y) == len(record.fine_t), title
+            np.testing.assert_array_equal(x, record.fine_t)
+        assert min(float(np.nanmin(y)) for _, y in curves) == value, title
+
+
+def test_tracking_errors_are_in_the_leader_frame_and_give_the_final_tracking_error() -> None:
+    record, metrics, _ = simulated(SCENARIO)
+    err = tracking_errors(record)
+    assert err.shape == (len(record.t), 3)
+    last = np.flatnonzero(np.isfinite(record.reference[:, 0]))[-1]
+    assert float(np.hypot(err[last, 0], err[last, 1])) == metrics["tracking_final_error_m"]
+    cols = slot_columns(record)
+    assert cols.shape[0] == len(record.t) and (cols[:, 0] >= 0).all()

@@ -22,9 +22,14 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 2 -q
 
+# ruff (style, and C901 complexity), the layer contracts, types, dead code and function length.
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+	$(BIN)/lint-imports
+	$(BIN)/mypy
+	$(BIN)/vulture shared runtime peers camera_node tools tests scripts/vulture_whitelist.py --min-confidence 60
+	$(BIN)/python scripts/function_lengths.py shared runtime peers camera_node tools --except shared/kernels.py
 
 format: $(STAMP)
 	$(BIN)/ruff format .

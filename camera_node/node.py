@@ -19,6 +19,7 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
+import zenoh
 
 from camera_node.calib import Calibration, load_calibration
 from camera_node.detect import Detection, Detector, make_detector
@@ -46,7 +47,7 @@ class CameraNode:
 
     def __init__(
         self,
-        session: object,
+        session: zenoh.Session,
         source: FrameSource,
         detector: Detector,
         calib: Calibration,
@@ -55,8 +56,8 @@ class CameraNode:
         self.session, self.source, self.detector, self.calib = session, source, detector, calib
         self.options = options or NodeOptions()
         self.keys = Keys(self.options.swarm)
-        self._pose_pubs: dict[int, object] = {}
-        self._frame_pub = session.declare_publisher(self.keys.frame)  # type: ignore[attr-defined]
+        self._pose_pubs: dict[int, zenoh.Publisher] = {}
+        self._frame_pub = session.declare_publisher(self.keys.frame)
         self._recent: deque[tuple[float, float]] = deque()  # (monotonic time, processing s) of last 1 s
         self.last_frame = 0
         self.last_robots = 0
@@ -96,10 +97,10 @@ class CameraNode:
         for msg in poses:
             pub = self._pose_pubs.get(msg.id)
             if pub is None:
-                pub = self._pose_pubs[msg.id] = self.session.declare_publisher(self.keys.pose(msg.id))  # type: ignore[attr-defined]
-            pub.put(msg.encode())  # type: ignore[attr-defined]
+                pub = self._pose_pubs[msg.id] = self.session.declare_publisher(self.keys.pose(msg.id))
+            pub.put(msg.encode())
         if poses:
-            self._frame_pub.put(FrameMsg.of(self.source.name, frame.t, frame.number, poses).encode())  # type: ignore[attr-defined]
+            self._frame_pub.put(FrameMsg.of(self.source.name, frame.t, frame.number, poses).encode())
         self.last_robots = len(poses)
         if want_obstacles:
             self._next_obstacles = now + self.options.obstacle_period_s
@@ -112,7 +113,7 @@ class CameraNode:
         margin = self.calib.obstacles.safety_margin_m if o.safety_margin_m is None else o.safety_margin_m
         robot = self.calib.robots.body_radius_m if o.robot_radius_m is None else o.robot_radius_m
         obstacles = tuple(Obstacle(x, y, r, r + margin, robot) for x, y, r in found.obstacles)
-        self.session.put(self.keys.obstacles, ObstaclesMsg.of(t, obstacles).encode())  # type: ignore[attr-defined]
+        self.session.put(self.keys.obstacles, ObstaclesMsg.of(t, obstacles).encode())
 
     def health(self) -> CameraMsg:
         now = time.monotonic()
@@ -165,7 +166,7 @@ class CameraNode:
             now = time.monotonic()
             if changed or now >= self._next_health:
                 self._next_health = now + self.options.health_period_s
-                self.session.put(self.keys.camera, self.health().encode())  # type: ignore[attr-defined]
+                self.session.put(self.keys.camera, self.health().encode())
             if frame is None and self.source.finished:
                 log.info("%s: end of the recording", self.source.name)
                 return

@@ -22,14 +22,17 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import cv2
 import numpy as np
+import zenoh
 
 from camera_node.calib import Calibration, CameraError
 from camera_node.render import Renderer, RenderOptions
+from runtime.health import Rejections
+from shared.control.limit_cycle import Obstacle
 from shared.geometry import Pose
+from shared.protocol import Keys
 
 log = logging.getLogger(__name__)
 
@@ -273,47 +276,39 @@ class RenderSource(FrameSource):
 
     def __init__(
         self,
-        session: object,
+        session: zenoh.Session,
         swarm: str,
         calib: Calibration,
         fps: float = 30.0,
         options: RenderOptions | None = None,
         seed: int | None = None,
     ) -> None:
-        from shared.protocol import Keys
-
         self._renderer = Renderer(calib, options or RenderOptions(jpeg_quality=None))
         self._rng = np.random.default_rng(seed)
         self._lock = threading.Lock()
         self._truth: dict[int, tuple[float, Pose]] = {}
-        self._obstacles: tuple = ()
+        self._obstacles: tuple[Obstacle, ...] = ()
         self._rendered_t = -math.inf
-        keys = Keys(swarm)
+        self._keys = Keys(swarm)
+        self.rejections = Rejections(log)
         self._subs = [
-            session.declare_subscriber(keys.all_robots("truth"), self._on_truth),  # type: ignore[attr-defined]
-            session.declare_subscriber(keys.obstacles, self._on_obstacles),  # type: ignore[attr-defined]
+            session.declare_subscriber(self._keys.all_robots("truth"), self._on_truth),
+            session.declare_subscriber(self._keys.obstacles, self._on_obstacles),
         ]
         super().__init__(period_s=1.0 / fps)
 
-    @staticmethod
-    def _decoded(topic: str, sample: object) -> Any:
-        """The sample's message, or None (logged) when it is not a valid `topic` message."""
-        from shared.protocol import ProtocolError, decode
-
-        try:
-            return decode(topic, sample.payload.to_bytes())  # type: ignore[attr-defined]
-        except ProtocolError as exc:
-            log.debug("%s dropped: %s", topic, exc)
-            return None
-
-    def _on_truth(self, sample: object) -> None:
-        msg = self._decoded("truth", sample)
+    def _on_truth(self, sample: zenoh.Sample) -> None:
+        found = self._keys.topic_of(str(sample.key_expr))
+        if found is None or found[1] is None:
+            self.rejections.reject("truth", str(sample.key_expr), "not a robot's truth key")
+            return
+        msg = self.rejections.decode(sample, "truth", found[1])
         if msg is not None:
             with self._lock:
                 self._truth[msg.id] = (msg.t, Pose(msg.x, msg.y, msg.theta))
 
-    def _on_obstacles(self, sample: object) -> None:
-        msg = self._decoded("obstacles", sample)
+    def _on_obstacles(self, sample: zenoh.Sample) -> None:
+        msg = self.rejections.decode(sample, "obstacles")
         if msg is not None:
             with self._lock:
                 self._obstacles = msg.to_obstacles()
@@ -342,7 +337,7 @@ class RenderSource(FrameSource):
 
     def _release(self) -> None:
         for sub in self._subs:
-            sub.undeclare()  # type: ignore[attr-defined]
+            sub.undeclare()
         self._subs = []
 
 
@@ -352,7 +347,7 @@ def open_source(
     *,
     fps: float | None = None,
     loop: bool = False,
-    session: object | None = None,
+    session: zenoh.Session | None = None,
     swarm: str = "demo",
     render_options: RenderOptions | None = None,
     exposure: float | None = None,

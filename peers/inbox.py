@@ -73,8 +73,8 @@ class Inbox:
         self._estop: EstopMsg | None = None
         self._obstacles: tuple[Obstacle, ...] = ()
         self._entities = ExitStack()
-        self._state_subs: dict[int, zenoh.Subscriber] = {}
-        self._pose_sub: zenoh.Subscriber | None = None
+        self._state_subs: dict[int, zenoh.Subscriber[None]] = {}
+        self._pose_sub: zenoh.Subscriber[None] | None = None
 
     def start(self) -> None:
         """Subscribe, serve, and ask the others for what a late joiner missed."""

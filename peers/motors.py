@@ -64,7 +64,7 @@ class JetbotMotors:
 
     def __init__(self, max_wheel_speed_mps: float, options: MotorOptions) -> None:
         try:
-            from jetbot import Robot  # type: ignore[import-not-found]  # (only on a JetBot)
+            from jetbot import Robot  # (only on a JetBot)
         except ImportError:
             raise MotorError(
                 "--motors jetbot needs the `jetbot` package (NVIDIA-AI-IOT/jetbot) on the robot; "

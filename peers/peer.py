@@ -20,7 +20,6 @@ import threading
 import time
 from contextlib import ExitStack
 from dataclasses import dataclass
-from typing import Any
 
 import zenoh
 
@@ -40,7 +39,7 @@ from shared.loop import (
     RobotLoop,
     Sightings,
 )
-from shared.protocol import Keys, StateMsg, WheelsMsg
+from shared.protocol import Health, Keys, StateMsg, WheelsMsg
 
 log = logging.getLogger(__name__)
 
@@ -196,16 +195,16 @@ class Peer:
     def _state(self, now: float, out: LoopOutput, v: float, omega: float, stale: tuple[str, ...]) -> StateMsg:
         me, ref, pose_t = out.estimate, out.reference, out.pose_t
         assert me is not None and pose_t is not None
-        health: dict[str, Any] = {
-            "pose_age_s": max(0.0, now - pose_t),
-            "pose_hz": self.pose_rate.rate(),
-            "state_hz": self.state_rate.rate(),
-            "steps": self.steps,
-            "rejected": self.rejections.total,
-            "overruns": self.overruns,
-            "errors": self.errors,
-            "stale": stale,
-        }
+        health = Health(
+            pose_age_s=max(0.0, now - pose_t),
+            pose_hz=self.pose_rate.rate(),
+            state_hz=self.state_rate.rate(),
+            steps=self.steps,
+            rejected=self.rejections.total,
+            overruns=self.overruns,
+            errors=self.errors,
+            stale=stale,
+        )
         reference = None if ref is None else (ref.x, ref.y, ref.theta, ref.v, ref.omega)
         seq = -1 if self._mission is None else self._mission.seq
         return StateMsg(

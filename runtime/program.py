@@ -19,7 +19,7 @@ import logging
 import signal
 import threading
 from contextlib import ExitStack
-from types import FrameType, TracebackType
+from types import FrameType
 from typing import Any, TypeVar
 
 import zenoh
@@ -127,9 +127,7 @@ class Program:
             raise
         return self
 
-    def __exit__(
-        self, kind: type[BaseException] | None, value: BaseException | None, tb: TracebackType | None
-    ) -> None:
+    def __exit__(self, *_exc: object) -> None:
         self._stack.close()
 
     def _handle_signals(self) -> None:

@@ -177,16 +177,16 @@ class _Table:
     ) -> float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise self.error(name, f"must be a number, got {value!r}", "write a number such as 0.1")
-        value = float(value)
-        if not math.isfinite(value):
-            raise self.error(name, f"must be finite, got {value}", "write a finite number")
-        if positive and value <= 0.0:
-            raise self.error(name, f"must be > 0, got {value:g}", "use a positive value")
-        if low is not None and value < low:
-            raise self.error(name, f"must be >= {low:g}, got {value:g}", f"use a value of at least {low:g}")
-        if high is not None and value > high:
-            raise self.error(name, f"must be <= {high:g}, got {value:g}", f"use a value of at most {high:g}")
-        return value
+        number = float(value)
+        if not math.isfinite(number):
+            raise self.error(name, f"must be finite, got {number}", "write a finite number")
+        if positive and number <= 0.0:
+            raise self.error(name, f"must be > 0, got {number:g}", "use a positive value")
+        if low is not None and number < low:
+            raise self.error(name, f"must be >= {low:g}, got {number:g}", f"use a value of at least {low:g}")
+        if high is not None and number > high:
+            raise self.error(name, f"must be <= {high:g}, got {number:g}", f"use a value of at most {high:g}")
+        return number
 
     def integer(
         self, name: str, default: int | None = None, *, low: int | None = None, high: int | None = None

@@ -67,10 +67,6 @@ class _Base:
         self._streak = 0  # consecutive rejections
         self._commands: deque[tuple[float, float, float]] = deque(maxlen=COMMAND_HISTORY)
 
-    @property
-    def initialised(self) -> bool:
-        return self.time_s is not None
-
     def command(self, t: float, v: float, omega: float) -> None:
         """The command the robot broadcast at time t; it holds until the next one.  A command stamped
         like the newest replaces it, an older one is ignored: several sources may relay the same

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TypeVar
 
@@ -41,13 +42,14 @@ def slot_init(cls: type[_T]) -> type[_T]:
         body.append(f"        set_{f.name}(self, {f.name})")
     source = f"def make({', '.join(names)}):\n    def __init__(self, {', '.join(args)}):\n"
     source += "\n".join(body or ["        pass"]) + "\n    return __init__\n"
-    scope: dict[str, object] = {}
+    scope: dict[str, Callable[..., Callable[..., None]]] = {}
     exec(source, {}, scope)  # generated from the field names, as dataclasses itself does
-    init = scope["make"](**names)  # type: ignore[operator]
+    init = scope["make"](**names)
+    generated = cls.__dict__["__init__"]  # the one dataclasses wrote
     init.__qualname__ = f"{cls.__qualname__}.__init__"
-    init.__annotations__ = dict(cls.__init__.__annotations__)  # type: ignore[misc]
-    init.__doc__ = cls.__init__.__doc__  # type: ignore[misc]
-    cls.__init__ = init  # type: ignore[misc]
+    init.__annotations__ = dict(generated.__annotations__)
+    init.__doc__ = generated.__doc__
+    type.__setattr__(cls, "__init__", init)
     return cls
 
 
@@ -91,11 +93,6 @@ class RobotParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"RobotParams.{name} must be a positive finite number, got {value!r}")
-
-    @property
-    def max_turn_rate_rps(self) -> float:
-        """omega_max at v = 0."""
-        return 2.0 * self.max_wheel_speed_mps / self.wheel_base_m
 
 
 def unicycle_step(

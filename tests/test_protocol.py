@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 import math
+import typing
 
+import jsonschema
 import msgpack
 import pytest
 
@@ -107,23 +109,7 @@ def test_every_message_round_trips(message) -> None:
 
 def _mutations(wire: dict) -> list[tuple[str, dict]]:
     """Every field of a wire map, and every field of its nested maps, replaced by odd values."""
-    odd = (
-        None,
-        True,
-        0,
-        1,
-        -1,
-        2.5,
-        1e301,
-        math.nan,
-        math.inf,
-        "",
-        "formation",
-        "x" * 300,
-        [],
-        [1.0] * 5,
-        {},
-    )
+    odd = (None, True, 0, 1, -1, 2.5, 7.0, 1e301, -1e301, "", "formation", "x" * 300, [], [1.0] * 5, {})
     out = [("extra key", {**wire, "later": 1}), ("no version", {k: v for k, v in wire.items() if k != "ver"})]
     for key, value in wire.items():
         out.append((f"without {key}", {k: v for k, v in wire.items() if k != key}))
@@ -134,32 +120,81 @@ def _mutations(wire: dict) -> list[tuple[str, dict]]:
     return out
 
 
+def _schema_accepts(validator: jsonschema.protocols.Validator, data: dict) -> bool:
+    return not any(True for _ in validator.iter_errors(data))
+
+
 @pytest.mark.parametrize("message", samples(), ids=lambda m: type(m).__name__)
-def test_the_generated_decoder_agrees_with_the_field_by_field_checks(message) -> None:
-    """`from_wire` takes a generated one-pass path for the common case; on any value, valid or not, it
-    must decide exactly as the checked path does (same message, or a ProtocolError)."""
+def test_the_decoder_decides_as_the_published_json_schema(message) -> None:
+    """Every message validates against the JSON schema its recordings carry, and on odd values the
+    decoder and that schema agree, but where JSON Schema cannot say it: a float with an integral value
+    is an "integer" to JSON Schema and not to the decoder, and the cross-field checks (a mission's
+    formation and path, a frame's unique ids) are the decoder's own."""
     kind = type(message)
-    wire = message.to_wire()
-    cases = _mutations(wire)
-    accepted = 0
-    for label, data in cases:
+    validator = jsonschema.Draft202012Validator(kind.json_schema())
+    assert _schema_accepts(validator, json.loads(message.encode_json()))
+    accepted = refused = 0
+    for label, data in _mutations(json.loads(message.encode_json())):
+        payload = msgpack.packb(data, use_bin_type=True)
         try:
-            expected: object = kind._checked_from_wire(data)
-            expected.validate()  # type: ignore[attr-defined]
-        except (ProtocolError, TypeError, ValueError) as exc:
-            expected = type(exc)
-        try:
-            got: object = kind.from_wire(data)
-        except (ProtocolError, TypeError, ValueError) as exc:
-            got = type(exc)
-        assert got == expected, label
-        assert type(got) is type(expected), label
-        if isinstance(got, kind):
+            decode(kind.TOPIC, payload)
+            decided = True
+        except ProtocolError:
+            decided = False
+        if decided:
             accepted += 1
-            for name, value in zip(got.__slots__, (getattr(got, n) for n in got.__slots__), strict=True):
-                assert type(value) is type(getattr(expected, name)), f"{label}: {name}"
-    assert accepted >= 2, "the extra key and some coercions must pass"  # the test can tell both outcomes
-    assert message.encode() == msgpack.packb(wire, use_bin_type=True)  # generated encoder, same bytes
+            assert _schema_accepts(validator, data), f"{label}: decoded, but the schema refuses it"
+        else:
+            refused += 1
+            if _schema_accepts(validator, data):  # only what JSON Schema cannot express
+                integral = "7.0" in label or "=0" in label or "=1" in label or "=-1" in label
+                assert integral or kind in (MissionMsg, FrameMsg), f"{label}: refused, the schema accepts it"
+    assert accepted >= 2 and refused >= 10, (accepted, refused)  # the test can tell both outcomes
+
+
+def test_every_float_field_has_both_bounds_so_nan_and_infinities_are_refused() -> None:
+    """msgspec's bare float takes NaN and +-inf; only a lower and an upper bound together refuse all three."""
+
+    def floats(annotation: object, where: str) -> list[str]:
+        origin, args = typing.get_origin(annotation), typing.get_args(annotation)
+        if origin is typing.Annotated:
+            base, *metas = args
+            if base is float:
+                bounds = {k for m in metas for k in ("ge", "le") if getattr(m, k, None) is not None}
+                return [] if bounds == {"ge", "le"} else [where]
+            return floats(base, where)
+        if annotation is float:
+            return [where]
+        if typing.is_typeddict(annotation):
+            hints = typing.get_type_hints(annotation, include_extras=True)
+            return [bad for name, hint in hints.items() for bad in floats(hint, f"{where}.{name}")]
+        return [bad for arg in args for bad in floats(arg, where)]
+
+    unbounded = []
+    for topic, kind in MESSAGES.items():
+        hints = typing.get_type_hints(kind, include_extras=True)
+        unbounded += [
+            bad for name in kind.__struct_fields__ for bad in floats(hints[name], f"{topic}.{name}")
+        ]
+    assert unbounded == []
+    for value in (math.nan, math.inf, -math.inf):
+        for topic, field in (
+            ("pose", "x"),
+            ("state", "omega"),
+            ("camera", "fps"),
+            ("mission", "cruise_speed_mps"),
+        ):
+            wire = next(m for m in samples() if topic == m.TOPIC).to_wire()
+            with pytest.raises(ProtocolError, match=f"{topic}.{field}: .*got {value}"):
+                decode(topic, msgpack.packb({**wire, field: value}, use_bin_type=True))
+
+
+def test_a_payload_nested_too_deeply_is_refused_not_raised() -> None:
+    """msgspec parses nested arrays recursively, even in a field it then ignores."""
+    packed = msgpack.packb({**PoseMsg(2, T, 7, 1.5, -0.25, 3.0).to_wire(), "later": "HOLE"})
+    deep = packed.replace(msgpack.packb("HOLE"), b"\x91" * 20_000 + b"\x01")  # [[[... 1 ...]]]
+    with pytest.raises(ProtocolError, match=r"pose: not msgpack: nested too deeply"):
+        decode("pose", deep)
 
 
 def test_mission_round_trips_to_the_same_mission() -> None:
@@ -178,23 +213,26 @@ def _pose(**changes: object) -> bytes:
     [
         (b"\xc1garbage", "not msgpack"),
         (b"", "not msgpack"),
-        (msgpack.packb([1, 2]), "expected a map"),
-        (_pose(ver=SCHEMA_VERSION + 1), "pose.ver"),
+        (msgpack.packb([1, 2]), "Expected `object`, got `array`"),
+        (_pose(ver=SCHEMA_VERSION + 1), "pose.ver: schema version 2, this build speaks 1"),
         (_pose(ver=None), "pose.ver"),
-        (_pose(x=math.nan), "pose.x: nan is not finite"),
-        (_pose(y=math.inf), "pose.y"),
-        (_pose(x=5000.0), "pose.x: 5000 is outside"),
-        (_pose(theta="north"), "pose.theta: expected a number"),
-        (_pose(id=True), "pose.id: expected an integer"),
+        (_pose(ver=True), "pose.ver"),
+        (_pose(ver=1.0), "pose.ver"),
+        (msgpack.packb({"id": 2, "t": T}), "pose.ver: missing"),
+        (_pose(x=math.nan), "pose.x: Expected `float` >= -1000.0, got nan"),
+        (_pose(y=math.inf), "pose.y: .*got inf"),
+        (_pose(x=5000.0), "pose.x: Expected `float` <= 1000.0, got 5000.0"),
+        (_pose(theta="north"), "pose.theta: Expected `float`, got `str`"),
+        (_pose(id=True), "pose.id: Expected `int`, got `bool`"),
         (_pose(id=-1), "pose.id"),
-        (_pose(id=0), "pose.id"),
-        (_pose(frame=1.5), "pose.frame"),
+        (_pose(id=0), "pose.id: Expected `int` >= 1, got 0"),
+        (_pose(frame=1.5), "pose.frame: Expected `int`, got `float`"),
         (msgpack.packb({"ver": SCHEMA_VERSION, "id": 2}), "pose.t: missing"),
         (b"\x00" * 70_000, "exceeds"),
     ],
 )
 def test_bad_poses_are_refused_with_the_field_named(payload: bytes, names: str) -> None:
-    with pytest.raises(ProtocolError, match=names.replace("(", r"\(")):
+    with pytest.raises(ProtocolError, match=names.replace("(", r"\(").replace("[", r"\[")):
         decode("pose", payload)
 
 
@@ -230,12 +268,12 @@ def test_bad_missions_are_refused() -> None:
 @pytest.mark.parametrize(
     ("rows", "names"),
     [
-        ([[1, 0.0, 0.0]], r"poses\[0\]: expected \[id, x, y, theta\]"),
-        ([[1, math.nan, 0.0, 0.0]], r"poses\[0\].x: nan"),
-        ([[0, 0.0, 0.0, 0.0]], r"poses\[0\].id"),
-        ([[1.5, 0.0, 0.0, 0.0]], r"poses\[0\].id: expected an integer"),
-        ([[1, 0.0, 0.0, 0.0], [1, 1.0, 1.0, 0.0]], "robot 1 appears twice"),
-        ("everyone", "expected a list"),
+        ([[1, 0.0, 0.0]], r"frame.poses\[0\]: Expected `array` of length 4, got 3"),
+        ([[1, math.nan, 0.0, 0.0]], r"frame.poses\[0\].x: .*got nan"),
+        ([[0, 0.0, 0.0, 0.0]], r"frame.poses\[0\].id: Expected `int` >= 1"),
+        ([[1.5, 0.0, 0.0, 0.0]], r"frame.poses\[0\].id: Expected `int`, got `float`"),
+        ([[1, 0.0, 0.0, 0.0], [1, 1.0, 1.0, 0.0]], r"frame.poses\[1\].id: robot 1 appears twice"),
+        ("everyone", r"frame.poses: Expected `array`, got `str`"),
     ],
 )
 def test_bad_frames_are_refused(rows: object, names: str) -> None:
@@ -276,6 +314,8 @@ def test_json_schemas_describe_every_field() -> None:
         json.dumps(schema)
         sample = next(m for m in samples() if topic == m.TOPIC)
         assert set(schema["required"]) == set(sample.to_wire()), topic
+        assert schema["properties"]["ver"] == {"const": SCHEMA_VERSION, "description": "schema version"}
+        assert schema["title"] == f"zenoh-swarm {topic} v{SCHEMA_VERSION}"
 
 
 def test_zenoh_cli_codec() -> None:

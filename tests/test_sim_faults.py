@@ -112,9 +112,7 @@ def test_a_robot_without_a_program_is_an_obstacle_the_swarm_goes_around(tmp_path
     sim = Sim(scenario)
     record = sim.run()
     assert sim.last[1].mode == "arrived"
-    closest = min(
-        math.hypot(x - 1.6, y - 1.0) for x, y in record.fine_pose[:, :, :2].reshape(-1, 2).tolist()
-    )
+    closest = min(math.hypot(x - 1.6, y - 1.0) for x, y in record.fine_pose[:, :, :2].reshape(-1, 2).tolist())
     body = scenario.agent.robot.body_radius_m
     print(f"closest approach to the stray {closest * 1000:.0f} mm (centres)")
     assert closest >= 2 * body, f"a robot came {closest:.3f} m from the stray's centre"

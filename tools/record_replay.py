@@ -14,13 +14,13 @@ would call a pose with its original capture time stale.  `--original-times` send
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import logging
 import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
 
+import msgspec
 import zenoh
 
 from runtime.net import add_net_args, net_options
@@ -37,7 +37,7 @@ def _shifted(message: Message, shift: Callable[[float], float]) -> Message:
     names = time_fields(type(message))
     if not names:
         return message
-    return dataclasses.replace(message, **{n: shift(getattr(message, n)) for n in names})  # type: ignore[type-var]
+    return msgspec.structs.replace(message, **{n: shift(getattr(message, n)) for n in names})
 
 
 def load(path: Path) -> list[Sample]:

@@ -19,10 +19,9 @@ import math
 import threading
 import time
 from collections import defaultdict, deque
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from types import TracebackType
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
@@ -45,8 +44,10 @@ from shared.protocol import (
     ProtocolError,
     StateMsg,
     TruthMsg,
+    check_robot,
+    decode,
+    decode_json,
     topic_of_key,
-    unpack,
 )
 from shared.record import MODE_INDEX, MODES, LinkInfo, ObstacleInfo, RunRecord
 from shared.timing import Timing
@@ -71,7 +72,6 @@ STALE_S = Timing().leader_timeout_s
 """A robot whose newest state is older than this holds no slot (the peers' own leader-stale limit)."""
 EDGE_S = 1e-4
 """Slack when comparing frame times that went through different sums (far below a 30 Hz frame)."""
-_JSON = json.JSONEncoder(separators=(",", ":"), allow_nan=False)
 
 
 class RecordingError(ValueError):
@@ -99,23 +99,14 @@ def _resolve(key: str) -> tuple[type[Message], int | None]:
     return kind, robot_id
 
 
-def _message_of(key: Any, data: Any) -> Message:
-    """Validate wire data (an unpacked msgpack or JSON map) as the message of `key`.
-
-    The checks of `shared.protocol.decode_robot`, for data that is already unpacked: the recorder gets
-    msgpack, the reader JSON, in-process producers a message object."""
+def _message_of(key: Any, data: bytes, decoder: Callable[[str, bytes], Message] = decode) -> Message:
+    """Validate a payload as the message of `key` (msgpack, or a recording's JSON with `decode_json`):
+    the checks of `shared.protocol.decode_robot`, with the topic and robot taken from the key."""
     if not isinstance(key, str):
         raise ProtocolError(f"key {key!r} is not a string")
     kind, robot_id = _resolve(key)
-    try:
-        message = kind.from_wire(data)
-    except ProtocolError:
-        raise
-    except (TypeError, ValueError) as exc:  # a cross-field check in a constructor
-        raise ProtocolError(f"{kind.TOPIC}: {exc}") from None
-    if robot_id is not None and getattr(message, "id", robot_id) != robot_id:
-        raise ProtocolError(f"{kind.TOPIC}.id: {message.id} arrived on the key of robot {robot_id}")  # type: ignore[attr-defined]
-    return message
+    message = decoder(kind.TOPIC, data)
+    return message if robot_id is None else check_robot(message, robot_id)
 
 
 def _ns(seconds: float) -> int:
@@ -160,21 +151,20 @@ class Recorder:
     def write(self, key: str, payload: bytes, log_time_ns: int) -> bool:
         """Record one Zenoh sample (msgpack payload) received at `log_time_ns`; False if rejected."""
         try:
-            message = _message_of(key, unpack(payload))
+            message = _message_of(key, payload)
         except (ProtocolError, TypeError) as exc:  # TypeError: a payload that is not bytes at all
             return self._reject(key, exc)
-        return self._append(key, message, message.to_wire(), log_time_ns)
+        return self._append(key, message, log_time_ns)
 
     def write_message(self, key: str, message: Message, log_time_ns: int) -> bool:
         """Record a message produced in this process; it is validated like a received one."""
-        wire = message.to_wire()
         try:
-            checked = _message_of(key, wire)
+            checked = _message_of(key, message.encode())
         except ProtocolError as exc:
             return self._reject(key, exc)
         if type(checked) is not type(message):
             return self._reject(key, f"a {type(message).__name__} on a {checked.TOPIC} key")
-        return self._append(key, checked, wire, log_time_ns)
+        return self._append(key, checked, log_time_ns)
 
     def flush(self) -> None:
         """Finish the open chunk and hand everything so far to the OS (the timer does this too)."""
@@ -198,9 +188,7 @@ class Recorder:
     def __enter__(self) -> Recorder:
         return self
 
-    def __exit__(
-        self, kind: type[BaseException] | None, value: BaseException | None, tb: TracebackType | None
-    ) -> None:
+    def __exit__(self, *_exc: object) -> None:
         self.close()
 
     def _reject(self, key: object, problem: object) -> bool:
@@ -209,10 +197,10 @@ class Recorder:
         log.debug("recording: dropped a sample on %r: %s", key, problem)
         return False
 
-    def _append(self, key: str, message: Message, wire: dict[str, Any], log_time_ns: int) -> bool:
+    def _append(self, key: str, message: Message, log_time_ns: int) -> bool:
         if isinstance(log_time_ns, bool) or not isinstance(log_time_ns, int) or not 0 <= log_time_ns < 2**63:
             return self._reject(key, f"log time {log_time_ns!r} is not a non-negative integer (ns)")
-        data = _JSON.encode(wire).encode()
+        data = message.encode_json()
         stamp = getattr(message, "t", None)
         publish_ns = _ns(stamp) if isinstance(stamp, float) else log_time_ns
         with self._lock:
@@ -433,7 +421,7 @@ def _samples(path: Path) -> Iterator[Sample]:
     skipped = 0
     for channel, record in _scan(path):
         try:
-            message = _message_of(channel.topic, json.loads(record.data))
+            message = _message_of(channel.topic, record.data, decode_json)
         except ValueError:  # ProtocolError, bad JSON or bad UTF-8: some other writer's data
             skipped += 1
             continue

@@ -12,8 +12,9 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Mapping
-from dataclasses import replace
 from typing import Any
+
+import msgspec
 
 from shared.agent import Mission
 from shared.config import Arena, FormationFile
@@ -170,7 +171,7 @@ def reissue(current: MissionMsg | None, running: bool, highest_seq: int, now: fl
     """Start or stop: the mission in force again, with the new `running` flag and a higher `seq`."""
     if current is None:
         raise RequestError("no mission is known yet: set a goal or a path first", 409)
-    return _checked(replace(current, seq=max(highest_seq + 1, 1), t=now, running=running))
+    return _checked(msgspec.structs.replace(current, seq=max(highest_seq + 1, 1), t=now, running=running))
 
 
 def estop(active: bool, now: float) -> EstopMsg:

@@ -1,0 +1,25 @@
+"""Names that vulture (`make lint`) cannot see used: set for a library, or read by a framework."""
+
+# OpenCV reads its detector parameters by attribute (camera_node/detect.py).
+_.cornerRefinementMethod
+_.adaptiveThreshWinSizeMax
+_.adaptiveThreshWinSizeMin
+_.adaptiveThreshConstant
+
+# filterpy reads its filter matrices by attribute (shared/estimation.py).
+_.F
+_.Q
+
+# Wire fields of the nested maps, read by the dashboard's page and by recordings (shared/protocol.py).
+_.pose_age_s
+_.state_hz
+_.proc_ms
+_.proc_p95_ms
+
+# http.server calls these (tools/dashboard/server.py).
+_.daemon_threads
+_.server_version
+_.log_message
+_.do_GET
+_.do_POST
+_.close_connection

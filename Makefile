@@ -29,7 +29,7 @@ lint: $(STAMP)
 	$(BIN)/lint-imports
 	$(BIN)/mypy
 	$(BIN)/vulture shared runtime peers camera_node tools tests scripts/vulture_whitelist.py --min-confidence 60
-	$(BIN)/python scripts/function_lengths.py shared runtime peers camera_node tools --except shared/kernels.py
+	$(BIN)/python scripts/function_lengths.py shared runtime peers camera_node tools tests scripts --except shared/kernels.py
 
 format: $(STAMP)
 	$(BIN)/ruff format .

@@ -231,15 +231,15 @@ class MarkerDetector:
         params = cv2.aruco.DetectorParameters()
         params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
         if self._cell_px(calib, dictionary) >= SINGLE_PASS_CELL_PX:
-            # Cells of 3.5 px or more (1280x720 over a 2.5 m floor: 4.2 px): one 5 px threshold window
-            # with a lower constant finds as many markers as the windows 3 and 13 with the default 7,
-            # in good, dim, gradient and tungsten light (99.2-99.7 %), in 4.4 ms instead of 5.9.
+            # Cells of 3.5 px or more: one 5 px threshold window with a lower constant finds as many
+            # markers as the windows 3 and 13 with the default 7, in good, dim, gradient and tungsten
+            # light, in less time (docs/CAMERA.md has the figures).
             params.adaptiveThreshWinSizeMin = params.adaptiveThreshWinSizeMax = 5
             params.adaptiveThreshConstant = 4
         else:
-            # Smaller cells (640x480: 2.8 px) need the 3 px window and the 13 px one (89 % against 81 %
-            # with the single window).  The default third window (23 px) found nothing more on robot-top
-            # markers and cost a third of the time.
+            # Smaller cells need the 3 px window and the 13 px one, which find more than the single
+            # window does.  The default third window (23 px) finds nothing more on robot-top markers,
+            # and costs a third of the time.
             params.adaptiveThreshWinSizeMax = 13
         self._detector = cv2.aruco.ArucoDetector(dictionary, params)
         self.obstacles = ObstacleFinder(calib)

@@ -252,7 +252,7 @@ class Renderer:
         if opt.blur_sigma_px > 0:
             frame = cv2.GaussianBlur(frame, (0, 0), opt.blur_sigma_px)
         if opt.noise_sigma > 0:
-            # A random window of a fixed noise bank: drawing fresh Gaussian noise costs 13 ms a frame.
+            # A random window of a fixed noise bank: drawing fresh Gaussian noise every frame is slow.
             dx, dy = rng.integers(0, _NOISE_PAD, 2)
             noise = self._noise_bank()[dy : dy + self.height, dx : dx + self.width]
             frame = cv2.addWeighted(frame, 1.0, noise, 1.0, -128.0)

@@ -411,3 +411,26 @@ def test_formation_catalog_holds_builtins_and_the_files_that_fit(tmp_path: Path)
     (tmp_path / "bad.toml").write_text('[formation]\nshape = "blob"\n', encoding="utf-8")
     with pytest.raises(ConfigError, match=r"formation\.shape"):
         formation_catalog(3, folder=tmp_path)
+
+
+def test_the_complete_example_in_the_docs_is_the_defaults_it_claims() -> None:
+    """docs/CONFIG.md shows every key at its default: the example must parse, and give the same
+    scenario as a file with only the keys that have no default."""
+    import dataclasses
+    import re
+    import tomllib
+
+    from shared.config import parse_scenario
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "CONFIG.md").read_text(encoding="utf-8")
+    example = tomllib.loads(re.search(r"```toml\n(.*?)```", text, re.S)[1])
+    minimal = {
+        "name": example["name"],
+        "description": example["description"],
+        "robots": example["robots"],
+        "formation": {k: example["formation"][k] for k in ("paper", "start_in_formation")},
+        "mission": {k: example["mission"][k] for k in ("waypoints", "goal")},
+        "obstacles": [{k: v for k, v in o.items() if k != "robot_radius_m"} for o in example["obstacles"]],
+    }
+    full, bare = parse_scenario(example, "example"), parse_scenario(minimal, "example")
+    assert dataclasses.replace(full, obstacles=bare.obstacles) == bare

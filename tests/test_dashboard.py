@@ -241,15 +241,8 @@ def _banner(page: Page) -> tuple[str, str]:
     return page.get_attribute("#banner", "class") or "", page.inner_text("#banner-text")
 
 
-def test_the_page_shows_the_live_swarm_sends_a_mission_refuses_bad_input_and_estops(
-    swarm: Rig, tmp_path: Path
-) -> None:
-    rig = swarm
-    ids = tuple(rig.scenario.robot_ids)
-    arena = rig.scenario.arena
-    rig.start_all()
-    rig.publish_mission(seq=1)  # what the launcher does once every peer is up
-    rig.wait_driving(ids)
+def _watch_missions(rig: Rig) -> tuple[list[MissionMsg], zenoh.Subscriber]:
+    """Every mission published from now on, in order, so a step can tell whether anything went out."""
     missions: list[MissionMsg] = []
 
     def on_mission(sample: zenoh.Sample) -> None:
@@ -260,173 +253,218 @@ def test_the_page_shows_the_live_swarm_sends_a_mission_refuses_bad_input_and_est
         if isinstance(msg, MissionMsg):
             missions.append(msg)
 
-    watch = rig.session.declare_subscriber(rig.keys.mission, on_mission)
+    return missions, rig.session.declare_subscriber(rig.keys.mission, on_mission)
+
+
+def _open_dashboard(browser: Browser, dashboard: Dashboard) -> tuple[Page, list[str]]:
+    """The page loaded under its CSP, and the list of every request it makes to another host."""
+    page = _new_page(browser)
+    outside_requests: list[str] = []
+    page.on(
+        "request",
+        lambda r: None if r.url.startswith(dashboard.url) else outside_requests.append(r.url),
+    )
+    response = page.goto(dashboard.url + "/")
+    assert response is not None and "default-src 'self'" in response.headers["content-security-policy"]
+    return page, outside_requests
+
+
+def _floor_to_client(page: Page, x: float, y: float) -> dict[str, float]:
+    return page.evaluate("([x, y]) => window.__dashboard.floorToClient(x, y)", [x, y])
+
+
+def _check_the_live_swarm_is_shown(page: Page, rig: Rig) -> None:
+    """Three robots appear and move, and the stream runs at 10 Hz or more."""
+    ids = tuple(rig.scenario.robot_ids)
+    page.wait_for_function("Object.keys(window.__dashboard.positions()).length === 3", timeout=10_000)
+    before = page.evaluate("window.__dashboard.positions()")
+    time.sleep(1.5)
+    after = page.evaluate("window.__dashboard.positions()")
+    moved = {rid: math.dist(before[rid][:2], after[rid][:2]) for rid in before}
+    print(f"moved in 1.5 s on the page: { {k: round(v, 3) for k, v in moved.items()} } m")
+    assert sorted(int(k) for k in after) == list(ids)
+    assert all(d > 0.05 for d in moved.values()), f"robots did not move on the page: {moved}"
+    assert page.locator("#health-body tr[data-robot-id]").count() == 3
+    rate = page.evaluate("window.__dashboard.eventRate()")
+    print(f"SSE snapshots at {rate:.1f} Hz in the browser")
+    assert rate >= 10.0, f"the page updates at {rate:.1f} Hz"
+    assert page.inner_text("#mi-state") == "RUNNING"
+    assert page.get_attribute("#mission-indicator", "data-seq") == "1"
+    # The formation in force (the scenario's own, in no file) is on offer and selected, so that
+    # moving only the goal keeps the swarm's shape.
+    page.wait_for_function(
+        "(name) => document.querySelector('#formation').value === name",
+        arg=rig.scenario.mission.formation.name,
+        timeout=5_000,
+    )
+
+
+def _click_a_goal_and_check_every_peer_holds_it(
+    page: Page, rig: Rig, dashboard: Dashboard, tmp_path: Path
+) -> list[MissionMsg]:
+    """Choose a formation, click a goal: every peer holds the new mission, which is returned."""
+    ids = tuple(rig.scenario.robot_ids)
+    goal = (5.6, 6.4)
+    page.select_option("#formation", "line")
+    where = _floor_to_client(page, *goal)
+    clicked = time.monotonic()
+    page.mouse.click(where["x"], where["y"])
+    dashboard.wait_for(
+        lambda: all(rig.latest_states()[rid].mission_seq == 2 for rid in ids),
+        10.0,
+        "every peer on mission 2",
+    )
+    took = time.monotonic() - clicked
+    print(f"click to every peer's mission_seq 2: {took * 1000:.0f} ms")
+    held = _held_missions(rig)
+    assert len(held) == 3, f"{len(held)} peers answered the mission query"
+    for msg in held:
+        assert (msg.seq, msg.formation["name"], msg.running) == (2, "line", True)
+        assert math.dist(msg.route[-1], goal) < 0.01, f"goal {msg.route[-1]}, clicked {goal}"
+    page.wait_for_function(
+        "document.querySelector('#banner-text').textContent.includes('Mission #2 sent')",
+        timeout=3000,
+    )
+    page.wait_for_function("document.querySelector('#mission-indicator').dataset.seq === '2'", timeout=3000)
+    time.sleep(4.0)  # the new formation shows
+    shot = tmp_path / "dashboard.png"
+    page.screenshot(path=str(shot))
+    artifacts = ROOT / "test-artifacts"
+    artifacts.mkdir(exist_ok=True)
+    shutil.copy(shot, artifacts / "dashboard.png")
+    return held
+
+
+def _stop_then_start(
+    page: Page, rig: Rig, dashboard: Dashboard, missions: list[MissionMsg], held: list[MissionMsg]
+) -> None:
+    """Stop, then start: the mission in force again, with running false, then true."""
+    ids = tuple(rig.scenario.robot_ids)
+    page.click("#stop")
+    dashboard.wait_for(
+        lambda: all(
+            (s.mission_seq, s.mode, s.reason) == (3, "stopped", "mission stopped")
+            for s in (rig.latest_states()[rid] for rid in ids)
+        ),
+        5.0,
+        "every peer stopped by mission 3",
+    )
+    page.wait_for_function("!document.querySelector('#start').disabled", timeout=3000)
+    page.click("#start")
+    dashboard.wait_for(
+        lambda: all(
+            s.mission_seq == 4 and s.mode != "stopped" for s in (rig.latest_states()[rid] for rid in ids)
+        ),
+        5.0,
+        "every peer running mission 4",
+    )
+    assert all(m.formation["name"] == "line" and m.route == held[0].route for m in missions[-2:])
+
+
+def _check_the_page_shows_each_refusal(page: Page, rig: Rig, tmp_path: Path) -> None:
+    """A goal outside the arena, a body that is not JSON, an unknown formation: each a visible error."""
+    arena = rig.scenario.arena
+    outside = _floor_to_client(page, arena.xmax + 0.2, arena.ymin + 0.5)
+    page.mouse.click(outside["x"], outside["y"])
+    page.wait_for_function("document.querySelector('#banner').classList.contains('error')")
+    assert "outside the arena" in _banner(page)[1]
+    page.click("#banner-close")
+    page.evaluate("window.__dashboard.send('/api/mission', '{\"formation\": ')")
+    page.wait_for_function("document.querySelector('#banner').classList.contains('error')")
+    assert "not JSON" in _banner(page)[1]
+    page.evaluate(
+        "() => { const s = document.querySelector('#formation');"
+        " s.add(new Option('no_such_shape', 'no_such_shape')); s.value = 'no_such_shape'; }"
+    )
+    inside = _floor_to_client(page, 5.0, 6.0)
+    page.mouse.click(inside["x"], inside["y"])
+    page.wait_for_function("document.querySelector('#banner-text').textContent.includes('unknown formation')")
+    page.screenshot(path=str(tmp_path / "dashboard-refused.png"))
+
+
+def _check_the_api_refuses_bad_requests(dashboard: Dashboard) -> None:
+    """Requests the page would never make: the wrong type, a foreign origin, oversize, bad fields."""
+    json_headers = {"Content-Type": "application/json", "Origin": dashboard.url}
+    good = json.dumps({"formation": "line", "goal": [5.0, 6.0]}).encode()
+    refusals = {
+        "text/plain": dashboard.post("/api/mission", good, {"Content-Type": "text/plain"}),
+        "foreign origin": dashboard.post(
+            "/api/mission", good, {**json_headers, "Origin": "http://evil.example"}
+        ),
+        "oversize": dashboard.post("/api/mission", b" " * 70_000, json_headers),
+        "run flag": dashboard.post("/api/run", b'{"running": 1}', json_headers),
+        "estop key": dashboard.post("/api/estop", b'{"active": true, "x": 1}', json_headers),
+    }
+    print({name: status for name, (status, _) in refusals.items()})
+    assert {name: status for name, (status, _) in refusals.items()} == {
+        "text/plain": 415,
+        "foreign origin": 403,
+        "oversize": 413,
+        "run flag": 400,
+        "estop key": 400,
+    }
+    assert all("error" in reply for _, reply in refusals.values())
+
+
+def _check_bad_input_publishes_nothing(
+    page: Page, rig: Rig, dashboard: Dashboard, missions: list[MissionMsg], tmp_path: Path
+) -> None:
+    """Bad input: a visible error, nothing published."""
+    ids = tuple(rig.scenario.robot_ids)
+    published = len(missions)
+    _check_the_page_shows_each_refusal(page, rig, tmp_path)
+    _check_the_api_refuses_bad_requests(dashboard)
+    time.sleep(0.5)
+    assert len(missions) == published, f"a refused request published {missions[published:]}"
+    assert all(rig.latest_states()[rid].mission_seq == 4 for rid in ids)
+    assert all("estop" not in rig.latest_states()[rid].reason for rid in ids), "a refused estop acted"
+
+
+def _estop_and_check_every_wheel_stops(page: Page, rig: Rig, dashboard: Dashboard, tmp_path: Path) -> None:
+    """ESTOP: every robot's wheels go to zero within 1 s."""
+    ids = tuple(rig.scenario.robot_ids)
+    page.click("#banner-close")
+    pressed = time.monotonic()
+    page.click("#estop")
+
+    def all_zero() -> bool:
+        with rig.lock:
+            last = {}
+            for seen in rig.wheels:
+                if seen.rx > pressed:
+                    last[seen.msg.id] = seen.msg  # type: ignore[attr-defined]
+        return set(last) == set(ids) and all(w.left == 0.0 == w.right for w in last.values())
+
+    dashboard.wait_for(all_zero, 1.0, "every robot's wheels at zero after ESTOP")
+    took = time.monotonic() - pressed
+    print(f"ESTOP click to every robot's wheels at zero: {took * 1000:.0f} ms")
+    for rid in ids:
+        assert "estop (dashboard)" in rig.last_wheels(rid).reason  # type: ignore[union-attr]
+    page.wait_for_function("document.body.classList.contains('estopped')", timeout=3000)
+    assert page.is_visible("#estop-release")
+    page.screenshot(path=str(tmp_path / "dashboard-estop.png"))
+
+
+def test_the_page_shows_the_live_swarm_sends_a_mission_refuses_bad_input_and_estops(
+    swarm: Rig, tmp_path: Path
+) -> None:
+    # One test, not five: each step starts from the swarm state the step before it left.
+    rig = swarm
+    rig.start_all()
+    rig.publish_mission(seq=1)  # what the launcher does once every peer is up
+    rig.wait_driving(tuple(rig.scenario.robot_ids))
+    missions, watch = _watch_missions(rig)
     dashboard = Dashboard(rig, tmp_path)
     try:
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS)
             try:
-                page = _new_page(browser)
-                outside_requests: list[str] = []
-                page.on(
-                    "request",
-                    lambda r: None if r.url.startswith(dashboard.url) else outside_requests.append(r.url),
-                )
-                response = page.goto(dashboard.url + "/")
-                assert (
-                    response is not None
-                    and "default-src 'self'" in response.headers["content-security-policy"]
-                )
-
-                # 1. Three robots appear and move, and the stream runs at 10 Hz or more.
-                page.wait_for_function(
-                    "Object.keys(window.__dashboard.positions()).length === 3", timeout=10_000
-                )
-                before = page.evaluate("window.__dashboard.positions()")
-                time.sleep(1.5)
-                after = page.evaluate("window.__dashboard.positions()")
-                moved = {rid: math.dist(before[rid][:2], after[rid][:2]) for rid in before}
-                print(f"moved in 1.5 s on the page: { {k: round(v, 3) for k, v in moved.items()} } m")
-                assert sorted(int(k) for k in after) == list(ids)
-                assert all(d > 0.05 for d in moved.values()), f"robots did not move on the page: {moved}"
-                assert page.locator("#health-body tr[data-robot-id]").count() == 3
-                rate = page.evaluate("window.__dashboard.eventRate()")
-                print(f"SSE snapshots at {rate:.1f} Hz in the browser")
-                assert rate >= 10.0, f"the page updates at {rate:.1f} Hz"
-                assert page.inner_text("#mi-state") == "RUNNING"
-                assert page.get_attribute("#mission-indicator", "data-seq") == "1"
-                # The formation in force (the scenario's own, in no file) is on offer and selected, so
-                # that moving only the goal keeps the swarm's shape.
-                page.wait_for_function(
-                    "(name) => document.querySelector('#formation').value === name",
-                    arg=rig.scenario.mission.formation.name,
-                    timeout=5_000,
-                )
-
-                # 2. Choose a formation, click a goal: every peer holds the new mission.
-                goal = (5.6, 6.4)
-                page.select_option("#formation", "line")
-                where = page.evaluate("([x, y]) => window.__dashboard.floorToClient(x, y)", list(goal))
-                clicked = time.monotonic()
-                page.mouse.click(where["x"], where["y"])
-                dashboard.wait_for(
-                    lambda: all(rig.latest_states()[rid].mission_seq == 2 for rid in ids),
-                    10.0,
-                    "every peer on mission 2",
-                )
-                took = time.monotonic() - clicked
-                print(f"click to every peer's mission_seq 2: {took * 1000:.0f} ms")
-                held = _held_missions(rig)
-                assert len(held) == 3, f"{len(held)} peers answered the mission query"
-                for msg in held:
-                    assert (msg.seq, msg.formation["name"], msg.running) == (2, "line", True)
-                    assert math.dist(msg.route[-1], goal) < 0.01, f"goal {msg.route[-1]}, clicked {goal}"
-                page.wait_for_function(
-                    "document.querySelector('#banner-text').textContent.includes('Mission #2 sent')",
-                    timeout=3000,
-                )
-                page.wait_for_function(
-                    "document.querySelector('#mission-indicator').dataset.seq === '2'", timeout=3000
-                )
-                time.sleep(4.0)  # the new formation shows
-                shot = tmp_path / "dashboard.png"
-                page.screenshot(path=str(shot))
-                artifacts = ROOT / "test-artifacts"
-                artifacts.mkdir(exist_ok=True)
-                shutil.copy(shot, artifacts / "dashboard.png")
-
-                # 3. Stop, then start: the mission in force again, with running false, then true.
-                page.click("#stop")
-                dashboard.wait_for(
-                    lambda: all(
-                        (s.mission_seq, s.mode, s.reason) == (3, "stopped", "mission stopped")
-                        for s in (rig.latest_states()[rid] for rid in ids)
-                    ),
-                    5.0,
-                    "every peer stopped by mission 3",
-                )
-                page.wait_for_function("!document.querySelector('#start').disabled", timeout=3000)
-                page.click("#start")
-                dashboard.wait_for(
-                    lambda: all(
-                        s.mission_seq == 4 and s.mode != "stopped"
-                        for s in (rig.latest_states()[rid] for rid in ids)
-                    ),
-                    5.0,
-                    "every peer running mission 4",
-                )
-                assert all(m.formation["name"] == "line" and m.route == held[0].route for m in missions[-2:])
-
-                # 4. Bad input: a visible error, nothing published.
-                published = len(missions)
-                outside = page.evaluate(
-                    "([x, y]) => window.__dashboard.floorToClient(x, y)", [arena.xmax + 0.2, arena.ymin + 0.5]
-                )
-                page.mouse.click(outside["x"], outside["y"])
-                page.wait_for_function("document.querySelector('#banner').classList.contains('error')")
-                assert "outside the arena" in _banner(page)[1]
-                page.click("#banner-close")
-                page.evaluate("window.__dashboard.send('/api/mission', '{\"formation\": ')")
-                page.wait_for_function("document.querySelector('#banner').classList.contains('error')")
-                assert "not JSON" in _banner(page)[1]
-                page.evaluate(
-                    "() => { const s = document.querySelector('#formation');"
-                    " s.add(new Option('no_such_shape', 'no_such_shape')); s.value = 'no_such_shape'; }"
-                )
-                inside = page.evaluate("([x, y]) => window.__dashboard.floorToClient(x, y)", [5.0, 6.0])
-                page.mouse.click(inside["x"], inside["y"])
-                page.wait_for_function(
-                    "document.querySelector('#banner-text').textContent.includes('unknown formation')"
-                )
-                page.screenshot(path=str(tmp_path / "dashboard-refused.png"))
-                json_headers = {"Content-Type": "application/json", "Origin": dashboard.url}
-                good = json.dumps({"formation": "line", "goal": [5.0, 6.0]}).encode()
-                refusals = {
-                    "text/plain": dashboard.post("/api/mission", good, {"Content-Type": "text/plain"}),
-                    "foreign origin": dashboard.post(
-                        "/api/mission", good, {**json_headers, "Origin": "http://evil.example"}
-                    ),
-                    "oversize": dashboard.post("/api/mission", b" " * 70_000, json_headers),
-                    "run flag": dashboard.post("/api/run", b'{"running": 1}', json_headers),
-                    "estop key": dashboard.post("/api/estop", b'{"active": true, "x": 1}', json_headers),
-                }
-                print({name: status for name, (status, _) in refusals.items()})
-                assert {name: status for name, (status, _) in refusals.items()} == {
-                    "text/plain": 415,
-                    "foreign origin": 403,
-                    "oversize": 413,
-                    "run flag": 400,
-                    "estop key": 400,
-                }
-                assert all("error" in reply for _, reply in refusals.values())
-                time.sleep(0.5)
-                assert len(missions) == published, f"a refused request published {missions[published:]}"
-                assert all(rig.latest_states()[rid].mission_seq == 4 for rid in ids)
-                assert all("estop" not in rig.latest_states()[rid].reason for rid in ids), (
-                    "a refused estop acted"
-                )
-
-                # 5. ESTOP: every robot's wheels go to zero within 1 s.
-                page.click("#banner-close")
-                pressed = time.monotonic()
-                page.click("#estop")
-
-                def all_zero() -> bool:
-                    with rig.lock:
-                        last = {}
-                        for seen in rig.wheels:
-                            if seen.rx > pressed:
-                                last[seen.msg.id] = seen.msg  # type: ignore[attr-defined]
-                    return set(last) == set(ids) and all(w.left == 0.0 == w.right for w in last.values())
-
-                dashboard.wait_for(all_zero, 1.0, "every robot's wheels at zero after ESTOP")
-                took = time.monotonic() - pressed
-                print(f"ESTOP click to every robot's wheels at zero: {took * 1000:.0f} ms")
-                for rid in ids:
-                    assert "estop (dashboard)" in rig.last_wheels(rid).reason  # type: ignore[union-attr]
-                page.wait_for_function("document.body.classList.contains('estopped')", timeout=3000)
-                assert page.is_visible("#estop-release")
-                page.screenshot(path=str(tmp_path / "dashboard-estop.png"))
+                page, outside_requests = _open_dashboard(browser, dashboard)
+                _check_the_live_swarm_is_shown(page, rig)
+                held = _click_a_goal_and_check_every_peer_holds_it(page, rig, dashboard, tmp_path)
+                _stop_then_start(page, rig, dashboard, missions, held)
+                _check_bad_input_publishes_nothing(page, rig, dashboard, missions, tmp_path)
+                _estop_and_check_every_wheel_stops(page, rig, dashboard, tmp_path)
                 assert not outside_requests, f"the page asked outside hosts: {outside_requests}"
             finally:
                 browser.close()

@@ -100,7 +100,8 @@ def _metrics(path: Path) -> dict:
     return metrics
 
 
-def test_a_replayed_recording_gives_the_same_report(tmp_path: Path, port_block: int) -> None:
+def _record_a_live_swarm(tmp_path: Path, port_block: int) -> Path:
+    """original.mcap: a `swarm record` process's recording of the live swarm driving for 6 s."""
     rig = Rig(tmp_path, port_block, load_scenario(SCENARIO), str(resolve(SCENARIO)))
     original = tmp_path / "original.mcap"
     try:
@@ -129,7 +130,11 @@ def test_a_replayed_recording_gives_the_same_report(tmp_path: Path, port_block: 
         rig.forget("recorder")
     finally:
         rig.close()
+    return original
 
+
+def _replay_into_a_second_recorder(original: Path, tmp_path: Path, port_block: int) -> Path:
+    """replayed.mcap: what a second `swarm record` heard while `swarm replay` published `original`."""
     # The replay goes out on a network of its own: a recorder listening, the replayer connecting to it.
     replayed = tmp_path / "replayed.mcap"
     listen = local_endpoint(port_block + 30)
@@ -149,7 +154,10 @@ def test_a_replayed_recording_gives_the_same_report(tmp_path: Path, port_block: 
         recorder.send_signal(signal.SIGTERM)
         assert recorder.wait(5.0) == 0
         log.close()
+    return replayed
 
+
+def _assert_every_message_came_back_retimed(original: Path, replayed: Path) -> None:
     sent = list(read_recording(original))
     got = list(read_recording(replayed))
     print(f"original {len(sent)} messages, replay recorded {len(got)}")
@@ -159,6 +167,8 @@ def test_a_replayed_recording_gives_the_same_report(tmp_path: Path, port_block: 
     again = next(s.message for s in got if isinstance(s.message, StateMsg))
     assert again.t - first.t > 5.0 and (again.x, again.y, again.mode) == (first.x, first.y, first.mode)
 
+
+def _assert_the_same_metrics(original: Path, replayed: Path) -> None:
     a, b = _metrics(original), _metrics(replayed)
     print(json.dumps({k: (a[k], b[k]) for k in a}, indent=1))
     assert a["robots"] == b["robots"] == 3 and a["collisions"] == b["collisions"]
@@ -171,6 +181,12 @@ def test_a_replayed_recording_gives_the_same_report(tmp_path: Path, port_block: 
         else:
             assert value == other, (key, value, other)
 
+
+def test_a_replayed_recording_gives_the_same_report(tmp_path: Path, port_block: int) -> None:
+    original = _record_a_live_swarm(tmp_path, port_block)
+    replayed = _replay_into_a_second_recorder(original, tmp_path, port_block)
+    _assert_every_message_came_back_retimed(original, replayed)
+    _assert_the_same_metrics(original, replayed)
     report = swarm_cli("report", str(replayed), "--out", str(tmp_path / "report"))
     assert report.returncode == 0, report.stderr
     assert (tmp_path / "report" / "report.png").stat().st_size > 10_000

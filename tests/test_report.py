@@ -16,6 +16,7 @@ from tools.report import write_report
 SUBSTEPS = 4
 BODY_R = 0.08
 OFF_AXIS = 0.05
+SPACING = 0.4  # leader to follower along the column, m
 
 
 def _fine(t: np.ndarray, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -33,37 +34,54 @@ def _fine(t: np.ndarray, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return fine_t, fine_pose
 
 
-def make_line_formation(k_count: int = 200) -> RunRecord:
-    """Three robots in a column (leader ahead), bending round an obstacle on the way to a goal."""
-    dt = 0.1
-    t = dt * np.arange(k_count)
+def _column_pose(t: np.ndarray) -> np.ndarray:
+    """(k, robot, x/y/theta): the leader from x = 0 to 4 m, followers lagging along its heading."""
+    k_count = t.size
     s = np.linspace(0.0, 1.0, k_count)
     # Leader: x from 0 to 4 m, a bump in y around the obstacle at x = 2.
     lx = 4.0 * s
     ly = 0.45 * np.exp(-(((lx - 2.0) / 0.5) ** 2))
     lth = np.arctan2(np.gradient(ly), np.gradient(lx))
-    spacing = 0.4
     pose = np.zeros((k_count, 3, 3))
     pose[:, 0] = np.stack((lx, ly, lth), axis=-1)
     for n in (1, 2):
-        back = spacing * n
+        back = SPACING * n
         # Followers lag behind along the leader's heading, with a small wobble.
         pose[:, n, 0] = lx - back * np.cos(lth) + 0.02 * np.sin(3.0 * t + n)
         pose[:, n, 1] = ly - back * np.sin(lth) + 0.02 * np.cos(2.0 * t + n)
         pose[:, n, 2] = lth + 0.05 * np.sin(t + n)
-    reference = np.full((k_count, 5), np.nan)
+    return pose
+
+
+def _leader_reference(t: np.ndarray, leader: np.ndarray) -> np.ndarray:
+    """(k, 5): a reference just off the leader's pose, at 0.2 m/s, stopping 10 ticks before the end."""
+    lx, ly, lth = leader[:, 0], leader[:, 1], leader[:, 2]
+    reference = np.full((t.size, 5), np.nan)
     reference[:, 0] = lx + 0.01 * np.sin(t)
     reference[:, 1] = ly + 0.01 * np.cos(t)
     reference[:, 2] = lth + 0.02
     reference[:, 3] = 0.2
     reference[:, 4] = 0.0
     reference[-10:] = np.nan  # reference stops at the end
+    return reference
+
+
+def _column_modes(k_count: int) -> np.ndarray:
+    """Idle at first, then the leader heads for the goal, avoids and arrives; followers keep formation."""
     mode = np.full((k_count, 3), MODE_INDEX["formation"], dtype=np.int8)
     mode[:, 0] = MODE_INDEX["goal"]
     mode[k_count // 3 : 2 * k_count // 3, 0] = MODE_INDEX["avoid"]
     mode[-15:, 0] = MODE_INDEX["arrived"]
     mode[:3, :] = MODE_INDEX["idle"]
-    slot = np.tile(np.array([0, 1, 2], dtype=np.int16), (k_count, 1))
+    return mode
+
+
+def make_line_formation(k_count: int = 200) -> RunRecord:
+    """Three robots in a column (leader ahead), bending round an obstacle on the way to a goal."""
+    dt = 0.1
+    t = dt * np.arange(k_count)
+    pose = _column_pose(t)
+    lx = pose[:, 0, 0]
     fine_t, fine_pose = _fine(t, pose)
     obstacle = ObstacleInfo(
         x=2.0,
@@ -82,15 +100,15 @@ def make_line_formation(k_count: int = 200) -> RunRecord:
         estimate=pose + 0.005,
         command=np.zeros((k_count, 3, 2)),
         saturated=np.zeros((k_count, 3), dtype=bool),
-        mode=mode,
-        slot=slot,
-        reference=reference,
+        mode=_column_modes(k_count),
+        slot=np.tile(np.array([0, 1, 2], dtype=np.int16), (k_count, 1)),
+        reference=_leader_reference(t, pose[:, 0]),
         fine_t=fine_t,
         fine_pose=fine_pose,
-        offsets={0: (0.0, 0.0), 1: (-spacing, 0.0), 2: (-2 * spacing, 0.0)},
+        offsets={0: (0.0, 0.0), 1: (-SPACING, 0.0), 2: (-2 * SPACING, 0.0)},
         links=[
-            LinkInfo(slot=1, kind="lpsi", parents=(0,), desired=(spacing - OFF_AXIS, math.pi)),
-            LinkInfo(slot=2, kind="ll", parents=(0, 1), desired=(2 * spacing - OFF_AXIS, spacing - OFF_AXIS)),
+            LinkInfo(slot=1, kind="lpsi", parents=(0,), desired=(SPACING - OFF_AXIS, math.pi)),
+            LinkInfo(slot=2, kind="ll", parents=(0, 1), desired=(2 * SPACING - OFF_AXIS, SPACING - OFF_AXIS)),
         ],
         obstacles=[obstacle],
         goal=(4.0, 0.0),

@@ -160,11 +160,8 @@ def test_estop_stops_every_wheel_until_cleared(rig: Rig) -> None:
     rig.wait_driving((1, 2, 3), 3.0, "driving again")
 
 
-def test_hostile_publisher_is_counted_and_changes_nothing(rig: Rig) -> None:
-    rig.start_all()
-    rig.publish_mission()
-    rig.wait_for(lambda: len(rig.latest_states()) == 3, 10, "three states")
-    k = rig.keys
+def _hostile_payloads() -> list[bytes]:
+    """Bytes no peer may act on: not msgpack, the wrong shape, bad numbers, a future schema, oversize."""
     good_pose = {
         "ver": SCHEMA_VERSION,
         "id": 2,
@@ -174,7 +171,7 @@ def test_hostile_publisher_is_counted_and_changes_nothing(rig: Rig) -> None:
         "y": 1.0,
         "theta": 0.0,
     }
-    garbage: list[bytes] = [
+    return [
         b"\xc1\xff not msgpack",
         msgpack.packb([1, 2, 3]),
         msgpack.packb({**good_pose, "x": float("nan")}),
@@ -186,6 +183,11 @@ def test_hostile_publisher_is_counted_and_changes_nothing(rig: Rig) -> None:
         b"",
         b"\x00" * 70_000,
     ]
+
+
+def _flood(rig: Rig, garbage: list[bytes], rounds: int) -> None:
+    """Every payload, `rounds` times over, on every key a peer or the world listens to."""
+    k = rig.keys
     keys = [
         k.pose(1),
         k.pose(2),
@@ -197,23 +199,14 @@ def test_hostile_publisher_is_counted_and_changes_nothing(rig: Rig) -> None:
         k.frame,
         k.wheels(1),
     ]
-    sent = 0
-    for _ in range(5):
+    for _ in range(rounds):
         for key in keys:
             for payload in garbage:
                 # Blocking: a put that the default congestion control drops under load is not a test.
                 rig.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
-                sent += 1
-    # Every peer hears at least 4 of these keys whatever its role and neighbours: mission, estop,
-    # obstacles and frame (the states and pose keys it hears depend on who is near, and a peer drops
-    # its own pose key once the frames bring its pose).
-    least = 4 * 5 * len(garbage)
-    rig.wait_for(
-        lambda: all(s.health["rejected"] >= least for s in rig.latest_states().values()),
-        5.0,
-        f"every peer counting {least} rejections "
-        f"(now { ({rid: s.health['rejected'] for rid, s in rig.latest_states().items()}) })",
-    )
+
+
+def _assert_every_peer_drives_on_unharmed(rig: Rig) -> None:
     # The flood can hold up a camera frame long enough for a pose watchdog to fire (a stop is the
     # right answer to that); what must hold is that nothing broke: every peer drives on, same mission.
     driving = ("goal", "formation", "avoid")
@@ -228,6 +221,26 @@ def test_hostile_publisher_is_counted_and_changes_nothing(rig: Rig) -> None:
         assert health["errors"] == 0
         assert states[rid].mission_seq == 1
     assert rig.procs["world"].poll() is None
+
+
+def test_hostile_publisher_is_counted_and_changes_nothing(rig: Rig) -> None:
+    rig.start_all()
+    rig.publish_mission()
+    rig.wait_for(lambda: len(rig.latest_states()) == 3, 10, "three states")
+    garbage = _hostile_payloads()
+    rounds = 5
+    _flood(rig, garbage, rounds)
+    # Every peer hears at least 4 of these keys whatever its role and neighbours: mission, estop,
+    # obstacles and frame (the states and pose keys it hears depend on who is near, and a peer drops
+    # its own pose key once the frames bring its pose).
+    least = 4 * rounds * len(garbage)
+    rig.wait_for(
+        lambda: all(s.health["rejected"] >= least for s in rig.latest_states().values()),
+        5.0,
+        f"every peer counting {least} rejections "
+        f"(now { ({rid: s.health['rejected'] for rid, s in rig.latest_states().items()}) })",
+    )
+    _assert_every_peer_drives_on_unharmed(rig)
     # The rejections are logged, but rate-limited: a few lines, not one per message.
     lines = [line for line in rig.log("peer 2").splitlines() if "dropped a message" in line]
     assert 1 <= len(lines) <= 20

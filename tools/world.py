@@ -150,8 +150,8 @@ class World:
         t = time.time()
         truth = self.truth()
         self.frames += 1
-        # Encoding costs more than asking whether anyone listens (5 us against 1.4): the truth is for
-        # recorders, and a peer that reads its pose from the frame drops its pose key.
+        # Encoding costs more than asking whether anyone listens: the truth is for recorders, and a
+        # peer that reads its pose from the frame drops its pose key.
         for rid, p in truth.items():
             pub = self._pub_truth[rid]
             if pub.matching_status.matching:

@@ -20,7 +20,7 @@ import numpy as np
 
 from camera_node.calib import MARKER_DICTIONARIES, Calibration
 from shared.control.limit_cycle import Obstacle
-from shared.geometry import Pose
+from shared.geometry import Pose, wrap
 
 LIGHTS = ("good", "dim", "gradient", "wb_warm", "wb_cool", "tungsten")
 FLOOR_BGR = (172, 174, 170)
@@ -369,5 +369,6 @@ def match_truth(truth: Sequence[Row], found: Iterable[Row]) -> tuple[list[float]
             false += 1
             continue
         pos.append(error)
-        head.append(abs((theta - true[3] + math.pi) % (2 * math.pi) - math.pi))
+        assert true is not None
+        head.append(abs(wrap(theta - true[3])))
     return pos, head, false

@@ -68,7 +68,6 @@ class Peer:
             session, self.keys, self.me, self.timing, lambda: self.loop.interest, self._on_own_pose
         )
         self.rejections = self.inbox.rejections
-        self.wake = self.inbox.wake
         self.pose_rate, self.state_rate = RateMeter(), RateMeter()
         self.steps = self.overruns = self.errors = 0
         self._tick_lock = threading.Lock()  # pose callbacks and the fallback loop both tick
@@ -77,6 +76,16 @@ class Peer:
         self._fallback_due = -math.inf  # monotonic time the fallback loop ticks unless a pose does
         self._watch_due: float | None = None  # when a watchdog can next fire (monotonic)
         self._entities = ExitStack()
+
+    @property
+    def wake(self) -> threading.Event:
+        """Set by a mission, estop or liveliness change (and by the program's stop): the fallback loop
+        sleeps on it."""
+        return self.inbox.wake
+
+    @wake.setter
+    def wake(self, event: threading.Event) -> None:
+        self.inbox.wake = event
 
     def start(self) -> None:
         """Publishers, the inbox (with its late-joiner queries), then the liveliness token."""

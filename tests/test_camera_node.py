@@ -20,6 +20,7 @@ from camera_node.render import Renderer
 from camera_node.sources import Frame, FrameSource, LatestSlot, open_source
 from runtime.net import NetOptions, local_endpoint, open_session
 from shared.control.limit_cycle import Obstacle
+from shared.geometry import wrap
 from shared.protocol import CameraMsg, FrameMsg, Keys, PoseMsg, decode
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -84,7 +85,7 @@ def test_detect_prints_robots_and_obstacles_in_metres_and_writes_an_overlay(tmp_
         for robot in entry["robots"]:
             _, x, y, theta = truth[robot["id"]]
             assert math.hypot(robot["x"] - x, robot["y"] - y) < 0.004
-            assert abs((math.radians(robot["theta_deg"]) - theta + math.pi) % (2 * math.pi) - math.pi) < 0.05
+            assert abs(wrap(math.radians(robot["theta_deg"]) - theta)) < 0.05
         ((ob),) = entry["obstacles"]
         assert math.hypot(ob["x"] - 1.25, ob["y"] - 1.0) < 0.01 and abs(ob["r"] - 0.15) < 0.01
     for k in (1, 2, 3):

@@ -3,22 +3,28 @@ control step stops the motors, is counted, and the peer carries on when the step
 
 from __future__ import annotations
 
+import dataclasses
+import sys
 import threading
 import time
+import types
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
-from peers.motors import VirtualMotors
+import pytest
+
+from peers.motors import JetbotMotors, Motors, VirtualMotors
 from peers.peer import Peer, PeerOptions
 from runtime.files import load_scenario
 from runtime.net import NetOptions, local_endpoint, open_session
-from shared.config import robot_config_of
-from shared.protocol import Keys, MissionMsg, PoseMsg, WheelsMsg, decode
+from shared.config import MotorOptions, robot_config_of
+from shared.geometry import wheels_to_body
+from shared.protocol import Keys, MissionMsg, PoseMsg, StateMsg, WheelsMsg, decode
 
 
 @contextmanager
 def _single_peer(
-    port_block: int, wake: threading.Event | None = None
+    port_block: int, wake: threading.Event | None = None, motors: Motors | None = None
 ) -> Iterator[tuple[Peer, list[WheelsMsg], Callable[[float], float]]]:
     """Robot 1 of `track_single` as a real peer (its control loop in a thread, sleeping on `wake` if
     given), the wheels it publishes, and `feed(seconds)`, which puts its pose at 30 Hz on a real
@@ -30,7 +36,8 @@ def _single_peer(
     sub = session.declare_subscriber(
         keys.wheels(1), lambda s: wheels.append(decode("wheels", s.payload.to_bytes()))
     )
-    peer = Peer(session, PeerOptions(1, keys.swarm, robot_config_of(scenario)), VirtualMotors())
+    config = robot_config_of(scenario)
+    peer = Peer(session, PeerOptions(1, keys.swarm, config), motors or VirtualMotors())
     if wake is not None:
         peer.wake = wake
     stop = threading.Event()
@@ -50,7 +57,9 @@ def _single_peer(
     try:
         peer.start()
         thread.start()
-        session.put(keys.mission, MissionMsg.of(scenario.mission, time.time()).encode())
+        now = time.time()  # (the path's time origin: a line started at t = 0 would be far away by now)
+        mission = dataclasses.replace(scenario.mission, start_time_s=now)
+        session.put(keys.mission, MissionMsg.of(mission, now).encode())
         yield peer, wheels, feed
         assert thread.is_alive()
     finally:
@@ -132,3 +141,50 @@ def test_the_fallback_loop_sleeps_while_poses_drive_and_wakes_for_the_stale_pose
     assert 0.3 <= late <= 0.35
     standing = [t for t, name in ticks if t > driven + 0.35 and name == "control-loop"]
     assert 18 <= len(standing) <= 25, f"{len(standing)} fallback ticks in the 0.65 s after the stop (30 Hz)"
+
+
+class _WeakMotors(VirtualMotors):
+    """A backend whose driver cannot turn a wheel faster than 0.05 m/s."""
+
+    def drive(self, left_mps: float, right_mps: float) -> tuple[float, float]:
+        return max(-0.05, min(0.05, left_mps)), max(-0.05, min(0.05, right_mps))
+
+
+def test_the_wheels_and_the_state_carry_what_the_motors_applied(port_block: int) -> None:
+    """A driver that clips: the wheels message says what it applied, not what the step asked for,
+    and the state's command (what the others feed forward) is the applied one."""
+    states: list[StateMsg] = []
+    with _single_peer(port_block, motors=_WeakMotors()) as (peer, wheels, feed):
+        sub = peer.session.declare_subscriber(
+            peer.keys.state(1), lambda s: states.append(decode("state", s.payload.to_bytes()))
+        )
+        feed(1.0)
+        sub.undeclare()
+    driving = [w for w in wheels if not w.reason]
+    assert driving and max(max(abs(w.left), abs(w.right)) for w in driving) == pytest.approx(0.05)
+    base = peer.options.config.agent.robot.wheel_base_m
+    moving = [s for s in states if s.mode == "track"]
+    assert moving, "the robot never drove"
+    for state in moving:
+        wheel = next(w for w in wheels if w.t == state.t)
+        assert (state.v, state.omega) == pytest.approx(wheels_to_body(wheel.left, wheel.right, base))
+
+
+def test_jetbot_duties_are_trimmed_and_clipped_and_reported_as_applied(monkeypatch) -> None:
+    """The JetBot backend against a stand-in for NVIDIA's `jetbot.Robot` (the hardware boundary)."""
+    applied: list[tuple[float, float]] = []
+
+    class Robot:
+        def set_motors(self, left: float, right: float) -> None:
+            applied.append((left, right))
+
+        def stop(self) -> None:
+            applied.append((0.0, 0.0))
+
+    monkeypatch.setitem(sys.modules, "jetbot", types.SimpleNamespace(Robot=Robot))
+    motors = JetbotMotors(0.3, MotorOptions(left_trim=1.2, right_trim=1.0, max_duty=0.5))
+    assert motors.drive(0.1, -0.3) == pytest.approx((0.1, -0.15))  # right clipped to 0.5 duty
+    assert applied[-1] == pytest.approx((0.4, -0.5))  # duty = trim * speed / 0.3, clipped
+    assert motors.drive(0.2, 0.1) == pytest.approx((0.125, 0.1))  # left: 0.8 duty clipped to 0.5
+    motors.close()
+    assert applied[-1] == (0.0, 0.0)

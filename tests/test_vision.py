@@ -14,6 +14,7 @@ from camera_node.detect import make_detector
 from camera_node.render import Renderer, RenderOptions, match_truth, random_scene
 from runtime.files import load_scenario
 from shared.control.limit_cycle import Obstacle
+from shared.geometry import wrap
 from tools.launch import scenario_camera
 
 BOUNDS = (0.0, 0.0, 2.5, 2.0)  # the arena of VISION-NOTES.md
@@ -134,7 +135,7 @@ def test_robots_side_by_side_with_the_same_heading_pair_correctly():
     assert [r[0] for r in found] == [t[0] for t in truth]
     for (_, x, y, th), (_, tx, ty, tth) in zip(found, truth, strict=True):
         assert math.hypot(x - tx, y - ty) < 0.003
-        assert abs((th - tth + math.pi) % (2 * math.pi) - math.pi) < math.radians(3)
+        assert abs(wrap(th - tth)) < math.radians(3)
 
 
 def test_headings_are_in_floor_coordinates_and_red_wraps():

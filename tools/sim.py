@@ -30,7 +30,6 @@ from shared.config import Fault, Scenario, SimOptions, robot_config_of
 from shared.control.limit_cycle import build_cycles
 from shared.control.tracking import sample_path
 from shared.estimation import Filters
-from shared.formations import assign_roles
 from shared.geometry import Pose, unicycle_step, wheels_to_body, wrap
 from shared.kernels import zoh_substeps
 from shared.loop import KEEP, Heard, LoopInputs, LoopOutput, RobotLoop, Sighting, Sightings
@@ -180,11 +179,11 @@ class Sim:
         sightings = Sightings(rows, self._cell_m)
         live = self._live_at(t)
         heard = self.heard if self.opts.feedforward == "current" else dict(self.heard)
-        mission, obstacles = self.scenario.mission, self.scenario.obstacles
+        mission = self.scenario.mission
+        inputs = LoopInputs(sightings, heard, live, mission, self.scenario.obstacles)  # every robot's
         for rid in self._step_order(live):
             if not self.faults.running(rid, t):
                 continue
-            inputs = LoopInputs(sightings, heard, live, mission, obstacles)
             out = self.loops[rid].step(inputs, t)
             if out.action == KEEP:
                 continue  # the wheels keep the command; nothing is published
@@ -210,9 +209,11 @@ class Sim:
         return self._live
 
     def _step_order(self, live: frozenset[int]) -> list[int]:
-        """Leader first, then the followers in slot order, then the robots without a slot."""
+        """Leader first, then the followers in slot order, then the robots without a slot (the roles
+        every robot derives; any loop's will do)."""
         if live != self._order_key:
-            roles = assign_roles(live, self.scenario.mission.formation)
+            roles = self.loops[self.ids[0]].roles(live, self.scenario.mission)
+            assert roles is not None
             n = len(self.ids)
             self._order = sorted(self.ids, key=lambda rid: roles.slot_of.get(rid, n + self.ids.index(rid)))
             self._order_key = live

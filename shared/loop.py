@@ -1,11 +1,11 @@
 """One robot's control loop, pure: everything a robot does between the data it has received and the
 command for its motors.
 
-`RobotLoop.step(inputs, now, local)` keeps the newest camera pose of every robot it is given, decides
-which robots it needs (itself, its leader and formation parents, robots near enough to collide with),
-feeds their pose estimators (poses, and the commands they broadcast in their states), runs the
-watchdogs, builds the agent's view (stray robots, seen but without a liveliness token, become
-obstacles) and runs `shared.agent.agent_step`.  The live peer (peers/peer.py) calls it from its Zenoh
+`RobotLoop.step(inputs, now, local)` decides which robots it needs (itself, its leader and formation
+parents, robots near enough to collide with), feeds their pose estimators (the camera's sightings, and
+the commands they broadcast in their states), runs the watchdogs, builds the agent's view (stray
+robots, seen but without a liveliness token, become obstacles: it remembers their sightings for a
+while) and runs `shared.agent.agent_step`.  The live peer (peers/peer.py) calls it from its Zenoh
 callbacks with what they stored; the lockstep simulator (tools/sim.py) calls it for every robot on
 every tick.  A dropped frame, a stale leader or a stray therefore meet the same code in both.
 

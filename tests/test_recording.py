@@ -35,9 +35,9 @@ from shared.protocol import (
     WheelsMsg,
 )
 from shared.record import MODE_INDEX
+from shared.timing import Timing
 from tools.recording import (
     MCAP_MAGIC,
-    STALE_S,
     Recorder,
     RecordingError,
     read_metadata,
@@ -372,7 +372,8 @@ def test_ticks_of_a_hardware_recording_without_truth_or_metadata(tmp_path: Path)
     np.testing.assert_array_equal(record.fine_pose, record.pose)
     x1 = record.pose[:, 0, 0]
     assert x1[10 - 2] == x1[9 - 2] == pytest.approx(0.09)  # robot 1 repeats its newest state at frame 10
-    stale_from = 12 + math.ceil(STALE_S / frame_s) - 2  # the first tick at which robot 2's state is too old
+    stale_s = Timing().leader_timeout_s  # (the recording's metadata names none)
+    stale_from = 12 + math.ceil(stale_s / frame_s) - 2  # the first tick at which robot 2's state is too old
     assert (record.slot[:stale_from, 1] == 1).all() and (record.slot[stale_from:, 1] == -1).all()
     assert (record.mode[stale_from:, 1] == MODE_INDEX["idle"]).all()
     assert (record.command[stale_from:, 1] == 0.0).all() and (record.command[:stale_from, 1] != 0.0).all()

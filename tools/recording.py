@@ -68,8 +68,6 @@ FLUSH_PERIOD_S = 0.5
 """How often the open chunk goes to the file: at most this much (plus one write) is lost to a kill."""
 SIM_EPOCH_S = 1.7e9
 """Lockstep time 0 in a recording: wire times are seconds since the Unix epoch and must be positive."""
-STALE_S = Timing().leader_timeout_s
-"""A robot whose newest state is older than this holds no slot (the peers' own leader-stale limit)."""
 EDGE_S = 1e-4
 """Slack when comparing frame times that went through different sums (far below a 30 Hz frame)."""
 
@@ -275,6 +273,7 @@ def recording_metadata(scenario: Scenario, swarm: str, source: str) -> dict[str,
         "body_radius_m": repr(robot.body_radius_m),
         "wheel_base_m": repr(robot.wheel_base_m),
         "inflate_cycles": "true" if scenario.agent.inflate_cycles else "false",
+        "leader_timeout_s": repr(scenario.timing.leader_timeout_s),
     }
 
 
@@ -487,6 +486,7 @@ class _Settings:
     off_axis_m: float
     body_radius_m: float
     inflate_cycles: bool
+    stale_s: float  # a robot whose newest state is older holds no slot (the peers' leader timeout)
 
 
 def _settings(meta: dict[str, str], path: Path) -> _Settings:
@@ -509,10 +509,11 @@ def _settings(meta: dict[str, str], path: Path) -> _Settings:
         raise RecordingError(f"{path}: metadata inflate_cycles = {inflate!r} must be 'true' or 'false'")
     return _Settings(
         scenario=meta.get("scenario", path.stem),
-        control_period_s=number("control_period_s", 1.0 / 30.0),
+        control_period_s=number("control_period_s", Timing().period_s),
         off_axis_m=number("off_axis_m", robot.off_axis_m),
         body_radius_m=number("body_radius_m", robot.body_radius_m),
         inflate_cycles=inflate == "true",
+        stale_s=number("leader_timeout_s", Timing().leader_timeout_s),
     )
 
 
@@ -560,7 +561,7 @@ def _tick_rows(states: dict[int, list[StateMsg]], ids: list[int]) -> list[tuple[
     the first frame by which every robot has published and, if one has taken a mission, at the first on
     which one has (before it they stand idle, which would count into the time to the goal); afterwards a
     robot missing from a frame repeats its newest state (`_columns` retires it from its slot once that is
-    older than STALE_S)."""
+    older than the leader timeout)."""
     frames: dict[float, dict[int, StateMsg]] = defaultdict(dict)
     for rid in ids:
         for state in states[rid]:
@@ -587,15 +588,16 @@ class _Columns:
     warning: np.ndarray
 
 
-def _columns(rows: list[tuple[float, list[StateMsg]]]) -> _Columns:
-    """Per-tick arrays from the states; a stale robot (see STALE_S) is idle, stopped and slot-less."""
+def _columns(rows: list[tuple[float, list[StateMsg]]], stale_s: float) -> _Columns:
+    """Per-tick arrays from the states; a robot whose state is older than `stale_s` is idle, stopped
+    and slot-less."""
     estimate = np.array([[(s.x, s.y, s.theta) for s in row] for _, row in rows])
     command = np.array([[(s.v, s.omega) for s in row] for _, row in rows])
     saturated = np.array([[s.saturated for s in row] for _, row in rows], dtype=bool)
     mode = np.array([[MODE_INDEX[s.mode] for s in row] for _, row in rows], dtype=np.int8)
     slot = np.array([[s.slot for s in row] for _, row in rows], dtype=np.int16)
     age = np.array([[t - s.pose_t for s in row] for t, row in rows])
-    stale = age > STALE_S
+    stale = age > stale_s
     command[stale] = 0.0
     saturated[stale] = False
     mode[stale] = MODE_INDEX["idle"]
@@ -678,7 +680,7 @@ def record_from_recording(path: str | Path) -> RunRecord:
     ids = sorted(swarm.states)
     rows = _tick_rows(swarm.states, ids)
     ticks = np.array([t for t, _ in rows])
-    cols = _columns(rows)
+    cols = _columns(rows, settings.stale_s)
     pose, fine_t, fine_pose = _poses(swarm, ids, ticks, cols.estimate, settings.control_period_s)
     obstacles = swarm.obstacles.to_obstacles() if swarm.obstacles is not None else ()
     mission = swarm.mission.to_mission() if swarm.mission is not None else None

@@ -1,8 +1,9 @@
 """`swarm bench sim`: lockstep-simulator speed for several swarm sizes, on one core.
 
 Each size flies a triangle formation past one obstacle to a goal at 30 Hz with 5 mm / 1 deg pose noise
-and the command-driven EKF (what a live peer runs).  The baseline in the same run is the same scenario
-with raw poses (no filter), which isolates the estimator's share of the cost.
+and the command-driven EKF; every robot runs its own loop (`shared.loop.RobotLoop`), as a peer does.
+The baseline in the same run is the same scenario with raw poses (no filter), which isolates the
+estimator's share of the cost.
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ def measure(robots: int, seconds: float, estimator: str) -> tuple[float, float]:
 
 def main(sizes: list[int], seconds: float) -> int:
     print(f"lockstep simulator, 30 Hz control, 3 plant sub-steps, {seconds:g} simulated s per size, one core")
+    measure(3, 1.0, "ekf")  # warm-up: the first run pays the imports and the caches
     header = ("robots", "estimator", "ticks/s", "robot-steps/s", "x real time", "us/robot-step")
     print("{:>6} {:>9} {:>9} {:>14} {:>12} {:>14}".format(*header))
     ekf_factor: dict[int, float] = {}

@@ -93,7 +93,8 @@ def run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     arena = _arena(args, scenario.arena)
     with Program(_net(args)) as program:
-        view = SwarmView(program.session, keys, scenario.agent.robot, scenario.mission.cruise_speed_mps)
+        robot, cruise = scenario.agent.robot, scenario.mission.cruise_speed_mps
+        view = SwarmView(program.session, keys, robot, cruise, scenario.timing)
         view.catalog(len(scenario.robots))  # a broken formation file fails here, not on a click
         try:
             server = DashboardServer((args.host, args.port), view, arena, args.rate)

@@ -45,8 +45,6 @@ from shared.timing import Timing
 
 log = logging.getLogger(__name__)
 
-FRESH_S = Timing().leader_timeout_s
-"""A robot message older than this is shown as stale: a follower would stop for a leader that quiet."""
 FORGET_S = 30.0
 """A robot without a token that has sent nothing for this long leaves the map."""
 PRESENT_S = 2.0
@@ -108,13 +106,13 @@ class SwarmView:
         keys: Keys,
         robot: RobotParams,
         default_cruise_mps: float,
-        query_timeout_s: float = 0.5,
+        timing: Timing | None = None,
     ) -> None:
         self.session = session
         self.keys = keys
         self.robot = robot
         self.default_cruise_mps = default_cruise_mps
-        self.query_timeout_s = query_timeout_s
+        self.timing = timing or Timing()
         self.rejections = Rejections(log)
         self.action_lock = threading.Lock()
         """Held while an action picks its `seq` and publishes, so two clicks never share a seq."""
@@ -144,7 +142,8 @@ class SwarmView:
         declare(s.declare_subscriber(f"{k.root}/**", self._on_sample))
         declare(s.liveliness().declare_subscriber(k.all_alive, self._on_alive, history=True))
         for key in (k.mission, k.estop, k.obstacles):
-            replies = s.get(key, timeout=self.query_timeout_s, consolidation=zenoh.ConsolidationMode.NONE)
+            timeout = self.timing.query_timeout_s
+            replies = s.get(key, timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE)
             for reply in replies:
                 if reply.ok is not None:
                     self._on_sample(reply.ok)
@@ -275,7 +274,9 @@ class SwarmView:
             obstacles, obstacles_rx = self._obstacles, self._obstacles_rx
             camera, camera_rx = self._camera, self._camera_rx
         rows = [
-            self._robot_row(rid, r, (rid in alive) if tokens_seen else None, now)
+            self._robot_row(
+                rid, r, (rid in alive) if tokens_seen else None, now, self.timing.leader_timeout_s
+            )
             for rid, r in sorted(robots.items())
         ]
         return {
@@ -305,9 +306,12 @@ class SwarmView:
         }
 
     @staticmethod
-    def _robot_row(rid: int, r: _Robot, alive: bool | None, now: float) -> dict[str, Any] | None:
-        """One robot: where it is (its own filtered belief while its states are fresh, else the camera's
-        pose, else the world's truth) and what its peer reports."""
+    def _robot_row(
+        rid: int, r: _Robot, alive: bool | None, now: float, fresh_s: float
+    ) -> dict[str, Any] | None:
+        """One robot: where it is (its own filtered belief while its states are fresh, that is younger
+        than the leader timeout a follower would stop at, else the camera's pose, else the world's
+        truth) and what its peer reports."""
         candidates = [
             ("state", r.state, r.state_rx),
             ("pose", r.pose, r.pose_rx),
@@ -316,7 +320,7 @@ class SwarmView:
         present = [(name, msg, rx) for name, msg, rx in candidates if msg is not None]
         if not present:
             return None
-        fresh = [c for c in present if now - c[2] < FRESH_S]
+        fresh = [c for c in present if now - c[2] < fresh_s]
         source, where, _ = (fresh or sorted(present, key=lambda c: -c[2]))[0]
         row: dict[str, Any] = {
             "id": rid,

@@ -23,22 +23,21 @@ def zoh_substeps(
     substeps: int,
     run_s: np.ndarray | None = None,
 ) -> np.ndarray:
-    """The poses of N robots after each of `substeps` exact zero-order-hold steps of `step_s` (S-4):
-    `shared.geometry.unicycle_step` over arrays.  `pose` is (N, 3); (v, omega) are held for the whole
-    interval, except that robot i halts after `run_s[i]` seconds (its motor driver's timeout).
-    Returns (substeps, N, 3)."""
-    x, y, th = pose[:, 0].copy(), pose[:, 1].copy(), pose[:, 2].copy()
+    """The poses of N robots at the end of each of `substeps` steps of `step_s` under a zero-order hold
+    (S-4): `shared.geometry.unicycle_step` over arrays.  The command is constant over the interval,
+    so sub-step k is the exact step of k * step_s from the start, all of them in one pass; robot i
+    halts after `run_s[i]` seconds (its motor driver's timeout).  `pose` is (N, 3); returns
+    (substeps, N, 3)."""
+    x0, y0, th0 = pose[:, 0], pose[:, 1], pose[:, 2]
+    dt = np.arange(1, substeps + 1)[:, None] * step_s  # (S, 1)
+    if run_s is not None:
+        dt = np.minimum(dt, np.maximum(run_s, 0.0)[None, :])  # (S, N)
     straight = np.abs(omega) < STRAIGHT_RPS
-    safe_omega = np.where(straight, 1.0, omega)
-    radius = v / safe_omega
-    out = np.empty((substeps, len(x), 3))
-    for i in range(substeps):
-        h = step_s if run_s is None else np.clip(run_s - i * step_s, 0.0, step_s)
-        th_next = th + omega * h
-        mid = th + 0.5 * omega * h
-        run = v * h
-        x = np.where(straight, x + run * np.cos(mid), x + radius * (np.sin(th_next) - np.sin(th)))
-        y = np.where(straight, y + run * np.sin(mid), y - radius * (np.cos(th_next) - np.cos(th)))
-        th = (th_next + math.pi) % TWO_PI - math.pi
-        out[i, :, 0], out[i, :, 1], out[i, :, 2] = x, y, th
+    radius = v / np.where(straight, 1.0, omega)
+    th = th0 + omega * dt
+    mid = th0 + 0.5 * omega * dt
+    out = np.empty((substeps, len(x0), 3))
+    out[..., 0] = np.where(straight, x0 + v * dt * np.cos(mid), x0 + radius * (np.sin(th) - np.sin(th0)))
+    out[..., 1] = np.where(straight, y0 + v * dt * np.sin(mid), y0 - radius * (np.cos(th) - np.cos(th0)))
+    out[..., 2] = (th + math.pi) % TWO_PI - math.pi
     return out

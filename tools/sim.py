@@ -22,7 +22,6 @@ import logging
 import math
 from collections import deque
 from dataclasses import dataclass, field, replace
-from typing import Any
 
 import numpy as np
 
@@ -30,7 +29,7 @@ from shared.config import Fault, Scenario, SimOptions, robot_config_of
 from shared.control.limit_cycle import build_cycles
 from shared.control.tracking import sample_path
 from shared.estimation import Filters
-from shared.geometry import Pose, unicycle_step, wheels_to_body, wrap
+from shared.geometry import Pose, body_to_wheels, unicycle_step, wheels_to_body, wrap
 from shared.kernels import zoh_substeps
 from shared.loop import KEEP, Heard, LoopInputs, LoopOutput, RobotLoop, Sighting, Sightings
 from shared.record import MODE_INDEX, LinkInfo, ObstacleInfo, RunRecord
@@ -40,7 +39,8 @@ log = logging.getLogger(__name__)
 NOISE_BLOCK_TICKS = 64
 """Camera noise is drawn for this many ticks at once (the same numbers as one draw per tick)."""
 VECTOR_MIN_ROBOTS = 16
-"""From this many robots the plant and the camera rows each loop reads are worked out with numpy."""
+"""From this many robots the plant runs on arrays (`shared.kernels`), and a frame's sightings are binned
+for the robots' "who is near me" queries; below, plain floats are cheaper."""
 
 
 @dataclass(slots=True)
@@ -118,7 +118,7 @@ class _Record:
     flags: list[float] = field(default_factory=list)  # (saturated, mode, slot) per robot
     reference: list[float] = field(default_factory=list)
     published: list[bool] = field(default_factory=list)
-    fine: list[Any] = field(default_factory=list)  # per tick: the plant's sub-step poses
+    fine: list[np.ndarray] = field(default_factory=list)  # per tick: (substeps, N, 3) plant poses
 
 
 class Sim:
@@ -152,7 +152,6 @@ class Sim:
         self._block: list[list[list[float]]] = []
         self._order_key: frozenset[int] | None = None
         self._order: list[int] = []
-        # Big frames are binned for the robots' "who is near me" queries (`Sightings.near`).
         self._cell_m = self.loops[self.ids[0]].enter_m if len(self.ids) >= VECTOR_MIN_ROBOTS else None
         self._live = frozenset(self.ids)
 
@@ -261,44 +260,34 @@ class Sim:
         """The plant over one period: each robot's wheels (its command scaled by the actuator mismatch,
         plus wheel noise) held, exactly, until its motor driver's timeout."""
         period, substeps = self.period, self.opts.substeps
-        h = period / substeps
-        timeout = self.scenario.timing.wheel_timeout_s
-        base = self.scenario.agent.robot.wheel_base_m
-        noise = self.opts.wheel_noise_mps
-        speeds, runs = [], []
-        for rid in self.ids:
-            w = self.wheels[rid]
-            half = 0.5 * w.omega * base
-            left, right = (w.v - half) * w.left_gain, (w.v + half) * w.right_gain
-            if noise > 0.0:
-                left += self.rng.normal(0.0, noise)
-                right += self.rng.normal(0.0, noise)
-            speeds.append(wheels_to_body(left, right, base))
-            runs.append(min(period, max(0.0, w.since_s + timeout - t)))
+        speeds = [self._true_speeds(self.wheels[rid], t) for rid in self.ids]
         if len(self.ids) >= VECTOR_MIN_ROBOTS:
-            v, omega = np.array(speeds).T
-            fine = zoh_substeps(np.array(self.truth), v, omega, h, substeps, np.array(runs))
-            self.record.fine.append(fine)
-            return [(x, y, th) for x, y, th in fine[-1].tolist()]
-        by_robot = [
-            self._substeps(p, s, r, h, substeps) for p, s, r in zip(self.truth, speeds, runs, strict=True)
-        ]
-        self.record.fine.append(by_robot)
-        return [steps[-1] for steps in by_robot]
+            v, omega, run_s = np.array(speeds).T
+            fine = zoh_substeps(np.array(self.truth), v, omega, period / substeps, substeps, run_s)
+        else:  # the reference step, cheaper than numpy for a few robots
+            h = period / substeps
+            fine = np.array(
+                [
+                    [
+                        unicycle_step(*pose, v, omega, min(k * h, run))
+                        for pose, (v, omega, run) in zip(self.truth, speeds, strict=True)
+                    ]
+                    for k in range(1, substeps + 1)
+                ]
+            )
+        self.record.fine.append(fine)
+        return [(x, y, th) for x, y, th in fine[-1].tolist()]
 
-    @staticmethod
-    def _substeps(
-        pose: tuple[float, float, float], speed: tuple[float, float], run_s: float, h: float, substeps: int
-    ) -> list[tuple[float, float, float]]:
-        """One robot's sub-steps with the reference ZOH step (small swarms: cheaper than numpy)."""
-        x, y, th = pose
-        v, omega = speed
-        out = []
-        for i in range(substeps):
-            dt = min(h, max(0.0, run_s - i * h))
-            x, y, th = unicycle_step(x, y, th, v, omega, dt)
-            out.append((x, y, th))
-        return out
+    def _true_speeds(self, wheels: _Wheels, t: float) -> tuple[float, float, float]:
+        """(v, omega) the robot really drives this period, and for how long before its driver halts it."""
+        base = self.scenario.agent.robot.wheel_base_m
+        left, right = body_to_wheels(wheels.v, wheels.omega, base)
+        left, right = left * wheels.left_gain, right * wheels.right_gain
+        if (noise := self.opts.wheel_noise_mps) > 0.0:
+            left += self.rng.normal(0.0, noise)
+            right += self.rng.normal(0.0, noise)
+        run_s = min(self.period, max(0.0, wheels.since_s + self.scenario.timing.wheel_timeout_s - t))
+        return (*wheels_to_body(left, right, base), run_s)
 
     # ----------------------------------------------------------------------------------------------
 
@@ -306,10 +295,7 @@ class Sim:
         scenario, ids, rec = self.scenario, self.ids, self.record
         n, substeps = len(ids), self.opts.substeps
         mission, params = scenario.mission, scenario.agent.robot
-        if len(ids) >= VECTOR_MIN_ROBOTS:  # (substeps, N, 3) per tick
-            fine = np.concatenate(rec.fine).reshape(ticks * substeps, n, 3)
-        else:  # (N, substeps, 3) per tick, as lists
-            fine = np.array(rec.fine).transpose(0, 2, 1, 3).reshape(ticks * substeps, n, 3)
+        fine = np.concatenate(rec.fine).reshape(ticks * substeps, n, 3)  # (substeps, N, 3) per tick
         start = np.array([(p.x, p.y, p.theta) for p in (dict(scenario.robots)[rid] for rid in ids)]).reshape(
             1, n, 3
         )

@@ -22,6 +22,36 @@ from shared.protocol import EstopMsg, Keys, MissionMsg, ProtocolError, StateMsg,
 
 ROOT = Path(__file__).resolve().parents[1]
 
+SHORT = """
+name = "short"
+description = "three robots in a triangle drive 1.2 m to a goal on an empty floor"
+[sim]
+duration_s = {duration_s}
+[[robots]]
+id = 1
+x = 1.0
+y = 1.0
+theta_deg = 0
+[[robots]]
+id = 2
+[[robots]]
+id = 3
+[formation]
+shape = "triangle"
+spacing_m = 0.3
+start_in_formation = true
+[mission]
+goal = [2.2, 1.0]
+cruise_speed_mps = 0.1
+"""
+
+
+def short_scenario_file(folder: Path, extra: str = "", duration_s: float = 40.0) -> Path:
+    """The short triangle scenario the runtime and fault tests share, with `extra` TOML appended."""
+    path = folder / "short.toml"
+    path.write_text(SHORT.format(duration_s=duration_s) + extra, encoding="utf-8")
+    return path
+
 
 @dataclass(frozen=True, slots=True)
 class Seen:

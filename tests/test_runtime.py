@@ -13,39 +13,15 @@ from pathlib import Path
 import msgpack
 import pytest
 import zenoh
-from rig import ROOT, Rig
+from rig import ROOT, Rig, short_scenario_file
 
 from runtime.files import load_scenario
 from shared.protocol import SCHEMA_VERSION
 
-SHORT = """
-name = "short"
-description = "three robots in a triangle drive 1.2 m to a goal on an empty floor"
-[sim]
-duration_s = 40
-[[robots]]
-id = 1
-x = 1.0
-y = 1.0
-theta_deg = 0
-[[robots]]
-id = 2
-[[robots]]
-id = 3
-[formation]
-shape = "triangle"
-spacing_m = 0.3
-start_in_formation = true
-[mission]
-goal = [2.2, 1.0]
-cruise_speed_mps = 0.1
-"""
-
 
 @pytest.fixture
 def short_scenario(tmp_path: Path) -> tuple[object, str]:
-    path = tmp_path / "short.toml"
-    path.write_text(SHORT)
+    path = short_scenario_file(tmp_path)
     return load_scenario(path), str(path)
 
 

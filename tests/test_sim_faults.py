@@ -10,77 +10,67 @@ import math
 from pathlib import Path
 
 import pytest
+from rig import short_scenario_file
 
 from runtime.files import load_scenario
 from shared.config import ConfigError, Scenario
 from shared.metrics import compute_metrics
 from tools.sim import Sim
 
-SHORT = """
-name = "short"
-description = "three robots in a triangle drive 1.2 m to a goal on an empty floor"
-[sim]
-duration_s = {duration}
-[[robots]]
-id = 1
-x = 1.0
-y = 1.0
-theta_deg = 0
-[[robots]]
-id = 2
-[[robots]]
-id = 3
-[formation]
-shape = "triangle"
-spacing_m = 0.3
-start_in_formation = true
-[mission]
-goal = [2.2, 1.0]
-cruise_speed_mps = 0.1
-"""
-
 
 def _scenario(tmp_path: Path, faults: str, duration: float = 40.0) -> Scenario:
-    path = tmp_path / "faulty.toml"
-    path.write_text(SHORT.format(duration=duration) + faults, encoding="utf-8")
-    return load_scenario(path)
+    return load_scenario(short_scenario_file(tmp_path, faults, duration))
 
 
-def _run(sim: Sim, until_s: float, watch: dict[int, list[tuple[float, str, str, float]]]) -> None:
-    """Tick until `until_s`, keeping each robot's published (t, mode, reason, v) and role changes."""
-    k = len(watch.get(0, []))
-    while (t := k * sim.period) <= until_s + 1e-9:
-        sim.tick(k)
-        for rid, out in sim.last.items():
-            heard = sim.heard.get(rid)
-            if heard is not None and heard.t == t:
-                watch.setdefault(rid, []).append((t, out.mode, out.reason, out.v, out.role, out.leader))
-        watch.setdefault(0, []).append((t,))
-        k += 1
+class Trace:
+    """A simulation ticked by hand, keeping what each robot published (as its state on Zenoh would
+    say it) and the true poses at every tick."""
+
+    def __init__(self, scenario: Scenario) -> None:
+        self.sim = Sim(scenario)
+        self.ticks = 0
+        self.published: dict[int, list[tuple[float, str, str, float, str, int | None]]] = {}
+        self.truth: list[tuple[float, dict[int, tuple[float, float, float]]]] = []
+
+    def run(self, until_s: float) -> Trace:
+        sim = self.sim
+        while (t := self.ticks * sim.period) <= until_s + 1e-9:
+            self.truth.append((t, dict(zip(sim.ids, sim.truth, strict=True))))
+            sim.tick(self.ticks)
+            for rid, out in sim.last.items():
+                heard = sim.heard.get(rid)
+                if heard is not None and heard.t == t:  # (t, mode, reason, v, role, leader)
+                    self.published.setdefault(rid, []).append(
+                        (t, out.mode, out.reason, out.v, out.role, out.leader)
+                    )
+            self.ticks += 1
+        return self
 
 
 def test_a_blind_camera_stops_every_robot_on_its_own_pose_watchdog_and_they_resume(tmp_path: Path) -> None:
     scenario = _scenario(tmp_path, "[[sim.faults]]\nkind = 'blind'\nfrom_s = 5.0\nfor_s = 1.0\n")
-    sim, seen = Sim(scenario), {}
-    _run(sim, 8.0, seen)
+    trace = Trace(scenario).run(8.0)
     for rid in (1, 2, 3):
-        stopped = [(t, reason) for t, _, reason, *_ in seen[rid] if reason.startswith("own pose stale")]
+        seen = trace.published[rid]
+        stopped = [(t, reason) for t, _, reason, *_ in seen if reason.startswith("own pose stale")]
         assert stopped, f"robot {rid} never stopped for its stale pose"
         first_t, reason = stopped[0]
         age = float(reason.split("(")[1].split(" s")[0])
         assert 0.295 <= age <= 0.4, reason  # the last frame was captured just before 5.0 s
         assert 5.0 + 0.29 <= first_t <= 5.0 + 0.4, first_t
         # Between the last frame and the watchdog the robot published nothing (no frame, no state),
-        # and its wheels halted at the motor driver's timeout; it drives again on the first frame.
-        assert not [t for t, *_ in seen[rid] if 4.99 < t < first_t - 1e-9]
-        resumed = [t for t, mode, reason, v, *_ in seen[rid] if t >= 6.0 and not reason and v > 0.01]
-        assert resumed and resumed[0] <= 6.0 + 2 * sim.period, f"robot {rid} did not drive again"
+        # and its wheels halted at the motor driver's timeout, before the watchdog fired.
+        assert not [t for t, *_ in seen if 4.99 < t < first_t - 1e-9]
+        halted = [pose[rid] for t, pose in trace.truth if 5.0 + 0.25 < t <= first_t]
+        assert len(halted) >= 2 and all(p == halted[0] for p in halted), f"robot {rid} moved after 0.25 s"
+        resumed = [t for t, mode, reason, v, *_ in seen if t >= 6.0 and not reason and v > 0.01]
+        assert resumed and resumed[0] <= 6.0 + 2 * trace.sim.period, f"robot {rid} did not drive again"
 
 
 def test_followers_stop_when_the_leader_freezes_then_follow_the_next_leader(tmp_path: Path) -> None:
     scenario = _scenario(tmp_path, "[[sim.faults]]\nkind = 'freeze'\nrobot = 1\nfrom_s = 4.0\n")
-    sim, seen = Sim(scenario), {}
-    _run(sim, 8.0, seen)
+    trace = Trace(scenario).run(8.0)
+    seen, sim = trace.published, trace.sim
     for rid in (2, 3):
         stale = [t for t, _, reason, *_ in seen[rid] if reason == "leader 1 state stale"]
         assert stale and 4.5 <= stale[0] <= 4.6, f"robot {rid}: {stale[:1]}"
@@ -89,7 +79,10 @@ def test_followers_stop_when_the_leader_freezes_then_follow_the_next_leader(tmp_
     assert lead and 5.0 <= lead[0] <= 5.1, lead[:1]
     follows = [t for t, mode, _, _, _, leader in seen[3] if leader == 2 and mode == "formation"]
     assert follows and follows[0] <= lead[0] + 0.1
-    assert 1 not in sim.last or sim.last[1].mode != "stopped"  # a frozen program publishes nothing
+    assert not [t for t, *_ in seen[1] if t >= 4.0], "a frozen program published"
+    still = [pose[1] for t, pose in trace.truth if t > 4.0 + 0.25]  # its driver's timeout halted it
+    assert still and all(p == still[0] for p in still)
+    assert trace.truth[round(4.0 / sim.period)][1][1] != still[0], "it was not driving when it froze"
 
 
 def test_a_killed_leader_is_an_obstacle_and_the_new_leader_reaches_the_goal(tmp_path: Path) -> None:

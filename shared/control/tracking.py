@@ -225,21 +225,23 @@ def goal_reference_step(
         gx, gy = waypoints[index]
         state = GoalReferenceState(state.x, state.y, state.theta, index, -1, 0, state.arrived)
     active, sign = _choose_cycle(state, cycles, gx, gy)
+    last = index == len(waypoints) - 1
     if active < 0:
-        return _straight_step(state, waypoints, params, dt)
-    return _cycle_step(state, waypoints, cycles[active], active, sign, params, dt)
+        return _straight_step(state, waypoints, last, params, dt)
+    return _cycle_step(state, waypoints, last, cycles[active], active, sign, params, dt)
 
 
 def _straight_step(
     state: GoalReferenceState,
     waypoints: tuple[tuple[float, float], ...],
+    last: bool,
     params: GoalReferenceParams,
     dt: float,
 ) -> tuple[ReferenceState, GoalReferenceState, str]:
-    """Straight to the (way)point: RK4 on the 1-D distance left, so that p_r stops exactly at G."""
+    """Straight to the (way)point (the goal if `last`): RK4 on the 1-D distance left, so that p_r stops
+    exactly at G."""
     index = state.waypoint
     gx, gy = waypoints[index]
-    last = index == len(waypoints) - 1
     remaining = _remaining_path(waypoints, index, state.x, state.y)
     to_goal = math.hypot(gx - state.x, gy - state.y)
     if last and to_goal < 1e-9:
@@ -268,6 +270,7 @@ def _straight_step(
 def _cycle_step(
     state: GoalReferenceState,
     waypoints: tuple[tuple[float, float], ...],
+    last: bool,
     cycle: Cycle,
     active: int,
     sign: int,
@@ -277,7 +280,6 @@ def _cycle_step(
     """Along the limit-cycle field of the active obstacle (S-12 to S-15), at the reference speed."""
     index = state.waypoint
     gx, gy = waypoints[index]
-    last = index == len(waypoints) - 1
     speed = _speed(params, _remaining_path(waypoints, index, state.x, state.y))
     theta, omega, _ = field_turn_rate(cycle, state.x, state.y, sign, speed, params.scale_free_field)
     ref = ReferenceState(state.x, state.y, theta, speed, omega)

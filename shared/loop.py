@@ -181,7 +181,7 @@ class RobotLoop:
         self._core: frozenset[int] = self.needed  # itself, its leader and parents: always needed
         self._core_roles: Roles | None = None
         reach = robot_barrier_reach_m(self.config)
-        self.enter_m = self._enter_m = reach + TRACK_SLACK_M  # a robot sighted this near is needed
+        self.enter_m = reach + TRACK_SLACK_M  # a robot sighted this near is needed
         self._keep_m = reach + 2.0 * TRACK_SLACK_M
         self._interest_m = self._keep_m + NEAR_MARGIN_M
 
@@ -283,7 +283,7 @@ class RobotLoop:
             return self._core
         needed = set(self._core)
         x, y, by_id = me.x, me.y, self.filters.by_id
-        keep, enter = self._keep_m, self._enter_m
+        keep, enter = self._keep_m, self.enter_m
         for rid in self.needed:
             if rid in needed or (est := by_id.get(rid)) is None or est.time_s is None:
                 continue

@@ -246,7 +246,11 @@ def test_zenoh_cli_prints_a_live_state_with_our_codec(rig: Rig) -> None:
         out, err = proc.communicate(timeout=4.0)
     except subprocess.TimeoutExpired:
         proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=5.0)
+        try:
+            out, err = proc.communicate(timeout=5.0)
+        except subprocess.TimeoutExpired:  # the CLI can hang at exit (its session is never closed)
+            proc.kill()
+            out, err = proc.communicate()
     lines = [line for line in out.splitlines() if '"mode"' in line]
     assert lines, f"no decoded state printed; stdout={out[-500:]!r} stderr={err[-1500:]!r}"
     assert '"id":2' in lines[0] and '"role":"follower"' in lines[0]

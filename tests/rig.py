@@ -224,17 +224,17 @@ class Rig:
         with self.lock:
             out: dict[int, StateMsg] = {}
             for seen in self.states:
-                out[seen.msg.id] = seen.msg  # type: ignore[attr-defined]
+                out[seen.msg.id] = seen.msg
             return out
 
     def latest_truth(self) -> dict[int, TruthMsg]:
         with self.lock:
-            return {s.msg.id: s.msg for s in self.truth}  # type: ignore[attr-defined]
+            return {s.msg.id: s.msg for s in self.truth}
 
     def last_wheels(self, rid: int) -> WheelsMsg | None:
         with self.lock:
-            found = [s.msg for s in self.wheels if s.msg.id == rid]  # type: ignore[attr-defined]
-        return found[-1] if found else None  # type: ignore[return-value]
+            found = [s.msg for s in self.wheels if s.msg.id == rid]
+        return found[-1] if found else None
 
     def driving(self, ids: tuple[int, ...]) -> bool:
         """Every one of `ids` has sent a wheels message with a wheel turning."""
@@ -275,7 +275,7 @@ class Rig:
             frames: dict[float, dict[int, TruthMsg]] = {}
             for s in self.truth:
                 if s.rx >= since:
-                    frames.setdefault(s.msg.t, {})[s.msg.id] = s.msg  # type: ignore[attr-defined]
+                    frames.setdefault(s.msg.t, {})[s.msg.id] = s.msg
         best = math.inf
         for frame in frames.values():
             items = list(frame.values())

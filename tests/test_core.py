@@ -350,9 +350,9 @@ def test_slot_init_keeps_the_dataclass_behaviour():
     assert p == Pose(1.0, 2.0, 3.0) and hash(p) == hash(Pose(1.0, 2.0, 3.0))
     assert dataclasses.replace(p, theta=0.5) == Pose(1.0, 2.0, 0.5)
     with pytest.raises(dataclasses.FrozenInstanceError):
-        p.x = 0.0  # type: ignore[misc]
+        p.x = 0.0  # (frozen)
     with pytest.raises(TypeError):
-        Pose(1.0, 2.0)  # type: ignore[call-arg]
+        Pose(1.0, 2.0)  # (theta missing)
     assert AgentMemory() == AgentMemory(
         -1, False, None, False, False, False, None, None, (), 0.0, None, (), 0.0
     )

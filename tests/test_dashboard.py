@@ -432,14 +432,14 @@ def _estop_and_check_every_wheel_stops(page: Page, rig: Rig, dashboard: Dashboar
             last = {}
             for seen in rig.wheels:
                 if seen.rx > pressed:
-                    last[seen.msg.id] = seen.msg  # type: ignore[attr-defined]
+                    last[seen.msg.id] = seen.msg
         return set(last) == set(ids) and all(w.left == 0.0 == w.right for w in last.values())
 
     dashboard.wait_for(all_zero, 1.0, "every robot's wheels at zero after ESTOP")
     took = time.monotonic() - pressed
     print(f"ESTOP click to every robot's wheels at zero: {took * 1000:.0f} ms")
     for rid in ids:
-        assert "estop (dashboard)" in rig.last_wheels(rid).reason  # type: ignore[union-attr]
+        assert "estop (dashboard)" in rig.last_wheels(rid).reason
     page.wait_for_function("document.body.classList.contains('estopped')", timeout=3000)
     assert page.is_visible("#estop-release")
     page.screenshot(path=str(tmp_path / "dashboard-estop.png"))

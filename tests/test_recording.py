@@ -84,7 +84,7 @@ def _state(rid: int, pose_t: float, x: float = 0.0, slot: int = 0, **changes: ob
         "health": HEALTH,
     }
     fields.update(changes)
-    return StateMsg(**fields)  # type: ignore[arg-type]
+    return StateMsg(**fields)
 
 
 def _one_of_each() -> list[tuple[str, object]]:
@@ -126,7 +126,7 @@ def test_every_message_type_round_trips_with_one_schema_per_topic(tmp_path: Path
         summary = make_reader(handle).get_summary()
     assert summary is not None
     schemas = {s.id: s for s in summary.schemas.values()}
-    topics = {m.TOPIC for _, m in sent}  # type: ignore[attr-defined]
+    topics = {m.TOPIC for _, m in sent}
     assert sorted(s.name for s in schemas.values()) == sorted(f"zenoh_swarm.{t}" for t in topics)
     for channel in summary.channels.values():
         schema = schemas[channel.schema_id]
@@ -137,7 +137,7 @@ def test_every_message_type_round_trips_with_one_schema_per_topic(tmp_path: Path
     assert sorted(c.topic for c in summary.channels.values()) == sorted({k for k, _ in sent})
     with path.open("rb") as handle:
         published = [m.publish_time for _, _, m in make_reader(handle).iter_messages()]
-    assert published == [round(m.t * 1e9) for _, m in sent][::-1]  # type: ignore[attr-defined]  # the message's own time
+    assert published == [round(m.t * 1e9) for _, m in sent][::-1]  # the message's own time
 
 
 def test_bad_samples_are_counted_and_dropped_never_raised(tmp_path: Path) -> None:
@@ -159,7 +159,7 @@ def test_bad_samples_are_counted_and_dropped_never_raised(tmp_path: Path) -> Non
             (None, good.encode()),
         ]
         for key, payload in bad:
-            assert recorder.write(key, payload, 1) is False  # type: ignore[arg-type]
+            assert recorder.write(key, payload, 1) is False
         assert recorder.write(KEYS.truth(1), good.encode(), -5) is False  # a negative log time
         assert recorder.write_message(KEYS.state(1), good, 1) is False  # wrong key for the type
         assert (
@@ -178,7 +178,7 @@ def test_metadata_is_kept_and_must_be_strings(tmp_path: Path) -> None:
         recorder.write_message(KEYS.truth(1), TruthMsg(1, T0, 0.0, 0.0, 0.0), 1)
     assert read_metadata(tmp_path / "m.mcap") == meta
     with pytest.raises(TypeError, match="control_period_s"):
-        Recorder(tmp_path / "bad.mcap", {"control_period_s": 0.05})  # type: ignore[dict-item]
+        Recorder(tmp_path / "bad.mcap", {"control_period_s": 0.05})  # (deliberately not a str)
 
 
 def test_concurrent_writers_lose_nothing(tmp_path: Path) -> None:
@@ -202,7 +202,7 @@ def test_concurrent_writers_lose_nothing(tmp_path: Path) -> None:
     assert len(samples) == 4 * per_thread
     assert [s.log_time_ns for s in samples] == sorted(s.log_time_ns for s in samples)
     for rid in range(1, 5):
-        xs = [s.message.x for s in samples if s.message.id == rid]  # type: ignore[attr-defined]
+        xs = [s.message.x for s in samples if s.message.id == rid]
         assert xs == [0.001 * i for i in range(per_thread)]
 
 
@@ -287,7 +287,7 @@ def test_a_truncated_recording_reads_up_to_its_last_complete_chunk(tmp_path: Pat
         path.write_bytes(data[:cut])
         samples = list(read_recording(path))
         assert len(samples) == expected, cut
-        assert [s.message.y for s in samples] == [float(i // 10) for i in range(expected)]  # type: ignore[attr-defined]
+        assert [s.message.y for s in samples] == [float(i // 10) for i in range(expected)]
         assert read_metadata(path) == {"scenario": "cut"}
     corrupt = bytearray(data)
     corrupt[last_start + last_length // 2] ^= 0xFF  # one flipped bit pattern inside the last chunk

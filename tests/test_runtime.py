@@ -336,7 +336,7 @@ def test_followers_drive_the_mission_only_once_their_leader_has_taken_it(rig: Ri
     rig.publish_mission()
     rig.wait_driving((1, 2, 3))
     with rig.lock:
-        states = sorted((seen.msg for seen in rig.states), key=lambda s: s.t)  # type: ignore[attr-defined]
+        states = sorted((seen.msg for seen in rig.states), key=lambda s: s.t)
     lead = next(s for s in states if s.id == 1 and s.mission_seq == 1)
     assert lead.mode == "goal" and lead.v > 0.05
     for rid in (2, 3):
@@ -358,7 +358,7 @@ def test_followers_step_after_their_parents_on_each_frame(rig: Rig) -> None:
     rig.wait_driving((1, 2, 3))
     time.sleep(2.0)
     with rig.lock:
-        states = [seen.msg for seen in rig.states if seen.msg.mission_seq == 1]  # type: ignore[attr-defined]
+        states = [seen.msg for seen in rig.states if seen.msg.mission_seq == 1]
     leader_t = {s.pose_t: s.t for s in states if s.id == 1 and s.mode != "stopped"}
     for rid in (2, 3):  # both l-psi followers of robot 1 in this triangle
         steps = [s for s in states if s.id == rid and s.mode == "formation" and s.pose_t in leader_t]

@@ -118,7 +118,7 @@ class _Record:
     flags: list[float] = field(default_factory=list)  # (saturated, mode, slot) per robot
     reference: list[float] = field(default_factory=list)
     published: list[bool] = field(default_factory=list)
-    fine: list[np.ndarray] = field(default_factory=list)  # per tick: (substeps, N, 3) plant poses
+    fine: list[float] = field(default_factory=list)  # per tick: (substeps, N, 3) plant poses
 
 
 class Sim:
@@ -264,19 +264,17 @@ class Sim:
         if len(self.ids) >= VECTOR_MIN_ROBOTS:
             v, omega, run_s = np.array(speeds).T
             fine = zoh_substeps(np.array(self.truth), v, omega, period / substeps, substeps, run_s)
-        else:  # the reference step, cheaper than numpy for a few robots
-            h = period / substeps
-            fine = np.array(
-                [
-                    [
-                        unicycle_step(*pose, v, omega, min(k * h, run))
-                        for pose, (v, omega, run) in zip(self.truth, speeds, strict=True)
-                    ]
-                    for k in range(1, substeps + 1)
-                ]
-            )
-        self.record.fine.append(fine)
-        return [(x, y, th) for x, y, th in fine[-1].tolist()]
+            self.record.fine += fine.ravel().tolist()
+            return [(x, y, th) for x, y, th in fine[-1].tolist()]
+        h = period / substeps  # the reference step, cheaper than numpy for a few robots
+        poses: list[tuple[float, float, float]] = []
+        for k in range(1, substeps + 1):
+            poses = [
+                unicycle_step(*pose, v, omega, min(k * h, run))
+                for pose, (v, omega, run) in zip(self.truth, speeds, strict=True)
+            ]
+            self.record.fine += [value for pose in poses for value in pose]
+        return poses
 
     def _true_speeds(self, wheels: _Wheels, t: float) -> tuple[float, float, float]:
         """(v, omega) the robot really drives this period, and for how long before its driver halts it."""
@@ -295,7 +293,7 @@ class Sim:
         scenario, ids, rec = self.scenario, self.ids, self.record
         n, substeps = len(ids), self.opts.substeps
         mission, params = scenario.mission, scenario.agent.robot
-        fine = np.concatenate(rec.fine).reshape(ticks * substeps, n, 3)  # (substeps, N, 3) per tick
+        fine = np.array(rec.fine).reshape(ticks * substeps, n, 3)  # (substeps, N, 3) per tick
         start = np.array([(p.x, p.y, p.theta) for p in (dict(scenario.robots)[rid] for rid in ids)]).reshape(
             1, n, 3
         )

@@ -38,7 +38,11 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     if not path.exists():
         known = ", ".join(bundled_scenarios())
         raise ConfigError(str(path), "", "no such file", f"give a path or one of: {known}")
-    return parse_scenario(_read_toml(path), str(path), default_name=path.stem)
+    data = _read_toml(path)
+    robots = data.get("robots")
+    count = len(robots) if isinstance(robots, list) else 1  # (parse_scenario reports a bad list)
+    formations = {name: entry.formation for name, entry in formation_catalog(count).items()}
+    return parse_scenario(data, str(path), path.stem, formations)
 
 
 def bundled_scenarios() -> list[str]:

@@ -10,7 +10,8 @@ from __future__ import annotations
 import difflib
 import math
 import re
-from dataclasses import dataclass, field
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from shared.agent import AgentConfig, Mission
@@ -25,6 +26,7 @@ from shared.control.tracking import (
     TrackingGains,
 )
 from shared.estimation import ESTIMATORS, EstimatorParams
+from shared.events import EVENT_KINDS, Event, Operator
 from shared.formations import BUILTIN_SHAPES, Formation, FormationError, builtin, from_offsets, from_paper
 from shared.geometry import Pose, RobotParams, rotate
 from shared.timing import Timing
@@ -39,7 +41,8 @@ class ConfigError(ValueError):
         super().__init__(f"{text}; {fix}" if fix else text)
 
 
-FAULT_KINDS = ("blind", "freeze", "kill", "stray")
+FAULT_KINDS = ("blind", "stray")
+"""The camera's faults a scenario's `[[sim.faults]]` may inject; a program's (kill, freeze) are events."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -52,7 +55,9 @@ class Fault:
       motor driver's timeout halts them.  It carries on at `until_s`;
     * ``kill``: the program of `robots[0]` dies: its token drops at once, its wheels halt at the
       driver's timeout, and the camera still sees it, a stray for the others;
-    * ``stray``: robot `robots[0]`, which runs no program of this swarm, stands at `pose`."""
+    * ``stray``: robot `robots[0]`, which runs no program of this swarm, stands at `pose`.
+
+    The simulator makes the program faults of a scenario's kill and freeze events (`shared.events`)."""
 
     kind: str
     robots: tuple[int, ...] = ()
@@ -126,6 +131,7 @@ class Scenario:
     sim: SimOptions = field(default_factory=SimOptions)
     arena: Arena = Arena(-1.0, -1.0, 1.0, 1.0)
     timing: Timing = field(default_factory=Timing)
+    events: tuple[Event, ...] = ()  # the operator session, in time order
 
     @property
     def robot_ids(self) -> list[int]:
@@ -518,6 +524,12 @@ def _control(t: _Table, robot: RobotParams) -> Control:
 
 
 def _fault(t: _Table, ids: set[int]) -> Fault:
+    if t.raw("kind") in ("kill", "freeze"):
+        raise t.error(
+            "kind",
+            f"{t.raw('kind')!r} is an operator event now",
+            "write it as [[events]] with kind, t_s, robot and for_s (docs/CONFIG.md)",
+        )
     kind = t.text("kind", None, FAULT_KINDS)
     timed = ("kind", "from_s", "for_s")
     from_s = t.number("from_s", 0.0, low=0.0)
@@ -527,22 +539,13 @@ def _fault(t: _Table, ids: set[int]) -> Fault:
         robots = tuple(t.integer_list("robots", ids))
         t.done()
         return Fault(kind, robots, from_s, until_s)
-    if kind == "stray":
-        _expect(t, *timed, "id", "x", "y", "theta_deg")
-        rid = t.integer("id", low=1, high=65535)
-        if rid in ids:
-            raise t.error(
-                "id", f"robot {rid} is one of the scenario's robots", "give the stray an id of its own"
-            )
-        pose = Pose(t.number("x"), t.number("y"), math.radians(t.number("theta_deg", 0.0)))
-        t.done()
-        return Fault(kind, (rid,), from_s, until_s, pose)
-    _expect(t, *timed, "robot")
-    rid = t.integer("robot", low=1)
-    if rid not in ids:
-        raise t.error("robot", f"no robot {rid} in this scenario", f"use one of {sorted(ids)}")
+    _expect(t, *timed, "id", "x", "y", "theta_deg")  # a stray
+    rid = t.integer("id", low=1, high=65535)
+    if rid in ids:
+        raise t.error("id", f"robot {rid} is one of the scenario's robots", "give the stray an id of its own")
+    pose = Pose(t.number("x"), t.number("y"), math.radians(t.number("theta_deg", 0.0)))
     t.done()
-    return Fault(kind, (rid,), from_s, until_s)
+    return Fault(kind, (rid,), from_s, until_s, pose)
 
 
 def _sim(t: _Table, ids: set[int]) -> SimOptions:
@@ -565,6 +568,112 @@ def _sim(t: _Table, ids: set[int]) -> SimOptions:
     actuator.done()
     t.done()
     return options
+
+
+_EVENT_KEYS = (
+    *("t_s", "kind", "formation", "goal", "waypoints", "robot", "for_s", "index"),
+    *("x", "y", "radius_m", "safety_radius_m", "robot_radius_m"),
+)
+
+
+@dataclass(frozen=True, slots=True)
+class _EventContext:
+    """What an event is checked against: the robots, their body, the formations it may name by name,
+    and when the run ends."""
+
+    ids: set[int]
+    robot: RobotParams
+    formations: Mapping[str, Formation]
+    duration_s: float
+
+
+def _event_formation(t: _Table, ctx: _EventContext) -> Formation:
+    """A formation by name (the catalogue: built-in shapes and configs/formations), or a table with the
+    keys of [formation]."""
+    value = t.raw("formation")
+    if isinstance(value, dict):
+        formation, _ = _formation(t.table("formation"), len(ctx.ids), ctx.robot)
+        return formation
+    name = t.text("formation", None)
+    found = ctx.formations.get(name)
+    if found is None:
+        near = difflib.get_close_matches(name, list(ctx.formations), n=1)
+        hint = f"did you mean {near[0]!r}?" if near else f"choose one of {', '.join(ctx.formations)}"
+        raise t.error("formation", f"unknown formation {name!r}", hint)
+    if found.size < len(ctx.ids):
+        raise t.error(
+            "formation", f"{name!r} has {found.size} slots for {len(ctx.ids)} robots", "pick another"
+        )
+    return found
+
+
+def _event_route(t: _Table, kind: str) -> tuple[tuple[float, float], ...]:
+    route: list[tuple[float, float]] = []
+    if kind == "route":
+        value = t.raw("waypoints")
+        if not isinstance(value, list) or not value:
+            raise t.error("waypoints", "must be a list of [x, y] points", "write e.g. [[1, 1], [2, 1]]")
+        route = [t.point("waypoints", v) for v in value]
+    route.append(t.point("goal"))
+    return tuple(route)
+
+
+def _event_obstacle(t: _Table, kind: str, ctx: _EventContext, state: Operator) -> tuple[int, Obstacle | None]:
+    """(index, obstacle) of an obstacle event; a move keeps the sizes it does not give."""
+    if kind == "obstacle_add":
+        return -1, _obstacle(t, ctx.robot)
+    index = t.integer("index", low=0)
+    if index >= len(state.numbered) or state.numbered[index] is None:
+        there = [i for i, o in enumerate(state.numbered) if o is not None]
+        raise t.error("index", f"there is no obstacle {index} at that time", f"use one of {there}")
+    if kind == "obstacle_remove":
+        return index, None
+    old = state.numbered[index]
+    assert old is not None
+    radius = t.number("radius_m", old.radius_m, positive=True)
+    safety = t.number("safety_radius_m", old.safety_radius_m, positive=True)
+    if safety <= radius:
+        raise t.error("safety_radius_m", f"{safety:g} m must exceed radius_m {radius:g} m", "enlarge it")
+    robot_radius = t.number("robot_radius_m", old.robot_radius_m, positive=True)
+    return index, Obstacle(t.number("x"), t.number("y"), radius, safety, robot_radius)
+
+
+def _event(t: _Table, ctx: _EventContext, state: Operator) -> Event:
+    _expect(t, *_EVENT_KEYS)
+    t_s = t.number("t_s", low=0.0)
+    if t_s > ctx.duration_s:
+        raise t.error("t_s", f"{t_s:g} s is after the run ends ({ctx.duration_s:g} s)", "lower it")
+    kind = t.text("kind", None, EVENT_KINDS)
+    event = Event(t_s, kind)
+    if kind == "formation":
+        event = replace(event, formation=_event_formation(t, ctx))
+    elif kind in ("goal", "route"):
+        event = replace(event, route=_event_route(t, kind))
+    elif kind in ("obstacle_add", "obstacle_move", "obstacle_remove"):
+        index, obstacle = _event_obstacle(t, kind, ctx, state)
+        event = replace(event, index=index, obstacle=obstacle)
+    elif kind in ("kill", "freeze"):
+        rid = t.integer("robot", low=1)
+        if rid not in ctx.ids:
+            raise t.error("robot", f"no robot {rid} in this scenario", f"use one of {sorted(ctx.ids)}")
+        for_s = t.number("for_s", math.inf, positive=True)
+        event = replace(event, robot=rid, for_s=for_s)
+    t.done()
+    return event
+
+
+def _events(
+    tables: list[_Table], ctx: _EventContext, mission: Mission, obstacles: tuple[Obstacle, ...]
+) -> tuple[Event, ...]:
+    """The events in time order (a stable sort: events at one time keep the file's order), each checked
+    against the state the ones before it leave (an obstacle moved must be there)."""
+    keyed = sorted(enumerate(tables), key=lambda item: (item[1].number("t_s", low=0.0), item[0]))
+    state, out = Operator.start(mission, obstacles), []
+    for _, t in keyed:
+        event = _event(t, ctx, state)
+        state = state.apply(event)
+        out.append(event)
+    return tuple(out)
 
 
 def _robots(entries: list[_Table]) -> list[tuple[int, Pose | None, _Table]]:
@@ -632,12 +741,19 @@ _SCENARIO_KEYS = (
         "control",
         "sim",
         "arena",
+        "events",
     ),
 )
 
 
-def parse_scenario(data: dict[str, Any], source: str, default_name: str = "scenario") -> Scenario:
-    """Validate a scenario table read from `source` (used in every message)."""
+def parse_scenario(
+    data: dict[str, Any],
+    source: str,
+    default_name: str = "scenario",
+    formations: Mapping[str, Formation] | None = None,
+) -> Scenario:
+    """Validate a scenario table read from `source` (used in every message).  `formations` are the ones
+    its events may name (default: the built-in shapes, 0.4 m apart)."""
     top = _expect(_Table(data, "", source), *_SCENARIO_KEYS)
     name = top.text("name", default_name)
     if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", name):
@@ -662,10 +778,14 @@ def parse_scenario(data: dict[str, Any], source: str, default_name: str = "scena
     sim = _sim(top.table("sim"), {rid for rid, _, _ in entries})
     arena_table = top.table("arena")
     obstacles = tuple(_obstacle(t, robot) for t in top.tables("obstacles"))
+    if formations is None:
+        formations = {shape: builtin(shape, len(entries), 0.4) for shape in BUILTIN_SHAPES}
+    ctx = _EventContext({rid for rid, _, _ in entries}, robot, formations, sim.duration_s)
+    events = _events(top.tables("events"), ctx, mission, obstacles)
     top.done()
     robots = _start_poses(entries, formation, start_in_formation)
     _check_start(source, robots, obstacles)
-    arena = _arena(arena_table, robots, mission, obstacles, sim)
+    arena = _arena(arena_table, robots, mission, obstacles, sim, events)
     return Scenario(
         name,
         source,
@@ -679,6 +799,7 @@ def parse_scenario(data: dict[str, Any], source: str, default_name: str = "scena
         sim,
         arena,
         control.timing,
+        events,
     )
 
 
@@ -701,14 +822,20 @@ def _arena(
     mission: Mission,
     obstacles: tuple[Obstacle, ...],
     sim: SimOptions,
+    events: tuple[Event, ...],
 ) -> Arena:
+    """The arena given, or fitted round the start poses, the goals and the obstacles, those the events
+    set included.  A given arena must hold the start poses and the scenario's own goals, not an event's:
+    a session may send the swarm a goal it must refuse."""
     _expect(t, "x", "y")
     points = [(p.x, p.y) for _, p in robots] + list(mission.route)
     if mission.path is not None:
         points += _path_points(mission.path, sim.duration_s)
     if not t.has("x") and not t.has("y"):
         t.done()
-        return fit_arena(points, [(o.x, o.y, o.safety_radius_m) for o in obstacles])
+        discs = [(o.x, o.y, o.safety_radius_m) for o in obstacles]
+        discs += [(o.x, o.y, o.safety_radius_m) for e in events if (o := e.obstacle) is not None]
+        return fit_arena(points + [p for e in events for p in e.route], discs)
     (xmin, xmax), (ymin, ymax) = (t.point(k) for k in ("x", "y"))
     for k, lo, hi in (("x", xmin, xmax), ("y", ymin, ymax)):
         if hi <= lo:

@@ -6,6 +6,11 @@
 The derived series the metrics are taken from (slot columns, leader pose, tracking errors, link outputs,
 obstacle clearance, inter-robot separation) are public here, so that a report draws the very series the
 metrics were computed on: the minimum it plots is the number in metrics.json.
+
+A run with operator events (`RunRecord.phases`) is judged phase by phase: each stretch against the
+formation, goal and obstacles in force then (`RunRecord.segments`).  The formation errors count from
+the tick each phase's formation first holds (a switch is not an error while the robots move to the new
+slots; `details["phases"]` says how long each took), the goal is the last phase's.
 """
 
 from __future__ import annotations
@@ -203,14 +208,27 @@ def _nearest_clearance(
     return out
 
 
+def _clearances(record: RunRecord, margin: Callable[[ObstacleInfo], float]) -> FloatArray | None:
+    """(F, N) min over the obstacles in force of |C - Q| - margin at each plant sub-step (inf while there
+    are none); None when no phase has obstacles."""
+    pieces = record.segments()
+    if not any(piece.obstacles for piece in pieces):
+        return None
+    parts = [
+        _nearest_clearance(obstacle_distances(piece), piece.obstacles, margin)
+        if piece.obstacles
+        else np.full(piece.fine_pose.shape[:2], np.inf)
+        for piece in pieces
+    ]
+    return np.concatenate(parts)
+
+
 def obstacle_clearance(record: RunRecord) -> FloatArray | None:
     """(F, N) min over obstacles of |C - Q| - (safety_radius + robot_radius) at each plant sub-step.
 
     Zero is on the safety circle; its minimum is min_safety_clearance_m. None without obstacles.
     """
-    if not record.obstacles:
-        return None
-    return _nearest_clearance(obstacle_distances(record), record.obstacles, _safety_margin)
+    return _clearances(record, _safety_margin)
 
 
 def pair_distances(record: RunRecord) -> FloatArray:
@@ -275,9 +293,11 @@ def _reflect(
     return 2.0 * fx - point[0], 2.0 * fy - point[1]
 
 
-def _goal_metrics(record: RunRecord, cols: IntArray, metrics: dict[str, Any]) -> None:
-    """goal_error_m, reached_goal and time_to_goal_s of the leader's final and settled distance."""
-    gap = goal_distance(record, cols)
+def _goal_metrics(record: RunRecord, metrics: dict[str, Any]) -> None:
+    """goal_error_m, reached_goal and time_to_goal_s of the leader's final and settled distance to the
+    goal of the last phase."""
+    record = record.segments()[-1]
+    gap = goal_distance(record)
     if gap is None:
         return
     metrics["goal_error_m"] = float(gap[-1])
@@ -342,52 +362,77 @@ def _final_shape(record: RunRecord, cols: IntArray) -> tuple[float, float]:
     return worst, math.degrees(float(np.max(np.abs(wrap_array(headings - mean)))))
 
 
-def _formation_metrics(
-    record: RunRecord, cols: IntArray, metrics: dict[str, Any], details: dict[str, Any]
-) -> None:
-    """Link errors after the formation first forms, its settling time, the final shape and jitter."""
-    t = record.t
+def _formed(record: RunRecord, cols: IntArray) -> tuple[FloatArray, BoolArray]:
+    """(K, L) link distance errors and (K,) whether every link holds its distance and bearing band."""
     distances, bearings = link_errors(record, cols)
     dist = np.stack(distances, axis=1)
     formed = np.all(np.abs(dist) < FORM_DISTANCE_TOL_M, axis=1)
     if bearings:
         formed &= np.all(np.abs(np.stack(bearings, axis=1)) < FORM_BEARING_TOL_RAD, axis=1)
-    start = np.flatnonzero(formed)
-    window = dist[start[0] :] if len(start) else dist
-    window = window[np.isfinite(window)]
-    metrics["formation_time_to_form_s"] = float(t[start[0]]) if len(start) else None
+    return dist, formed
+
+
+def _formation_metrics(record: RunRecord, metrics: dict[str, Any], details: dict[str, Any]) -> None:
+    """Link errors after each phase's formation first forms, the time it took, the final shape and
+    jitter (phase by phase in `details["phases"]`)."""
+    windows, phases = [], []
+    pieces = [piece for piece in record.segments() if piece.links]
+    for piece in pieces:
+        dist, formed = _formed(piece, slot_columns(piece))
+        start = np.flatnonzero(formed)
+        window = dist[start[0] :] if len(start) else dist
+        windows.append(window[np.isfinite(window)])
+        phases.append(
+            {
+                "t_s": float(piece.t[0]),
+                "time_to_form_s": float(piece.t[start[0]] - piece.t[0]) if len(start) else None,
+                "max_error_m": float(np.max(np.abs(windows[-1]))) if windows[-1].size else None,
+            }
+        )
+    if not pieces:
+        return
+    first, last = pieces[0], pieces[-1]
+    window = np.concatenate(windows)
+    metrics["formation_time_to_form_s"] = (
+        None if phases[0]["time_to_form_s"] is None else float(first.t[0]) + phases[0]["time_to_form_s"]
+    )
     metrics["formation_rms_error_m"] = float(np.sqrt(np.mean(window**2))) if window.size else None
     metrics["formation_max_error_m"] = float(np.max(np.abs(window))) if window.size else None
-    details["formation_time_to_settle_s"] = _holds_from(t, formed)
-    metrics["formation_shape_error_m"], details["heading_spread_deg"] = _final_shape(record, cols)
+    details["formation_time_to_settle_s"] = _holds_from(last.t, _formed(last, slot_columns(last))[1])
+    metrics["formation_shape_error_m"], details["heading_spread_deg"] = _final_shape(last, slot_columns(last))
+    if len(phases) > 1:
+        details["phases"] = phases
     followers = record.slot > 0
-    if followers.any() and len(t) > 2:
+    if followers.any() and len(record.t) > 2:
         dw = np.diff(record.command[:, :, 1], axis=0)[followers[1:]]
         details["follower_command_jitter_rps"] = float(np.std(dw))
 
 
-def _leader_own_cycle_clearance(record: RunRecord, cols: IntArray) -> float:
+def _leader_own_cycle_clearance(record: RunRecord) -> float:
     """Least clearance of the leader's centre from its own limit cycles over the plant sub-steps."""
-    fine = np.asarray(record.fine_pose, dtype=np.float64)
-    steps = np.arange(len(record.fine_t))
-    fine_leader = cols[steps * len(record.t) // len(steps), 0]  # the tick each sub-step belongs to
-    lead_pose = fine[steps, np.maximum(fine_leader, 0)]
-    own = np.full(len(record.fine_t), np.inf)
-    for cx, cy, radius in record.cycles:
-        own = np.minimum(own, np.hypot(lead_pose[:, 0] - cx, lead_pose[:, 1] - cy) - radius)
-    return float(own.min())
+    least = math.inf
+    for piece in record.segments():
+        if not piece.cycles or not len(piece.fine_t):
+            continue
+        cols = slot_columns(piece)
+        fine = np.asarray(piece.fine_pose, dtype=np.float64)
+        steps = np.arange(len(piece.fine_t))
+        fine_leader = cols[steps * len(piece.t) // len(steps), 0]  # the tick each sub-step belongs to
+        lead_pose = fine[steps, np.maximum(fine_leader, 0)]
+        for cx, cy, radius in piece.cycles:
+            gap = np.hypot(lead_pose[:, 0] - cx, lead_pose[:, 1] - cy) - radius
+            least = min(least, float(gap.min()))
+    return least
 
 
-def _obstacle_metrics(
-    record: RunRecord, cols: IntArray, metrics: dict[str, Any], details: dict[str, Any]
-) -> int:
+def _obstacle_metrics(record: RunRecord, metrics: dict[str, Any], details: dict[str, Any]) -> int:
     """Obstacle clearances on the plant sub-steps, per robot in `details`; returns the body contacts."""
-    if not record.obstacles:
+    safety = _clearances(record, _safety_margin)
+    if safety is None:
         return 0
-    distances = obstacle_distances(record)
-    safety = _nearest_clearance(distances, record.obstacles, _safety_margin)
-    body = _nearest_clearance(distances, record.obstacles, _body_margin)
-    cycle = _nearest_clearance(distances, record.obstacles, _cycle_margin)
+    body = _clearances(record, _body_margin)
+    cycle = _clearances(record, _cycle_margin)
+    assert body is not None and cycle is not None
     metrics["min_safety_clearance_m"] = float(safety.min())
     metrics["min_body_clearance_m"] = float(body.min())
     for col, rid in enumerate(record.robot_ids):
@@ -396,11 +441,9 @@ def _obstacle_metrics(
             min_body_clearance_m=float(body[:, col].min()),
             min_cycle_clearance_m=float(cycle[:, col].min()),
         )
-    if record.cycles:
-        details["leader_min_own_cycle_clearance_m"] = _leader_own_cycle_clearance(record, cols)
-    return sum(
-        _onsets(dist - _body_margin(ob) < 0.0) for dist, ob in zip(distances, record.obstacles, strict=True)
-    )
+    if any(piece.cycles for piece in record.segments()):
+        details["leader_min_own_cycle_clearance_m"] = _leader_own_cycle_clearance(record)
+    return _onsets(body < 0.0)
 
 
 def _separation_metrics(record: RunRecord, metrics: dict[str, Any]) -> int:
@@ -421,11 +464,10 @@ def compute_metrics(record: RunRecord) -> tuple[dict[str, Any], dict[str, Any]]:
     metrics["scenario"] = record.scenario
     metrics["robots"] = len(record.robot_ids)
     metrics["duration_s"] = float(t[-1] - t[0]) if len(t) else 0.0
-    _goal_metrics(record, cols, metrics)
+    _goal_metrics(record, metrics)
     _tracking_metrics(record, cols, metrics, details)
-    if record.links:
-        _formation_metrics(record, cols, metrics, details)
-    contacts = _obstacle_metrics(record, cols, metrics, details)
+    _formation_metrics(record, metrics, details)
+    contacts = _obstacle_metrics(record, metrics, details)
     contacts += _separation_metrics(record, metrics)
     metrics["collisions"] = contacts
     metrics["wheel_saturation_fraction"] = float(record.saturated.mean()) if record.saturated.size else 0.0

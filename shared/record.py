@@ -6,7 +6,7 @@ the same structure, so one piece of code judges all of them.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -51,6 +51,19 @@ class LinkInfo:
     desired: tuple[float, float]
 
 
+@dataclass(frozen=True, slots=True)
+class Phase:
+    """What the swarm was asked to do from `t_s` on, until the next phase: a run whose operator changed
+    the formation, the goal or the obstacles has one phase per change (`RunRecord.phases`)."""
+
+    t_s: float
+    offsets: dict[int, tuple[float, float]]
+    links: list[LinkInfo]
+    obstacles: list[ObstacleInfo]
+    goal: tuple[float, float] | None
+    cycles: list[tuple[float, float, float]] = field(default_factory=list)
+
+
 @dataclass(slots=True)
 class RunRecord:
     """Arrays of one run. K control ticks, N robots (columns in `robot_ids` order), F = K * substeps."""
@@ -83,3 +96,54 @@ class RunRecord:
     # Lockstep runs: whether each robot published a state at each tick (K, N) (not while its program was
     # frozen or dead, nor between camera frames it was not in); None: at every tick.
     published: np.ndarray | None = None
+    # Operator sessions: (time, what) of each event (`shared.events`), and the phases they began, the
+    # first being the one the record's own offsets, links, obstacles, goal and cycles describe.  Empty:
+    # one phase, the whole run.
+    events: list[tuple[float, str]] = field(default_factory=list)
+    phases: list[Phase] = field(default_factory=list)
+
+    def segments(self) -> list[RunRecord]:
+        """The record cut at each phase's start, each piece carrying its phase's formation, obstacles,
+        goal and cycles (itself, for a run of one phase).  A piece keeps the ticks from its start to the
+        next one's, and the plant sub-steps after its first tick up to the next piece's first."""
+        if len(self.phases) <= 1:
+            return [self]
+        starts = [p.t_s for p in self.phases[1:]]
+        tick_cuts = [0, *np.searchsorted(self.t, starts, side="left").tolist(), len(self.t)]
+        pieces = []
+        for phase, a, b in zip(self.phases, tick_cuts[:-1], tick_cuts[1:], strict=True):
+            if b <= a:
+                continue
+            lo = -np.inf if a == 0 else self.t[a]
+            hi = np.inf if b == len(self.t) else self.t[b]
+            fine = (self.fine_t > lo) & (self.fine_t <= hi)
+            pieces.append(self._piece(phase, slice(a, b), fine))
+        return pieces
+
+    def _piece(self, phase: Phase, ticks: slice, fine: np.ndarray) -> RunRecord:
+        def cut(a: np.ndarray | None) -> np.ndarray | None:
+            return None if a is None else a[ticks]
+
+        return replace(
+            self,
+            t=self.t[ticks],
+            pose=self.pose[ticks],
+            estimate=self.estimate[ticks],
+            command=self.command[ticks],
+            saturated=self.saturated[ticks],
+            mode=self.mode[ticks],
+            slot=self.slot[ticks],
+            reference=self.reference[ticks],
+            fine_t=self.fine_t[fine],
+            fine_pose=self.fine_pose[fine],
+            offsets=phase.offsets,
+            links=phase.links,
+            obstacles=phase.obstacles,
+            goal=phase.goal,
+            cycles=phase.cycles,
+            latency=cut(self.latency),
+            warning=cut(self.warning),
+            published=cut(self.published),
+            events=[],
+            phases=[],
+        )

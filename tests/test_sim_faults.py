@@ -2,7 +2,8 @@
 `shared.loop.RobotLoop` there as a peer does: a blind camera trips the own-pose watchdog, a frozen
 leader the followers' leader watchdog and then a failover, a killed leader a failover around its
 body, and a robot without a program is an obstacle.  These are the behaviours tests/test_runtime.py
-asserts on real processes."""
+asserts on real processes.  (Kills and freezes are operator events; tests/test_events.py has the
+rest of a session.)"""
 
 from __future__ import annotations
 
@@ -68,7 +69,7 @@ def test_a_blind_camera_stops_every_robot_on_its_own_pose_watchdog_and_they_resu
 
 
 def test_followers_stop_when_the_leader_freezes_then_follow_the_next_leader(tmp_path: Path) -> None:
-    scenario = _scenario(tmp_path, "[[sim.faults]]\nkind = 'freeze'\nrobot = 1\nfrom_s = 4.0\n")
+    scenario = _scenario(tmp_path, "[[events]]\nkind = 'freeze'\nrobot = 1\nt_s = 4.0\n")
     trace = Trace(scenario).run(8.0)
     seen, sim = trace.published, trace.sim
     for rid in (2, 3):
@@ -86,7 +87,7 @@ def test_followers_stop_when_the_leader_freezes_then_follow_the_next_leader(tmp_
 
 
 def test_a_killed_leader_is_an_obstacle_and_the_new_leader_reaches_the_goal(tmp_path: Path) -> None:
-    scenario = _scenario(tmp_path, "[[sim.faults]]\nkind = 'kill'\nrobot = 1\nfrom_s = 3.0\n", 60.0)
+    scenario = _scenario(tmp_path, "[[events]]\nkind = 'kill'\nrobot = 1\nt_s = 3.0\n", 60.0)
     sim = Sim(scenario)
     record = sim.run()
     assert sim.last[2].role == "leader" and sim.last[2].mode == "arrived"
@@ -116,11 +117,11 @@ def test_a_robot_without_a_program_is_an_obstacle_the_swarm_goes_around(tmp_path
 @pytest.mark.parametrize(
     ("fault", "problem"),
     [
-        ("kind = 'freeze'\nrobot = 7\n", "no robot 7"),
         ("kind = 'stray'\nid = 2\nx = 0\ny = 0\n", "one of the scenario's robots"),
         ("kind = 'blind'\nrobots = [1, 8]\n", "no robot 8"),
         ("kind = 'melt'\nrobot = 1\n", "unknown value 'melt'"),
-        ("kind = 'kill'\nrobot = 1\nfor_s = -1\n", "must be > 0"),
+        ("kind = 'blind'\nfor_s = -1\n", "must be > 0"),
+        ("kind = 'kill'\nrobot = 1\n", "'kill' is an operator event now"),
     ],
 )
 def test_a_broken_fault_is_refused_with_its_key(tmp_path: Path, fault: str, problem: str) -> None:

@@ -11,9 +11,11 @@ wheels keep its newest command until the motor driver's timeout halts them, as t
 does.  The simulator keeps only the plant and the camera model: the estimators, watchdogs, strays,
 roles and views are the robots' own.
 
-Faults (`[[sim.faults]]`, docs/CONFIG.md) blind the camera, freeze or kill a robot's program, or put a
-robot without a program on the floor; liveliness follows them as Zenoh does (a frozen robot's token
-drops a lease later, a killed one's at once).
+The scenario's operator session (`[[events]]`, `shared.events`) is played on the tick each event falls
+on: a new mission, the estop, the obstacles, or a robot's program killed (restarted, with no memory,
+after `for_s`) or frozen.  Faults (`[[sim.faults]]`, docs/CONFIG.md) blind the camera or put a robot
+without a program on the floor.  Liveliness follows kills and freezes as Zenoh does (a frozen robot's
+token drops a lease later, a killed one's at once).
 """
 
 from __future__ import annotations
@@ -25,14 +27,17 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from shared.agent import Mission
 from shared.config import Fault, Scenario, SimOptions, robot_config_of
 from shared.control.limit_cycle import build_cycles
 from shared.control.tracking import sample_path
 from shared.estimation import Filters
+from shared.events import ESTOP_SOURCE, PROGRAM_KINDS, Event, Operator
+from shared.formations import Formation, assign_roles
 from shared.geometry import Pose, body_to_wheels, unicycle_step, wheels_to_body, wrap
 from shared.kernels import zoh_substeps
 from shared.loop import KEEP, Heard, LoopInputs, LoopOutput, RobotLoop, Sighting, Sightings
-from shared.record import MODE_INDEX, LinkInfo, ObstacleInfo, RunRecord
+from shared.record import MODE_INDEX, LinkInfo, ObstacleInfo, Phase, RunRecord
 
 log = logging.getLogger(__name__)
 
@@ -55,12 +60,20 @@ class _Wheels:
 
 
 class _Faults:
-    """When each robot's program runs, when its token is up, and what the camera sees."""
+    """When each robot's program runs, when its token is up, and what the camera sees: the scenario's
+    faults, and those its kill and freeze events make."""
 
-    def __init__(self, faults: tuple[Fault, ...], lease_s: float) -> None:
-        self.faults = faults
+    def __init__(self, faults: tuple[Fault, ...], events: tuple[Event, ...], lease_s: float) -> None:
+        programs = tuple(
+            Fault(e.kind, (e.robot,), e.t_s, e.t_s + e.for_s) for e in events if e.kind in PROGRAM_KINDS
+        )
+        self.faults = faults + programs
         self.lease_s = lease_s
         self.strays = {f.robots[0]: f for f in faults if f.kind == "stray"}
+
+    def restarted(self, rid: int, t: float, period: float) -> bool:
+        """A kill of `rid` ended in the period before t: its program starts afresh."""
+        return any(f.kind == "kill" and rid in f.robots and t - period < f.until_s <= t for f in self.faults)
 
     def running(self, rid: int, t: float) -> bool:
         return not any(f.kind in ("freeze", "kill") and rid in f.robots and f.active(t) for f in self.faults)
@@ -118,6 +131,7 @@ class _Record:
     flags: list[float] = field(default_factory=list)  # (saturated, mode, slot) per robot
     reference: list[float] = field(default_factory=list)
     published: list[bool] = field(default_factory=list)
+    events: list[tuple[float, str]] = field(default_factory=list)  # (time, what) of each event played
     fine: list[float] = field(default_factory=list)  # per tick: (substeps, N, 3) plant poses
 
 
@@ -130,10 +144,13 @@ class Sim:
         self.rng = np.random.default_rng(self.opts.seed)
         self.period = scenario.agent.control_period_s
         self.ids = scenario.robot_ids
-        self.faults = _Faults(self.opts.faults, scenario.timing.lease_s)
-        config = robot_config_of(scenario)
-        self.filters = Filters(config.estimator, config.estimator_params, shared=True)
-        self.loops = {rid: RobotLoop(rid, config, scenario.timing, self.filters) for rid in self.ids}
+        self.faults = _Faults(self.opts.faults, scenario.events, scenario.timing.lease_s)
+        self.config = robot_config_of(scenario)
+        self.filters = Filters(self.config.estimator, self.config.estimator_params, shared=True)
+        self.loops = {rid: self._new_loop(rid) for rid in self.ids}
+        self.operator = Operator.start(scenario.mission, scenario.obstacles)
+        self._events = list(scenario.events)  # those still to come, in time order
+        self.phases = [self._phase(0.0)]
         sigma = self.opts.wheel_gain_sigma
         self.wheels = {
             rid: _Wheels(
@@ -150,7 +167,7 @@ class Sim:
         self.last: dict[int, LoopOutput] = {}
         self.record = _Record()
         self._block: list[list[list[float]]] = []
-        self._order_key: frozenset[int] | None = None
+        self._order_key: tuple[frozenset[int], Formation] | None = None
         self._order: list[int] = []
         self._cell_m = self.loops[self.ids[0]].enter_m if len(self.ids) >= VECTOR_MIN_ROBOTS else None
         self._live = frozenset(self.ids)
@@ -163,8 +180,24 @@ class Sim:
             self.tick(k)
         return self._run_record(ticks)
 
+    def _new_loop(self, rid: int) -> RobotLoop:
+        return RobotLoop(rid, self.config, self.scenario.timing, self.filters)
+
+    def _play(self, t: float) -> None:
+        """The events due by t (the tick an event's time falls on plays it)."""
+        played = False
+        while self._events and self._events[0].t_s <= t + 1e-9:
+            event = self._events.pop(0)
+            self.operator = self.operator.apply(event)
+            self.record.events.append((event.t_s, event.describe()))
+            log.debug("t %.3f s: %s", t, event.describe())
+            played = True
+        if played:  # one phase per tick that played events (metrics judge each against its own)
+            self.phases.append(self._phase(t))
+
     def tick(self, k: int) -> None:
         t = k * self.period
+        self._play(t)
         stamp, measured = self.camera.measure(self.truth, t, self._noise(k))
         rows = {
             rid: Sighting(stamp, Pose(*m))
@@ -178,11 +211,14 @@ class Sim:
         sightings = Sightings(rows, self._cell_m)
         live = self._live_at(t)
         heard = self.heard if self.opts.feedforward == "current" else dict(self.heard)
-        mission = self.scenario.mission
-        inputs = LoopInputs(sightings, heard, live, mission, self.scenario.obstacles)  # every robot's
-        for rid in self._step_order(live):
+        op = self.operator
+        mission, estop = op.mission, ESTOP_SOURCE if op.estop else None
+        inputs = LoopInputs(sightings, heard, live, mission, op.obstacles, estop)  # every robot's
+        for rid in self._step_order(live, mission):
             if not self.faults.running(rid, t):
                 continue
+            if self.faults.restarted(rid, t, self.period):
+                self.loops[rid] = self._new_loop(rid)
             out = self.loops[rid].step(inputs, t)
             if out.action == KEEP:
                 continue  # the wheels keep the command; nothing is published
@@ -207,15 +243,14 @@ class Sim:
             self._live = live
         return self._live
 
-    def _step_order(self, live: frozenset[int]) -> list[int]:
+    def _step_order(self, live: frozenset[int], mission: Mission) -> list[int]:
         """Leader first, then the followers in slot order, then the robots without a slot (the roles
-        every robot derives; any loop's will do)."""
-        if live != self._order_key:
-            roles = self.loops[self.ids[0]].roles(live, self.scenario.mission)
-            assert roles is not None
+        every robot derives)."""
+        if (live, mission.formation) != self._order_key:
+            roles = assign_roles(live, mission.formation)
             n = len(self.ids)
             self._order = sorted(self.ids, key=lambda rid: roles.slot_of.get(rid, n + self.ids.index(rid)))
-            self._order_key = live
+            self._order_key = (live, mission.formation)
         return self._order
 
     def _noise(self, k: int) -> list[list[float]] | None:
@@ -289,19 +324,37 @@ class Sim:
 
     # ----------------------------------------------------------------------------------------------
 
+    def _phase(self, t: float) -> Phase:
+        """What the operator asks from t on, as the metrics judge it: the formation of the robots, the
+        goal, the obstacles and the leader's limit cycles round them."""
+        mission, obstacles = self.operator.mission, self.operator.obstacles
+        formation, params, n = mission.formation, self.scenario.agent.robot, len(self.ids)
+        radius = formation.radius_m(n) if self.scenario.agent.inflate_cycles else 0.0
+        cycles = build_cycles(obstacles, radius, mission.goal) if mission.route else ()
+        return Phase(
+            t_s=t,
+            offsets={s: formation.offsets[s] for s in range(min(n, formation.size))},
+            links=[
+                LinkInfo(k.slot, k.kind, k.parents, k.desired) for k in formation.links(n, params.off_axis_m)
+            ],
+            obstacles=[
+                ObstacleInfo(o.x, o.y, o.radius_m, o.safety_radius_m, o.robot_radius_m, o.cycle_radius_m)
+                for o in obstacles
+            ],
+            goal=mission.goal,
+            cycles=[(c.x, c.y, c.radius_m) for c in cycles],
+        )
+
     def _run_record(self, ticks: int) -> RunRecord:
         scenario, ids, rec = self.scenario, self.ids, self.record
         n, substeps = len(ids), self.opts.substeps
-        mission, params = scenario.mission, scenario.agent.robot
+        mission, start = scenario.mission, self.phases[0]
         fine = np.array(rec.fine).reshape(ticks * substeps, n, 3)  # (substeps, N, 3) per tick
-        start = np.array([(p.x, p.y, p.theta) for p in (dict(scenario.robots)[rid] for rid in ids)]).reshape(
+        first = np.array([(p.x, p.y, p.theta) for p in (dict(scenario.robots)[rid] for rid in ids)]).reshape(
             1, n, 3
         )
-        pose = np.concatenate([start, fine[substeps - 1 :: substeps][:-1]])  # truth at each tick's start
+        pose = np.concatenate([first, fine[substeps - 1 :: substeps][:-1]])  # truth at each tick's start
         flags = np.array(rec.flags).reshape(ticks, n, 3)
-        formation = mission.formation
-        radius = formation.radius_m(n) if scenario.agent.inflate_cycles else 0.0
-        cycles = build_cycles(scenario.obstacles, radius, mission.goal) if mission.route else ()
         return RunRecord(
             scenario=scenario.name,
             robot_ids=list(ids),
@@ -316,20 +369,17 @@ class Sim:
             reference=np.array(rec.reference).reshape(ticks, 5),
             fine_t=(np.arange(ticks * substeps) + 1) * (self.period / substeps),
             fine_pose=fine,
-            offsets={s: formation.offsets[s] for s in range(min(n, formation.size))},
-            links=[
-                LinkInfo(k.slot, k.kind, k.parents, k.desired) for k in formation.links(n, params.off_axis_m)
-            ],
-            obstacles=[
-                ObstacleInfo(o.x, o.y, o.radius_m, o.safety_radius_m, o.robot_radius_m, o.cycle_radius_m)
-                for o in scenario.obstacles
-            ],
-            goal=mission.goal,
-            off_axis_m=params.off_axis_m,
-            body_radius_m=params.body_radius_m,
-            cycles=[(c.x, c.y, c.radius_m) for c in cycles],
+            offsets=start.offsets,
+            links=start.links,
+            obstacles=start.obstacles,
+            goal=start.goal,
+            off_axis_m=scenario.agent.robot.off_axis_m,
+            body_radius_m=scenario.agent.robot.body_radius_m,
+            cycles=start.cycles,
             path=sample_path(mission.path, 0.0, self.opts.duration_s) if mission.path is not None else None,
             published=np.array(rec.published, dtype=bool).reshape(ticks, n),
+            events=rec.events,
+            phases=self.phases if len(self.phases) > 1 else [],
         )
 
 

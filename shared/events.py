@@ -118,3 +118,61 @@ class Operator:
             numbered[event.index] = event.obstacle if kind == "obstacle_move" else None
             return replace(self, numbered=tuple(numbered))
         return self
+
+
+# ---------------------------------------------------------------------------------------------------
+# Reading a session back: the events that turn what the swarm was asked into what it was asked next
+# (a recording keeps the missions, obstacles and estops it saw; `swarm report` writes them as events).
+
+MOVED_M = 0.02
+"""An obstacle that moved less than this between two obstacle messages did not move (a camera's
+detections jitter by millimetres)."""
+SAME_OBSTACLE_M = 0.5
+"""Farther than this from every old obstacle, a new one was added rather than moved."""
+
+
+def mission_events(t_s: float, old: Mission, new: Mission) -> list[Event]:
+    """The events that turn mission `old` into `new` at t_s: a formation switch, a new route, a stop or
+    a start (none when only the seq differs)."""
+    out = []
+    if new.formation != old.formation:
+        out.append(Event(t_s, "formation", formation=new.formation))
+    if new.route != old.route and new.route:
+        out.append(Event(t_s, "route" if len(new.route) > 1 else "goal", route=new.route))
+    state = Operator(old, ())
+    for event in out:
+        state = state.apply(event)
+    if state.mission.running != new.running:  # (a new route runs the mission by itself)
+        out.append(Event(t_s, "start" if new.running else "stop"))
+    return out
+
+
+def _moved(a: Obstacle, b: Obstacle) -> bool:
+    sizes = (
+        a.radius_m - b.radius_m,
+        a.safety_radius_m - b.safety_radius_m,
+        a.robot_radius_m - b.robot_radius_m,
+    )
+    return math.hypot(a.x - b.x, a.y - b.y) >= MOVED_M or max(abs(d) for d in sizes) >= MOVED_M
+
+
+def obstacle_events(t_s: float, state: Operator, new: tuple[Obstacle, ...]) -> list[Event]:
+    """The events that turn the obstacles of `state` into `new` at t_s: each new obstacle is the old one
+    nearest it (greedily, nearest pairs first, within SAME_OBSTACLE_M) moved, if it moved at all; the
+    old ones left over were removed and the new ones left over added."""
+    old = [(i, o) for i, o in enumerate(state.numbered) if o is not None]
+    pairs = sorted((math.hypot(o.x - n.x, o.y - n.y), i, j) for i, o in old for j, n in enumerate(new))
+    matched_old: dict[int, int] = {}
+    matched_new: set[int] = set()
+    for gap, i, j in pairs:
+        if gap <= SAME_OBSTACLE_M and i not in matched_old and j not in matched_new:
+            matched_old[i] = j
+            matched_new.add(j)
+    out = []
+    for i, o in old:
+        if i not in matched_old:
+            out.append(Event(t_s, "obstacle_remove", index=i))
+        elif _moved(o, new[matched_old[i]]):
+            out.append(Event(t_s, "obstacle_move", index=i, obstacle=new[matched_old[i]]))
+    out += [Event(t_s, "obstacle_add", obstacle=n) for j, n in enumerate(new) if j not in matched_new]
+    return out

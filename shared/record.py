@@ -10,6 +10,10 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from shared.agent import Mission
+from shared.control.limit_cycle import Obstacle, build_cycles
+from shared.events import Event, Operator
+
 MODES: tuple[str, ...] = (
     "idle",  # no mission or no slot
     "stopped",  # mission says stop, or a watchdog stopped the motors
@@ -63,6 +67,55 @@ class Phase:
     goal: tuple[float, float] | None
     cycles: list[tuple[float, float, float]] = field(default_factory=list)
 
+    @classmethod
+    def of(
+        cls,
+        t_s: float,
+        mission: Mission | None,
+        obstacles: tuple[Obstacle, ...],
+        robots: int,
+        off_axis_m: float,
+        inflate_cycles: bool,
+    ) -> Phase:
+        """What `mission` asks of `robots` robots among `obstacles`, as the metrics judge it: the slots
+        they fill, their links, the goal, and the leader's limit cycles (inflated by the formation's
+        radius, as the leader inflates them).  No mission: no formation and no goal."""
+        infos = [
+            ObstacleInfo(o.x, o.y, o.radius_m, o.safety_radius_m, o.robot_radius_m, o.cycle_radius_m)
+            for o in obstacles
+        ]
+        if mission is None:
+            return cls(t_s, {}, [], infos, None)
+        formation = mission.formation
+        occupied = min(robots, formation.size)
+        radius = formation.radius_m(occupied) if inflate_cycles else 0.0
+        cycles = build_cycles(obstacles, radius, mission.goal) if mission.route else ()
+        return cls(
+            t_s,
+            {s: formation.offsets[s] for s in range(occupied)},
+            [LinkInfo(k.slot, k.kind, k.parents, k.desired) for k in formation.links(occupied, off_axis_m)],
+            infos,
+            mission.goal,
+            [(c.x, c.y, c.radius_m) for c in cycles],
+        )
+
+
+def phases_of(
+    start: Operator, events: list[Event] | tuple[Event, ...], robots: int, off_axis_m: float, inflate: bool
+) -> list[Phase]:
+    """The phases of a session that began in state `start`: one from time 0, then one from each time at
+    which events were played (the phase a tick falls in is the one its events made: `segments` cuts at
+    the first tick at or after each phase's time).  Empty without events: the run is one phase."""
+    if not events:
+        return []
+    state = start
+    phases = [Phase.of(0.0, state.mission, state.obstacles, robots, off_axis_m, inflate)]
+    for k, event in enumerate(events):
+        state = state.apply(event)
+        if k + 1 == len(events) or events[k + 1].t_s != event.t_s:
+            phases.append(Phase.of(event.t_s, state.mission, state.obstacles, robots, off_axis_m, inflate))
+    return phases
+
 
 @dataclass(slots=True)
 class RunRecord:
@@ -96,10 +149,11 @@ class RunRecord:
     # Lockstep runs: whether each robot published a state at each tick (K, N) (not while its program was
     # frozen or dead, nor between camera frames it was not in); None: at every tick.
     published: np.ndarray | None = None
-    # Operator sessions: (time, what) of each event (`shared.events`), and the phases they began, the
-    # first being the one the record's own offsets, links, obstacles, goal and cycles describe.  Empty:
-    # one phase, the whole run.
-    events: list[tuple[float, str]] = field(default_factory=list)
+    # Operator sessions (`shared.events`): what the swarm was asked at the start (None: not known), the
+    # events that changed it, and the phases they began, the first being the one the record's own
+    # offsets, links, obstacles, goal and cycles describe.  No phases: one phase, the whole run.
+    start: Operator | None = None
+    events: list[Event] = field(default_factory=list)
     phases: list[Phase] = field(default_factory=list)
 
     def segments(self) -> list[RunRecord]:
@@ -144,6 +198,7 @@ class RunRecord:
             latency=cut(self.latency),
             warning=cut(self.warning),
             published=cut(self.published),
+            start=None,
             events=[],
             phases=[],
         )

@@ -20,6 +20,8 @@ from shared.events import Event, Operator
 from shared.formations import builtin
 from shared.metrics import compute_metrics, link_errors, slot_columns
 from shared.record import MODES, RunRecord
+from tools.recording import record_from_recording, write_sim_recording
+from tools.run_output import write_report_from_recording
 from tools.sim import Sim, run
 
 
@@ -143,7 +145,7 @@ def _modes(record: RunRecord, rid: int) -> list[str]:
 def test_a_formation_switch_is_played_and_judged_against_the_new_formation(tmp_path: Path) -> None:
     scenario = _scenario(tmp_path, _event(t_s=3.0, kind="formation", formation="wide_line"), 40.0)
     record = run(scenario)
-    assert record.events == [(3.0, "formation wide_line")]
+    assert [(e.t_s, e.describe()) for e in record.events] == [(3.0, "formation wide_line")]
     assert [p.t_s for p in record.phases] == [0.0, 3.0]
     before, after = record.segments()
     assert before.t[-1] < 3.0 <= after.t[0]
@@ -223,4 +225,51 @@ def test_the_documented_session_parses_and_plays(tmp_path: Path) -> None:
     scenario = _scenario(tmp_path, example, 40.0)
     assert [e.kind for e in scenario.events] == ["formation", "kill", "obstacle_add"]
     record = run(scenario)
-    assert [t for t, _ in record.events] == [10.0, 20.0, 30.0]
+    assert [e.t_s for e in record.events] == [10.0, 20.0, 30.0]
+
+
+def test_a_session_comes_back_from_its_recording_event_by_event(tmp_path: Path) -> None:
+    events = (
+        _event(t_s=3.0, kind="formation", formation="wide_line")
+        + _event(t_s=6.0, kind="estop")
+        + _event(t_s=7.0, kind="release")
+        + _event(t_s=9.0, kind="obstacle_move", index=0, x=1.9, y=1.9)
+        + _event(t_s=10.0, kind="obstacle_add", x=0.5, y=2.0, radius_m=0.1, safety_radius_m=0.2)
+        + _event(t_s=11.0, kind="obstacle_remove", index=0)
+        + _event(t_s=12.0, kind="stop")
+        + _event(t_s=13.0, kind="goal", goal=[1.6, 0.6])
+    )
+    scenario = _scenario(tmp_path, OBSTACLE + events, 45.0)
+    record = run(scenario)
+    back = record_from_recording(write_sim_recording(record, scenario, tmp_path / "run.mcap"))
+    assert [(e.t_s, e.describe()) for e in back.events] == [(e.t_s, e.describe()) for e in record.events]
+    assert [p.t_s for p in back.phases] == [p.t_s for p in record.phases]
+    assert [(p.goal, p.obstacles, p.links) for p in back.phases] == [
+        (p.goal, p.obstacles, p.links) for p in record.phases
+    ]
+    metrics, _ = compute_metrics(record)
+    again, _ = compute_metrics(back)
+    for key in ("reached_goal", "collisions"):
+        assert again[key] == metrics[key], key
+    for key in ("goal_error_m", "formation_rms_error_m", "formation_max_error_m", "min_safety_clearance_m"):
+        assert again[key] == pytest.approx(metrics[key], abs=2e-3), key
+    assert again["time_to_goal_s"] == pytest.approx(metrics["time_to_goal_s"], abs=record.control_period_s)
+
+
+def test_swarm_report_writes_the_session_and_swarm_sim_runs_it_again(tmp_path: Path) -> None:
+    events = (
+        _event(t_s=3.0, kind="formation", formation="wide_line")
+        + _event(t_s=6.0, kind="estop")
+        + _event(t_s=7.0, kind="release")
+        + _event(t_s=9.0, kind="obstacle_move", index=0, x=1.9, y=1.9)
+        + _event(t_s=12.0, kind="route", waypoints=[[2.0, 0.5]], goal=[1.6, 0.6])
+    )
+    scenario = _scenario(tmp_path, OBSTACLE + events, 40.0)
+    record = run(scenario)
+    mcap = write_sim_recording(record, scenario, tmp_path / "run.mcap")
+    write_report_from_recording(mcap, tmp_path / "report", report=False)
+    again = load_scenario(tmp_path / "report" / "session.toml")
+    assert [(e.t_s, e.describe()) for e in again.events] == [(e.t_s, e.describe()) for e in scenario.events]
+    assert again.robots == scenario.robots and again.obstacles == scenario.obstacles
+    rerun = run(again)
+    np.testing.assert_allclose(rerun.fine_pose, record.fine_pose, atol=1e-9)

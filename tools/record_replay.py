@@ -140,13 +140,15 @@ def run_replay(args: argparse.Namespace) -> int:
 
 def run_report(args: argparse.Namespace) -> int:
     """`swarm report IN.mcap --out DIR`: metrics.json, trajectory.csv and report.png of any recording."""
-    from tools.run_output import summary, write_report_from_recording
+    from tools.run_output import SESSION_NAME, summary, write_report_from_recording
 
     path = Path(args.recording)
     out = Path(args.out) if args.out else path.parent / f"{path.stem}_report"
     metrics = write_report_from_recording(path, out, report=not args.no_report)
     print(summary(metrics))
     print(f"  results in {out}/")
+    if (out / SESSION_NAME).exists():
+        print(f"  session: {out / SESSION_NAME} (swarm sim it to run the session again in lockstep)")
     return 0
 
 

@@ -22,7 +22,7 @@ from collections import defaultdict, deque
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple, TypeVar
 
 import numpy as np
 from mcap.records import Channel, Metadata
@@ -31,12 +31,14 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
 
 from shared.agent import Mission
-from shared.control.limit_cycle import build_cycles
+from shared.control.limit_cycle import Obstacle
 from shared.control.tracking import sample_path
+from shared.events import ESTOP_SOURCE, Event, Operator, mission_events, obstacle_events
 from shared.geometry import RobotParams, wrap
 from shared.metrics import wrap_array
 from shared.protocol import (
     MESSAGES,
+    EstopMsg,
     Keys,
     Message,
     MissionMsg,
@@ -49,7 +51,7 @@ from shared.protocol import (
     decode_json,
     topic_of_key,
 )
-from shared.record import MODE_INDEX, MODES, LinkInfo, ObstacleInfo, RunRecord
+from shared.record import MODE_INDEX, MODES, Phase, RunRecord, phases_of
 from shared.timing import Timing
 
 if TYPE_CHECKING:  # shared.config pulls in the estimators (filterpy, scipy): seconds a recorder need not wait
@@ -277,43 +279,79 @@ def recording_metadata(scenario: Scenario, swarm: str, source: str) -> dict[str,
     }
 
 
+def _sim_session(record: RunRecord, scenario: Scenario) -> list[tuple[int, Operator]]:
+    """(tick, state after it) at the start and at each tick that played events, as `tools.sim` plays
+    them (on the first tick at or after their time)."""
+    state = Operator.start(scenario.mission, scenario.obstacles)
+    out = [(0, state)]
+    for event in scenario.events:
+        tick = min(int(np.searchsorted(record.t, event.t_s - 1e-9, side="left")), len(record.t) - 1)
+        state = state.apply(event)
+        if out[-1][0] == tick:
+            out[-1] = (tick, state)
+        else:
+            out.append((tick, state))
+    return out
+
+
 def write_sim_recording(record: RunRecord, scenario: Scenario, path: str | Path, swarm: str = "sim") -> Path:
     """The recording a live run of this lockstep record would have left.
 
     Lockstep time 0 is `SIM_EPOCH_S`.  The mission and obstacles come first, then the true start poses,
     then per tick one state per robot (the sim's tick is its camera frame: t = pose_t = tick time) and
-    the truth at each plant sub-step of that tick.  The lockstep record does not keep the safety flag or
-    a stop reason; states carry false and ''."""
+    the truth at each plant sub-step of that tick.  On a tick that played operator events, the new
+    mission, obstacles or estop come before the states.  The lockstep record does not keep the safety
+    flag or a stop reason; states carry false and ''."""
     path = Path(path)
-    keys = Keys(swarm)
     t0 = SIM_EPOCH_S
-    mission = replace(scenario.mission, start_time_s=t0 + scenario.mission.start_time_s)
-    ids = record.robot_ids
     ticks = (t0 + record.t).tolist()
     fine_t = (t0 + record.fine_t).tolist()
     fine_pose = record.fine_pose.tolist()
     bounds = np.searchsorted(record.fine_t, record.t[1:] + EDGE_S, side="right").tolist()
-    states = _SimStates(record, mission.seq, scenario.sim.latency_ticks * record.control_period_s)
+    session = dict(_sim_session(record, scenario))
+    states = _SimStates(record, scenario.sim.latency_ticks * record.control_period_s)
     with Recorder(path, recording_metadata(scenario, swarm, "lockstep")) as recorder:
-
-        def put(key: str, message: Message, t: float) -> None:
-            if not recorder.write_message(key, message, _ns(t)):
-                raise ValueError(f"lockstep record of {record.scenario}: invalid {key} at t = {t - t0:.3f} s")
-
-        def put_truth(t: float, poses: list[list[float]]) -> None:
-            for rid, (x, y, theta) in zip(ids, poses, strict=True):
-                put(keys.truth(rid), TruthMsg(rid, t, x, y, _wrap(theta)), t)
-
-        put(keys.mission, MissionMsg.of(mission, t0), t0)
-        put(keys.obstacles, ObstaclesMsg.of(t0, scenario.obstacles), t0)
-        put_truth(ticks[0], record.pose[0].tolist())
+        out = _SimWriter(recorder, Keys(swarm), record)
+        state = out.session(t0, session[0], None)
+        out.truth(ticks[0], record.pose[0].tolist())
         for k, (t, start, end) in enumerate(zip(ticks, [0, *bounds], [*bounds, len(fine_t)], strict=True)):
-            for col, rid in enumerate(ids):
+            if k and k in session:
+                state = out.session(t, session[k], state)
+            for col, rid in enumerate(record.robot_ids):
                 if states.published(k, col):
-                    put(keys.state(rid), states.at(k, col, t), t)
+                    out.put(out.keys.state(rid), states.at(k, col, t, state.mission.seq), t)
             for i in range(start, end):
-                put_truth(fine_t[i], fine_pose[i])
+                out.truth(fine_t[i], fine_pose[i])
     return path
+
+
+class _SimWriter:
+    """Writes the messages of a lockstep record (`write_sim_recording`)."""
+
+    def __init__(self, recorder: Recorder, keys: Keys, record: RunRecord) -> None:
+        self.recorder, self.keys, self.record = recorder, keys, record
+
+    def put(self, key: str, message: Message, t: float) -> None:
+        if not self.recorder.write_message(key, message, _ns(t)):
+            raise ValueError(
+                f"lockstep record of {self.record.scenario}: invalid {key} at t = {t - SIM_EPOCH_S:.3f} s"
+            )
+
+    def truth(self, t: float, poses: list[list[float]]) -> None:
+        for rid, (x, y, theta) in zip(self.record.robot_ids, poses, strict=True):
+            self.put(self.keys.truth(rid), TruthMsg(rid, t, x, y, _wrap(theta)), t)
+
+    def session(self, t: float, state: Operator, was: Operator | None) -> Operator:
+        """What changed from `was` to `state`: the mission, the obstacles, the estop."""
+        keys = self.keys
+        if was is None or state.mission != was.mission:
+            mission = replace(state.mission, start_time_s=SIM_EPOCH_S + state.mission.start_time_s)
+            self.put(keys.mission, MissionMsg.of(mission, t), t)
+        if was is None or state.obstacles != was.obstacles:
+            self.put(keys.obstacles, ObstaclesMsg.of(t, state.obstacles), t)
+        if was is not None and state.estop != was.estop:
+            self.put(keys.estop, EstopMsg(t, state.estop, ESTOP_SOURCE), t)
+        return state
 
 
 def _wrap(theta: float) -> float:
@@ -324,7 +362,7 @@ def _wrap(theta: float) -> float:
 class _SimStates:
     """The StateMsg each robot of a lockstep record would have published at each tick."""
 
-    def __init__(self, record: RunRecord, seq: int, latency_s: float) -> None:
+    def __init__(self, record: RunRecord, latency_s: float) -> None:
         self.ids = record.robot_ids
         self.estimate = record.estimate.tolist()
         self.command = record.command.tolist()
@@ -336,7 +374,6 @@ class _SimStates:
             tuple(r) if ok else None for r, ok in zip(record.reference.tolist(), finite, strict=True)
         ]
         self.leader = [row.index(0) if 0 in row else None for row in self.slot]
-        self.seq = seq
         self.latency_s = latency_s
         self.rate = 1.0 / record.control_period_s
         self._published = None if record.published is None else record.published.tolist()
@@ -344,7 +381,7 @@ class _SimStates:
     def published(self, k: int, col: int) -> bool:
         return self._published is None or bool(self._published[k][col])
 
-    def at(self, k: int, col: int, t: float) -> StateMsg:
+    def at(self, k: int, col: int, t: float, seq: int) -> StateMsg:
         slot = self.slot[k][col]
         x, y, theta = self.estimate[k][col]
         v, omega = self.command[k][col]
@@ -362,7 +399,7 @@ class _SimStates:
             role="leader" if slot == 0 else "follower" if slot > 0 else "none",
             leader=None if leader is None else self.ids[leader],
             slot=slot,
-            mission_seq=self.seq,
+            mission_seq=seq,
             saturated=self.saturated[k][col],
             safety=False,
             reason="",
@@ -519,28 +556,32 @@ def _settings(meta: dict[str, str], path: Path) -> _Settings:
 
 @dataclass(slots=True)
 class _Swarm:
-    """The messages of one swarm that a RunRecord is built from."""
+    """The messages of one swarm that a RunRecord is built from; the missions (each with a seq above
+    every earlier one's: the highest seq wins), obstacles and estops with their log times."""
 
     states: dict[int, list[StateMsg]] = field(default_factory=lambda: defaultdict(list))
     truth: dict[int, list[TruthMsg]] = field(default_factory=lambda: defaultdict(list))
-    mission: MissionMsg | None = None
-    obstacles: ObstaclesMsg | None = None
+    missions: list[tuple[float, Mission]] = field(default_factory=list)
+    obstacles: list[tuple[float, tuple[Obstacle, ...]]] = field(default_factory=list)
+    estops: list[tuple[float, bool]] = field(default_factory=list)
 
 
 def _collect(samples: Iterable[Sample], swarm: str | None, path: Path) -> _Swarm:
     """Sort the messages by swarm and pick the swarm of the run: the metadata's, or the only one."""
     swarms: dict[str, _Swarm] = defaultdict(_Swarm)
-    for key, message, _ in samples:
-        into = swarms[key.split("/")[1]]
+    for key, message, log_ns in sorted(samples, key=lambda sample: sample.log_time_ns):
+        into, at = swarms[key.split("/")[1]], log_ns * 1e-9
         if isinstance(message, StateMsg):
             into.states[message.id].append(message)
         elif isinstance(message, TruthMsg):
             into.truth[message.id].append(message)
         elif isinstance(message, MissionMsg):
-            if into.mission is None or message.seq >= into.mission.seq:  # the highest seq wins
-                into.mission = message
+            if not into.missions or message.seq > into.missions[-1][1].seq:
+                into.missions.append((at, message.to_mission()))
         elif isinstance(message, ObstaclesMsg):
-            into.obstacles = message
+            into.obstacles.append((at, message.to_obstacles()))
+        elif isinstance(message, EstopMsg):
+            into.estops.append((at, message.active))
     if swarm is None:
         if len(swarms) > 1:
             raise RecordingError(
@@ -660,6 +701,44 @@ def _poses(
     return pose, fine_t, np.stack([_interp(fine_t, series[rid]) for rid in ids], axis=1)
 
 
+_T = TypeVar("_T")
+
+
+def _in_force(timeline: list[tuple[float, _T]], at: float, early: bool = True) -> _T | None:
+    """The newest entry by `at`; if all come later, the first one when `early` (a mission or the
+    obstacles may arrive just after the first frame), else None."""
+    found = [item for t, item in timeline if t <= at]
+    return found[-1] if found else timeline[0][1] if timeline and early else None
+
+
+def session_of(swarm: _Swarm, start: float) -> tuple[Operator | None, list[Event]]:
+    """What the swarm was asked at `start` (None without a mission) and the events that changed it
+    afterwards, timed from `start`: the operator session the recording saw (`shared.events`)."""
+    mission = _in_force(swarm.missions, start)
+    if mission is None:
+        return None, []
+    initial = Operator.start(mission, _in_force(swarm.obstacles, start) or ())
+    state = initial = replace(initial, estop=bool(_in_force(swarm.estops, start, early=False)))
+    later: list[tuple[float, int, Mission | tuple[Obstacle, ...] | bool]] = [
+        *((t, 0, m) for t, m in swarm.missions if t > start),
+        *((t, 1, o) for t, o in swarm.obstacles if t > start),  # (a republished map changes nothing)
+        *((t, 2, e) for t, e in swarm.estops if t > start),
+    ]
+    events: list[Event] = []
+    for t, _, item in sorted(later, key=lambda entry: (entry[0], entry[1])):
+        at = float(t - start)
+        if isinstance(item, Mission):
+            found = mission_events(at, state.mission, item)
+        elif isinstance(item, bool):
+            found = [Event(at, "estop" if item else "release")] if item != state.estop else []
+        else:
+            found = obstacle_events(at, state, item)
+        for event in found:
+            state = state.apply(event)
+        events += found
+    return initial, events
+
+
 def _nominal_path(mission: Mission, start: float, end: float) -> np.ndarray | None:
     """The path the leader was asked to follow over the run (epoch times, relative to the start)."""
     if mission.path is None:
@@ -670,9 +749,10 @@ def _nominal_path(mission: Mission, start: float, end: float) -> np.ndarray | No
 def record_from_recording(path: str | Path) -> RunRecord:
     """The RunRecord of a recording (live, lockstep or hardware), for metrics and reports.
 
-    Times start at 0 at the first tick (see `_tick_rows` for what a tick is).  The formation, route and
-    path are those of the mission with the highest seq, the obstacles the newest obstacles message; a
-    recording without them gets no formation links, goal or obstacles."""
+    Times start at 0 at the first tick (see `_tick_rows` for what a tick is).  The formation, route,
+    path and obstacles are those in force then; each later mission (a higher seq), change of the
+    obstacles or press of the estop is an operator event that begins a phase (`session_of`).  A
+    recording without a mission gets no formation links or goal."""
     path = Path(path)
     meta = read_metadata(path)
     settings = _settings(meta, path)
@@ -682,22 +762,14 @@ def record_from_recording(path: str | Path) -> RunRecord:
     ticks = np.array([t for t, _ in rows])
     cols = _columns(rows, settings.stale_s)
     pose, fine_t, fine_pose = _poses(swarm, ids, ticks, cols.estimate, settings.control_period_s)
-    obstacles = swarm.obstacles.to_obstacles() if swarm.obstacles is not None else ()
-    mission = swarm.mission.to_mission() if swarm.mission is not None else None
-    occupied = len(ids)
-    offsets: dict[int, tuple[float, float]] = {}
-    links: list[LinkInfo] = []
-    cycles: list[tuple[float, float, float]] = []
-    if mission is not None:
-        formation = mission.formation
-        offsets = {s: formation.offsets[s] for s in range(min(occupied, formation.size))}
-        links = [
-            LinkInfo(link.slot, link.kind, link.parents, link.desired)
-            for link in formation.links(occupied, settings.off_axis_m)
-        ]
-        if mission.route:
-            radius = formation.radius_m(occupied) if settings.inflate_cycles else 0.0
-            cycles = [(c.x, c.y, c.radius_m) for c in build_cycles(obstacles, radius, mission.goal)]
+    begin, events = session_of(swarm, ticks[0])
+    robots, d, inflate = len(ids), settings.off_axis_m, settings.inflate_cycles
+    if begin is None:
+        start = Phase.of(0.0, None, _in_force(swarm.obstacles, ticks[0]) or (), robots, d, inflate)
+        mission, phases = None, []
+    else:
+        start = Phase.of(0.0, begin.mission, begin.obstacles, robots, d, inflate)
+        mission, phases = begin.mission, phases_of(begin, events, robots, d, inflate)
     return RunRecord(
         scenario=settings.scenario,
         robot_ids=ids,
@@ -712,17 +784,17 @@ def record_from_recording(path: str | Path) -> RunRecord:
         reference=cols.reference,
         fine_t=fine_t - ticks[0],
         fine_pose=fine_pose,
-        offsets=offsets,
-        links=links,
-        obstacles=[
-            ObstacleInfo(o.x, o.y, o.radius_m, o.safety_radius_m, o.robot_radius_m, o.cycle_radius_m)
-            for o in obstacles
-        ],
-        goal=mission.goal if mission is not None else None,
+        offsets=start.offsets,
+        links=start.links,
+        obstacles=start.obstacles,
+        goal=start.goal,
         off_axis_m=settings.off_axis_m,
         body_radius_m=settings.body_radius_m,
-        cycles=cycles,
+        cycles=start.cycles,
         path=_nominal_path(mission, ticks[0], ticks[-1]) if mission is not None else None,
         latency=cols.latency,
         warning=cols.warning,
+        start=begin,
+        events=events,
+        phases=phases,
     )

@@ -13,9 +13,11 @@ import logging
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from runtime.files import formation_catalog
 from shared.metrics import compute_metrics
 from shared.record import MODES, RunRecord
-from tools.recording import record_from_recording, write_sim_recording
+from tools.recording import read_metadata, record_from_recording, write_sim_recording
+from tools.session import session_scenario
 
 if TYPE_CHECKING:
     from shared.config import Scenario
@@ -89,11 +91,22 @@ def write_run(
     return metrics
 
 
+SESSION_NAME = "session.toml"
+
+
 def write_report_from_recording(mcap_path: Path, out_dir: Path, report: bool = True) -> dict[str, Any]:
-    """Write the run folder of a recording (live, lockstep or hardware) and return the metrics.
+    """Write the run folder of a recording (live, lockstep or hardware) and return the metrics; with
+    ``session.toml``, the scenario that runs its operator session again in lockstep, when it knows the
+    mission.
 
     Raises tools.recording.RecordingError for a file that is not a usable recording."""
-    return _write_folder(record_from_recording(mcap_path), Path(out_dir), report)
+    record = record_from_recording(mcap_path)
+    metrics = _write_folder(record, Path(out_dir), report)
+    catalog = {name: entry.formation for name, entry in formation_catalog(len(record.robot_ids)).items()}
+    text = session_scenario(record, Path(mcap_path).name, read_metadata(mcap_path), catalog)
+    if text is not None:
+        (Path(out_dir) / SESSION_NAME).write_text(text, encoding="utf-8")
+    return metrics
 
 
 def _write_folder(record: RunRecord, out_dir: Path, report: bool) -> dict[str, Any]:

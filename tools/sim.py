@@ -29,7 +29,6 @@ import numpy as np
 
 from shared.agent import Mission
 from shared.config import Fault, Scenario, SimOptions, robot_config_of
-from shared.control.limit_cycle import build_cycles
 from shared.control.tracking import sample_path
 from shared.estimation import Filters
 from shared.events import ESTOP_SOURCE, PROGRAM_KINDS, Event, Operator
@@ -37,7 +36,7 @@ from shared.formations import Formation, assign_roles
 from shared.geometry import Pose, body_to_wheels, unicycle_step, wheels_to_body, wrap
 from shared.kernels import zoh_substeps
 from shared.loop import KEEP, Heard, LoopInputs, LoopOutput, RobotLoop, Sighting, Sightings
-from shared.record import MODE_INDEX, LinkInfo, ObstacleInfo, Phase, RunRecord
+from shared.record import MODE_INDEX, Phase, RunRecord, phases_of
 
 log = logging.getLogger(__name__)
 
@@ -131,7 +130,7 @@ class _Record:
     flags: list[float] = field(default_factory=list)  # (saturated, mode, slot) per robot
     reference: list[float] = field(default_factory=list)
     published: list[bool] = field(default_factory=list)
-    events: list[tuple[float, str]] = field(default_factory=list)  # (time, what) of each event played
+    events: list[Event] = field(default_factory=list)  # the operator events played
     fine: list[float] = field(default_factory=list)  # per tick: (substeps, N, 3) plant poses
 
 
@@ -150,7 +149,6 @@ class Sim:
         self.loops = {rid: self._new_loop(rid) for rid in self.ids}
         self.operator = Operator.start(scenario.mission, scenario.obstacles)
         self._events = list(scenario.events)  # those still to come, in time order
-        self.phases = [self._phase(0.0)]
         sigma = self.opts.wheel_gain_sigma
         self.wheels = {
             rid: _Wheels(
@@ -185,15 +183,11 @@ class Sim:
 
     def _play(self, t: float) -> None:
         """The events due by t (the tick an event's time falls on plays it)."""
-        played = False
         while self._events and self._events[0].t_s <= t + 1e-9:
             event = self._events.pop(0)
             self.operator = self.operator.apply(event)
-            self.record.events.append((event.t_s, event.describe()))
+            self.record.events.append(event)
             log.debug("t %.3f s: %s", t, event.describe())
-            played = True
-        if played:  # one phase per tick that played events (metrics judge each against its own)
-            self.phases.append(self._phase(t))
 
     def tick(self, k: int) -> None:
         t = k * self.period
@@ -324,31 +318,12 @@ class Sim:
 
     # ----------------------------------------------------------------------------------------------
 
-    def _phase(self, t: float) -> Phase:
-        """What the operator asks from t on, as the metrics judge it: the formation of the robots, the
-        goal, the obstacles and the leader's limit cycles round them."""
-        mission, obstacles = self.operator.mission, self.operator.obstacles
-        formation, params, n = mission.formation, self.scenario.agent.robot, len(self.ids)
-        radius = formation.radius_m(n) if self.scenario.agent.inflate_cycles else 0.0
-        cycles = build_cycles(obstacles, radius, mission.goal) if mission.route else ()
-        return Phase(
-            t_s=t,
-            offsets={s: formation.offsets[s] for s in range(min(n, formation.size))},
-            links=[
-                LinkInfo(k.slot, k.kind, k.parents, k.desired) for k in formation.links(n, params.off_axis_m)
-            ],
-            obstacles=[
-                ObstacleInfo(o.x, o.y, o.radius_m, o.safety_radius_m, o.robot_radius_m, o.cycle_radius_m)
-                for o in obstacles
-            ],
-            goal=mission.goal,
-            cycles=[(c.x, c.y, c.radius_m) for c in cycles],
-        )
-
     def _run_record(self, ticks: int) -> RunRecord:
         scenario, ids, rec = self.scenario, self.ids, self.record
         n, substeps = len(ids), self.opts.substeps
-        mission, start = scenario.mission, self.phases[0]
+        mission, robot = scenario.mission, scenario.agent.robot
+        begin = Operator.start(mission, scenario.obstacles)
+        start = Phase.of(0.0, mission, scenario.obstacles, n, robot.off_axis_m, scenario.agent.inflate_cycles)
         fine = np.array(rec.fine).reshape(ticks * substeps, n, 3)  # (substeps, N, 3) per tick
         first = np.array([(p.x, p.y, p.theta) for p in (dict(scenario.robots)[rid] for rid in ids)]).reshape(
             1, n, 3
@@ -378,8 +353,9 @@ class Sim:
             cycles=start.cycles,
             path=sample_path(mission.path, 0.0, self.opts.duration_s) if mission.path is not None else None,
             published=np.array(rec.published, dtype=bool).reshape(ticks, n),
+            start=begin,
             events=rec.events,
-            phases=self.phases if len(self.phases) > 1 else [],
+            phases=phases_of(begin, scenario.events, n, robot.off_axis_m, scenario.agent.inflate_cycles),
         )
 
 

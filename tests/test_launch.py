@@ -13,7 +13,9 @@ from pathlib import Path
 from conftest import simulated
 from rig import ROOT
 
-from tools.recording import read_recording
+from runtime.files import load_scenario
+from shared.record import MODES
+from tools.recording import read_recording, record_from_recording
 
 
 def test_live_swarm_obstacle_with_noise_meets_the_acceptance(tmp_path: Path, port_block: int) -> None:
@@ -63,3 +65,95 @@ def test_live_swarm_obstacle_with_noise_meets_the_acceptance(tmp_path: Path, por
     assert (out / "report.png").stat().st_size > 10_000
     assert (out / "recording.mcap").stat().st_size > 10_000
     assert "goal reached" in proc.stdout
+
+
+SESSION = """
+name = "live_session"
+[sim]
+duration_s = 14
+[[robots]]
+id = 1
+x = 1.0
+y = 1.0
+theta_deg = 0
+[[robots]]
+id = 2
+[[robots]]
+id = 3
+[formation]
+shape = "triangle"
+spacing_m = 0.3
+start_in_formation = true
+[mission]
+goal = [2.6, 1.0]
+[[events]]
+t_s = 2.0
+kind = "formation"
+formation = "line"
+[[events]]
+t_s = 4.0
+kind = "estop"
+[[events]]
+t_s = 5.0
+kind = "release"
+[[events]]
+t_s = 6.0
+kind = "obstacle_add"
+x = 2.0
+y = 2.0
+radius_m = 0.1
+safety_radius_m = 0.2
+[[events]]
+t_s = 7.0
+kind = "kill"
+robot = 3
+for_s = 2.0
+[[events]]
+t_s = 10.0
+kind = "freeze"
+robot = 2
+for_s = 1.5
+"""
+
+
+def test_swarm_launch_plays_the_operator_session_of_the_file(tmp_path: Path, port_block: int) -> None:
+    scenario_file = tmp_path / "session.toml"
+    scenario_file.write_text(SESSION, encoding="utf-8")
+    out = tmp_path / "run"
+    argv = ["launch", str(scenario_file), "--camera", "truth", "--port", str(port_block), "--swarm", "lv"]
+    proc = subprocess.run(
+        [sys.executable, "-m", "tools.cli", *argv, "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
+        env=dict(os.environ, PYTHONPATH=str(ROOT)),
+    )
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
+    for what in (
+        "formation line",
+        "estop",
+        "release",
+        "add obstacle",
+        "kill robot 3 for 2 s",
+        "end of freeze",
+    ):
+        assert what in proc.stdout, what
+    # The recording saw the missions, the estop and the world's new obstacle when they were due.
+    record = record_from_recording(out / "recording.mcap")
+    got = [(e.kind, e.t_s) for e in record.events]
+    assert [kind for kind, _ in got] == ["formation", "estop", "release", "obstacle_add"], got
+    for (_, t), want in zip(got, (2.0, 4.0, 5.0, 6.0), strict=True):
+        assert want - 0.05 <= t <= want + 0.3, got
+    # The killed peer published nothing until it was started again, the frozen one nothing while frozen.
+    first = next(s.log_time_ns for s in read_recording(out / "recording.mcap") if s.key.endswith("/mission"))
+    states: dict[int, list[float]] = {2: [], 3: []}
+    for sample in read_recording(out / "recording.mcap"):
+        if sample.key.endswith("/state") and sample.message.id in states:
+            states[sample.message.id].append((sample.log_time_ns - first) * 1e-9)
+    assert not [t for t in states[3] if 7.1 < t < 8.9] and [t for t in states[3] if t > 10.0]
+    assert not [t for t in states[2] if 10.1 < t < 11.4] and [t for t in states[2] if t > 12.0]
+    stopped = record.mode[(record.t > 4.2) & (record.t < 4.9)]
+    assert stopped.size and (stopped == MODES.index("stopped")).all()
+    again = load_scenario(out / "session.toml")  # swarm report's session of it runs in lockstep
+    assert [e.kind for e in again.events] == ["formation", "estop", "release", "obstacle_add"]

@@ -7,8 +7,10 @@ answers mission queries, like every peer). It records every ``swarm/<name>/**`` 
 ``recording.mcap`` and, at the end, writes the same metrics.json and report.png as `swarm sim`, computed
 from that recording.
 
-The run ends when the leader has been parked at the goal for `settle_s`, at the scenario's duration, or
-on Ctrl-C; the children (`tools.procs.Children`) get SIGTERM, then SIGKILL if they hang, by PID.
+The scenario's operator session (`[[events]]`) is played as it would be in `swarm sim`, timed from the
+mission (`tools.player`).  The run ends when the leader has been parked at the goal for `settle_s`
+after the last event, at the scenario's duration, or on Ctrl-C; the children (`tools.procs.Children`)
+get SIGTERM, then SIGKILL if they hang, by PID.
 """
 
 from __future__ import annotations
@@ -29,7 +31,9 @@ import zenoh
 from runtime.net import NetOptions, local_endpoint
 from runtime.program import Program
 from shared.config import Scenario
-from shared.protocol import Keys, MissionMsg, ProtocolError, StateMsg, decode
+from shared.events import Operator
+from shared.protocol import EstopMsg, Keys, MissionMsg, ProtocolError, StateMsg, decode
+from tools.player import SessionPlayer, peer_name
 from tools.procs import Children
 
 log = logging.getLogger(__name__)
@@ -166,9 +170,17 @@ def _run(
     ids = scenario.robot_ids
     _wait_ready(observer.watch, observer.lock, set(ids), children.procs)
     start = time.time()
-    mission = replace(scenario.mission, seq=1, start_time_s=start)
-    observer.mission = MissionMsg.of(mission, start)
-    program.session.put(observer.keys.mission, observer.mission.encode())
+    first = Operator.start(replace(scenario.mission, seq=1), scenario.obstacles)
+
+    def send(message: MissionMsg | EstopMsg) -> None:
+        if isinstance(message, MissionMsg):
+            observer.mission = message  # (served to late joiners: a restarted peer asks)
+        program.session.put(
+            observer.keys.estop if isinstance(message, EstopMsg) else observer.keys.mission, message.encode()
+        )
+
+    player = SessionPlayer(first, scenario.events, start, send, children)
+    send(player.mission_msg(start))
     parts = "the world and the camera" if options.camera == "render" else "the world"
     print(f"{len(ids)} peers and {parts} are up; mission published (logs in {children.log_dir}/)", flush=True)
     duration = options.duration_s if options.duration_s is not None else scenario.sim.duration_s
@@ -177,7 +189,7 @@ def _run(
             f"dashboard: http://127.0.0.1:{options.dashboard_port}/  (the run lasts until Ctrl-C)", flush=True
         )
         duration = math.inf
-    _watch_run(observer.watch, observer.lock, ids, mission.goal, duration, options, children.procs)
+    _watch_run(observer.watch, observer.lock, ids, player, duration, options, children.procs)
 
 
 def _spawn(children: Children, scenario: Scenario, scenario_path: str, options: LaunchOptions) -> None:
@@ -209,7 +221,7 @@ def _spawn(children: Children, scenario: Scenario, scenario_path: str, options: 
         children.spawn("camera", [*camera, *common, *listen(2 + len(ids) + 1)])
     for i, rid in enumerate(ids):
         peer = ["peer", "--id", str(rid), "--scenario", scenario_path]
-        children.spawn(f"peer {rid}", [*peer, *common, *listen(2 + i)])
+        children.spawn(peer_name(rid), [*peer, *common, *listen(2 + i)])
     if options.dashboard_port is not None:
         dashboard = ["dashboard", "--port", str(options.dashboard_port), "--scenario", scenario_path]
         children.spawn("dashboard", [*dashboard, *common, *listen(2 + len(ids))])
@@ -264,7 +276,7 @@ def _watch_run(
     watch: Watch,
     lock: threading.Lock,
     ids: list[int],
-    goal: tuple[float, float] | None,
+    player: SessionPlayer,
     duration: float,
     options: LaunchOptions,
     children: dict[str, subprocess.Popen[bytes]],
@@ -273,11 +285,16 @@ def _watch_run(
     next_print = start
     tty = sys.stdout.isatty()
     while (elapsed := time.monotonic() - start) < duration:
+        played = len(player.played)
+        player.poll(time.time())
+        for what in player.played[played:]:
+            print(f"  t {elapsed:5.1f} s: {what}" + " " * 20, flush=True)
         with lock:
             states = dict(watch.states)
             alive = len(watch.live & set(ids))
         leader = next((s for s in states.values() if s.role == "leader"), None)
-        if leader is not None and leader.mode == "arrived" and options.dashboard_port is None:
+        goal = player.state.mission.goal
+        if leader is not None and leader.mode == "arrived" and options.dashboard_port is None and player.done:
             watch.arrived_since = watch.arrived_since or time.monotonic()
             if time.monotonic() - watch.arrived_since >= options.settle_s:
                 break

@@ -39,6 +39,8 @@ class Children:
 
     log_dir: Path
     procs: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
+    _specs: dict[str, tuple[list[str], str, int]] = field(default_factory=dict)  # how each was started
+    _restarted: set[str] = field(default_factory=set)
 
     def __enter__(self) -> Children:
         return self
@@ -58,6 +60,7 @@ class Children:
         the group's nice is set too (``/proc/PID/autogroup``)."""
         if name in self.procs:
             raise ValueError(f"a child named {name!r} is already running")
+        self._specs[name] = (argv, module, nice)
         self.log_dir.mkdir(parents=True, exist_ok=True)
         prefix: list[str] = []
         if nice:
@@ -65,7 +68,8 @@ class Children:
             if tool is None:
                 raise ChildError("nice(1) is not installed; run without a priority change")
             prefix = [tool, "-n", str(nice)]
-        with self.log_path(name).open("wb") as handle:
+        mode = "ab" if self.log_path(name).exists() and name in self._restarted else "wb"
+        with self.log_path(name).open(mode) as handle:
             proc = subprocess.Popen(
                 [*prefix, sys.executable, "-m", module, *argv],
                 stdout=handle,
@@ -80,6 +84,24 @@ class Children:
             with suppress(OSError):  # no autogroup support: nice(1) alone is what counts then
                 Path(f"/proc/{proc.pid}/autogroup").write_text(str(nice), encoding="ascii")
         return proc
+
+    def kill(self, name: str) -> int:
+        """SIGKILL child `name` (as a crash would end it), reap it and forget it; its exit code."""
+        proc = self.procs.pop(name)
+        with suppress(ProcessLookupError):
+            proc.kill()
+        return proc.wait()
+
+    def restart(self, name: str) -> subprocess.Popen[bytes]:
+        """Start a child that `kill` ended again, as it was started (its log goes on)."""
+        argv, module, nice = self._specs[name]
+        self._restarted.add(name)
+        return self.spawn(name, argv, module, nice)
+
+    def freeze(self, name: str, frozen: bool) -> None:
+        """SIGSTOP (or SIGCONT) child `name`: its program stops where it is, network and all."""
+        with suppress(ProcessLookupError):
+            self.procs[name].send_signal(signal.SIGSTOP if frozen else signal.SIGCONT)
 
     def log_path(self, name: str) -> Path:
         return self.log_dir / f"{name.replace(' ', '_')}.log"
@@ -108,6 +130,7 @@ class Children:
         for proc in self.procs.values():
             if proc.poll() is None:
                 with suppress(ProcessLookupError):
+                    proc.send_signal(signal.SIGCONT)  # a frozen child takes SIGTERM only once running
                     proc.send_signal(signal.SIGTERM)
         deadline = time.monotonic() + timeout_s
         codes: dict[str, int] = {}

@@ -7,7 +7,10 @@ whose wheel commands go stale (as a real motor driver's timeout does), at the mo
 camera runs at the scenario's rate (`Timing.period_s`), and it publishes:
 
 * ``robot/<id>/truth`` for every robot at each camera frame (what a report measures against);
-* ``obstacles`` once a second, and on request (a queryable) for late joiners;
+* ``obstacles`` once a second, and on request (a queryable) for late joiners.  The floor is the
+  world's: it plays the scenario's obstacle events (`[[events]]`) itself, timed from the first
+  mission it hears (the session's start, as `swarm launch` plays the other events), and publishes
+  the new obstacles at once;
 * ``robot/<id>/pose`` through a camera model (`tools.sim.CameraModel` adds the scenario's pose noise
   and latency), and the same poses of all robots as one ``frame`` message.  `camera="none"` leaves the
   poses to a separate camera process (the synthetic renderer and detector of camera_node read the
@@ -29,8 +32,9 @@ import zenoh
 
 from runtime.health import Rejections
 from shared.config import Scenario
+from shared.events import OBSTACLE_KINDS, Operator
 from shared.geometry import Pose, unicycle_step, wheels_to_body
-from shared.protocol import FrameMsg, Keys, ObstaclesMsg, PoseMsg, TruthMsg, WheelsMsg
+from shared.protocol import FrameMsg, Keys, MissionMsg, ObstaclesMsg, PoseMsg, TruthMsg, WheelsMsg
 from tools.sim import CameraModel
 
 log = logging.getLogger(__name__)
@@ -82,6 +86,9 @@ class World:
         self.halts = 0  # robots halted for stale wheel commands (counted once per stall)
         self._lock = threading.Lock()
         self._entities = ExitStack()
+        self.floor = Operator.start(scenario.mission, scenario.obstacles)
+        self._floor_events = [e for e in scenario.events if e.kind in OBSTACLE_KINDS]
+        self.session_start: float | None = None  # wall time of the first mission heard
 
     def start(self) -> None:
         k, s, declare = self.keys, self.session, self._entities.enter_context
@@ -92,12 +99,29 @@ class World:
         self._pub_frame = declare(s.declare_publisher(k.frame))
         declare(s.declare_subscriber(k.all_robots("wheels"), self._on_wheels))
         declare(s.declare_queryable(k.obstacles, self._serve_obstacles))
+        if self._floor_events:
+            declare(s.declare_subscriber(k.mission, self._on_mission))
 
     def close(self) -> None:
         self._entities.close()
 
     def _obstacles_msg(self) -> ObstaclesMsg:
-        return ObstaclesMsg.of(time.time(), self.scenario.obstacles)
+        return ObstaclesMsg.of(time.time(), self.floor.obstacles)
+
+    def _on_mission(self, sample: zenoh.Sample) -> None:
+        msg: MissionMsg | None = self.rejections.decode(sample, "mission")
+        if msg is not None and self.session_start is None:
+            self.session_start = msg.start_time_s
+
+    def play_floor(self, now: float) -> bool:
+        """Play the obstacle events due by wall time `now`; True when the floor changed."""
+        start, changed = self.session_start, False
+        while start is not None and self._floor_events and start + self._floor_events[0].t_s <= now:
+            event = self._floor_events.pop(0)
+            self.floor = self.floor.apply(event)
+            log.info("session t %.1f s: %s", now - start, event.describe())
+            changed = True
+        return changed
 
     def _serve_obstacles(self, query: zenoh.Query) -> None:
         query.reply(self.keys.obstacles, self._obstacles_msg().encode())
@@ -186,9 +210,11 @@ class World:
                 next_frame += self.camera_dt
                 if next_frame < now - 0.1:
                     next_frame = now + self.camera_dt
-            if now >= next_obstacles:
+            changed = self.play_floor(time.time())  # (a changed floor goes out at once)
+            if changed or now >= next_obstacles:
                 self.session.put(self.keys.obstacles, self._obstacles_msg().encode())
-                next_obstacles += 1.0
+                if now >= next_obstacles:
+                    next_obstacles += 1.0
             stop.wait(max(0.0, min(next_frame, next_obstacles) - time.monotonic()))
 
 

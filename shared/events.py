@@ -75,6 +75,19 @@ class Event:
             return f"{what} ({o.x:.2f}, {o.y:.2f}) r {o.radius_m:.2f} m"
         return kind
 
+    def label(self) -> str:
+        """A few words for a plot: 'formation wide_line', 'goal', 'kill R1', 'move obstacle 0'."""
+        kind = self.kind
+        if kind == "formation":
+            assert self.formation is not None
+            return f"formation {self.formation.name}"
+        if kind in PROGRAM_KINDS:
+            return f"{kind} R{self.robot}"
+        if kind in OBSTACLE_KINDS:
+            verb = kind.removeprefix("obstacle_")
+            return f"{verb} obstacle" + ("" if kind == "obstacle_add" else f" {self.index}")
+        return kind
+
 
 @dataclass(frozen=True, slots=True)
 class Operator:

@@ -21,6 +21,7 @@ from shared.formations import builtin
 from shared.metrics import compute_metrics, link_errors, slot_columns
 from shared.record import MODES, RunRecord
 from tools.recording import record_from_recording, write_sim_recording
+from tools.report import build_figure, write_report
 from tools.run_output import write_report_from_recording
 from tools.sim import Sim, run
 
@@ -273,3 +274,21 @@ def test_swarm_report_writes_the_session_and_swarm_sim_runs_it_again(tmp_path: P
     assert again.robots == scenario.robots and again.obstacles == scenario.obstacles
     rerun = run(again)
     np.testing.assert_allclose(rerun.fine_pose, record.fine_pose, atol=1e-9)
+
+
+def test_the_report_of_a_session_marks_its_events_and_every_phase(tmp_path: Path) -> None:
+    events = (
+        _event(t_s=3.0, kind="formation", formation="wide_line")
+        + _event(t_s=9.0, kind="obstacle_move", index=0, x=1.9, y=1.9)
+        + _event(t_s=12.0, kind="goal", goal=[1.6, 0.6])
+    )
+    record = run(_scenario(tmp_path, OBSTACLE + events, 30.0))
+    metrics, _ = compute_metrics(record)
+    figure = build_figure(record, metrics)
+    texts = {text.get_text().strip() for ax in figure.axes for text in ax.texts}
+    assert {"formation wide_line", "move obstacle 0", "goal"} <= texts
+    trajectory = figure.axes[0]
+    bodies = [p for p in trajectory.patches if getattr(p, "get_radius", lambda: 0)() == 0.1]
+    assert len(bodies) == 2 and sorted(p.get_alpha() for p in bodies) == [0.3, 1.0]  # moved: old faded
+    write_report(record, metrics, tmp_path / "report.png")
+    assert (tmp_path / "report.png").stat().st_size > 10_000

@@ -14,8 +14,8 @@ from __future__ import annotations
 import logging
 import math
 import pathlib
-from collections.abc import Mapping, Sequence
-from typing import Any
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, TypeVar
 
 import matplotlib
 
@@ -30,6 +30,7 @@ from matplotlib.gridspec import GridSpec, SubplotSpec
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Patch
 
+from shared.events import Event
 from shared.metrics import (
     FloatArray,
     IntArray,
@@ -41,7 +42,7 @@ from shared.metrics import (
     tracking_errors,
     wrap_array,
 )
-from shared.record import MODES, LinkInfo, RunRecord
+from shared.record import MODES, LinkInfo, Phase, RunRecord
 
 logger = logging.getLogger(__name__)
 
@@ -75,6 +76,8 @@ MODE_COLOURS: dict[str, str] = {
 }
 OBSTACLE_BODY = "#7f7f7f"
 SAFETY_COLOUR = "#d62728"
+EVENT_COLOUR = "0.35"
+_T = TypeVar("_T")
 CYCLE_COLOUR = "#ff7f0e"
 LEADER_CYCLE_COLOUR = "#222222"
 REFERENCE_COLOUR = "0.55"
@@ -183,8 +186,12 @@ def _text_panel(ax: Axes, title: str, message: str) -> None:
     ax.text(0.5, 0.5, message, ha="center", va="center", transform=ax.transAxes, color="0.45", fontsize=10)
 
 
-def _time_axis(ax: Axes, t: FloatArray, title: str, ylabel: str, xlabel: bool = True) -> None:
-    """Common styling of a panel plotted against time."""
+def _time_axis(
+    ax: Axes, t: FloatArray, title: str, ylabel: str, xlabel: bool = True, events: Sequence[Event] = ()
+) -> None:
+    """Common styling of a panel plotted against time, with a dotted line at each operator event."""
+    for event in events:
+        ax.axvline(event.t_s, color=EVENT_COLOUR, ls=":", lw=0.9, zorder=1)
     ax.set_title(title, fontsize=PANEL_TITLE_SIZE, loc="left")
     ax.set_ylabel(ylabel)
     if xlabel:
@@ -193,6 +200,24 @@ def _time_axis(ax: Axes, t: FloatArray, title: str, ylabel: str, xlabel: bool = 
         ax.set_xlim(float(t[0]), float(t[-1]))
     ax.grid(True, alpha=0.3, linewidth=0.6)
     ax.tick_params(labelsize=8)
+
+
+def _label_events(ax: Axes, record: RunRecord) -> None:
+    """What each operator event was, along a dotted line at its time."""
+    for event in record.events:
+        ax.axvline(event.t_s, color=EVENT_COLOUR, ls=":", lw=0.9, zorder=3)
+        ax.text(
+            event.t_s,
+            0.02,
+            " " + event.label(),
+            transform=ax.get_xaxis_transform(),
+            rotation=90,
+            va="bottom",
+            ha="right",
+            fontsize=6,
+            color="black",
+            zorder=4,
+        )
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -214,28 +239,64 @@ def _trajectory_series(record: RunRecord) -> FloatArray:
     return pose
 
 
+def _phase_items(record: RunRecord, items: Callable[[RunRecord | Phase], list[_T]]) -> list[tuple[_T, bool]]:
+    """Every distinct item (obstacle, cycle) of any phase, and whether it is there at the end."""
+    phases: list[RunRecord | Phase] = [record, *record.phases]
+    final = items(phases[-1])
+    seen: list[_T] = []
+    for phase in phases:
+        seen += [item for item in items(phase) if item not in seen]
+    return [(item, item in final) for item in seen]
+
+
 def _draw_obstacles(ax: Axes, record: RunRecord) -> list[Any]:
-    """Each obstacle's body, safety circle and limit cycle, and the leader's own cycles; legend handles."""
+    """Each obstacle's body, safety circle and limit cycle, and the leader's own cycles; legend handles.
+    With operator events, every phase's: those gone by the end (moved or removed) faded."""
     handles: list[Any] = []
-    for o in record.obstacles:
-        ax.add_patch(
-            Circle((o.x, o.y), o.radius_m, facecolor=OBSTACLE_BODY, edgecolor="0.2", lw=0.8, zorder=2)
-        )
+    for o, present in _phase_items(record, lambda p: p.obstacles):
+        alpha = 1.0 if present else 0.3
         ax.add_patch(
             Circle(
-                (o.x, o.y), o.safety_radius_m, fill=False, edgecolor=SAFETY_COLOUR, ls="--", lw=1.0, zorder=2
+                (o.x, o.y),
+                o.radius_m,
+                facecolor=OBSTACLE_BODY,
+                edgecolor="0.2",
+                lw=0.8,
+                alpha=alpha,
+                zorder=2,
             )
         )
         ax.add_patch(
-            Circle((o.x, o.y), o.cycle_radius_m, fill=False, edgecolor=CYCLE_COLOUR, ls=":", lw=1.3, zorder=2)
+            Circle(
+                (o.x, o.y),
+                o.safety_radius_m,
+                fill=False,
+                edgecolor=SAFETY_COLOUR,
+                ls="--",
+                lw=1.0,
+                alpha=alpha,
+                zorder=2,
+            )
         )
-    if record.obstacles:
+        ax.add_patch(
+            Circle(
+                (o.x, o.y),
+                o.cycle_radius_m,
+                fill=False,
+                edgecolor=CYCLE_COLOUR,
+                ls=":",
+                lw=1.3,
+                alpha=alpha,
+                zorder=2,
+            )
+        )
+    if any(p.obstacles for p in (record, *record.phases)):
         handles += [
             Patch(facecolor=OBSTACLE_BODY, edgecolor="0.2", label="obstacle"),
             Line2D([], [], color=SAFETY_COLOUR, ls="--", lw=1.0, label="safety circle"),
             Line2D([], [], color=CYCLE_COLOUR, ls=":", lw=1.3, label="limit cycle"),
         ]
-    for cx, cy, radius in record.cycles:
+    for (cx, cy, radius), present in _phase_items(record, lambda p: p.cycles):
         ax.add_patch(
             Circle(
                 (cx, cy),
@@ -244,11 +305,11 @@ def _draw_obstacles(ax: Axes, record: RunRecord) -> list[Any]:
                 edgecolor=LEADER_CYCLE_COLOUR,
                 ls="-.",
                 lw=0.7,
-                alpha=0.7,
+                alpha=0.7 if present else 0.25,
                 zorder=2,
             )
         )
-    if record.cycles:
+    if any(p.cycles for p in (record, *record.phases)):
         handles.append(
             Line2D([], [], color=LEADER_CYCLE_COLOUR, ls="-.", lw=0.7, alpha=0.7, label="leader's cycle")
         )
@@ -296,10 +357,19 @@ def _start_end_goal_handles(ax: Axes, record: RunRecord) -> list[Any]:
         Line2D([], [], marker="o", ms=7, mfc="white", mec="0.3", mew=1.4, ls="none", label="start"),
         Line2D([], [], marker="s", ms=6, mfc="0.5", mec="black", mew=0.6, ls="none", label="end"),
     ]
-    if record.goal is not None:
-        ax.plot(*record.goal, marker="*", ms=18, mfc="gold", mec="black", mew=0.8, ls="none", zorder=7)
+    goals = _phase_items(record, lambda p: [p.goal] if p.goal is not None else [])
+    for goal, final in goals:
+        face = "gold" if final else "none"
+        ax.plot(*goal, marker="*", ms=18, mfc=face, mec="black", mew=0.8, ls="none", zorder=7)
+    if goals:
         handles.append(
             Line2D([], [], marker="*", ms=13, mfc="gold", mec="black", mew=0.8, ls="none", label="goal")
+        )
+    if len(goals) > 1:
+        handles.append(
+            Line2D(
+                [], [], marker="*", ms=13, mfc="none", mec="black", mew=0.8, ls="none", label="earlier goal"
+            )
         )
     return handles
 
@@ -499,67 +569,78 @@ def _draw_tracking(ax_xy: Axes, ax_th: Axes | None, record: RunRecord) -> None:
     ax_xy.axhline(0.0, color="0.3", lw=0.7)
     ax_xy.plot(t, err[:, 0], color="#1f77b4", lw=1.3, label="$e_1$ (along heading)")
     ax_xy.plot(t, err[:, 1], color="#d62728", lw=1.3, label="$e_2$ (to the left)")
-    _time_axis(ax_xy, t, "Leader error in its own frame (reference − leader)", "position error (m)", False)
+    _time_axis(
+        ax_xy,
+        t,
+        "Leader error in its own frame (reference − leader)",
+        "position error (m)",
+        False,
+        record.events,
+    )
     ax_xy.legend(fontsize=LEGEND_SIZE, loc="best", ncol=2)
     if ax_th is not None:
         ax_th.axhline(0.0, color="0.3", lw=0.7)
         ax_th.plot(t, np.degrees(err[:, 2]), color="#9467bd", lw=1.3, label=r"$e_3 = \theta_r - \theta$")
-        _time_axis(ax_th, t, "Leader heading error", r"$e_3$ (deg)")
+        _time_axis(ax_th, t, "Leader heading error", r"$e_3$ (deg)", events=record.events)
         ax_th.legend(fontsize=LEGEND_SIZE, loc="best")
 
 
-def _link_label(record: RunRecord, link: LinkInfo, cols: IntArray, name: str, parent: int) -> str:
-    """'R2: l to S0' with the robot that held the link's slot the longest."""
-    col = majority_column(cols[:, link.slot])
+def _link_label(record: RunRecord, link: LinkInfo, col: int, name: str, parent: int) -> str:
+    """'R2: l to S0', `col` the robot that held the link's slot the longest (-1: nobody)."""
     who = f"R{record.robot_ids[col]}" if col >= 0 else f"S{link.slot}"
     return f"{who}: {name} to S{parent}"
 
 
 def _draw_link(
-    ax_l: Axes, ax_psi: Axes | None, record: RunRecord, link: LinkInfo, cols: IntArray
+    ax_l: Axes, ax_psi: Axes | None, record: RunRecord, link: LinkInfo, cols: IntArray, col: int
 ) -> tuple[list[Any], list[Any]]:
-    """One link's outputs against its desired values; its (distance, bearing) legend handles."""
+    """One link's outputs against its desired values; its (distance, bearing) legend handles, naming and
+    colouring the link by robot column `col` (the one that held its slot the longest in the run)."""
     t = np.asarray(record.t, dtype=float)
-    col = majority_column(cols[:, link.slot])
     colour = robot_colour(col if col >= 0 else link.slot)
     try:
         first, second = link_outputs(record, link, cols)
     except (ValueError, IndexError) as exc:
         logger.warning("skipping link %s in the report: %s", link, exc)
         return [], []
+    span = (float(t[0]), float(t[-1]))
     ax_l.plot(t, first, color=colour, lw=1.4)
-    ax_l.axhline(link.desired[0], color=colour, ls="--", lw=1.0)
+    ax_l.hlines(link.desired[0], *span, color=colour, ls="--", lw=1.0)
     name = "l" if link.kind == "lpsi" else "$l_{ik}$"
-    label = _link_label(record, link, cols, name, link.parents[0])
+    label = _link_label(record, link, col, name, link.parents[0])
     dist_handles: list[Any] = [Line2D([], [], color=colour, lw=1.4, label=label)]
     if link.kind != "lpsi":
         light = _lighten(colour)
         ax_l.plot(t, second, color=light, lw=1.4)
-        ax_l.axhline(link.desired[1], color=light, ls="--", lw=1.0)
-        label = _link_label(record, link, cols, "$l_{jk}$", link.parents[1])
+        ax_l.hlines(link.desired[1], *span, color=light, ls="--", lw=1.0)
+        label = _link_label(record, link, col, "$l_{jk}$", link.parents[1])
         return [*dist_handles, Line2D([], [], color=light, lw=1.4, label=label)], []
     if ax_psi is None:
         return dist_handles, []
     # Shown as psi_d + wrap(psi - psi_d) so a bearing near +-180 deg does not jump.
     psi_d = float(link.desired[1])
     ax_psi.plot(t, np.degrees(psi_d + wrap_array(second - psi_d)), color=colour, lw=1.4)
-    ax_psi.axhline(math.degrees(psi_d), color=colour, ls="--", lw=1.0)
-    label = _link_label(record, link, cols, "ψ", link.parents[0])
+    ax_psi.hlines(math.degrees(psi_d), *span, color=colour, ls="--", lw=1.0)
+    label = _link_label(record, link, col, "ψ", link.parents[0])
     return dist_handles, [Line2D([], [], color=colour, lw=1.4, label=label)]
 
 
 def _draw_links(ax_l: Axes, ax_psi: Axes | None, record: RunRecord) -> None:
-    """Panel 3: each link's measured outputs with its desired values dashed in the same colour."""
+    """Panel 3: each link's measured outputs with its desired values dashed in the same colour (phase by
+    phase, against the formation in force then)."""
     t = np.asarray(record.t, dtype=float)
-    cols = slot_columns(record)
     dist_handles: list[Any] = []
     psi_handles: list[Any] = []
-    for link in record.links:
-        dist, psi = _draw_link(ax_l, ax_psi, record, link, cols)
-        dist_handles += dist
-        psi_handles += psi
+    whole = slot_columns(record)
+    for piece in record.segments():
+        cols = slot_columns(piece)
+        for link in piece.links:
+            col = majority_column(whole[:, link.slot]) if link.slot < whole.shape[1] else -1
+            dist, psi = _draw_link(ax_l, ax_psi, piece, link, cols, col)
+            dist_handles += [h for h in dist if h.get_label() not in {d.get_label() for d in dist_handles}]
+            psi_handles += [h for h in psi if h.get_label() not in {d.get_label() for d in psi_handles}]
     desired = Line2D([], [], color="0.3", ls="--", lw=1.0, label="desired")
-    _time_axis(ax_l, t, "Formation link distances |P − C|", "distance (m)", xlabel=False)
+    _time_axis(ax_l, t, "Formation link distances |P − C|", "distance (m)", False, record.events)
     ax_l.legend(
         handles=[*dist_handles, desired],
         fontsize=LEGEND_SIZE,
@@ -567,7 +648,7 @@ def _draw_links(ax_l: Axes, ax_psi: Axes | None, record: RunRecord) -> None:
         ncol=2 if len(dist_handles) > 3 else 1,
     )
     if ax_psi is not None:
-        _time_axis(ax_psi, t, "Formation link bearings", "ψ (deg)")
+        _time_axis(ax_psi, t, "Formation link bearings", "ψ (deg)", events=record.events)
         ax_psi.legend(handles=[*psi_handles, desired], fontsize=LEGEND_SIZE, loc="best")
 
 
@@ -603,6 +684,7 @@ def _draw_modes(ax: Axes, record: RunRecord) -> None:
         label.set_color(robot_colour(n))
         label.set_fontweight("bold")
     ax.set_ylim(n_robots - 0.5, -0.5)
+    _label_events(ax, record)
     ax.set_xlabel("t (s)")
     ax.set_xlim(float(x_edges[0]), float(x_edges[-1]))
     ax.tick_params(labelsize=8)
@@ -637,7 +719,9 @@ def _draw_health(ax: Axes, record: RunRecord) -> None:
     peak = float(np.percentile(finite, 99.5)) if finite.size else 0.0  # start-up outliers go off the top
     ax.set_ylim(0.0, max(1.0, 1.3 * peak))
     median = float(np.median(finite)) if finite.size else math.nan
-    _time_axis(ax, t, f"Pose age at the control step (median {median:.1f} ms)", "age (ms)")
+    _time_axis(
+        ax, t, f"Pose age at the control step (median {median:.1f} ms)", "age (ms)", events=record.events
+    )
     ax.legend(fontsize=LEGEND_SIZE, loc="upper right", ncol=min(len(record.robot_ids) + 1, 4))
 
 
@@ -664,7 +748,8 @@ def _draw_clearance(ax: Axes, record: RunRecord) -> None:
     for n, rid in enumerate(record.robot_ids):
         ax.plot(fine_t, clearance[:, n], color=robot_colour(n), lw=1.3, label=f"R{rid}")
     ax.axhline(0.0, color=SAFETY_COLOUR, ls="--", lw=1.0, label="safety limit")
-    _time_axis(ax, _substep_span(record), r"Obstacle clearance  $|C-Q| - (\delta + r_r)$", "clearance (m)")
+    title = r"Obstacle clearance  $|C-Q| - (\delta + r_r)$"
+    _time_axis(ax, _substep_span(record), title, "clearance (m)", events=record.events)
     ax.legend(fontsize=LEGEND_SIZE, loc="best", ncol=2 if len(record.robot_ids) > 3 else 1)
 
 
@@ -682,7 +767,9 @@ def _draw_separation(ax: Axes, record: RunRecord) -> None:
         ax.plot(fine_t, near[:, n], color=robot_colour(n), lw=1.3, label=f"R{rid}")
     ax.axhline(2.0 * record.body_radius_m, color="black", ls="--", lw=1.0, label="contact (2 r)")
     ax.set_ylim(bottom=0.0)
-    _time_axis(ax, _substep_span(record), "Distance to the nearest other robot", "distance (m)")
+    _time_axis(
+        ax, _substep_span(record), "Distance to the nearest other robot", "distance (m)", events=record.events
+    )
     ax.legend(fontsize=LEGEND_SIZE, loc="best", ncol=2 if len(record.robot_ids) > 3 else 1)
 
 

@@ -249,47 +249,20 @@ def _phase_items(record: RunRecord, items: Callable[[RunRecord | Phase], list[_T
     return [(item, item in final) for item in seen]
 
 
+def _ring(ax: Axes, x: float, y: float, radius: float, **style: Any) -> None:
+    ax.add_patch(Circle((x, y), radius, zorder=2, **({"fill": False} | style)))
+
+
 def _draw_obstacles(ax: Axes, record: RunRecord) -> list[Any]:
     """Each obstacle's body, safety circle and limit cycle, and the leader's own cycles; legend handles.
     With operator events, every phase's: those gone by the end (moved or removed) faded."""
     handles: list[Any] = []
     for o, present in _phase_items(record, lambda p: p.obstacles):
         alpha = 1.0 if present else 0.3
-        ax.add_patch(
-            Circle(
-                (o.x, o.y),
-                o.radius_m,
-                facecolor=OBSTACLE_BODY,
-                edgecolor="0.2",
-                lw=0.8,
-                alpha=alpha,
-                zorder=2,
-            )
-        )
-        ax.add_patch(
-            Circle(
-                (o.x, o.y),
-                o.safety_radius_m,
-                fill=False,
-                edgecolor=SAFETY_COLOUR,
-                ls="--",
-                lw=1.0,
-                alpha=alpha,
-                zorder=2,
-            )
-        )
-        ax.add_patch(
-            Circle(
-                (o.x, o.y),
-                o.cycle_radius_m,
-                fill=False,
-                edgecolor=CYCLE_COLOUR,
-                ls=":",
-                lw=1.3,
-                alpha=alpha,
-                zorder=2,
-            )
-        )
+        body = {"fill": True, "facecolor": OBSTACLE_BODY, "edgecolor": "0.2", "lw": 0.8}
+        _ring(ax, o.x, o.y, o.radius_m, alpha=alpha, **body)
+        _ring(ax, o.x, o.y, o.safety_radius_m, edgecolor=SAFETY_COLOUR, ls="--", lw=1.0, alpha=alpha)
+        _ring(ax, o.x, o.y, o.cycle_radius_m, edgecolor=CYCLE_COLOUR, ls=":", lw=1.3, alpha=alpha)
     if any(p.obstacles for p in (record, *record.phases)):
         handles += [
             Patch(facecolor=OBSTACLE_BODY, edgecolor="0.2", label="obstacle"),
@@ -297,17 +270,8 @@ def _draw_obstacles(ax: Axes, record: RunRecord) -> list[Any]:
             Line2D([], [], color=CYCLE_COLOUR, ls=":", lw=1.3, label="limit cycle"),
         ]
     for (cx, cy, radius), present in _phase_items(record, lambda p: p.cycles):
-        ax.add_patch(
-            Circle(
-                (cx, cy),
-                radius,
-                fill=False,
-                edgecolor=LEADER_CYCLE_COLOUR,
-                ls="-.",
-                lw=0.7,
-                alpha=0.7 if present else 0.25,
-                zorder=2,
-            )
+        _ring(
+            ax, cx, cy, radius, edgecolor=LEADER_CYCLE_COLOUR, ls="-.", lw=0.7, alpha=0.7 if present else 0.25
         )
     if any(p.cycles for p in (record, *record.phases)):
         handles.append(

@@ -42,6 +42,7 @@ class Snapshot:
     mission: MissionMsg | None
     estop: EstopMsg | None
     obstacles: tuple[Obstacle, ...]
+    floor: tuple[float, float, float, float] | None
 
 
 class Inbox:
@@ -72,6 +73,7 @@ class Inbox:
         self.mission: MissionMsg | None = None
         self._estop: EstopMsg | None = None
         self._obstacles: tuple[Obstacle, ...] = ()
+        self._floor: tuple[float, float, float, float] | None = None
         self._entities = ExitStack()
         self._state_subs: dict[int, zenoh.Subscriber[None]] = {}
         self._pose_sub: zenoh.Subscriber[None] | None = None
@@ -106,7 +108,9 @@ class Inbox:
     def snapshot(self) -> Snapshot:
         with self.lock:
             new, self._new = self._new, {}
-            return Snapshot(new, dict(self._heard), self.live, self.mission, self._estop, self._obstacles)
+            return Snapshot(
+                new, dict(self._heard), self.live, self.mission, self._estop, self._obstacles, self._floor
+            )
 
     def wait_for(self, parents: Collection[int], frame_t: float) -> None:
         """Until the states of `parents` for the frame captured at `frame_t` are in, at most
@@ -144,8 +148,8 @@ class Inbox:
     # Callbacks -------------------------------------------------------------------------------------
 
     def _obstacles_payload(self) -> bytes | None:
-        obstacles = self._obstacles
-        return ObstaclesMsg.of(time.time(), obstacles).encode() if obstacles else None
+        obstacles, floor = self._obstacles, self._floor
+        return ObstaclesMsg.of(time.time(), obstacles, floor).encode() if obstacles or floor else None
 
     def _on_pose(self, sample: zenoh.Sample) -> None:
         msg = self.rejections.decode(sample, "pose", self.me)
@@ -206,7 +210,7 @@ class Inbox:
         if msg is not None:
             obstacles = msg.to_obstacles()
             with self.lock:
-                self._obstacles = obstacles
+                self._obstacles, self._floor = obstacles, msg.floor
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         found = self.keys.topic_of(str(sample.key_expr))

@@ -173,7 +173,7 @@ class Peer:
         got = self.inbox.snapshot()
         pressed = got.estop.source if got.estop is not None and got.estop.active else None
         inputs = LoopInputs(
-            Sightings(got.sightings), got.heard, got.live, self._mission, got.obstacles, pressed
+            Sightings(got.sightings), got.heard, got.live, self._mission, got.obstacles, pressed, got.floor
         )
         local = time.monotonic()
         out = self.loop.step(inputs, now, local)

@@ -27,7 +27,7 @@ from shared.control.formation import (
     unicycle_to_point,
 )
 from shared.control.limit_cycle import Cycle, Obstacle, build_cycles
-from shared.control.safety import Plane, SafetyParams, obstacle_plane, robot_plane, solve_planes
+from shared.control.safety import Plane, SafetyParams, floor_planes, obstacle_plane, robot_plane, solve_planes
 from shared.control.tracking import (
     GoalReferenceParams,
     GoalReferenceState,
@@ -114,6 +114,7 @@ class AgentView:
     live_ids: frozenset[int]
     nearby: Collection[int] | None = None
     frame_t: float | None = None
+    floor: tuple[float, float, float, float] | None = None  # the arena (xmin, ymin, xmax, ymax), if known
 
 
 @slot_init
@@ -182,13 +183,6 @@ def with_roles(memory: AgentMemory, live_ids: frozenset[int], formation: Formati
     )
 
 
-def _obstacle_planes(
-    px: float, py: float, obstacles: tuple[Obstacle, ...], d: float, safety: SafetyParams
-) -> list[Plane]:
-    """The S-24 barriers of every obstacle on P = (px, py)."""
-    return [plane for ob in obstacles if (plane := obstacle_plane(px, py, ob, d, safety)) is not None]
-
-
 def robot_barrier_reach_m(config: AgentConfig) -> float:
     """Centre distance beyond which another robot puts no barrier on this one (S-24): two bodies, the
     margin and the activation band.  Robots farther than this need not be tracked for collisions."""
@@ -196,15 +190,30 @@ def robot_barrier_reach_m(config: AgentConfig) -> float:
     return 2.0 * config.robot.body_radius_m + safety.robot_margin_m + safety.robot_activation_m
 
 
+def _pair_distance(view: AgentView, roles: Roles, me: int, other: int, config: AgentConfig) -> float:
+    """The closest the barrier lets robots `me` and `other` come (centres): two bodies and the margin,
+    or, for two robots whose slots the formation puts closer than that, as close as the slots less the
+    formed band, never closer than two bodies (the formation's own geometry is the limit then)."""
+    bodies = 2.0 * config.robot.body_radius_m
+    wanted = bodies + config.safety.robot_margin_m
+    a, b = roles.slot_of.get(me), roles.slot_of.get(other)
+    if a is None or b is None:
+        return wanted
+    offsets = view.mission.formation.offsets
+    (ax, ay), (bx, by) = offsets[a], offsets[b]
+    return min(wanted, max(bodies, math.hypot(ax - bx, ay - by) - FORMED_M))
+
+
 def _robot_planes(
-    me: Pose, ex: float, ey: float, view: AgentView, config: AgentConfig, roles: Roles, in_formation: bool
-) -> list[Plane]:
-    """S-24 robot barriers (`robot_plane`), e = (cos theta, sin theta) of `me`.  A follower that
-    holds its slot trusts the formation geometry (the config check keeps slots two bodies apart) and
-    guards only against robots without a slot; out of formation (forming up, displaced, docking from
-    afar) it guards against everyone."""
+    me: Pose, ex: float, ey: float, view: AgentView, config: AgentConfig, roles: Roles, guard: str
+) -> list[tuple[Plane, str]]:
+    """S-24 robot barriers (`robot_plane`), e = (cos theta, sin theta) of `me`.  `guard` says against
+    whom: "slotless" (a follower that holds its slot trusts the formation geometry and guards only
+    against robots without a slot), "all" (a follower out of formation: forming up, displaced, docking
+    from afar), or "yield" (the leader: against everyone, but it only keeps itself from closing in,
+    taking the others as standing still, so that followers closing up never push it on)."""
     others = view.nearby if view.nearby is not None else view.estimates.keys()
-    if in_formation:
+    if guard == "slotless":
         slot_of = roles.slot_of
         for o in others:
             if o not in slot_of:
@@ -212,8 +221,6 @@ def _robot_planes(
         else:
             return []  # every candidate holds a slot (checked without building a list)
         others = [o for o in others if o not in slot_of]
-    safety = config.safety
-    min_distance = 2.0 * config.robot.body_radius_m + safety.robot_margin_m
     limit = robot_barrier_reach_m(config)
     estimates, commands = view.estimates, view.commands
     x, y, me_id = me.x, me.y, view.robot_id
@@ -224,11 +231,58 @@ def _robot_planes(
             continue  # (a box test first: most candidates are far)
         if math.hypot(x - other.x, y - other.y) >= limit:
             continue
-        other_v = commands.get(other_id, _STILL)[0]
-        plane = robot_plane(me, ex, ey, other, other_v, min_distance, safety.alpha)
+        other_v = 0.0 if guard == "yield" else commands.get(other_id, _STILL)[0]
+        closest = _pair_distance(view, roles, me_id, other_id, config)
+        plane = robot_plane(me, ex, ey, other, other_v, closest, config.safety.alpha)
         if plane is not None:
-            out.append(plane)
+            out.append((plane, f"robot {other_id}"))
     return out
+
+
+BLOCKED_MIN_SPEED_MPS = 0.01
+"""Below this desired speed of P a robot is not driving, so it cannot be held back."""
+BLOCKED_FRACTION = 0.5
+"""A robot whose barrier takes away at least this fraction of its desired P velocity (|u - u*| against
+|u*|: slowed to a halt, or turned away from where it wants to go) is `blocked`."""
+
+
+def _guard(
+    pdx: float,
+    pdy: float,
+    me: Pose,
+    view: AgentView,
+    config: AgentConfig,
+    roles: Roles,
+    guard: str,
+) -> tuple[float, float, bool, str]:
+    """The safety filter (S-24, S-27) on the desired P velocity (pdx, pdy): the obstacles' barriers,
+    the other robots' (`_robot_planes`) and the arena's edges.  Returns the filtered velocity, whether
+    the filter changed it, and what holds the robot back ('' unless it is `blocked`)."""
+    d, safety = config.robot.off_axis_m, config.safety
+    c, s = math.cos(me.theta), math.sin(me.theta)
+    px, py = me.x + d * c, me.y + d * s
+    labelled = [
+        (plane, "an obstacle")
+        for ob in view.obstacles
+        if (plane := obstacle_plane(px, py, ob, d, safety)) is not None
+    ]
+    labelled += _robot_planes(me, c, s, view, config, roles, guard)
+    if view.floor is not None:
+        keep_in = config.robot.body_radius_m + d + safety.obstacle_margin_m
+        labelled += floor_planes(px, py, view.floor, keep_in, safety.alpha)
+    if not labelled:
+        return pdx, pdy, False, ""
+    planes = [plane for plane, _ in labelled]
+    fx, fy, active = solve_planes(pdx, pdy, planes)
+    wanted = math.hypot(pdx, pdy)
+    if (
+        not active
+        or wanted < BLOCKED_MIN_SPEED_MPS
+        or math.hypot(fx - pdx, fy - pdy) < BLOCKED_FRACTION * wanted
+    ):
+        return fx, fy, active, ""
+    binding = sorted({what for (ax, ay, b), what in labelled if abs(ax * fx + ay * fy - b) < 1e-6})
+    return fx, fy, True, ", ".join(binding) or "its barriers"
 
 
 def _holds_link(link: Link, parents: list[Pose], me: Pose, d: float) -> bool:
@@ -368,18 +422,18 @@ def _leader_step(
     if arrived and parked:
         return _stop(memory, "arrived", "", reference=ref, role="leader", leader_id=roles.leader, slot=0)
     v, omega = kanayama(me.x, me.y, me.theta, ref, config.tracking)
-    active = False
-    if config.safety_filter and view.obstacles:  # safety filter on P (S-24), then saturation (S-3)
+    active, holder = False, ""
+    if config.safety_filter:  # safety filter on P (S-24, S-27), then saturation (S-3)
         d = config.robot.off_axis_m
-        px, py = me.off_axis_point(d)
-        planes = _obstacle_planes(px, py, view.obstacles, d, config.safety)
-        if planes:
-            pdx, pdy = unicycle_to_point(v, omega, me.theta, d)
-            fx, fy, active = solve_planes(pdx, pdy, planes)
-            if active:
-                v, omega = point_to_unicycle(fx, fy, me.theta, d)
+        pdx, pdy = unicycle_to_point(v, omega, me.theta, d)
+        fx, fy, active, holder = _guard(pdx, pdy, me, view, config, roles, "yield")
+        if active:
+            v, omega = point_to_unicycle(fx, fy, me.theta, d)
     v, omega, saturated = saturate(v, omega, config.robot)
-    return AgentOutput(v, omega, mode, saturated, memory, "leader", roles.leader, 0, ref, active)
+    if holder:
+        mode = "blocked"
+    reason = f"held back by {holder}" if holder else ""
+    return AgentOutput(v, omega, mode, saturated, memory, "leader", roles.leader, 0, ref, active, reason)
 
 
 def _dock(
@@ -474,14 +528,16 @@ def _follower_step(
     else:
         parent_commands = [commands.get(pid, _STILL) for pid in parent_ids]
         pdx, pdy, in_formation = _link_law(link, parents, parent_commands, px, py, config.formation)
-        mode = "formation"
-    active = False
+        mode = "formation" if in_formation else "forming"
+    active, holder = False, ""
     if config.safety_filter:
-        c, s = math.cos(me.theta), math.sin(me.theta)
-        planes = _obstacle_planes(px, py, view.obstacles, d, config.safety)
-        planes += _robot_planes(me, c, s, view, config, roles, in_formation)
-        if planes:
-            pdx, pdy, active = solve_planes(pdx, pdy, planes)
+        guard = "slotless" if in_formation else "all"
+        pdx, pdy, active, holder = _guard(pdx, pdy, me, view, config, roles, guard)
     v, omega = point_to_unicycle(pdx, pdy, me.theta, d)
     v, omega, saturated = saturate(v, omega, config.robot)
-    return AgentOutput(v, omega, mode, saturated, memory, "follower", roles.leader, slot, None, active)
+    if holder:
+        mode = "blocked"
+    reason = f"held back by {holder}" if holder else ""
+    return AgentOutput(
+        v, omega, mode, saturated, memory, "follower", roles.leader, slot, None, active, reason
+    )

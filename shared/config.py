@@ -16,7 +16,7 @@ from typing import Any
 
 from shared.agent import AgentConfig, Mission
 from shared.control.formation import FormationGains
-from shared.control.limit_cycle import Obstacle
+from shared.control.limit_cycle import Obstacle, build_cycles
 from shared.control.safety import SafetyParams
 from shared.control.tracking import (
     CircleReference,
@@ -785,7 +785,7 @@ def parse_scenario(
     top.done()
     robots = _start_poses(entries, formation, start_in_formation)
     _check_start(source, robots, obstacles)
-    arena = _arena(arena_table, robots, mission, obstacles, sim, events)
+    arena = _arena(arena_table, robots, mission, obstacles, sim, events, control.agent)
     return Scenario(
         name,
         source,
@@ -816,6 +816,23 @@ def _path_points(path: TimedReference, duration_s: float) -> list[tuple[float, f
     return [(start.x, start.y), (end.x, end.y)]
 
 
+def _swept_discs(
+    state: Operator, start: Pose, robots: int, agent: AgentConfig
+) -> list[tuple[float, float, float]]:
+    """The floor a mission may sweep: each obstacle's safety circle, the formation round the leader's
+    start and each point of its route (the straight legs between lie inside their bounding box), and
+    each limit cycle the leader may follow (inflated as the leader inflates it), widened by the same."""
+    mission, obstacles = state.mission, state.obstacles
+    discs = [(o.x, o.y, o.safety_radius_m) for o in obstacles]
+    formation = mission.formation.radius_m(robots)
+    reach = formation + agent.robot.body_radius_m
+    discs += [(x, y, reach) for x, y in [(start.x, start.y), *mission.route]]
+    if mission.route:
+        radius = formation if agent.inflate_cycles else 0.0
+        discs += [(c.x, c.y, c.radius_m + reach) for c in build_cycles(obstacles, radius, mission.goal)]
+    return discs
+
+
 def _arena(
     t: _Table,
     robots: list[tuple[int, Pose]],
@@ -823,18 +840,23 @@ def _arena(
     obstacles: tuple[Obstacle, ...],
     sim: SimOptions,
     events: tuple[Event, ...],
+    agent: AgentConfig,
 ) -> Arena:
-    """The arena given, or fitted round the start poses, the goals and the obstacles, those the events
-    set included.  A given arena must hold the start poses and the scenario's own goals, not an event's:
-    a session may send the swarm a goal it must refuse."""
+    """The arena given, or fitted round the start poses, the goals, the obstacles and the floor the
+    leader's limit cycles take the formation over, those of the events' missions included.  A given
+    arena must hold the start poses and the scenario's own goals, not an event's: a session may send
+    the swarm a goal it must refuse."""
     _expect(t, "x", "y")
     points = [(p.x, p.y) for _, p in robots] + list(mission.route)
     if mission.path is not None:
         points += _path_points(mission.path, sim.duration_s)
     if not t.has("x") and not t.has("y"):
         t.done()
-        discs = [(o.x, o.y, o.safety_radius_m) for o in obstacles]
-        discs += [(o.x, o.y, o.safety_radius_m) for e in events if (o := e.obstacle) is not None]
+        state, leader = Operator.start(mission, obstacles), robots[0][1]
+        discs = _swept_discs(state, leader, len(robots), agent)
+        for event in events:
+            state = state.apply(event)
+            discs += _swept_discs(state, leader, len(robots), agent)
         return fit_arena(points + [p for e in events for p in e.route], discs)
     (xmin, xmax), (ymin, ymax) = (t.point(k) for k in ("x", "y"))
     for k, lo, hi in (("x", xmin, xmax), ("y", ymin, ymax)):

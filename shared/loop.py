@@ -117,6 +117,7 @@ class LoopInputs:
     mission: Mission | None
     obstacles: tuple[Obstacle, ...]
     estop: str | None = None  # who pressed the estop, while it is active
+    floor: tuple[float, float, float, float] | None = None  # the arena, if known (the barrier keeps to it)
 
 
 @slot_init
@@ -221,8 +222,8 @@ class RobotLoop:
             return self._finish(STOP, now, stop[0], stop[1])
         assert roles is not None and self.own_pose_t is not None and inputs.mission is not None
         due = local + (self.own_pose_t + self.timing.pose_timeout_s - now)
-        if roles.leader is not None and roles.leader != self.me:
-            due = min(due, inputs.heard[roles.leader].rx + self.timing.leader_timeout_s)
+        for rid in self._watched(inputs, roles):
+            due = min(due, inputs.heard[rid].rx + self.timing.leader_timeout_s)
         if own is None:
             return self._finish(KEEP, now, "", "", due=due)
         out = agent_step(self._memory, self._view(inputs, own, now), self.config)
@@ -311,9 +312,12 @@ class RobotLoop:
         leader = roles.leader
         if leader is None or leader == self.me:
             return None
-        h = inputs.heard.get(leader)
-        if h is None or local - h.rx > timing.leader_timeout_s:
-            return "stopped", f"leader {leader} state stale"
+        for rid in self._watched(inputs, roles):  # its leader, then its other formation parents
+            h = inputs.heard.get(rid)
+            if h is None or local - h.rx > timing.leader_timeout_s:
+                who = "leader" if rid == leader else "formation parent"
+                return "stopped", f"{who} {rid} state stale"
+        h = inputs.heard[leader]
         if (
             h.mission_seq < inputs.mission.seq
             and abs(h.v) < STATIC_SPEED_MPS
@@ -321,6 +325,14 @@ class RobotLoop:
         ):  # a start from rest: its standing-still command says nothing of the turn it is taking
             return "stopped", f"leader {leader} not yet on mission {inputs.mission.seq}"
         return None
+
+    def _watched(self, inputs: LoopInputs, roles: Roles) -> list[int]:
+        """The robots whose states a follower drives on: its leader (feed-forward and docking) and its
+        formation parents (the link law's feed-forward); none for the leader."""
+        leader = roles.leader
+        if leader is None or leader == self.me:
+            return []
+        return [leader, *(p for p in self.parents(inputs.live, inputs.mission) if p != leader)]
 
     def _view(self, inputs: LoopInputs, own: Sighting, now: float) -> AgentView:
         """The agent's view at `now`: the needed robots predicted to now, the commands the live ones
@@ -348,7 +360,10 @@ class RobotLoop:
         }
         nearby = [rid for rid in estimates if rid != self.me]
         assert inputs.mission is not None
-        return AgentView(self.me, now, estimates, commands, obstacles, inputs.mission, live, nearby, own.t)
+        mission = inputs.mission
+        return AgentView(
+            self.me, now, estimates, commands, obstacles, mission, live, nearby, own.t, inputs.floor
+        )
 
     def _finish(
         self,

@@ -317,15 +317,28 @@ class ObstacleWire(TypedDict):
     robot_radius_m: Radius
 
 
+Floor = tuple[Coord, Coord, Coord, Coord]
+"""An arena rectangle: xmin, ymin, xmax, ymax (m)."""
+
+
 class ObstaclesMsg(Message, frozen=True):
-    """The round obstacles on the floor (``obstacles``)."""
+    """The floor map (``obstacles``): the round obstacles on it and, when the publisher knows it, the
+    arena the robots may use (the floor the camera sees), which every robot's barrier keeps it on."""
 
     TOPIC: ClassVar[str] = "obstacles"
     t: Time
     obstacles: Annotated[tuple[ObstacleWire, ...], Meta(max_length=256)]
+    floor: Annotated[Floor | None, Doc("the arena: xmin, ymin, xmax, ymax (m), or null")] = None
+
+    def __post_init__(self) -> None:
+        floor = self.floor
+        if floor is not None and not (floor[0] < floor[2] and floor[1] < floor[3]):
+            raise ProtocolError(f"floor: {list(floor)} is empty (give xmin < xmax and ymin < ymax)")
 
     @classmethod
-    def of(cls, t: float, obstacles: tuple[Obstacle, ...]) -> ObstaclesMsg:
+    def of(
+        cls, t: float, obstacles: tuple[Obstacle, ...], floor: tuple[float, float, float, float] | None = None
+    ) -> ObstaclesMsg:
         return cls(
             t,
             tuple(
@@ -338,6 +351,7 @@ class ObstaclesMsg(Message, frozen=True):
                 )
                 for o in obstacles
             ),
+            floor,
         )
 
     def to_obstacles(self) -> tuple[Obstacle, ...]:

@@ -22,8 +22,10 @@ MODES: tuple[str, ...] = (
     "goal",  # leader going to the goal, no obstacle active
     "avoid",  # leader's reference is on a limit cycle
     "arrived",  # leader's reference is parked at the goal
-    "formation",  # follower running its formation link
+    "formation",  # follower holding its formation link (within 2 cm and 2 deg)
+    "forming",  # follower running its formation link, not yet within that band
     "docking",  # follower in the rest-pose law (static leader)
+    "blocked",  # driving, but the safety filter holds it back (the state's reason says by what)
 )
 """Every mode an agent step can report; records store the index into this tuple."""
 MODE_INDEX: dict[str, int] = {name: i for i, name in enumerate(MODES)}

@@ -433,4 +433,6 @@ def test_the_complete_example_in_the_docs_is_the_defaults_it_claims() -> None:
         "obstacles": [{k: v for k, v in o.items() if k != "robot_radius_m"} for o in example["obstacles"]],
     }
     full, bare = parse_scenario(example, "example"), parse_scenario(minimal, "example")
-    assert dataclasses.replace(full, obstacles=bare.obstacles) == bare
+    # (The example's obstacle names its robot radius; the fitted arena holds the limit cycle, which
+    # that radius sizes.)
+    assert dataclasses.replace(full, obstacles=bare.obstacles, arena=bare.arena) == bare

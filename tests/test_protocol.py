@@ -91,7 +91,7 @@ def samples() -> list[object]:
             (1.0, 2.0, 0.5, 0.1, 0.0),
             {**HEALTH, "pose_age_s": None, "stale": ()},
         ),
-        ObstaclesMsg.of(T, scenario.obstacles),
+        ObstaclesMsg.of(T, scenario.obstacles, scenario.arena.bounds),
         MissionMsg.of(scenario.mission, T),
         MissionMsg.of(load_scenario("track_single").mission, T),
         EstopMsg(T, True, "operator"),
@@ -313,7 +313,8 @@ def test_json_schemas_describe_every_field() -> None:
         schema = kind.json_schema()
         json.dumps(schema)
         sample = next(m for m in samples() if topic == m.TOPIC)
-        assert set(schema["required"]) == set(sample.to_wire()), topic
+        optional = {name for name in schema["properties"] if name not in schema["required"]} - {"ver"}
+        assert set(schema["required"]) | optional == set(sample.to_wire()), topic
         assert schema["properties"]["ver"] == {"const": SCHEMA_VERSION, "description": "schema version"}
         assert schema["title"] == f"zenoh-swarm {topic} v{SCHEMA_VERSION}"
 

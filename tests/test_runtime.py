@@ -18,6 +18,9 @@ from rig import ROOT, Rig, short_scenario_file
 from runtime.files import load_scenario
 from shared.protocol import SCHEMA_VERSION
 
+FOLLOWING = ("formation", "forming")
+"""The modes of a follower running its formation link (holding its slot, or on the way to it)."""
+
 
 @pytest.fixture
 def short_scenario(tmp_path: Path) -> tuple[object, str]:
@@ -83,7 +86,7 @@ def test_sigstop_follower_is_seen_gone_within_1_5_s(rig: Rig) -> None:
     assert gone <= 1.5, f"a frozen peer was seen gone after {gone:.2f} s"
     # The others see it too: the leader's state no longer counts it (robot 2 keeps its slot 1).
     rig.wait_for(
-        lambda: rig.latest_states()[2].slot == 1 and rig.latest_states()[2].mode == "formation",
+        lambda: rig.latest_states()[2].slot == 1 and rig.latest_states()[2].mode in FOLLOWING,
         2,
         "robot 2 in formation",
     )
@@ -185,7 +188,7 @@ def _flood(rig: Rig, garbage: list[bytes], rounds: int) -> None:
 def _assert_every_peer_drives_on_unharmed(rig: Rig) -> None:
     # The flood can hold up a camera frame long enough for a pose watchdog to fire (a stop is the
     # right answer to that); what must hold is that nothing broke: every peer drives on, same mission.
-    driving = ("goal", "formation", "avoid")
+    driving = ("goal", "avoid", *FOLLOWING)
     rig.wait_for(
         lambda: all(s.mode in driving for s in rig.latest_states().values()), 3.0, "every peer driving"
     )
@@ -320,7 +323,7 @@ def test_followers_stop_when_the_leader_falls_silent_then_follow_the_next_leader
         "robot 2 leading",
     )
     rig.wait_for(
-        lambda: rig.latest_states()[3].leader == 2 and rig.latest_states()[3].mode == "formation",
+        lambda: rig.latest_states()[3].leader == 2 and rig.latest_states()[3].mode in FOLLOWING,
         2.0,
         "robot 3 following 2",
     )
@@ -340,7 +343,7 @@ def test_followers_drive_the_mission_only_once_their_leader_has_taken_it(rig: Ri
     lead = next(s for s in states if s.id == 1 and s.mission_seq == 1)
     assert lead.mode == "goal" and lead.v > 0.05
     for rid in (2, 3):
-        first = next(s for s in states if s.id == rid and s.mode == "formation")
+        first = next(s for s in states if s.id == rid and s.mode in FOLLOWING)
         print(
             f"robot {rid}: first step {1000 * (first.t - lead.t):.0f} ms after the leader's, v {first.v:.3f}"
         )
@@ -361,7 +364,7 @@ def test_followers_step_after_their_parents_on_each_frame(rig: Rig) -> None:
         states = [seen.msg for seen in rig.states if seen.msg.mission_seq == 1]
     leader_t = {s.pose_t: s.t for s in states if s.id == 1 and s.mode != "stopped"}
     for rid in (2, 3):  # both l-psi followers of robot 1 in this triangle
-        steps = [s for s in states if s.id == rid and s.mode == "formation" and s.pose_t in leader_t]
+        steps = [s for s in states if s.id == rid and s.mode in FOLLOWING and s.pose_t in leader_t]
         after = sum(s.t > leader_t[s.pose_t] for s in steps)
         print(f"robot {rid}: {after} of {len(steps)} steps after the leader's step on the same frame")
         assert len(steps) >= 50
@@ -425,7 +428,7 @@ def test_the_swarm_runs_behind_a_router_with_clients(tmp_path: Path, port_block:
             lambda: (
                 (s := rig.latest_states()).keys() == {1, 2, 3}
                 and s[1].mode == "goal"
-                and all(s[r].mode == "formation" for r in (2, 3))
+                and all(s[r].mode in FOLLOWING for r in (2, 3))
             ),
             10,
             "leader driving, followers in formation, through the router",

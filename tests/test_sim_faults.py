@@ -78,7 +78,7 @@ def test_followers_stop_when_the_leader_freezes_then_follow_the_next_leader(tmp_
     # Once the lease drops robot 1's token, robot 2 leads the same mission and robot 3 follows it.
     lead = [t for t, mode, _, _, role, _ in seen[2] if role == "leader" and mode in ("goal", "avoid")]
     assert lead and 5.0 <= lead[0] <= 5.1, lead[:1]
-    follows = [t for t, mode, _, _, _, leader in seen[3] if leader == 2 and mode == "formation"]
+    follows = [t for t, mode, _, _, _, leader in seen[3] if leader == 2 and mode in ("formation", "forming")]
     assert follows and follows[0] <= lead[0] + 0.1
     assert not [t for t, *_ in seen[1] if t >= 4.0], "a frozen program published"
     still = [pose[1] for t, pose in trace.truth if t > 4.0 + 0.25]  # its driver's timeout halted it

@@ -311,7 +311,7 @@ def write_sim_recording(record: RunRecord, scenario: Scenario, path: str | Path,
     session = dict(_sim_session(record, scenario))
     states = _SimStates(record, scenario.sim.latency_ticks * record.control_period_s)
     with Recorder(path, recording_metadata(scenario, swarm, "lockstep")) as recorder:
-        out = _SimWriter(recorder, Keys(swarm), record)
+        out = _SimWriter(recorder, Keys(swarm), record, scenario.arena.bounds)
         state = out.session(t0, session[0], None)
         out.truth(ticks[0], record.pose[0].tolist())
         for k, (t, start, end) in enumerate(zip(ticks, [0, *bounds], [*bounds, len(fine_t)], strict=True)):
@@ -328,8 +328,10 @@ def write_sim_recording(record: RunRecord, scenario: Scenario, path: str | Path,
 class _SimWriter:
     """Writes the messages of a lockstep record (`write_sim_recording`)."""
 
-    def __init__(self, recorder: Recorder, keys: Keys, record: RunRecord) -> None:
-        self.recorder, self.keys, self.record = recorder, keys, record
+    def __init__(
+        self, recorder: Recorder, keys: Keys, record: RunRecord, floor: tuple[float, float, float, float]
+    ) -> None:
+        self.recorder, self.keys, self.record, self.floor = recorder, keys, record, floor
 
     def put(self, key: str, message: Message, t: float) -> None:
         if not self.recorder.write_message(key, message, _ns(t)):
@@ -348,7 +350,7 @@ class _SimWriter:
             mission = replace(state.mission, start_time_s=SIM_EPOCH_S + state.mission.start_time_s)
             self.put(keys.mission, MissionMsg.of(mission, t), t)
         if was is None or state.obstacles != was.obstacles:
-            self.put(keys.obstacles, ObstaclesMsg.of(t, state.obstacles), t)
+            self.put(keys.obstacles, ObstaclesMsg.of(t, state.obstacles, self.floor), t)
         if was is not None and state.estop != was.estop:
             self.put(keys.estop, EstopMsg(t, state.estop, ESTOP_SOURCE), t)
         return state

@@ -72,7 +72,9 @@ MODE_COLOURS: dict[str, str] = {
     "avoid": "#fd8d3c",
     "arrived": "#756bb1",
     "formation": "#74c476",
+    "forming": "#c7e9c0",
     "docking": "#e377c2",
+    "blocked": "#d62728",
 }
 OBSTACLE_BODY = "#7f7f7f"
 SAFETY_COLOUR = "#d62728"

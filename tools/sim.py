@@ -207,7 +207,8 @@ class Sim:
         heard = self.heard if self.opts.feedforward == "current" else dict(self.heard)
         op = self.operator
         mission, estop = op.mission, ESTOP_SOURCE if op.estop else None
-        inputs = LoopInputs(sightings, heard, live, mission, op.obstacles, estop)  # every robot's
+        floor = self.scenario.arena.bounds
+        inputs = LoopInputs(sightings, heard, live, mission, op.obstacles, estop, floor)  # every robot's
         for rid in self._step_order(live, mission):
             if not self.faults.running(rid, t):
                 continue

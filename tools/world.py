@@ -106,7 +106,7 @@ class World:
         self._entities.close()
 
     def _obstacles_msg(self) -> ObstaclesMsg:
-        return ObstaclesMsg.of(time.time(), self.floor.obstacles)
+        return ObstaclesMsg.of(time.time(), self.floor.obstacles, self.scenario.arena.bounds)
 
     def _on_mission(self, sample: zenoh.Sample) -> None:
         msg: MissionMsg | None = self.rejections.decode(sample, "mission")

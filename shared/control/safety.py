@@ -61,6 +61,31 @@ def robot_plane(
     return along * ex, along * ey, -alpha * (dist - min_distance_m) + other_along
 
 
+FLOOR_ACTIVATION_M = 0.5
+"""An arena edge farther than this beyond its keep-in distance puts no barrier on a robot."""
+
+
+def floor_planes(
+    px: float, py: float, floor: tuple[float, float, float, float], keep_in_m: float, alpha: float
+) -> list[tuple[Plane, str]]:
+    """The boundary barriers (S-27) of the floor rectangle (xmin, ymin, xmax, ymax) on P = (px, py):
+    n . u >= -alpha (n . P - c - keep_in) for each edge with inward normal n (n . p >= c inside), for
+    the edges within FLOOR_ACTIVATION_M of binding.  keep_in = r_b + d + margin keeps the whole body on
+    the floor whatever the heading (the centre is d behind P)."""
+    xmin, ymin, xmax, ymax = floor
+    edges = (
+        ((1.0, 0.0), px - xmin, "the arena's west edge"),
+        ((-1.0, 0.0), xmax - px, "the arena's east edge"),
+        ((0.0, 1.0), py - ymin, "the arena's south edge"),
+        ((0.0, -1.0), ymax - py, "the arena's north edge"),
+    )
+    return [
+        ((nx, ny, -alpha * (gap - keep_in_m)), what)
+        for (nx, ny), gap, what in edges
+        if gap - keep_in_m < FLOOR_ACTIVATION_M
+    ]
+
+
 def _feasible(ux: float, uy: float, planes: list[Plane]) -> bool:
     for ax, ay, b in planes:  # noqa: SIM110 - a plain loop is cheaper than all() over a generator
         if not ax * ux + ay * uy - b >= -FEASIBILITY_TOL:  # NaN slack is infeasible

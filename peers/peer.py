@@ -27,7 +27,6 @@ from peers.inbox import Inbox
 from peers.motors import Motors
 from runtime.health import RateMeter
 from runtime.program import SIGNAL_POLL_S
-from shared.agent import Mission
 from shared.config import RobotConfig
 from shared.geometry import body_to_wheels, wheels_to_body
 from shared.loop import (
@@ -39,6 +38,7 @@ from shared.loop import (
     RobotLoop,
     Sightings,
 )
+from shared.missions import Mission
 from shared.protocol import Health, Keys, StateMsg, WheelsMsg
 
 log = logging.getLogger(__name__)

@@ -32,13 +32,13 @@ from shared.control.tracking import (
     GoalReferenceParams,
     GoalReferenceState,
     ReferenceState,
-    TimedReference,
     TrackingGains,
     goal_reference_step,
     kanayama,
 )
 from shared.formations import Formation, Link, Roles, assign_roles
 from shared.geometry import Pose, RobotParams, rotate, saturate, slot_init, wrap
+from shared.missions import Mission, MissionCheck, check_mission
 
 STATIC_SPEED_MPS = 1e-3
 STATIC_TURN_RPS = 1e-2
@@ -61,24 +61,10 @@ waited with it)."""
 
 CyclesKey = tuple[tuple[Obstacle, ...], float, tuple[float, float] | None]
 """What the leader's limit cycles were built from: the obstacles, the inflation radius and the goal."""
-
-
-@dataclass(frozen=True, slots=True)
-class Mission:
-    """What the swarm is asked to do.  `route` is a list of waypoints ending at the goal; `path` a
-    time-parameterised reference started at `start_time_s`.  With neither, the leader holds still."""
-
-    formation: Formation
-    route: tuple[tuple[float, float], ...] = ()
-    path: TimedReference | None = None
-    cruise_speed_mps: float = 0.1
-    running: bool = True
-    seq: int = 0
-    start_time_s: float = 0.0
-
-    @property
-    def goal(self) -> tuple[float, float] | None:
-        return self.route[-1] if self.route else None
+FlownKey = tuple[Mission, tuple[Obstacle, ...], "tuple[float, float, float, float] | None", int]
+"""What the leader's mission was checked against: the mission, the obstacles, the floor, the robots."""
+ARRIVED_M = 0.01
+"""The leader reports `arrived` only this close to its goal (the metrics' goal tolerance)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -135,6 +121,8 @@ class AgentMemory:
     cycles_key: CyclesKey | None = None
     cycles: tuple[Cycle, ...] = ()
     reference_t: float = 0.0  # the time `reference` is the goal reference of
+    flown_key: FlownKey | None = None  # what `flown` was checked against
+    flown: MissionCheck | None = None  # the mission the leader flies (`shared.missions`)
 
 
 @slot_init
@@ -365,15 +353,35 @@ def _leader_memory(
         cycles_key,
         cycles,
         reference_t,
+        m.flown_key,
+        m.flown,
     )
 
 
+def _flown(memory: AgentMemory, view: AgentView, config: AgentConfig, roles: Roles) -> AgentMemory:
+    """The memory with the mission the leader flies (`shared.missions.check_mission`), checked again
+    only when the mission, the obstacles, the floor or the number of robots changes."""
+    key = memory.flown_key
+    robots = len(roles.slot_of)
+    mission, obstacles, floor = view.mission, view.obstacles, view.floor
+    if (
+        key is not None
+        and key[0] is mission
+        and (key[1] is obstacles or key[1] == obstacles)
+        and key[2] == floor
+        and key[3] == robots
+    ):
+        return memory
+    flown = check_mission(mission, obstacles, floor, robots, config.robot)
+    return replace(memory, flown_key=(mission, obstacles, floor, robots), flown=flown)
+
+
 def _route_reference(
-    memory: AgentMemory, view: AgentView, config: AgentConfig, me: Pose, fresh: bool
+    memory: AgentMemory, view: AgentView, config: AgentConfig, me: Pose, fresh: bool, mission: Mission
 ) -> tuple[ReferenceState, str, GoalReferenceState, float, tuple[Cycle, ...], CyclesKey]:
-    """S-9 `goal` with limit cycles (S-13 to S-16, S-23) on the frame clock: the reference of this tick,
-    its mode, and the reference state, time, cycles and cycles key to remember."""
-    mission = view.mission
+    """S-9 `goal` with limit cycles (S-13 to S-16, S-23) on the frame clock, along the route of
+    `mission` (the one the leader flies): the reference of this tick, its mode, and the reference state,
+    time, cycles and cycles key to remember."""
     radius = memory.formation_radius_m if config.inflate_cycles else 0.0
     key: CyclesKey = (view.obstacles, radius, mission.goal)
     if memory.cycles_key == key:  # (the remembered key, so that the memory can stay the same object)
@@ -401,7 +409,12 @@ def _route_reference(
 def _leader_step(
     memory: AgentMemory, view: AgentView, config: AgentConfig, me: Pose, roles: Roles
 ) -> AgentOutput:
-    mission = view.mission
+    memory = _flown(memory, view, config, roles)
+    assert memory.flown is not None
+    mission = memory.flown.mission
+    if memory.flown.refused:
+        reason = f"mission refused: {memory.flown.refused}"
+        return _stop(memory, "stopped", reason, role="leader", leader_id=roles.leader, slot=0)
     fresh = memory.mission_seq != mission.seq or not memory.was_leader
     parked = memory.parked and not fresh
     state, state_t = memory.reference, memory.reference_t
@@ -409,7 +422,9 @@ def _leader_step(
     if mission.path is not None:
         ref, mode = mission.path.at(view.t - mission.start_time_s), "track"
     elif mission.route:
-        ref, mode, state, state_t, cycles, cycles_key = _route_reference(memory, view, config, me, fresh)
+        ref, mode, state, state_t, cycles, cycles_key = _route_reference(
+            memory, view, config, me, fresh, mission
+        )
     else:
         held = _leader_memory(memory, mission.seq, parked, state, state_t, cycles_key, cycles)
         return _stop(held, "hold", "", role="leader", leader_id=roles.leader, slot=0)
@@ -421,6 +436,8 @@ def _leader_step(
     memory = _leader_memory(memory, mission.seq, parked, state, state_t, cycles_key, cycles)
     if arrived and parked:
         return _stop(memory, "arrived", "", reference=ref, role="leader", leader_id=roles.leader, slot=0)
+    if arrived and gap >= ARRIVED_M:
+        mode = "goal"  # its reference has arrived, the leader is still on its way
     v, omega = kanayama(me.x, me.y, me.theta, ref, config.tracking)
     active, holder = False, ""
     if config.safety_filter:  # safety filter on P (S-24, S-27), then saturation (S-3)

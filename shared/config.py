@@ -14,7 +14,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
 
-from shared.agent import AgentConfig, Mission
+from shared.agent import AgentConfig
 from shared.control.formation import FormationGains
 from shared.control.limit_cycle import Obstacle, build_cycles
 from shared.control.safety import SafetyParams
@@ -29,6 +29,7 @@ from shared.estimation import ESTIMATORS, EstimatorParams
 from shared.events import EVENT_KINDS, Event, Operator
 from shared.formations import BUILTIN_SHAPES, Formation, FormationError, builtin, from_offsets, from_paper
 from shared.geometry import Pose, RobotParams, rotate
+from shared.missions import Mission
 from shared.timing import Timing
 
 

@@ -18,9 +18,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 
-from shared.agent import Mission
 from shared.control.limit_cycle import Obstacle
 from shared.formations import Formation
+from shared.missions import Mission
 
 MISSION_KINDS = ("formation", "goal", "route", "stop", "start")
 ESTOP_KINDS = ("estop", "release")

@@ -26,7 +26,6 @@ from shared.agent import (
     AgentMemory,
     AgentOutput,
     AgentView,
-    Mission,
     agent_step,
     robot_barrier_reach_m,
     with_roles,
@@ -37,6 +36,7 @@ from shared.control.tracking import ReferenceState
 from shared.estimation import Filters
 from shared.formations import Roles
 from shared.geometry import Pose, slot_init
+from shared.missions import Mission
 from shared.strays import stray_obstacles
 from shared.timing import Timing
 

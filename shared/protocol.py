@@ -33,11 +33,11 @@ import msgpack
 import msgspec
 from msgspec import Meta
 
-from shared.agent import Mission
 from shared.control.limit_cycle import Obstacle
 from shared.control.tracking import CircleReference, FigureEightReference, LineReference, TimedReference
 from shared.formations import FormationError, from_offsets
 from shared.geometry import Pose
+from shared.missions import Mission
 from shared.record import MODES
 
 SCHEMA_VERSION = 1

@@ -10,9 +10,10 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from shared.agent import Mission
 from shared.control.limit_cycle import Obstacle, build_cycles
 from shared.events import Event, Operator
+from shared.geometry import RobotParams
+from shared.missions import Mission, check_mission
 
 MODES: tuple[str, ...] = (
     "idle",  # no mission or no slot
@@ -69,19 +70,14 @@ class Phase:
     goal: tuple[float, float] | None
     cycles: list[tuple[float, float, float]] = field(default_factory=list)
 
+    notes: tuple[str, ...] = ()  # how the leader's check moved the operator's goal (`shared.missions`)
+
     @classmethod
-    def of(
-        cls,
-        t_s: float,
-        mission: Mission | None,
-        obstacles: tuple[Obstacle, ...],
-        robots: int,
-        off_axis_m: float,
-        inflate_cycles: bool,
-    ) -> Phase:
-        """What `mission` asks of `robots` robots among `obstacles`, as the metrics judge it: the slots
-        they fill, their links, the goal, and the leader's limit cycles (inflated by the formation's
-        radius, as the leader inflates them).  No mission: no formation and no goal."""
+    def of(cls, t_s: float, mission: Mission | None, obstacles: tuple[Obstacle, ...], ctx: Judged) -> Phase:
+        """What `mission` asks of the robots among `obstacles`, as the metrics judge it: the slots they
+        fill, their links, the goal the leader flies (the operator's, moved where the formation does not
+        fit it: `shared.missions.check_mission`), and the leader's limit cycles (inflated by the
+        formation's radius, as the leader inflates them).  No mission: no formation and no goal."""
         infos = [
             ObstacleInfo(o.x, o.y, o.radius_m, o.safety_radius_m, o.robot_radius_m, o.cycle_radius_m)
             for o in obstacles
@@ -89,33 +85,46 @@ class Phase:
         if mission is None:
             return cls(t_s, {}, [], infos, None)
         formation = mission.formation
-        occupied = min(robots, formation.size)
-        radius = formation.radius_m(occupied) if inflate_cycles else 0.0
-        cycles = build_cycles(obstacles, radius, mission.goal) if mission.route else ()
+        occupied = min(ctx.robots, formation.size)
+        flown = check_mission(mission, obstacles, ctx.floor, occupied, ctx.robot)
+        goal = flown.mission.goal if not flown.refused else None
+        radius = formation.radius_m(occupied) if ctx.inflate_cycles else 0.0
+        cycles = build_cycles(obstacles, radius, goal) if mission.route else ()
+        d = ctx.robot.off_axis_m
         return cls(
             t_s,
             {s: formation.offsets[s] for s in range(occupied)},
-            [LinkInfo(k.slot, k.kind, k.parents, k.desired) for k in formation.links(occupied, off_axis_m)],
+            [LinkInfo(k.slot, k.kind, k.parents, k.desired) for k in formation.links(occupied, d)],
             infos,
-            mission.goal,
+            goal,
             [(c.x, c.y, c.radius_m) for c in cycles],
+            (*flown.notes, *((f"refused: {flown.refused}",) if flown.refused else ())),
         )
 
 
-def phases_of(
-    start: Operator, events: list[Event] | tuple[Event, ...], robots: int, off_axis_m: float, inflate: bool
-) -> list[Phase]:
+@dataclass(frozen=True, slots=True)
+class Judged:
+    """How a run's phases are judged: how many robots fly the missions, their body, whether the leader
+    inflates its cycles, and the floor (the arena, if known)."""
+
+    robots: int
+    robot: RobotParams
+    inflate_cycles: bool
+    floor: tuple[float, float, float, float] | None
+
+
+def phases_of(start: Operator, events: list[Event] | tuple[Event, ...], ctx: Judged) -> list[Phase]:
     """The phases of a session that began in state `start`: one from time 0, then one from each time at
     which events were played (the phase a tick falls in is the one its events made: `segments` cuts at
     the first tick at or after each phase's time).  Empty without events: the run is one phase."""
     if not events:
         return []
     state = start
-    phases = [Phase.of(0.0, state.mission, state.obstacles, robots, off_axis_m, inflate)]
+    phases = [Phase.of(0.0, state.mission, state.obstacles, ctx)]
     for k, event in enumerate(events):
         state = state.apply(event)
         if k + 1 == len(events) or events[k + 1].t_s != event.t_s:
-            phases.append(Phase.of(event.t_s, state.mission, state.obstacles, robots, off_axis_m, inflate))
+            phases.append(Phase.of(event.t_s, state.mission, state.obstacles, ctx))
     return phases
 
 

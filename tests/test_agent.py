@@ -5,10 +5,11 @@ from __future__ import annotations
 import math
 import random
 
-from shared.agent import REFERENCE_CATCHUP_S, AgentConfig, AgentMemory, AgentView, Mission, agent_step
+from shared.agent import REFERENCE_CATCHUP_S, AgentConfig, AgentMemory, AgentView, agent_step
 from shared.control.limit_cycle import Obstacle
 from shared.formations import builtin
 from shared.geometry import Pose
+from shared.missions import Mission
 
 CONFIG = AgentConfig()
 PERIOD = CONFIG.control_period_s

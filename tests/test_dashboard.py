@@ -25,6 +25,7 @@ from runtime.files import formation_catalog, load_scenario, resolve
 from runtime.net import local_endpoint
 from shared.config import Arena
 from shared.control.limit_cycle import Obstacle
+from shared.geometry import RobotParams
 from shared.protocol import MissionMsg, ProtocolError, decode
 from tools.dashboard import actions
 from tools.dashboard.actions import RequestError
@@ -114,8 +115,15 @@ def test_flags_must_be_json_booleans() -> None:
             actions.parse_flag({"running": value}, "running")
 
 
+OPEN = actions.Ground((), (0.0, 0.0, 4.0, 4.0), 3, RobotParams())
+"""An empty 4 m floor: nothing a mission in these tests has to be moved for."""
+
+
 def test_a_new_mission_supersedes_every_seq_seen_and_decodes_as_the_peers_will() -> None:
-    msg = actions.new_mission(CATALOG["wedge"], ((1.0, 2.0),), 0.12, highest_seq=6, now=1.8e9)
+    msg, notes = actions.new_mission(
+        CATALOG["wedge"], ((1.0, 2.0),), 0.12, highest_seq=6, now=1.8e9, ground=OPEN
+    )
+    assert notes == ()
     decoded = decode("mission", msg.encode())
     assert isinstance(decoded, MissionMsg)
     assert (decoded.seq, decoded.running, decoded.route, decoded.cruise_speed_mps) == (
@@ -125,7 +133,12 @@ def test_a_new_mission_supersedes_every_seq_seen_and_decodes_as_the_peers_will()
         0.12,
     )
     assert decoded.formation["name"] == "wedge" and decoded.start_time_s == 1.8e9
-    assert actions.new_mission(CATALOG["line"], ((1.0, 2.0),), 0.1, highest_seq=-1, now=1.8e9).seq == 1
+    assert (
+        actions.new_mission(CATALOG["line"], ((1.0, 2.0),), 0.1, highest_seq=-1, now=1.8e9, ground=OPEN)[
+            0
+        ].seq
+        == 1
+    )
     stopped = actions.reissue(msg, False, highest_seq=9, now=1.8e9 + 5)
     assert (stopped.seq, stopped.running, stopped.route, stopped.t) == (10, False, msg.route, 1.8e9 + 5)
     with pytest.raises(RequestError, match="no mission is known yet"):
@@ -134,9 +147,24 @@ def test_a_new_mission_supersedes_every_seq_seen_and_decodes_as_the_peers_will()
 
 def test_a_mission_the_peers_would_drop_is_refused_before_it_is_sent() -> None:
     with pytest.raises(RequestError, match="the swarm would refuse"):
-        actions.new_mission(CATALOG["line"], ((1.0, 2.0),), 50.0, highest_seq=1, now=1.8e9)  # > 10 m/s
+        actions.new_mission(
+            CATALOG["line"], ((1.0, 2.0),), 50.0, highest_seq=1, now=1.8e9, ground=OPEN
+        )  # > 10 m/s
     with pytest.raises(ProtocolError):  # the check is the protocol's own
         decode("mission", b"\x81\xa3ver\x01")
+
+
+def test_a_mission_is_checked_as_the_leader_will_fly_it_before_it_is_sent() -> None:
+    rock = Obstacle(2.0, 2.0, 0.2, 0.3, 0.08)
+    ground = actions.Ground((rock,), (0.0, 0.0, 4.0, 4.0), 3, RobotParams())
+    msg, notes = actions.new_mission(
+        CATALOG["line"], ((2.1, 2.0),), 0.1, highest_seq=1, now=1.8e9, ground=ground
+    )
+    assert msg.route[0][0] > 2.1 and len(notes) == 1 and "too near obstacle 0's safety circle" in notes[0]
+    tiny = actions.Ground((), (0.0, 0.0, 0.5, 0.5), 3, RobotParams())
+    with pytest.raises(RequestError, match="cannot fly this mission: no place for the formation") as caught:
+        actions.new_mission(CATALOG["line"], ((0.25, 0.25),), 0.1, highest_seq=1, now=1.8e9, ground=tiny)
+    assert caught.value.status == 422
 
 
 def test_host_name_strips_the_port() -> None:

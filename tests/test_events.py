@@ -13,12 +13,12 @@ import pytest
 from rig import short_scenario_file
 
 from runtime.files import load_scenario
-from shared.agent import Mission
 from shared.config import ConfigError, Scenario
 from shared.control.limit_cycle import Obstacle
 from shared.events import Event, Operator
 from shared.formations import builtin
 from shared.metrics import compute_metrics, link_errors, slot_columns
+from shared.missions import Mission
 from shared.record import MODES, RunRecord
 from tools.recording import record_from_recording, write_sim_recording
 from tools.report import build_figure, write_report

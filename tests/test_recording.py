@@ -18,11 +18,11 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from runtime.files import load_scenario
-from shared.agent import Mission
 from shared.control.limit_cycle import Obstacle, build_cycles
 from shared.control.tracking import CircleReference
 from shared.formations import builtin
 from shared.metrics import compute_metrics
+from shared.missions import Mission
 from shared.protocol import (
     MESSAGES,
     EstopMsg,

@@ -30,12 +30,12 @@ from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
 
-from shared.agent import Mission
 from shared.control.limit_cycle import Obstacle
 from shared.control.tracking import sample_path
 from shared.events import ESTOP_SOURCE, Event, Operator, mission_events, obstacle_events
 from shared.geometry import RobotParams, wrap
 from shared.metrics import wrap_array
+from shared.missions import Mission
 from shared.protocol import (
     MESSAGES,
     EstopMsg,
@@ -51,7 +51,7 @@ from shared.protocol import (
     decode_json,
     topic_of_key,
 )
-from shared.record import MODE_INDEX, MODES, Phase, RunRecord, phases_of
+from shared.record import MODE_INDEX, MODES, Judged, Phase, RunRecord, phases_of
 from shared.timing import Timing
 
 if TYPE_CHECKING:  # shared.config pulls in the estimators (filterpy, scipy): seconds a recorder need not wait
@@ -526,6 +526,13 @@ class _Settings:
     body_radius_m: float
     inflate_cycles: bool
     stale_s: float  # a robot whose newest state is older holds no slot (the peers' leader timeout)
+    wheel_base_m: float
+
+    @property
+    def robot(self) -> RobotParams:
+        return RobotParams(
+            wheel_base_m=self.wheel_base_m, body_radius_m=self.body_radius_m, off_axis_m=self.off_axis_m
+        )
 
 
 def _settings(meta: dict[str, str], path: Path) -> _Settings:
@@ -553,6 +560,7 @@ def _settings(meta: dict[str, str], path: Path) -> _Settings:
         body_radius_m=number("body_radius_m", robot.body_radius_m),
         inflate_cycles=inflate == "true",
         stale_s=number("leader_timeout_s", Timing().leader_timeout_s),
+        wheel_base_m=number("wheel_base_m", robot.wheel_base_m),
     )
 
 
@@ -565,6 +573,7 @@ class _Swarm:
     truth: dict[int, list[TruthMsg]] = field(default_factory=lambda: defaultdict(list))
     missions: list[tuple[float, Mission]] = field(default_factory=list)
     obstacles: list[tuple[float, tuple[Obstacle, ...]]] = field(default_factory=list)
+    floors: list[tuple[float, tuple[float, float, float, float]]] = field(default_factory=list)
     estops: list[tuple[float, bool]] = field(default_factory=list)
 
 
@@ -582,6 +591,8 @@ def _collect(samples: Iterable[Sample], swarm: str | None, path: Path) -> _Swarm
                 into.missions.append((at, message.to_mission()))
         elif isinstance(message, ObstaclesMsg):
             into.obstacles.append((at, message.to_obstacles()))
+            if message.floor is not None:
+                into.floors.append((at, message.floor))
         elif isinstance(message, EstopMsg):
             into.estops.append((at, message.active))
     if swarm is None:
@@ -765,13 +776,13 @@ def record_from_recording(path: str | Path) -> RunRecord:
     cols = _columns(rows, settings.stale_s)
     pose, fine_t, fine_pose = _poses(swarm, ids, ticks, cols.estimate, settings.control_period_s)
     begin, events = session_of(swarm, ticks[0])
-    robots, d, inflate = len(ids), settings.off_axis_m, settings.inflate_cycles
+    judged = Judged(len(ids), settings.robot, settings.inflate_cycles, _in_force(swarm.floors, ticks[0]))
     if begin is None:
-        start = Phase.of(0.0, None, _in_force(swarm.obstacles, ticks[0]) or (), robots, d, inflate)
+        start = Phase.of(0.0, None, _in_force(swarm.obstacles, ticks[0]) or (), judged)
         mission, phases = None, []
     else:
-        start = Phase.of(0.0, begin.mission, begin.obstacles, robots, d, inflate)
-        mission, phases = begin.mission, phases_of(begin, events, robots, d, inflate)
+        start = Phase.of(0.0, begin.mission, begin.obstacles, judged)
+        mission, phases = begin.mission, phases_of(begin, events, judged)
     return RunRecord(
         scenario=settings.scenario,
         robot_ids=ids,

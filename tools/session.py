@@ -15,11 +15,11 @@ import math
 from collections.abc import Iterable, Mapping
 from typing import Any
 
-from shared.agent import Mission
 from shared.control.limit_cycle import Obstacle
 from shared.control.tracking import CircleReference, FigureEightReference, LineReference, TimedReference
 from shared.events import Event
 from shared.formations import Formation
+from shared.missions import Mission
 from shared.record import RunRecord
 
 

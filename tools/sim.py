@@ -27,7 +27,6 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from shared.agent import Mission
 from shared.config import Fault, Scenario, SimOptions, robot_config_of
 from shared.control.tracking import sample_path
 from shared.estimation import Filters
@@ -36,7 +35,8 @@ from shared.formations import Formation, assign_roles
 from shared.geometry import Pose, body_to_wheels, unicycle_step, wheels_to_body, wrap
 from shared.kernels import zoh_substeps
 from shared.loop import KEEP, Heard, LoopInputs, LoopOutput, RobotLoop, Sighting, Sightings
-from shared.record import MODE_INDEX, Phase, RunRecord, phases_of
+from shared.missions import Mission
+from shared.record import MODE_INDEX, Judged, Phase, RunRecord, phases_of
 
 log = logging.getLogger(__name__)
 
@@ -324,7 +324,8 @@ class Sim:
         n, substeps = len(ids), self.opts.substeps
         mission, robot = scenario.mission, scenario.agent.robot
         begin = Operator.start(mission, scenario.obstacles)
-        start = Phase.of(0.0, mission, scenario.obstacles, n, robot.off_axis_m, scenario.agent.inflate_cycles)
+        judged = Judged(n, robot, scenario.agent.inflate_cycles, scenario.arena.bounds)
+        start = Phase.of(0.0, mission, scenario.obstacles, judged)
         fine = np.array(rec.fine).reshape(ticks * substeps, n, 3)  # (substeps, N, 3) per tick
         first = np.array([(p.x, p.y, p.theta) for p in (dict(scenario.robots)[rid] for rid in ids)]).reshape(
             1, n, 3
@@ -356,7 +357,7 @@ class Sim:
             published=np.array(rec.published, dtype=bool).reshape(ticks, n),
             start=begin,
             events=rec.events,
-            phases=phases_of(begin, scenario.events, n, robot.off_axis_m, scenario.agent.inflate_cycles),
+            phases=phases_of(begin, scenario.events, judged),
         )
 
 

@@ -12,13 +12,15 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any
 
 import msgspec
 
-from shared.agent import Mission
 from shared.config import Arena, FormationFile
 from shared.control.limit_cycle import Obstacle
+from shared.geometry import RobotParams
+from shared.missions import Mission, check_mission
 from shared.protocol import EstopMsg, MissionMsg, ProtocolError, decode
 
 MAX_BODY_BYTES = 64 * 1024
@@ -154,8 +156,11 @@ def new_mission(
     cruise_speed_mps: float,
     highest_seq: int,
     now: float,
-) -> MissionMsg:
-    """A running mission that supersedes every one seen (`seq` one higher), timed from `now`."""
+    ground: Ground,
+) -> tuple[MissionMsg, tuple[str, ...]]:
+    """A running mission that supersedes every one seen (`seq` one higher), timed from `now`, as the
+    leader will fly it on `ground` (`shared.missions.check_mission`: a goal the formation does not fit
+    moved, with notes for the operator); RequestError when it cannot be flown at all."""
     mission = Mission(
         formation=formation.formation,
         route=route,
@@ -164,7 +169,21 @@ def new_mission(
         seq=max(highest_seq + 1, 1),
         start_time_s=now,
     )
-    return _checked(MissionMsg.of(mission, now))
+    checked = check_mission(mission, ground.obstacles, ground.floor, ground.robots, ground.robot)
+    if checked.refused:
+        raise RequestError(f"the swarm cannot fly this mission: {checked.refused}", 422)
+    return _checked(MissionMsg.of(checked.mission, now)), checked.notes
+
+
+@dataclass(frozen=True, slots=True)
+class Ground:
+    """What a mission is checked against: the obstacles, the floor, how many robots fly it and their
+    body."""
+
+    obstacles: tuple[Obstacle, ...]
+    floor: tuple[float, float, float, float] | None
+    robots: int
+    robot: RobotParams
 
 
 def reissue(current: MissionMsg | None, running: bool, highest_seq: int, now: float) -> MissionMsg:

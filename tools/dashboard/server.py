@@ -178,12 +178,14 @@ class DashboardServer(ThreadingHTTPServer):
         view = self.view
         with view.action_lock:
             catalog = self._catalog(view.robot_count())
-            entry, route = actions.parse_mission_request(data, self.arena, catalog, view.obstacles())
-            message = actions.new_mission(
-                entry, route, view.cruise_speed_mps(), view.highest_seq(), time.time()
+            obstacles = view.obstacles()
+            entry, route = actions.parse_mission_request(data, self.arena, catalog, obstacles)
+            ground = actions.Ground(obstacles, self.arena.bounds, max(view.robot_count(), 1), view.robot)
+            message, notes = actions.new_mission(
+                entry, route, view.cruise_speed_mps(), view.highest_seq(), time.time(), ground
             )
             view.publish(view.keys.mission, message)
-        return self._published(message)
+        return self._published(message) | {"notes": list(notes)}
 
     def post_run(self, body: bytes) -> dict[str, Any]:
         running = actions.parse_flag(actions.parse_body(body, ("running",), ("running",)), "running")

@@ -676,10 +676,10 @@
   function showBanner(kind, text) {
     const banner = $("banner");
     banner.className = `banner ${kind}`;
-    $("banner-icon").textContent = kind === "error" ? "!" : "✓";
+    $("banner-icon").textContent = kind === "ok" ? "✓" : "!";
     $("banner-text").textContent = text;
     clearTimeout(bannerTimer);
-    if (kind !== "error") bannerTimer = setTimeout(hideBanner, 4000);
+    if (kind === "ok") bannerTimer = setTimeout(hideBanner, 4000);  // a warning stays until closed
   }
 
   function hideBanner() {
@@ -713,7 +713,11 @@
 
   async function sendMission(body, what) {
     const reply = await post("/api/mission", { formation: $("formation").value, ...body });
-    if (reply) showBanner("ok", `Mission #${reply.seq} sent: ${reply.formation}, ${what}`);
+    if (reply) {
+      // The swarm checks every mission (shared/missions.py): a goal the formation does not fit is moved.
+      const notes = reply.notes && reply.notes.length ? ` (${reply.notes.join("; ")})` : "";
+      showBanner(notes ? "warn" : "ok", `Mission #${reply.seq} sent: ${reply.formation}, ${what}${notes}`);
+    }
     return reply;
   }
 

@@ -1,0 +1,162 @@
+"""What the swarm is asked to do (`Mission`), and whether it can fly it.
+
+Is a mission one the swarm can fly?  Checked once, here, for every entry point: the leader flies the
+checked mission whatever sent it (the dashboard, the zenoh CLI, a scenario file, an operator event),
+and the dashboard asks the same question before it sends one, to tell the operator.
+
+A goal is feasible where the formation's footprint fits: the disc of R_form + r_b about it (R_form the
+farthest occupied slot from the leader, whatever the heading it arrives with) clear of every safety
+circle, and on the floor.  A waypoint only has to take the leader's own body.  An infeasible point is
+moved to the nearest feasible one (pushed out of each circle it is in and back onto the floor, a few
+rounds, as the circles may overlap), with a note that says where and why; a point that no nearby
+place fits (the floor is smaller than the footprint, or a crowd of circles) refuses the mission.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+from shared.control.limit_cycle import Obstacle
+from shared.control.tracking import TimedReference
+from shared.formations import Formation
+from shared.geometry import RobotParams
+
+MARGIN_M = 0.02
+"""Beyond the footprint: the barrier's own margin, so that the formation parks clear of every barrier."""
+ROUNDS = 20
+"""Rounds of pushing a point out of the circles and back onto the floor before it counts as stuck."""
+MOVED_M = 1e-6
+"""A point moved less than this was not moved."""
+
+Floor = tuple[float, float, float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class Mission:
+    """What the swarm is asked to do.  `route` is a list of waypoints ending at the goal; `path` a
+    time-parameterised reference started at `start_time_s`.  With neither, the leader holds still."""
+
+    formation: Formation
+    route: tuple[tuple[float, float], ...] = ()
+    path: TimedReference | None = None
+    cruise_speed_mps: float = 0.1
+    running: bool = True
+    seq: int = 0
+    start_time_s: float = 0.0
+
+    @property
+    def goal(self) -> tuple[float, float] | None:
+        return self.route[-1] if self.route else None
+
+
+@dataclass(frozen=True, slots=True)
+class MissionCheck:
+    """The mission as the leader will fly it, what was moved and why, and, if it cannot be flown at all,
+    why not (`refused`, '' when it can)."""
+
+    mission: Mission
+    notes: tuple[str, ...] = ()
+    refused: str = ""
+
+
+def formation_extent_m(mission: Mission, robots: int) -> float:
+    """How far from the leader the formation of `robots` robots reaches (centres): R_form."""
+    return mission.formation.radius_m(robots)
+
+
+@dataclass(frozen=True, slots=True)
+class _Body:
+    """What must fit at a point: robot centres up to `extent` from it, each a body of `radius`."""
+
+    extent: float
+    radius: float
+
+    def clearance(self, o: Obstacle) -> float:
+        """The least distance of the point from obstacle `o`'s centre: the safety circle, a body (the
+        larger of this robot's and the one the obstacle was sized for), the extent and the margin."""
+        return o.safety_radius_m + max(self.radius, o.robot_radius_m) + self.extent + MARGIN_M
+
+    @property
+    def inset(self) -> float:
+        """The least distance of the point from an edge of the floor."""
+        return self.extent + self.radius + MARGIN_M
+
+
+def _push(
+    x: float, y: float, body: _Body, obstacles: tuple[Obstacle, ...], floor: Floor | None
+) -> tuple[float, float, str]:
+    """One round: (x, y) pushed out of each safety circle it is too near and back onto the floor; what it
+    was pushed out of ('' when it was clear)."""
+    why = ""
+    for k, o in enumerate(obstacles):
+        need = body.clearance(o)
+        dx, dy = x - o.x, y - o.y
+        gap = math.hypot(dx, dy)
+        if gap < need:
+            ux, uy = (dx / gap, dy / gap) if gap > 1e-9 else (1.0, 0.0)
+            x, y = o.x + ux * need, o.y + uy * need
+            why = why or f"too near obstacle {k}'s safety circle"
+    if floor is not None:
+        xmin, ymin, xmax, ymax = floor
+        cx = min(max(x, xmin + body.inset), xmax - body.inset)
+        cy = min(max(y, ymin + body.inset), ymax - body.inset)
+        if (cx, cy) != (x, y):
+            inside = xmin <= x <= xmax and ymin <= y <= ymax
+            x, y, why = cx, cy, why or ("too near the edge of the floor" if inside else "off the floor")
+    return x, y, why
+
+
+def _fits(x: float, y: float, body: _Body, obstacles: tuple[Obstacle, ...], floor: Floor | None) -> bool:
+    if any(math.hypot(x - o.x, y - o.y) < body.clearance(o) - 1e-9 for o in obstacles):
+        return False
+    if floor is None:
+        return True
+    xmin, ymin, xmax, ymax = floor
+    inset = body.inset - 1e-9
+    return xmin + inset <= x <= xmax - inset and ymin + inset <= y <= ymax - inset
+
+
+def place(
+    point: tuple[float, float], body: _Body, obstacles: tuple[Obstacle, ...], floor: Floor | None
+) -> tuple[tuple[float, float] | None, str]:
+    """The nearest feasible place for `body` at `point` (None if it is stuck), and why it had to move
+    ('' when it did not)."""
+    x, y = point
+    first = ""
+    for _ in range(ROUNDS):
+        if _fits(x, y, body, obstacles, floor):
+            return (x, y), first
+        x, y, why = _push(x, y, body, obstacles, floor)
+        first = first or why
+    return ((x, y), first) if _fits(x, y, body, obstacles, floor) else (None, first)
+
+
+def check_mission(
+    mission: Mission, obstacles: tuple[Obstacle, ...], floor: Floor | None, robots: int, robot: RobotParams
+) -> MissionCheck:
+    """The mission the leader flies (see the module docstring)."""
+    if not mission.route:
+        return MissionCheck(mission)
+    route: list[tuple[float, float]] = []
+    notes: list[str] = []
+    for i, point in enumerate(mission.route):
+        last = i == len(mission.route) - 1
+        what = "goal" if last else f"waypoint {i}"
+        body = _Body(formation_extent_m(mission, robots) if last else 0.0, robot.body_radius_m)
+        found, why = place(point, body, obstacles, floor)
+        if found is None:
+            where = f"({point[0]:.2f}, {point[1]:.2f})"
+            refusal = f"no place for the {'formation' if last else 'leader'} near the {what} {where}: {why}"
+            return MissionCheck(mission, tuple(notes), refusal)
+        moved = math.hypot(found[0] - point[0], found[1] - point[1])
+        if moved > MOVED_M:
+            notes.append(
+                f"{what} ({point[0]:.2f}, {point[1]:.2f}) moved {moved:.2f} m to ({found[0]:.2f}, "
+                f"{found[1]:.2f}): {why} for the {'formation' if last else 'leader'}"
+            )
+            point = found
+        route.append(point)
+    if not notes:
+        return MissionCheck(mission)
+    return MissionCheck(replace(mission, route=tuple(route)), tuple(notes))

@@ -65,6 +65,8 @@ FlownKey = tuple[Mission, tuple[Obstacle, ...], "tuple[float, float, float, floa
 """What the leader's mission was checked against: the mission, the obstacles, the floor, the robots."""
 ARRIVED_M = 0.01
 """The leader reports `arrived` only this close to its goal (the metrics' goal tolerance)."""
+FORMED_LEAVE = 2.0
+"""A follower that reports `formation` goes on doing so until its links are this many formed bands off."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -121,6 +123,7 @@ class AgentMemory:
     cycles_key: CyclesKey | None = None
     cycles: tuple[Cycle, ...] = ()
     reference_t: float = 0.0  # the time `reference` is the goal reference of
+    formed: bool = False  # the follower reported `formation` last tick
     flown_key: FlownKey | None = None  # what `flown` was checked against
     flown: MissionCheck | None = None  # the mission the leader flies (`shared.missions`)
 
@@ -353,6 +356,7 @@ def _leader_memory(
         cycles_key,
         cycles,
         reference_t,
+        m.formed,
         m.flown_key,
         m.flown,
     )
@@ -499,18 +503,18 @@ def _link_law(
     px: float,
     py: float,
     gains: FormationGains,
-) -> tuple[float, float, bool]:
-    """The desired P velocity of the follower's formation link (S-20 l-psi or S-21 l-l), and whether
-    the link holds (its outputs within the formed band)."""
+) -> tuple[float, float, float]:
+    """The desired P velocity of the follower's formation link (S-20 l-psi or S-21 l-l), and how far
+    its outputs are off, in units of the formed band (below 1: the link holds)."""
     want = link.desired
     if link.kind == "lpsi":
         pv, pw = parent_commands[0]
         pdx, pdy, length, psi = lpsi_law(parents[0], pv, pw, px, py, want[0], want[1], gains)
-        return pdx, pdy, abs(length - want[0]) < FORMED_M and abs(wrap(psi - want[1])) < FORMED_RAD
+        return pdx, pdy, max(abs(length - want[0]) / FORMED_M, abs(wrap(psi - want[1])) / FORMED_RAD)
     first, second = parents
     v1, v2 = parent_commands[0][0], parent_commands[1][0]
     pdx, pdy, la, lb = ll_law(first, v1, second, v2, px, py, want[0], want[1], gains)
-    return pdx, pdy, abs(la - want[0]) < FORMED_M and abs(lb - want[1]) < FORMED_M
+    return pdx, pdy, max(abs(la - want[0]), abs(lb - want[1])) / FORMED_M
 
 
 def _follower_step(
@@ -544,8 +548,13 @@ def _follower_step(
         mode, in_formation = "docking", config.safety_filter and _holds_link(link, parents, me, d)
     else:
         parent_commands = [commands.get(pid, _STILL) for pid in parent_ids]
-        pdx, pdy, in_formation = _link_law(link, parents, parent_commands, px, py, config.formation)
-        mode = "formation" if in_formation else "forming"
+        pdx, pdy, off = _link_law(link, parents, parent_commands, px, py, config.formation)
+        in_formation = off < 1.0
+        # The reported mode leaves `formation` only at twice the band: camera noise flickers at its edge.
+        formed = off < (FORMED_LEAVE if memory.formed else 1.0)
+        if formed != memory.formed:
+            memory = replace(memory, formed=formed)
+        mode = "formation" if formed else "forming"
     active, holder = False, ""
     if config.safety_filter:
         guard = "slotless" if in_formation else "all"

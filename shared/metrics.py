@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from shared.control.formation import FORMED_M, FORMED_RAD
-from shared.record import LinkInfo, ObstacleInfo, RunRecord
+from shared.record import MODE_INDEX, LinkInfo, ObstacleInfo, RunRecord
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -47,6 +47,9 @@ METRIC_KEYS = (
     "min_inter_robot_distance_m",
     "collisions",
     "wheel_saturation_fraction",
+    "leader_path_length_m",
+    "max_arena_exit_m",
+    "time_blocked_s",
 )
 GOAL_TOLERANCE_M = 0.01
 TRACK_POSITION_TOL_M = 0.01
@@ -400,8 +403,7 @@ def _formation_metrics(record: RunRecord, metrics: dict[str, Any], details: dict
     metrics["formation_max_error_m"] = float(np.max(np.abs(window))) if window.size else None
     details["formation_time_to_settle_s"] = _holds_from(last.t, _formed(last, slot_columns(last))[1])
     metrics["formation_shape_error_m"], details["heading_spread_deg"] = _final_shape(last, slot_columns(last))
-    if len(phases) > 1:
-        details["phases"] = phases
+    details["formation_phases"] = phases
     followers = record.slot > 0
     if followers.any() and len(record.t) > 2:
         dw = np.diff(record.command[:, :, 1], axis=0)[followers[1:]]
@@ -455,6 +457,98 @@ def _separation_metrics(record: RunRecord, metrics: dict[str, Any]) -> int:
     return _onsets(gaps < 2.0 * record.body_radius_m)
 
 
+def _contacts(record: RunRecord) -> list[dict[str, Any]]:
+    """Each collision (the onsets that `collisions` counts): when it began, between whom, how deep."""
+    out: list[dict[str, Any]] = []
+    fine_t, ids = record.fine_t, record.robot_ids
+
+    def onsets(contact: BoolArray, depth: FloatArray, what: Callable[[int], str]) -> None:
+        started = contact & np.vstack([np.ones((1, contact.shape[1]), bool), ~contact[:-1]])
+        for k, j in zip(*np.nonzero(started), strict=True):
+            end = k + int(np.argmax(~contact[k:, j])) if not contact[k:, j].all() else len(contact)
+            out.append(
+                {"t_s": float(fine_t[k]), "between": what(int(j)), "depth_m": float(depth[k:end, j].max())}
+            )
+
+    if len(ids) > 1 and len(fine_t):
+        a, b = np.triu_indices(len(ids), 1)
+        gaps = pair_distances(record)
+        touch = 2.0 * record.body_radius_m
+        onsets(gaps < touch, touch - gaps, lambda j: f"R{ids[a[j]]} and R{ids[b[j]]}")
+    body = _clearances(record, _body_margin)
+    if body is not None:
+        onsets(body < 0.0, -body, lambda j: f"R{ids[j]} and an obstacle")
+    return sorted(out, key=lambda c: c["t_s"])
+
+
+def leader_path_length(record: RunRecord) -> float | None:
+    """How far the leader's centre travelled (whichever robot held slot 0 at each plant sub-step), from
+    its pose at the first tick; None when nobody led."""
+    cols = slot_columns(record)[:, 0]
+    if len(record.fine_t) == 0 or not (cols >= 0).any():
+        return None
+    steps = np.arange(len(record.fine_t))
+    lead = cols[np.minimum(steps * len(record.t) // len(steps), len(cols) - 1)]
+    fine = np.asarray(record.fine_pose, dtype=np.float64)[steps, np.maximum(lead, 0), :2]
+    start = np.asarray(record.pose, dtype=np.float64)[0, max(int(cols[0]), 0), :2]
+    points = np.vstack([start[None, :], fine])
+    holders = np.concatenate([[cols[0]], lead])
+    step = np.hypot(*np.diff(points, axis=0).T)
+    same = (holders[1:] == holders[:-1]) & (holders[1:] >= 0) & np.isfinite(step)
+    return float(step[same].sum())
+
+
+def arena_exit(record: RunRecord) -> FloatArray | None:
+    """(F, N) how far each robot's body reaches beyond the arena's floor at each plant sub-step (0 on
+    it); None when the record does not know the arena."""
+    if record.floor is None:
+        return None
+    xmin, ymin, xmax, ymax = record.floor
+    fine, r = np.asarray(record.fine_pose, dtype=np.float64), record.body_radius_m
+    x, y = fine[:, :, 0], fine[:, :, 1]
+    beyond = np.maximum.reduce([xmin - (x - r), (x + r) - xmax, ymin - (y - r), (y + r) - ymax])
+    out: FloatArray = np.maximum(beyond, 0.0)
+    return out
+
+
+def _session_metrics(record: RunRecord, metrics: dict[str, Any], details: dict[str, Any]) -> None:
+    """What an operator's session asks of the run: the leader's path, the arena, the time held back,
+    and each collision with its time and pair."""
+    metrics["leader_path_length_m"] = leader_path_length(record)
+    beyond = arena_exit(record)
+    metrics["max_arena_exit_m"] = float(beyond.max()) if beyond is not None and beyond.size else None
+    blocked = record.mode == MODE_INDEX["blocked"]
+    metrics["time_blocked_s"] = float(blocked.sum()) * record.control_period_s
+    details["collisions"] = _contacts(record)
+    formed = {p["t_s"]: p for p in details.pop("formation_phases", [])}
+    if len(record.phases) > 1:
+        details["phases"] = [_phase_details(record, piece, formed) for piece in record.segments()]
+
+
+def _phase_details(
+    record: RunRecord, piece: RunRecord, formed: dict[float, dict[str, Any]]
+) -> dict[str, Any]:
+    """One phase of a session: the events that began it, how the leader's check moved its goal, the
+    least clearances in it, and how long the formation took to form and its largest error after."""
+    t0 = float(piece.t[0])
+    phase = next((p for p in reversed(record.phases) if p.t_s <= t0 + 1e-9), record.phases[0])
+    safety = obstacle_clearance(piece)
+    gaps = pair_distances(piece) if len(record.robot_ids) > 1 else None
+    entry: dict[str, Any] = {
+        "t_s": t0,
+        "events": [e.label() for e in record.events if abs(e.t_s - phase.t_s) < 1e-9 and phase.t_s > 0.0],
+        "notes": list(phase.notes),
+        "min_safety_clearance_m": float(safety.min()) if safety is not None and safety.size else None,
+        "min_inter_robot_distance_m": float(gaps.min()) if gaps is not None and gaps.size else None,
+        "time_to_form_s": None,
+        "max_formation_error_m": None,
+    }
+    if t0 in formed:
+        entry["time_to_form_s"] = formed[t0]["time_to_form_s"]
+        entry["max_formation_error_m"] = formed[t0]["max_error_m"]
+    return entry
+
+
 def compute_metrics(record: RunRecord) -> tuple[dict[str, Any], dict[str, Any]]:
     """The metrics.json values of `record` (keys METRIC_KEYS, None where one does not apply) and details."""
     t = record.t
@@ -471,4 +565,5 @@ def compute_metrics(record: RunRecord) -> tuple[dict[str, Any], dict[str, Any]]:
     contacts += _separation_metrics(record, metrics)
     metrics["collisions"] = contacts
     metrics["wheel_saturation_fraction"] = float(record.saturated.mean()) if record.saturated.size else 0.0
+    _session_metrics(record, metrics, details)
     return metrics, details

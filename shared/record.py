@@ -163,6 +163,7 @@ class RunRecord:
     # Operator sessions (`shared.events`): what the swarm was asked at the start (None: not known), the
     # events that changed it, and the phases they began, the first being the one the record's own
     # offsets, links, obstacles, goal and cycles describe.  No phases: one phase, the whole run.
+    floor: tuple[float, float, float, float] | None = None  # the arena (xmin, ymin, xmax, ymax), if known
     start: Operator | None = None
     events: list[Event] = field(default_factory=list)
     phases: list[Phase] = field(default_factory=list)

@@ -159,7 +159,11 @@ def test_a_formation_switch_is_played_and_judged_against_the_new_formation(tmp_p
     first, second = details["phases"]
     assert first["time_to_form_s"] == 0.0  # started in formation
     assert 0.0 < second["time_to_form_s"] < 10.0
-    assert metrics["formation_max_error_m"] == max(first["max_error_m"], second["max_error_m"])
+    assert metrics["formation_max_error_m"] == max(
+        first["max_formation_error_m"], second["max_formation_error_m"]
+    )
+    assert first["events"] == [] and second["events"] == ["formation wide_line"]
+    assert second["min_inter_robot_distance_m"] >= 2 * record.body_radius_m
 
 
 def test_a_new_goal_an_estop_and_a_stop_are_played_on_their_ticks(tmp_path: Path) -> None:

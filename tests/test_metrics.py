@@ -65,3 +65,31 @@ def test_tracking_errors_are_in_the_leader_frame_and_give_the_final_tracking_err
     assert float(np.hypot(err[last, 0], err[last, 1])) == metrics["tracking_final_error_m"]
     cols = slot_columns(record)
     assert cols.shape[0] == len(record.t) and (cols[:, 0] >= 0).all()
+
+
+def test_the_session_metrics_measure_the_leaders_path_the_arena_and_each_collision() -> None:
+    import dataclasses
+
+    from shared.metrics import arena_exit, compute_metrics, leader_path_length
+
+    record, metrics, details = simulated("swarm_obstacle")
+    leader = record.robot_ids.index(1)
+    xy = np.vstack([record.pose[:1, leader, :2], record.fine_pose[:, leader, :2]])
+    walked = float(np.hypot(*np.diff(xy, axis=0).T).sum())
+    assert metrics["leader_path_length_m"] == leader_path_length(record) == np.float64(walked)
+    assert metrics["max_arena_exit_m"] == 0.0 and metrics["time_blocked_s"] == 0.0
+    assert details["collisions"] == [] and metrics["collisions"] == 0
+    # The same run on a floor cut 0.1 m short of where the leader ends: its body ends 0.18 m beyond.
+    assert record.floor is not None
+    xmin, ymin, xmax, ymax = record.floor
+    goal_x = record.pose[-1, leader, 0]
+    assert goal_x < xmax
+    narrow = dataclasses.replace(record, floor=(xmin, ymin, goal_x - 0.1, ymax))
+    beyond = arena_exit(narrow)
+    assert beyond is not None and float(beyond[-1, leader]) == np.float64(goal_x + 0.08 - (goal_x - 0.1))
+    assert compute_metrics(narrow)[0]["max_arena_exit_m"] >= 0.18 - 1e-9
+    # The paper's own triangle-track start puts R1 and R3 16 mm into each other: one collision, listed.
+    _, track, track_details = simulated("swarm_triangle_track")
+    (contact,) = track_details["collisions"]
+    assert track["collisions"] == 1 and contact["between"] == "R1 and R3" and contact["t_s"] < 0.05
+    assert 0.0 < contact["depth_m"] < 0.02

@@ -451,6 +451,9 @@ TOLERANCES = {
     "min_body_clearance_m": CLEARANCE_TOL_M,
     "min_inter_robot_distance_m": CLEARANCE_TOL_M,
     "wheel_saturation_fraction": 1e-9,
+    "leader_path_length_m": CLEARANCE_TOL_M,
+    "max_arena_exit_m": 1e-9,
+    "time_blocked_s": 1e-9,
 }
 TIMES = ("duration_s", "time_to_goal_s", "tracking_time_to_converge_s", "formation_time_to_form_s")
 EXACT = ("scenario", "robots", "reached_goal", "collisions")

@@ -807,6 +807,7 @@ def record_from_recording(path: str | Path) -> RunRecord:
         path=_nominal_path(mission, ticks[0], ticks[-1]) if mission is not None else None,
         latency=cols.latency,
         warning=cols.warning,
+        floor=judged.floor,
         start=begin,
         events=events,
         phases=phases,

@@ -138,6 +138,8 @@ def format_metric(key: str, value: object) -> str:
         v = float(value)
         if not math.isfinite(v):
             return str(v)
+        if key.endswith("_length_m"):
+            return f"{v:.2f} m"
         if key.endswith("_m"):
             return f"{1000.0 * v:.1f} mm"
         if key.endswith("_s"):
@@ -160,7 +162,7 @@ def metric_label(key: str) -> str:
     return key.replace("_", " ")
 
 
-def metrics_text(record: RunRecord, metrics: Mapping[str, object], max_lines: int = 16) -> str:
+def metrics_text(record: RunRecord, metrics: Mapping[str, object], max_lines: int = 18) -> str:
     """The monospace text of the metrics box."""
     t = np.asarray(record.t, dtype=float)
     duration = float(t[-1] - t[0]) if t.size else 0.0

@@ -54,6 +54,13 @@ def summary(metrics: dict) -> str:
     lines.append(
         f"  collisions {metrics['collisions']}, wheel saturation {metrics['wheel_saturation_fraction']:.1%}"
     )
+    if metrics["leader_path_length_m"] is not None:
+        exit_m = metrics["max_arena_exit_m"]
+        beyond = "" if exit_m is None else f", largest arena exit {_fmt_mm(exit_m)}"
+        lines.append(
+            f"  leader path {metrics['leader_path_length_m']:.2f} m{beyond}, "
+            f"robots held back {metrics['time_blocked_s']:.1f} s"
+        )
     return "\n".join(lines)
 
 

@@ -355,6 +355,7 @@ class Sim:
             cycles=start.cycles,
             path=sample_path(mission.path, 0.0, self.opts.duration_s) if mission.path is not None else None,
             published=np.array(rec.published, dtype=bool).reshape(ticks, n),
+            floor=scenario.arena.bounds,
             start=begin,
             events=rec.events,
             phases=phases_of(begin, scenario.events, judged),

@@ -38,7 +38,7 @@ from shared.control.tracking import (
 )
 from shared.formations import Formation, Link, Roles, assign_roles
 from shared.geometry import Pose, RobotParams, rotate, saturate, slot_init, wrap
-from shared.missions import Mission, MissionCheck, check_mission
+from shared.missions import Mission, MissionCheck, check_mission, plan_route
 
 STATIC_SPEED_MPS = 1e-3
 STATIC_TURN_RPS = 1e-2
@@ -84,6 +84,7 @@ class AgentConfig:
     scale_free_field: bool = True  # S-12
     docking: bool = True  # S-25 when the mission holds the leader still
     dock_at_goal: bool = False  # S-25 also once the leader has parked at its goal
+    avoidance: str = "route"  # "route": plan the formation's route round the obstacles (S-26); "cycle": S-12
 
 
 @slot_init
@@ -362,36 +363,52 @@ def _leader_memory(
     )
 
 
-def _flown(memory: AgentMemory, view: AgentView, config: AgentConfig, roles: Roles) -> AgentMemory:
-    """The memory with the mission the leader flies (`shared.missions.check_mission`), checked again
-    only when the mission, the obstacles, the floor or the number of robots changes."""
+def _flown(
+    memory: AgentMemory, view: AgentView, config: AgentConfig, roles: Roles, me: Pose
+) -> tuple[AgentMemory, bool]:
+    """The memory with the mission the leader flies: checked (`shared.missions.check_mission`) and, with
+    `avoidance = "route"`, its route planned for the formation from where the leader is (`plan_route`).
+    Done again only when the mission, the obstacles (to the centimetre: a stray's sighting jitters),
+    the floor or the number of robots changes; the flag says it was (the reference starts afresh)."""
     key = memory.flown_key
     robots = len(roles.slot_of)
     mission, obstacles, floor = view.mission, view.obstacles, view.floor
-    if (
-        key is not None
-        and key[0] is mission
-        and (key[1] is obstacles or key[1] == obstacles)
-        and key[2] == floor
-        and key[3] == robots
-    ):
-        return memory
+    same = key is not None and key[0] is mission and key[2] == floor and key[3] == robots
+    if same and key is not None and (key[1] is obstacles or _signature(key[1]) == _signature(obstacles)):
+        return memory, False
     flown = check_mission(mission, obstacles, floor, robots, config.robot)
-    return replace(memory, flown_key=(mission, obstacles, floor, robots), flown=flown)
+    if config.avoidance == "route" and not flown.refused and flown.mission.route:
+        planned = plan_route(flown.mission, (me.x, me.y), obstacles, floor, robots, config.robot)
+        if planned is not None:
+            flown = replace(flown, mission=replace(flown.mission, route=planned), planned=True)
+    return replace(memory, flown_key=(mission, obstacles, floor, robots), flown=flown), True
+
+
+def _signature(obstacles: tuple[Obstacle, ...]) -> tuple[tuple[float, ...], ...]:
+    return tuple(
+        (round(o.x, 2), round(o.y, 2), round(o.radius_m, 2), round(o.safety_radius_m, 2)) for o in obstacles
+    )
 
 
 def _route_reference(
-    memory: AgentMemory, view: AgentView, config: AgentConfig, me: Pose, fresh: bool, mission: Mission
+    memory: AgentMemory,
+    view: AgentView,
+    config: AgentConfig,
+    me: Pose,
+    fresh: bool,
+    mission: Mission,
+    round_obstacles: tuple[Obstacle, ...],
 ) -> tuple[ReferenceState, str, GoalReferenceState, float, tuple[Cycle, ...], CyclesKey]:
-    """S-9 `goal` with limit cycles (S-13 to S-16, S-23) on the frame clock, along the route of
-    `mission` (the one the leader flies): the reference of this tick, its mode, and the reference state,
-    time, cycles and cycles key to remember."""
+    """S-9 `goal` with limit cycles (S-13 to S-16, S-23) about `round_obstacles` (none when the route
+    was planned round them) on the frame clock, along the route of `mission` (the one the leader
+    flies): the reference of this tick, its mode, and the reference state, time, cycles and cycles key
+    to remember."""
     radius = memory.formation_radius_m if config.inflate_cycles else 0.0
-    key: CyclesKey = (view.obstacles, radius, mission.goal)
+    key: CyclesKey = (round_obstacles, radius, mission.goal)
     if memory.cycles_key == key:  # (the remembered key, so that the memory can stay the same object)
         cycles_key, cycles = memory.cycles_key, memory.cycles
     else:
-        cycles_key, cycles = key, build_cycles(view.obstacles, radius, mission.goal)
+        cycles_key, cycles = key, build_cycles(round_obstacles, radius, mission.goal)
     clock = view.t if view.frame_t is None else view.frame_t
     state, state_t = memory.reference, memory.reference_t
     if fresh or state is None:
@@ -413,13 +430,15 @@ def _route_reference(
 def _leader_step(
     memory: AgentMemory, view: AgentView, config: AgentConfig, me: Pose, roles: Roles
 ) -> AgentOutput:
-    memory = _flown(memory, view, config, roles)
+    was = memory.flown
+    memory, checked = _flown(memory, view, config, roles, me)
     assert memory.flown is not None
     mission = memory.flown.mission
+    replanned = checked and was is not None and was.mission.route != mission.route
     if memory.flown.refused:
         reason = f"mission refused: {memory.flown.refused}"
         return _stop(memory, "stopped", reason, role="leader", leader_id=roles.leader, slot=0)
-    fresh = memory.mission_seq != mission.seq or not memory.was_leader
+    fresh = memory.mission_seq != mission.seq or not memory.was_leader or replanned
     parked = memory.parked and not fresh
     state, state_t = memory.reference, memory.reference_t
     cycles_key, cycles = memory.cycles_key, memory.cycles
@@ -427,7 +446,7 @@ def _leader_step(
         ref, mode = mission.path.at(view.t - mission.start_time_s), "track"
     elif mission.route:
         ref, mode, state, state_t, cycles, cycles_key = _route_reference(
-            memory, view, config, me, fresh, mission
+            memory, view, config, me, fresh, mission, () if memory.flown.planned else view.obstacles
         )
     else:
         held = _leader_memory(memory, mission.seq, parked, state, state_t, cycles_key, cycles)

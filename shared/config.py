@@ -42,6 +42,9 @@ class ConfigError(ValueError):
         super().__init__(f"{text}; {fix}" if fix else text)
 
 
+AVOIDANCE = ("route", "cycle")
+"""How the leader takes the formation round the obstacles: a planned route (S-26), or the paper's
+limit cycles (S-12 to S-16, S-23)."""
 FAULT_KINDS = ("blind", "stray")
 """The camera's faults a scenario's `[[sim.faults]]` may inject; a program's (kill, freeze) are events."""
 
@@ -467,7 +470,7 @@ def _estimator_noise(t: _Table) -> EstimatorParams:
 _CONTROL_KEYS = (
     *("rate_hz", "k_x", "k_y", "k_theta", "k_l", "k_psi", "k_rho", "k_alpha", "k_beta", "cbf_alpha"),
     *("deceleration_mps2", "inflate_cycles", "safety_filter", "scale_free_field", "docking", "dock_at_goal"),
-    *("estimator", "estimator_noise", "pose_timeout_s", "leader_timeout_s"),
+    *("estimator", "estimator_noise", "pose_timeout_s", "leader_timeout_s", "avoidance"),
 )
 
 
@@ -517,6 +520,7 @@ def _control(t: _Table, robot: RobotParams) -> Control:
         scale_free_field=t.boolean("scale_free_field", True),
         docking=t.boolean("docking", True),
         dock_at_goal=t.boolean("dock_at_goal", False),
+        avoidance=t.text("avoidance", "route", AVOIDANCE),
     )
     estimator = t.text("estimator", "ekf", ESTIMATORS)
     noise = _estimator_noise(t.table("estimator_noise"))

@@ -23,7 +23,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from shared.control.formation import FORMED_M, FORMED_RAD
-from shared.record import MODE_INDEX, LinkInfo, ObstacleInfo, RunRecord
+from shared.control.limit_cycle import Obstacle
+from shared.geometry import RobotParams
+from shared.missions import route_length_m
+from shared.record import MODE_INDEX, LinkInfo, ObstacleInfo, Phase, RunRecord
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -48,6 +51,7 @@ METRIC_KEYS = (
     "collisions",
     "wheel_saturation_fraction",
     "leader_path_length_m",
+    "detour_ratio",
     "max_arena_exit_m",
     "time_blocked_s",
 )
@@ -498,6 +502,29 @@ def leader_path_length(record: RunRecord) -> float | None:
     return float(step[same].sum())
 
 
+def detour_ratio(record: RunRecord) -> float | None:
+    """The leader's path length over the shortest route for the formation from the leader's start to
+    the goal (circles inflated by a body, the formation's half-width and the margin, S-26), computed
+    independently of the route driven.  None without one goal and one set of obstacles for the whole
+    run (a session that moves either has no single yardstick), or without a route."""
+    phases: list[RunRecord | Phase] = [record, *record.phases[1:]]
+    goal = phases[0].goal
+    if goal is None or any(p.goal != goal or p.obstacles != phases[0].obstacles for p in phases):
+        return None
+    cols = slot_columns(record)[:, 0]
+    path = leader_path_length(record)
+    if path is None or cols[0] < 0:
+        return None
+    width = min(max((abs(y) for _, y in p.offsets.values()), default=0.0) for p in phases)
+    obstacles = tuple(
+        Obstacle(o.x, o.y, o.radius_m, o.safety_radius_m, o.robot_radius_m) for o in record.obstacles
+    )
+    x, y = (float(v) for v in record.pose[0, cols[0], :2])
+    robot = RobotParams(body_radius_m=record.body_radius_m, off_axis_m=record.off_axis_m)
+    shortest = route_length_m((x, y), [goal], obstacles, width, robot)
+    return None if shortest is None or shortest < 0.05 else path / shortest
+
+
 def arena_exit(record: RunRecord) -> FloatArray | None:
     """(F, N) how far each robot's body reaches beyond the arena's floor at each plant sub-step (0 on
     it); None when the record does not know the arena."""
@@ -515,6 +542,7 @@ def _session_metrics(record: RunRecord, metrics: dict[str, Any], details: dict[s
     """What an operator's session asks of the run: the leader's path, the arena, the time held back,
     and each collision with its time and pair."""
     metrics["leader_path_length_m"] = leader_path_length(record)
+    metrics["detour_ratio"] = detour_ratio(record)
     beyond = arena_exit(record)
     metrics["max_arena_exit_m"] = float(beyond.max()) if beyond is not None and beyond.size else None
     blocked = record.mode == MODE_INDEX["blocked"]

@@ -18,6 +18,7 @@ import math
 from dataclasses import dataclass, replace
 
 from shared.control.limit_cycle import Obstacle
+from shared.control.route import Circle, shortest_route
 from shared.control.tracking import TimedReference
 from shared.formations import Formation
 from shared.geometry import RobotParams
@@ -58,6 +59,7 @@ class MissionCheck:
     mission: Mission
     notes: tuple[str, ...] = ()
     refused: str = ""
+    planned: bool = False  # its route was planned round the obstacles (`plan_route`)
 
 
 def formation_extent_m(mission: Mission, robots: int) -> float:
@@ -160,3 +162,70 @@ def check_mission(
     if not notes:
         return MissionCheck(mission)
     return MissionCheck(replace(mission, route=tuple(route)), tuple(notes))
+
+
+def lateral_extent_m(mission: Mission, robots: int) -> float:
+    """How far the formation of `robots` robots reaches to either side of the leader's path: the largest
+    |y| of the occupied slots (x forward, y left).  A follower behind the leader on a turn keeps at least
+    that clearance from the turn's centre less this (ALGORITHMS.md S-26)."""
+    return max((abs(y) for _, y in mission.formation.offsets[: max(robots, 1)]), default=0.0)
+
+
+def _inflated(obstacles: tuple[Obstacle, ...], width: float, robot: RobotParams) -> list[Circle]:
+    """Each safety circle grown by a body, `width` (the formation's half-width) and the margin: the
+    circles the leader's path must keep out of."""
+    return [
+        Circle(o.x, o.y, o.safety_radius_m + max(robot.body_radius_m, o.robot_radius_m) + width + MARGIN_M)
+        for o in obstacles
+    ]
+
+
+def plan_route(
+    mission: Mission,
+    start: tuple[float, float],
+    obstacles: tuple[Obstacle, ...],
+    floor: Floor | None,
+    robots: int,
+    robot: RobotParams,
+) -> tuple[tuple[float, float], ...] | None:
+    """The shortest route for the formation through the mission's waypoints to its goal (S-26): each
+    safety circle inflated by a body, the formation's half-width and the margin, the floor inset by the
+    same.  Its points come back as a route for the leader (arcs sampled); None when there is no route
+    at all (the leader then goes round on its limit cycles, as the paper does)."""
+    width = lateral_extent_m(mission, robots)
+    circles = _inflated(obstacles, width, robot)
+    inset = width + robot.body_radius_m + MARGIN_M
+    inner = None
+    if floor is not None and floor[2] - floor[0] > 2 * inset and floor[3] - floor[1] > 2 * inset:
+        inner = (floor[0] + inset, floor[1] + inset, floor[2] - inset, floor[3] - inset)
+    for bounds in (inner, None) if inner is not None else (None,):
+        route: list[tuple[float, float]] = []
+        here = start
+        for point in mission.route:
+            leg = shortest_route(here, point, circles, bounds)
+            if leg is None:
+                break
+            route += leg[0]
+            here = point
+        else:
+            return tuple(route)
+    return None
+
+
+def route_length_m(
+    start: tuple[float, float],
+    goals: list[tuple[float, float]],
+    obstacles: tuple[Obstacle, ...],
+    width: float,
+    robot: RobotParams,
+) -> float | None:
+    """The length of the shortest route from `start` through `goals` for something `width` to either
+    side of its path (the detour ratio's yardstick), or None when there is none."""
+    circles = _inflated(obstacles, width, robot)
+    total, here = 0.0, start
+    for goal in goals:
+        leg = shortest_route(here, goal, circles)
+        if leg is None:
+            return None
+        total, here = total + leg[1], goal
+    return total

@@ -80,7 +80,7 @@ CASES = [
     ),
     Case(
         "unknown-control-key",
-        SWARM + "\n[control]\nk_xx = 1.5\n",
+        SWARM.replace("[control]\n", "[control]\nk_xx = 1.5\n"),
         "control.k_xx",
         ("unknown key", "did you mean 'k_x'?"),
     ),
@@ -255,7 +255,7 @@ CASES = [
     ),
     Case(
         "unstable-docking-gains",
-        SWARM + "\n[control]\nk_alpha = 0.5\n",
+        SWARM.replace("[control]\n", "[control]\nk_alpha = 0.5\n"),
         "control.k_alpha",
         ("must exceed k_rho", "raise k_alpha"),
         cli=False,

@@ -201,8 +201,9 @@ def test_an_added_obstacle_is_avoided_and_a_killed_robot_comes_back_fresh(tmp_pa
     before = sim.loops[3]
     record = sim.run()
     assert sim.loops[3] is not before  # the restarted program has no memory of the old one
-    modes = _modes(record, 1)
-    assert "avoid" in modes[round(2.0 / sim.period) :]  # the leader went round the new obstacle
+    # The leader planned its route round the new obstacle: it left the straight line to the goal.
+    leader = record.fine_pose[:, record.robot_ids.index(1)]
+    assert float(abs(leader[:, 1] - 1.0).max()) > 0.1
     metrics, _ = compute_metrics(record)
     assert metrics["min_safety_clearance_m"] is not None and metrics["min_safety_clearance_m"] > 0.0
     assert metrics["reached_goal"]

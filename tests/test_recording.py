@@ -452,6 +452,7 @@ TOLERANCES = {
     "min_inter_robot_distance_m": CLEARANCE_TOL_M,
     "wheel_saturation_fraction": 1e-9,
     "leader_path_length_m": CLEARANCE_TOL_M,
+    "detour_ratio": 1e-3,
     "max_arena_exit_m": 1e-9,
     "time_blocked_s": 1e-9,
 }

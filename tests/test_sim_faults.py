@@ -110,8 +110,8 @@ def test_a_robot_without_a_program_is_an_obstacle_the_swarm_goes_around(tmp_path
     body = scenario.agent.robot.body_radius_m
     print(f"closest approach to the stray {closest * 1000:.0f} mm (centres)")
     assert closest >= 2 * body, f"a robot came {closest:.3f} m from the stray's centre"
-    avoided = [m for m in record.mode[:, 0].tolist() if m == 5]  # MODES.index("avoid")
-    assert avoided, "the leader never went around the stray"
+    leader = record.fine_pose[:, record.robot_ids.index(1)]
+    assert float(abs(leader[:, 1] - 1.0).max()) > 0.1, "the leader never went around the stray"
 
 
 @pytest.mark.parametrize(

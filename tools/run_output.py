@@ -58,7 +58,9 @@ def summary(metrics: dict) -> str:
         exit_m = metrics["max_arena_exit_m"]
         beyond = "" if exit_m is None else f", largest arena exit {_fmt_mm(exit_m)}"
         lines.append(
-            f"  leader path {metrics['leader_path_length_m']:.2f} m{beyond}, "
+            f"  leader path {metrics['leader_path_length_m']:.2f} m"
+            + ("" if metrics["detour_ratio"] is None else f" ({metrics['detour_ratio']:.2f} x the shortest)")
+            + f"{beyond}, "
             f"robots held back {metrics['time_blocked_s']:.1f} s"
         )
     return "\n".join(lines)

@@ -184,7 +184,17 @@ class Inbox:
         def on_state(sample: zenoh.Sample) -> None:
             msg = self.rejections.decode(sample, "state", robot_id)
             if msg is not None:
-                heard = Heard(msg.t, msg.pose_t, msg.v, msg.omega, msg.mission_seq, time.monotonic())
+                heard = Heard(
+                    msg.t,
+                    msg.pose_t,
+                    msg.v,
+                    msg.omega,
+                    msg.mission_seq,
+                    time.monotonic(),
+                    msg.x,
+                    msg.y,
+                    msg.order,
+                )
                 with self.lock:
                     self._heard[robot_id] = heard
                     self.state_arrived.notify_all()

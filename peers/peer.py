@@ -235,6 +235,7 @@ class Peer:
             out.reason,
             reference,
             health,
+            out.order,
         )
 
     def shutdown(self, reason: str) -> None:

@@ -12,7 +12,7 @@ id order, so every robot derives the same assignment with nobody in charge.
 from __future__ import annotations
 
 import math
-from collections.abc import Collection, Mapping
+from collections.abc import Collection, Iterable, Mapping
 from dataclasses import dataclass, field, replace
 
 from shared.control.formation import (
@@ -85,6 +85,7 @@ class AgentConfig:
     docking: bool = True  # S-25 when the mission holds the leader still
     dock_at_goal: bool = False  # S-25 also once the leader has parked at its goal
     avoidance: str = "route"  # "route": plan the formation's route round the obstacles (S-26); "cycle": S-12
+    slots: str = "travel"  # "travel": the leader assigns the slots for the least travel; "id": in id order
 
 
 @slot_init
@@ -104,6 +105,7 @@ class AgentView:
     nearby: Collection[int] | None = None
     frame_t: float | None = None
     floor: tuple[float, float, float, float] | None = None  # the arena (xmin, ymin, xmax, ymax), if known
+    order: tuple[int, ...] | None = None  # the leader's slot assignment (`assign_roles`)
 
 
 @slot_init
@@ -117,7 +119,7 @@ class AgentMemory:
     docking: bool = False
     dock_hold: bool = False
     parked: bool = False
-    roles_key: tuple[frozenset[int], Formation] | None = None
+    roles_key: tuple[frozenset[int], Formation, tuple[int, ...] | None] | None = None
     roles: Roles | None = None
     links: tuple[Link, ...] = ()
     formation_radius_m: float = 0.0  # R_form of the occupied slots (S-23)
@@ -158,17 +160,29 @@ def _stop(
     return AgentOutput(0.0, 0.0, mode, False, memory, role, leader_id, slot, reference, False, reason)
 
 
-def with_roles(memory: AgentMemory, live_ids: frozenset[int], formation: Formation, d: float) -> AgentMemory:
-    """The memory with the roles, links and formation radius of `live_ids` in `formation`: worked out
-    again only when either changes (the robot loop asks before the agent step, which then finds them)."""
+def with_roles(
+    memory: AgentMemory,
+    live_ids: frozenset[int],
+    formation: Formation,
+    d: float,
+    order: tuple[int, ...] | None = None,
+) -> AgentMemory:
+    """The memory with the roles, links and formation radius of `live_ids` in `formation`, the slots
+    in the leader's `order` (`assign_roles`): worked out again only when any changes (the robot loop
+    asks before the agent step, which then finds them)."""
     key = memory.roles_key
-    if key is not None and key[1] is formation and (key[0] is live_ids or key[0] == live_ids):
+    if (
+        key is not None
+        and key[1] is formation
+        and key[2] == order
+        and (key[0] is live_ids or key[0] == live_ids)
+    ):
         return memory
-    roles = assign_roles(live_ids, formation)
+    roles = assign_roles(live_ids, formation, order)
     occupied = len(roles.slot_of)
     return replace(
         memory,
-        roles_key=(live_ids, formation),
+        roles_key=(live_ids, formation, order),
         roles=roles,
         links=formation.links(occupied, d),
         formation_radius_m=formation.radius_m(occupied),
@@ -197,29 +211,25 @@ def _pair_distance(view: AgentView, roles: Roles, me: int, other: int, config: A
 
 
 def _robot_planes(
-    me: Pose, ex: float, ey: float, view: AgentView, config: AgentConfig, roles: Roles, guard: str
+    me: Pose,
+    ex: float,
+    ey: float,
+    view: AgentView,
+    config: AgentConfig,
+    roles: Roles,
+    guard: str,
+    others: Iterable[int],
 ) -> list[tuple[Plane, str]]:
-    """S-24 robot barriers (`robot_plane`), e = (cos theta, sin theta) of `me`.  `guard` says against
-    whom: "slotless" (a follower that holds its slot trusts the formation geometry and guards only
-    against robots without a slot), "all" (a follower out of formation: forming up, displaced, docking
-    from afar), or "yield" (the leader: against everyone, but it only keeps itself from closing in,
-    taking the others as standing still, so that followers closing up never push it on)."""
-    others = view.nearby if view.nearby is not None else view.estimates.keys()
-    if guard == "slotless":
-        slot_of = roles.slot_of
-        for o in others:
-            if o not in slot_of:
-                break
-        else:
-            return []  # every candidate holds a slot (checked without building a list)
-        others = [o for o in others if o not in slot_of]
+    """S-24 robot barriers (`robot_plane`) of the robots `others` near `me`, e = (cos theta, sin theta).
+    `guard` "yield" (the leader) keeps it only from closing in, taking the others as standing still, so
+    that followers closing up never push it on; "all" takes them at their broadcast speed."""
     limit = robot_barrier_reach_m(config)
     estimates, commands = view.estimates, view.commands
     x, y, me_id = me.x, me.y, view.robot_id
     out = []
     for other_id in others:
         other = estimates.get(other_id)
-        if other_id == me_id or other is None or abs(other.x - x) > limit or abs(other.y - y) > limit:
+        if other is None or abs(other.x - x) > limit or abs(other.y - y) > limit or other_id == me_id:
             continue  # (a box test first: most candidates are far)
         if math.hypot(x - other.x, y - other.y) >= limit:
             continue
@@ -246,10 +256,17 @@ def _guard(
     config: AgentConfig,
     roles: Roles,
     guard: str,
+    trusted: Collection[int] = (),
 ) -> tuple[float, float, bool, str]:
     """The safety filter (S-24, S-27) on the desired P velocity (pdx, pdy): the obstacles' barriers,
     the other robots' (`_robot_planes`) and the arena's edges.  Returns the filtered velocity, whether
-    the filter changed it, and what holds the robot back ('' unless it is `blocked`)."""
+    the filter changed it, and what holds the robot back ('' unless it is `blocked`).
+
+    A follower that holds its link `trusts` its formation parents: its link law keeps them at their
+    distance, and their barriers would only fight the law on turns (the paper's triangle puts centres
+    0.174 m apart).  That promise holds only while the law drives as it wants: once any other barrier
+    changes the command, the parents are guarded as well.  Robots in other slots are always guarded,
+    for they may be blocked, displaced or dead."""
     d, safety = config.robot.off_axis_m, config.safety
     c, s = math.cos(me.theta), math.sin(me.theta)
     px, py = me.x + d * c, me.y + d * s
@@ -258,14 +275,26 @@ def _guard(
         for ob in view.obstacles
         if (plane := obstacle_plane(px, py, ob, d, safety)) is not None
     ]
-    labelled += _robot_planes(me, c, s, view, config, roles, guard)
+    everyone = view.nearby if view.nearby is not None else view.estimates.keys()
+    labelled += _robot_planes(
+        me,
+        c,
+        s,
+        view,
+        config,
+        roles,
+        guard,
+        [o for o in everyone if o not in trusted] if trusted else everyone,
+    )
     if view.floor is not None:
         keep_in = config.robot.body_radius_m + d + safety.obstacle_margin_m
         labelled += floor_planes(px, py, view.floor, keep_in, safety.alpha)
     if not labelled:
         return pdx, pdy, False, ""
-    planes = [plane for plane, _ in labelled]
-    fx, fy, active = solve_planes(pdx, pdy, planes)
+    fx, fy, active = solve_planes(pdx, pdy, [plane for plane, _ in labelled])
+    if active and trusted:  # the law no longer drives as it would: its parents are guarded too
+        labelled += _robot_planes(me, c, s, view, config, roles, guard, trusted)
+        fx, fy, active = solve_planes(pdx, pdy, [plane for plane, _ in labelled])
     wanted = math.hypot(pdx, pdy)
     if (
         not active
@@ -295,7 +324,7 @@ def agent_step(memory: AgentMemory, view: AgentView, config: AgentConfig) -> Age
     me = view.estimates.get(view.robot_id)
     if me is None:
         return _stop(memory, "stopped", "no pose of my own")
-    memory = with_roles(memory, view.live_ids, mission.formation, config.robot.off_axis_m)
+    memory = with_roles(memory, view.live_ids, mission.formation, config.robot.off_axis_m, view.order)
     roles = memory.roles
     assert roles is not None
     slot = roles.slot_of.get(view.robot_id, -1)
@@ -576,8 +605,8 @@ def _follower_step(
         mode = "formation" if formed else "forming"
     active, holder = False, ""
     if config.safety_filter:
-        guard = "slotless" if in_formation else "all"
-        pdx, pdy, active, holder = _guard(pdx, pdy, me, view, config, roles, guard)
+        trusted = parent_ids if in_formation else ()
+        pdx, pdy, active, holder = _guard(pdx, pdy, me, view, config, roles, "all", trusted)
     v, omega = point_to_unicycle(pdx, pdy, me.theta, d)
     v, omega, saturated = saturate(v, omega, config.robot)
     if holder:

@@ -43,6 +43,7 @@ class ConfigError(ValueError):
 
 
 AVOIDANCE = ("route", "cycle")
+SLOTS = ("travel", "id")
 """How the leader takes the formation round the obstacles: a planned route (S-26), or the paper's
 limit cycles (S-12 to S-16, S-23)."""
 FAULT_KINDS = ("blind", "stray")
@@ -470,7 +471,7 @@ def _estimator_noise(t: _Table) -> EstimatorParams:
 _CONTROL_KEYS = (
     *("rate_hz", "k_x", "k_y", "k_theta", "k_l", "k_psi", "k_rho", "k_alpha", "k_beta", "cbf_alpha"),
     *("deceleration_mps2", "inflate_cycles", "safety_filter", "scale_free_field", "docking", "dock_at_goal"),
-    *("estimator", "estimator_noise", "pose_timeout_s", "leader_timeout_s", "avoidance"),
+    *("estimator", "estimator_noise", "pose_timeout_s", "leader_timeout_s", "avoidance", "slots"),
 )
 
 
@@ -521,6 +522,7 @@ def _control(t: _Table, robot: RobotParams) -> Control:
         docking=t.boolean("docking", True),
         dock_at_goal=t.boolean("dock_at_goal", False),
         avoidance=t.text("avoidance", "route", AVOIDANCE),
+        slots=t.text("slots", "travel", SLOTS),
     )
     estimator = t.text("estimator", "ekf", ESTIMATORS)
     noise = _estimator_noise(t.table("estimator_noise"))

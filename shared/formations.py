@@ -9,8 +9,10 @@ order.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
+
+from scipy.optimize import linear_sum_assignment  # type: ignore[import-untyped]
 
 from shared.control.formation import ll_conditioning
 from shared.geometry import Pose
@@ -245,16 +247,46 @@ def from_paper(
 
 @dataclass(frozen=True, slots=True)
 class Roles:
-    """Who leads and who holds which slot, derived by every peer from the same live set."""
+    """Who leads and who holds which slot, derived by every peer from the same live set and the order
+    the leader published."""
 
     leader: int | None
     slot_of: dict[int, int]  # robot id -> slot
     robot_in: dict[int, int]  # slot -> robot id
 
 
-def assign_roles(live_ids: Iterable[int], formation: Formation) -> Roles:
-    """The lowest live id leads (slot 0); the others fill slots 1, 2, ... in id order.  Robots beyond
-    the formation's size get no slot."""
-    ordered = sorted(set(live_ids))[: formation.size]
+def assign_roles(live_ids: Iterable[int], formation: Formation, order: Sequence[int] | None = None) -> Roles:
+    """The lowest live id leads (slot 0); the others fill slots 1, 2, ... in `order` (the leader's
+    assignment, `slot_order`), the live robots it does not name after them in id order, and without
+    an order in id order.  Robots beyond the formation's size get no slot."""
+    live = sorted(set(live_ids))
+    if not live:
+        return Roles(None, {}, {})
+    rest = set(live[1:])
+    named = [r for r in order or () if r in rest]
+    followers = named + [r for r in live[1:] if r not in set(named)]
+    ordered = [live[0], *followers][: formation.size]
     slot_of = {robot: slot for slot, robot in enumerate(ordered)}
-    return Roles(ordered[0] if ordered else None, slot_of, {s: r for r, s in slot_of.items()})
+    return Roles(ordered[0], slot_of, {s: r for r, s in slot_of.items()})
+
+
+def slot_order(
+    leader: Pose, formation: Formation, positions: Mapping[int, tuple[float, float]]
+) -> tuple[int, ...]:
+    """The followers (`positions`: id -> centre) in the order that puts them in slots 1, 2, ... with the
+    least total squared travel from where they are to where the slots are about the leader now (a
+    linear assignment).  Squared distances make the straight paths to the slots cross as little as
+    they can: an assignment whose paths cross can always be uncrossed for less.  Robots left without
+    a slot (more followers than slots) come last, in id order.  Only the first slots are filled, as
+    `assign_roles` fills them."""
+    ids = sorted(positions)
+    used = formation.offsets[1 : len(ids) + 1]
+    if not used:
+        return tuple(ids)
+    c, s = math.cos(leader.theta), math.sin(leader.theta)
+    targets = [(leader.x + c * ox - s * oy, leader.y + s * ox + c * oy) for ox, oy in used]
+    cost = [[(positions[r][0] - tx) ** 2 + (positions[r][1] - ty) ** 2 for tx, ty in targets] for r in ids]
+    rows, cols = linear_sum_assignment(cost)
+    placed = sorted(zip(cols.tolist(), rows.tolist(), strict=True))
+    order = [ids[row] for _, row in placed]
+    return tuple(order + [r for r in ids if r not in set(order)])

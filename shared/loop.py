@@ -34,7 +34,7 @@ from shared.config import RobotConfig
 from shared.control.limit_cycle import Obstacle
 from shared.control.tracking import ReferenceState
 from shared.estimation import Filters
-from shared.formations import Roles
+from shared.formations import Formation, Roles, slot_order
 from shared.geometry import Pose, slot_init
 from shared.missions import Mission
 from shared.strays import stray_obstacles
@@ -103,6 +103,9 @@ class Heard:
     omega: float
     mission_seq: int
     rx: float  # when it arrived, on this robot's local clock
+    x: float  # where that robot believed it was (its state's filtered pose)
+    y: float
+    order: tuple[int, ...] | None = None  # a leader's slot assignment (`StateMsg.order`)
 
 
 @slot_init
@@ -161,6 +164,7 @@ class LoopOutput:
     estimate: Pose | None = None  # the robot's own pose, filtered, at `now` (None: never seen)
     pose_t: float | None = None  # capture time of its newest own pose
     watch_due: float | None = None  # local time a watchdog could next fire, if the robot drives
+    order: tuple[int, ...] | None = None  # the leader's slot assignment, published in its state
 
 
 class RobotLoop:
@@ -181,6 +185,8 @@ class RobotLoop:
         self._strays: dict[int, Sighting] = {}  # newest sighting of each robot seen without a token
         self._core: frozenset[int] = self.needed  # itself, its leader and parents: always needed
         self._core_roles: Roles | None = None
+        self._order: tuple[int, ...] | None = None  # the slot assignment in force (`_slot_order`)
+        self._order_key: tuple[frozenset[int], Formation] | None = None  # what the leader assigned for
         reach = robot_barrier_reach_m(self.config)
         self.enter_m = reach + TRACK_SLACK_M  # a robot sighted this near is needed
         self._keep_m = reach + 2.0 * TRACK_SLACK_M
@@ -192,7 +198,9 @@ class RobotLoop:
         """The roles of the live set in the mission's formation (None without a mission)."""
         if mission is None:
             return None
-        self._memory = with_roles(self._memory, live, mission.formation, self.config.robot.off_axis_m)
+        self._memory = with_roles(
+            self._memory, live, mission.formation, self.config.robot.off_axis_m, self._order
+        )
         return self._memory.roles
 
     def parents(self, live: frozenset[int], mission: Mission | None) -> tuple[int, ...]:
@@ -215,6 +223,7 @@ class RobotLoop:
                 own = None  # a pose it has stepped on already does not clock a step again
             else:
                 self.own_pose_t = own.t
+        self._order = self._slot_order(inputs)
         roles = self.roles(live, inputs.mission)
         self._feed(inputs, roles, now)
         stop = self._watchdog(inputs, roles, now, local)
@@ -226,9 +235,37 @@ class RobotLoop:
             due = min(due, inputs.heard[rid].rx + self.timing.leader_timeout_s)
         if own is None:
             return self._finish(KEEP, now, "", "", due=due)
-        out = agent_step(self._memory, self._view(inputs, own, now), self.config)
+        out = agent_step(self._memory, self._view(inputs, own, now, local), self.config)
         self._memory = out.memory
         return self._finish(DRIVE, now, out.mode, out.reason, out, due)
+
+    def _slot_order(self, inputs: LoopInputs) -> tuple[int, ...] | None:
+        """Which follower holds which slot (docs/PROTOCOL.md, "Slots").  The leader assigns them
+        (`slot_order`: least squared travel, so that the robots' ways to their slots do not cross) from
+        where it and the others are, once for each formation and live set, and publishes the order in
+        its state; the followers take the order their leader published.  Before there is one, the
+        slots go in id order, as they do for everyone without a mission."""
+        live, mission = inputs.live, inputs.mission
+        if mission is None or not live or self.config.slots == "id":
+            return None
+        leader = min(live)
+        if leader != self.me:
+            self._order_key = None
+            heard = inputs.heard.get(leader)
+            return None if heard is None else heard.order
+        key = (live, mission.formation)
+        if key == self._order_key:
+            return self._order
+        me = self.filters.latest(self.me)
+        own = inputs.sightings.get(self.me)
+        pose = me if me is not None else None if own is None else own.pose
+        if pose is None:
+            return None
+        positions = {rid: (h.x, h.y) for rid in live if rid != self.me and (h := inputs.heard.get(rid))}
+        if len(positions) < len(live) - 1:
+            return self._order  # (until every live follower has said where it is: a tick or two)
+        self._order_key = key
+        return slot_order(pose, mission.formation, positions)
 
     def stale(self, heard: Mapping[int, Heard], now: float, local: float) -> tuple[str, ...]:
         """What is overdue, for the health report: the own pose, and the states of the robots it needs
@@ -334,9 +371,12 @@ class RobotLoop:
             return []
         return [leader, *(p for p in self.parents(inputs.live, inputs.mission) if p != leader)]
 
-    def _view(self, inputs: LoopInputs, own: Sighting, now: float) -> AgentView:
+    def _view(self, inputs: LoopInputs, own: Sighting, now: float, local: float) -> AgentView:
         """The agent's view at `now`: the needed robots predicted to now, the commands the live ones
-        broadcast, and the obstacles with the strays (seen recently, without a token) among them."""
+        broadcast, and the obstacles with the strays (seen recently, without a token) among them.  A
+        command is taken for as long as it can be on the wheels: until the motor driver's timeout after
+        it was heard, whether or not its robot is live (a program that dies or freezes leaves it
+        running until then; after that, the robot stands still)."""
         by_id = self.filters.by_id
         estimates = {
             rid: p
@@ -352,17 +392,27 @@ class RobotLoop:
         if strays:
             seen = {rid: s.pose for rid, s in strays.items()}
             obstacles = obstacles + stray_obstacles(seen, live, self.config.robot)
-        me = self.me
+        me, wheels_s = self.me, self.timing.wheel_timeout_s
         commands = {
             rid: (h.v, h.omega)
             for rid in self.needed
-            if rid != me and rid in live and (h := heard.get(rid)) is not None
+            if rid != me and (h := heard.get(rid)) is not None and local - h.rx < wheels_s
         }
         nearby = [rid for rid in estimates if rid != self.me]
         assert inputs.mission is not None
         mission = inputs.mission
         return AgentView(
-            self.me, now, estimates, commands, obstacles, mission, live, nearby, own.t, inputs.floor
+            self.me,
+            now,
+            estimates,
+            commands,
+            obstacles,
+            mission,
+            live,
+            nearby,
+            own.t,
+            inputs.floor,
+            self._order,
         )
 
     def _finish(
@@ -376,15 +426,24 @@ class RobotLoop:
     ) -> LoopOutput:
         """The step's output; the robot's own filter takes the command it drives from now on."""
         v, omega = (out.v, out.omega) if out is not None else (0.0, 0.0)
+        order = self._order if self._order_key is not None else None  # (the leader's, to publish)
         own = self.filters.by_id.get(self.me)
         if own is None:
-            return LoopOutput(action, v, omega, mode, reason, watch_due=due)
+            return LoopOutput(action, v, omega, mode, reason, watch_due=due, order=order)
         if action != KEEP:
             own.command(now, v, omega)
         estimate = own.estimate(now)
         if out is None:
             return LoopOutput(
-                action, v, omega, mode, reason, estimate=estimate, pose_t=self.own_pose_t, watch_due=due
+                action,
+                v,
+                omega,
+                mode,
+                reason,
+                estimate=estimate,
+                pose_t=self.own_pose_t,
+                watch_due=due,
+                order=order,
             )
         return LoopOutput(
             action,
@@ -401,6 +460,7 @@ class RobotLoop:
             estimate,
             self.own_pose_t,
             due,
+            order,
         )
 
     def applied(self, now: float, v: float, omega: float) -> None:

@@ -305,6 +305,10 @@ class StateMsg(Message, frozen=True):
         Doc("leader reference x, y, theta, v, omega"),
     ]
     health: Health
+    order: Annotated[
+        Annotated[tuple[RobotId, ...], Meta(max_length=10000)] | None,
+        Doc("the leader's slot assignment: the followers in slot order 1, 2, ... (None from a follower)"),
+    ] = None
 
 
 class ObstacleWire(TypedDict):

@@ -147,7 +147,7 @@ def test_the_decoder_decides_as_the_published_json_schema(message) -> None:
         else:
             refused += 1
             if _schema_accepts(validator, data):  # only what JSON Schema cannot express
-                integral = "7.0" in label or "=0" in label or "=1" in label or "=-1" in label
+                integral = any(mark in label for mark in ("7.0", "=0", "=1", "=-1", "=[1.0"))
                 assert integral or kind in (MissionMsg, FrameMsg), f"{label}: refused, the schema accepts it"
     assert accepted >= 2 and refused >= 10, (accepted, refused)  # the test can tell both outcomes
 

@@ -156,6 +156,34 @@ def _cmd_report(args: argparse.Namespace) -> int:
     return run_report(args)
 
 
+def _cmd_stress(args: argparse.Namespace) -> int:
+    from tools.stress import main as stress_main
+
+    return stress_main(args.sessions, args.seed, args.robots, args.out, args.workers)
+
+
+def _robot_range(text: str) -> tuple[int, int]:
+    """`--robots 2-10` (or one number)."""
+    low, _, high = text.partition("-")
+    try:
+        pair = (int(low), int(high or low))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a range like 2-10") from None
+    if not 1 <= pair[0] <= pair[1] <= 30:
+        raise argparse.ArgumentTypeError(f"{text!r}: give A-B with 1 <= A <= B <= 30")
+    return pair
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: give 1 or more")
+    return value
+
+
 def _cmd_scenarios(_: argparse.Namespace) -> int:
     from runtime.files import bundled_scenarios, load_scenario
 
@@ -273,6 +301,14 @@ def _add_tool_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser])
     report = sub.add_parser("report", help="metrics.json and report.png of any recording")
     add_report_args(report)
     report.set_defaults(func=_cmd_report)
+
+    stress = sub.add_parser("stress", help="random arenas and operator sessions in lockstep, on every core")
+    stress.add_argument("--sessions", type=_positive, default=200, help="how many sessions (default 200)")
+    stress.add_argument("--seed", type=int, default=1, help="the first session's seed (default 1)")
+    stress.add_argument("--robots", type=_robot_range, default=(2, 10), help="robots per session, A-B (2-10)")
+    stress.add_argument("--out", type=Path, default=Path("runs/stress"), help="worst cases and summary.json")
+    stress.add_argument("--workers", type=_positive, default=None, help="processes (default: every core)")
+    stress.set_defaults(func=_cmd_stress)
 
     scenarios = sub.add_parser("scenarios", help="list the bundled scenarios")
     scenarios.set_defaults(func=_cmd_scenarios)

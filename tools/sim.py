@@ -165,7 +165,7 @@ class Sim:
         self.last: dict[int, LoopOutput] = {}
         self.record = _Record()
         self._block: list[list[list[float]]] = []
-        self._order_key: tuple[frozenset[int], Formation] | None = None
+        self._order_key: tuple[frozenset[int], Formation, tuple[int, ...] | None] | None = None
         self._order: list[int] = []
         self._cell_m = self.loops[self.ids[0]].enter_m if len(self.ids) >= VECTOR_MIN_ROBOTS else None
         self._live = frozenset(self.ids)
@@ -221,7 +221,8 @@ class Sim:
             wheels.v, wheels.omega, wheels.since_s = out.v, out.omega, t
             if out.estimate is not None:  # the state a peer publishes
                 assert out.pose_t is not None
-                self.heard[rid] = Heard(t, out.pose_t, out.v, out.omega, mission.seq, t)
+                e = out.estimate
+                self.heard[rid] = Heard(t, out.pose_t, out.v, out.omega, mission.seq, t, e.x, e.y, out.order)
                 self.last[rid] = out
         self._keep(t)
         self.truth = self._move(t)
@@ -241,11 +242,13 @@ class Sim:
     def _step_order(self, live: frozenset[int], mission: Mission) -> list[int]:
         """Leader first, then the followers in slot order, then the robots without a slot (the roles
         every robot derives)."""
-        if (live, mission.formation) != self._order_key:
-            roles = assign_roles(live, mission.formation)
+        heard = self.heard.get(min(live)) if live else None
+        order = None if heard is None else heard.order
+        if (live, mission.formation, order) != self._order_key:
+            roles = assign_roles(live, mission.formation, order)
             n = len(self.ids)
             self._order = sorted(self.ids, key=lambda rid: roles.slot_of.get(rid, n + self.ids.index(rid)))
-            self._order_key = (live, mission.formation)
+            self._order_key = (live, mission.formation, order)
         return self._order
 
     def _noise(self, k: int) -> list[list[float]] | None:

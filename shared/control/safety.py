@@ -57,7 +57,15 @@ def robot_plane(
         return None
     nx, ny = dx / dist, dy / dist
     along = nx * ex + ny * ey
+    # Only the other's motion towards this robot counts (it tightens the barrier); its motion away is
+    # no licence to follow, for two robots each counting on the other to get out of the way push one
+    # another across the floor, and a robot whose program dies coasts on until its wheels time out.
     other_along = other_v * (nx * math.cos(other.theta) + ny * math.sin(other.theta))
+    if other_along < 0.0 and other_v < 0.0:
+        # A robot backing away is taking flight (robots reverse only for a barrier or to dock): that
+        # is no licence to follow, or two robots push one another across the floor, and the pusher
+        # coasts into the other if its program dies (its wheels run on to the driver's timeout).
+        other_along = 0.0
     return along * ex, along * ey, -alpha * (dist - min_distance_m) + other_along
 
 

@@ -248,6 +248,15 @@ BLOCKED_FRACTION = 0.5
 |u*|: slowed to a halt, or turned away from where it wants to go) is `blocked`."""
 
 
+TRUST_BAND_M = 0.01
+"""A trusted formation parent closer than two bodies and this is guarded all the same: a formation as
+tight as the paper's triangle (centres 0.174 m apart) nears contact when the leader turns on the spot."""
+
+
+def _within(me: Pose, other: Pose | None, distance: float) -> bool:
+    return other is not None and math.hypot(other.x - me.x, other.y - me.y) < distance
+
+
 def _guard(
     pdx: float,
     pdy: float,
@@ -276,25 +285,22 @@ def _guard(
         if (plane := obstacle_plane(px, py, ob, d, safety)) is not None
     ]
     everyone = view.nearby if view.nearby is not None else view.estimates.keys()
-    labelled += _robot_planes(
-        me,
-        c,
-        s,
-        view,
-        config,
-        roles,
-        guard,
-        [o for o in everyone if o not in trusted] if trusted else everyone,
-    )
+    others = [o for o in everyone if o not in trusted] if trusted else everyone
+    labelled += _robot_planes(me, c, s, view, config, roles, guard, others)
     if view.floor is not None:
         keep_in = config.robot.body_radius_m + d + safety.obstacle_margin_m
         labelled += floor_planes(px, py, view.floor, keep_in, safety.alpha)
-    if not labelled:
+    if not labelled and not trusted:
         return pdx, pdy, False, ""
-    fx, fy, active = solve_planes(pdx, pdy, [plane for plane, _ in labelled])
-    if active and trusted:  # the law no longer drives as it would: its parents are guarded too
-        labelled += _robot_planes(me, c, s, view, config, roles, guard, trusted)
-        fx, fy, active = solve_planes(pdx, pdy, [plane for plane, _ in labelled])
+    fx, fy, active = (
+        solve_planes(pdx, pdy, [plane for plane, _ in labelled]) if labelled else (pdx, pdy, False)
+    )
+    if trusted:  # the law no longer drives as it would, or a parent is all but touching: guard them too
+        touching = 2.0 * config.robot.body_radius_m + TRUST_BAND_M
+        guarded = trusted if active else [p for p in trusted if _within(me, view.estimates.get(p), touching)]
+        if guarded:
+            labelled += _robot_planes(me, c, s, view, config, roles, guard, guarded)
+            fx, fy, active = solve_planes(pdx, pdy, [plane for plane, _ in labelled])
     wanted = math.hypot(pdx, pdy)
     if (
         not active
@@ -489,8 +495,15 @@ def _leader_step(
     if arrived and parked:
         return _stop(memory, "arrived", "", reference=ref, role="leader", leader_id=roles.leader, slot=0)
     if arrived and gap >= ARRIVED_M:
-        mode = "goal"  # its reference has arrived, the leader is still on its way
-    v, omega = kanayama(me.x, me.y, me.theta, ref, config.tracking)
+        # Its reference has arrived and the leader is still on its way: the tracking law cannot take
+        # out a sideways error with the reference at rest, so the posture law (S-25) brings it in.
+        assert mission.goal is not None
+        mode = "goal"
+        v, omega = docking(me, mission.goal[0], mission.goal[1], ref.theta, config.formation)
+    else:
+        v, omega = kanayama(me.x, me.y, me.theta, ref, config.tracking)
+    if mission.path is None and config.avoidance == "route":  # (the paper's runs keep their figures)
+        v, omega = _turn_for_the_tail(v, omega, mission.cruise_speed_mps, memory.formation_radius_m)
     active, holder = False, ""
     if config.safety_filter:  # safety filter on P (S-24, S-27), then saturation (S-3)
         d = config.robot.off_axis_m
@@ -503,6 +516,17 @@ def _leader_step(
         mode = "blocked"
     reason = f"held back by {holder}" if holder else ""
     return AgentOutput(v, omega, mode, saturated, memory, "leader", roles.leader, 0, ref, active, reason)
+
+
+def _turn_for_the_tail(v: float, omega: float, cruise_mps: float, radius_m: float) -> tuple[float, float]:
+    """A leader with followers turns no faster than its farthest slot, `radius_m` away, can swing
+    round at the cruise speed: a turn on the spot at the start of a route, or a corner of it, would
+    fling a long formation's tail out and leave it metres behind its slot.  The command keeps its
+    curvature (as S-3 does) and only slows, so the leader's way is the same."""
+    if radius_m <= 0.0 or abs(omega) * radius_m <= cruise_mps:
+        return v, omega
+    cap = cruise_mps / radius_m
+    return v * cap / abs(omega), math.copysign(cap, omega)
 
 
 def _dock(

@@ -164,11 +164,41 @@ def check_mission(
     return MissionCheck(replace(mission, route=tuple(route)), tuple(notes))
 
 
-def lateral_extent_m(mission: Mission, robots: int) -> float:
-    """How far the formation of `robots` robots reaches to either side of the leader's path: the largest
-    |y| of the occupied slots (x forward, y left).  A follower behind the leader on a turn keeps at least
-    that clearance from the turn's centre less this (ALGORITHMS.md S-26)."""
-    return max((abs(y) for _, y in mission.formation.offsets[: max(robots, 1)]), default=0.0)
+def lateral_extent_m(mission: Mission, robots: int, turn_radius_m: float | None = None) -> float:
+    """How far the formation of `robots` robots reaches to either side of the leader's path (x forward,
+    y left): the largest |y| of the occupied slots, and with `turn_radius_m` (the tightest turn of the
+    route, about a circle) what each slot swings out beyond that on such a turn.  A slot a distance a
+    behind its formation parent and b beside it is held rigidly in the parent's frame, so on a turn
+    of radius rho it runs at sqrt(a^2 + (rho + b)^2) from the turn's centre, not rho + b; down a
+    chain of parents the swings add up (ALGORITHMS.md S-26)."""
+    formation = mission.formation
+    offsets = formation.offsets[: max(robots, 1)]
+    out: list[float] = []  # each slot's reach from the leader's path
+    for slot, (x, y) in enumerate(offsets):
+        parents = [p for p in formation.parents[slot] if p < len(offsets)] if slot else []
+        reach = abs(y)
+        if parents and turn_radius_m is not None:
+            px = sum(offsets[p][0] for p in parents) / len(parents)
+            py = sum(offsets[p][1] for p in parents) / len(parents)
+            rho = turn_radius_m + max(out[p] for p in parents) + abs(y - py)
+            reach = max(reach, math.hypot(max(0.0, px - x), rho) - turn_radius_m)
+        out.append(reach)
+    return max(out, default=0.0)
+
+
+def route_width_m(
+    mission: Mission, robots: int, obstacles: tuple[Obstacle, ...], robot: RobotParams
+) -> float:
+    """The half-width w the route keeps clear for the formation: its reach on the route's tightest arc,
+    about the smallest circle, whose radius is that circle's safety radius, a body and the margin plus
+    w itself (a fixed point, found by iterating from the tightest turn; the larger of the last two)."""
+    turn = min((o.safety_radius_m + robot.body_radius_m + MARGIN_M for o in obstacles), default=None)
+    if turn is None:
+        return lateral_extent_m(mission, robots)
+    width = previous = lateral_extent_m(mission, robots, turn)
+    for _ in range(8):
+        previous, width = width, lateral_extent_m(mission, robots, turn + width)
+    return max(width, previous)
 
 
 def _inflated(obstacles: tuple[Obstacle, ...], width: float, robot: RobotParams) -> list[Circle]:
@@ -192,24 +222,26 @@ def plan_route(
     safety circle inflated by a body, the formation's half-width and the margin, the floor inset by the
     same.  Its points come back as a route for the leader (arcs sampled); None when there is no route
     at all (the leader then goes round on its limit cycles, as the paper does)."""
-    width = lateral_extent_m(mission, robots)
+    width = route_width_m(mission, robots, obstacles, robot)
     circles = _inflated(obstacles, width, robot)
-    inset = width + robot.body_radius_m + MARGIN_M
-    inner = None
-    if floor is not None and floor[2] - floor[0] > 2 * inset and floor[3] - floor[1] > 2 * inset:
-        inner = (floor[0] + inset, floor[1] + inset, floor[2] - inset, floor[3] - inset)
-    for bounds in (inner, None) if inner is not None else (None,):
-        route: list[tuple[float, float]] = []
-        here = start
-        for point in mission.route:
-            leg = shortest_route(here, point, circles, bounds)
-            if leg is None:
-                break
-            route += leg[0]
-            here = point
-        else:
-            return tuple(route)
-    return None
+    inset = lateral_extent_m(mission, robots) + robot.body_radius_m + MARGIN_M
+    route: list[tuple[float, float]] = []
+    here = start
+    for point in mission.route:
+        bounds = None
+        if floor is not None:  # (widened to hold the leg's ends: the leader's own place, a waypoint)
+            bounds = (
+                min(floor[0] + inset, here[0], point[0]),
+                min(floor[1] + inset, here[1], point[1]),
+                max(floor[2] - inset, here[0], point[0]),
+                max(floor[3] - inset, here[1], point[1]),
+            )
+        leg = shortest_route(here, point, circles, bounds)
+        if leg is None:
+            return None
+        route += leg[0]
+        here = point
+    return tuple(route)
 
 
 def route_length_m(

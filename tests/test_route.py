@@ -11,10 +11,10 @@ from itertools import pairwise
 import pytest
 
 from shared.control.limit_cycle import Obstacle
-from shared.control.route import Circle, shortest_route
+from shared.control.route import ARC_STEP_M, Circle, shortest_route
 from shared.formations import builtin
 from shared.geometry import RobotParams, point_segment_distance
-from shared.missions import MARGIN_M, Mission, lateral_extent_m, plan_route, route_length_m
+from shared.missions import MARGIN_M, Mission, lateral_extent_m, plan_route, route_length_m, route_width_m
 
 
 def _clear_of(points: list[tuple[float, float]], start: tuple[float, float], circle: Circle) -> float:
@@ -68,13 +68,16 @@ ROBOT = RobotParams()
 TRIANGLE = Mission(builtin("triangle", 3, 0.4), route=((6.0, 0.0),))
 
 
-def test_the_formations_route_keeps_its_half_width_and_a_body_off_every_safety_circle() -> None:
+def test_the_formations_route_keeps_its_reach_and_a_body_off_every_safety_circle() -> None:
     rock = Obstacle(3.0, 0.0, 0.2, 0.3, ROBOT.body_radius_m)
     route = plan_route(TRIANGLE, (0.0, 0.0), (rock,), (-1.0, -3.0, 7.0, 3.0), 3, ROBOT)
     assert route is not None and route[-1] == (6.0, 0.0)
-    need = rock.safety_radius_m + ROBOT.body_radius_m + lateral_extent_m(TRIANGLE, 3) + MARGIN_M
-    assert _clear_of(list(route), (0.0, 0.0), Circle(3.0, 0.0, need)) >= need - 1e-3
-    length = route_length_m((0.0, 0.0), [(6.0, 0.0)], (rock,), lateral_extent_m(TRIANGLE, 3), ROBOT)
+    width = route_width_m(TRIANGLE, 3, (rock,), ROBOT)  # its half-width, and what it swings out on turns
+    assert width > lateral_extent_m(TRIANGLE, 3)
+    need = rock.safety_radius_m + ROBOT.body_radius_m + width + MARGIN_M
+    sag = ARC_STEP_M**2 / (8.0 * need)  # the chords between the arc's points cut in by their sagitta
+    assert _clear_of(list(route), (0.0, 0.0), Circle(3.0, 0.0, need)) >= need - sag - 1e-9
+    length = route_length_m((0.0, 0.0), [(6.0, 0.0)], (rock,), width, ROBOT)
     walked = sum(math.dist(a, b) for a, b in pairwise([(0.0, 0.0), *route]))
     assert length is not None and walked == pytest.approx(length, rel=2e-3)
 
@@ -88,3 +91,18 @@ def test_waypoints_are_planned_leg_by_leg_and_no_route_falls_back_to_the_cycles(
         replace(rock, x=6.0 + math.cos(k * math.pi / 6), y=math.sin(k * math.pi / 6)) for k in range(12)
     )
     assert plan_route(TRIANGLE, (0.0, 0.0), ring, (-1.0, -4.0, 8.0, 4.0), 3, ROBOT) is None
+
+
+def test_a_rigid_column_keeps_room_for_its_tail_to_swing_out_on_a_turn() -> None:
+    column = Mission(builtin("column", 6, 0.35), route=((6.0, 0.0),))
+    assert lateral_extent_m(column, 6) == 0.0  # straight, the column is no wider than one body
+    # On a turn of radius rho about a circle, the tail 1.75 m behind its (star) parent runs at
+    # sqrt(1.75^2 + rho^2) from the centre: that much beyond the leader's path.
+    assert lateral_extent_m(column, 6, 1.0) == pytest.approx(math.hypot(1.75, 1.0) - 1.0)
+    rock = Obstacle(3.0, 0.0, 0.2, 0.3, ROBOT.body_radius_m)
+    width = route_width_m(column, 6, (rock,), ROBOT)
+    turn = rock.safety_radius_m + ROBOT.body_radius_m + MARGIN_M
+    assert width == pytest.approx(math.hypot(1.75, turn + width) - (turn + width), abs=0.01)  # fixed point
+    chain = Mission(replace(column.formation, parents=((), *((k,) for k in range(5)))), route=column.route)
+    # In a chain each robot swings out from its parent's arc: the tail's arc is sqrt(rho^2 + 5 a^2).
+    assert lateral_extent_m(chain, 6, 1.0) == pytest.approx(math.sqrt(1.0 + 5 * 0.35**2) - 1.0)

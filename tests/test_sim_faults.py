@@ -76,7 +76,10 @@ def test_followers_stop_when_the_leader_freezes_then_follow_the_next_leader(tmp_
         stale = [t for t, _, reason, *_ in seen[rid] if reason == "leader 1 state stale"]
         assert stale and 4.5 <= stale[0] <= 4.6, f"robot {rid}: {stale[:1]}"
     # Once the lease drops robot 1's token, robot 2 leads the same mission and robot 3 follows it.
-    lead = [t for t, mode, _, _, role, _ in seen[2] if role == "leader" and mode in ("goal", "avoid")]
+    # (It may lead `blocked` at first: the frozen robot 1 stands in its way, a stray it must go round.)
+    lead = [
+        t for t, mode, _, _, role, _ in seen[2] if role == "leader" and mode in ("goal", "avoid", "blocked")
+    ]
     assert lead and 5.0 <= lead[0] <= 5.1, lead[:1]
     follows = [t for t, mode, _, _, _, leader in seen[3] if leader == 2 and mode in ("formation", "forming")]
     assert follows and follows[0] <= lead[0] + 0.1

@@ -279,7 +279,10 @@ def _arrivals(record: RunRecord, scenario: Any) -> list[str]:
                 ).refused
                 and checked.mission.route
             ]
-        for col in (record.mode[k] == arrived).nonzero()[0]:
+        said = record.mode[k] == arrived
+        if record.published is not None:  # (a frozen or dead program's last word is not a claim)
+            said &= record.published[k]
+        for col in said.nonzero()[0]:
             x, y = record.pose[k, col, :2]
             gap = min((math.hypot(x - gx, y - gy) for gx, gy in goals), default=math.inf)
             if gap > ARRIVED_M and (

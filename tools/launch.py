@@ -142,6 +142,9 @@ def launch(scenario: Scenario, scenario_path: str, options: LaunchOptions) -> di
             stopped_by_user = True
             print("\ninterrupted: stopping the swarm", flush=True)
         finally:
+            # The recording is the run: it ends where the run ends, before the swarm shuts down (as
+            # the peers go, one by one, the next would take the lead for its last ticks).
+            tap.close()
             codes = children.stop(timeout_s=3.0)
     bad = {name: code for name, code in codes.items() if code not in (0, -signal.SIGTERM)}
     if bad:

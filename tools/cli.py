@@ -32,11 +32,19 @@ from pathlib import Path
 
 from peers.motors import MotorError
 from runtime.net import NetError
-from shared.config import ConfigError
+from shared.config import ConfigError, Scenario
 from tools.launch import LaunchError
 from tools.recording import RecordingError
 
 log = logging.getLogger("swarm")
+
+
+def _warn_coverage(scenario: Scenario) -> None:
+    """Before a run: what the missions would do that the operator should know (`shared.coverage`)."""
+    from shared.coverage import coverage_warnings
+
+    for line in coverage_warnings(scenario):
+        print(f"warning: {line}", file=sys.stderr, flush=True)
 
 
 def _cmd_sim(args: argparse.Namespace) -> int:
@@ -45,6 +53,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     from tools.sim import run
 
     scenario = load_scenario(args.scenario)
+    _warn_coverage(scenario)
     out = Path(args.out) if args.out else Path("runs") / scenario.name
     started = time.perf_counter()
     record = run(scenario, seed=args.seed)
@@ -63,6 +72,7 @@ def _cmd_launch(args: argparse.Namespace) -> int:
     from tools.launch import LaunchOptions, launch
 
     scenario = load_scenario(args.scenario)
+    _warn_coverage(scenario)
     out = Path(args.out) if args.out else Path("runs") / f"{scenario.name}_live"
     options = LaunchOptions(
         swarm=args.swarm,

@@ -16,6 +16,7 @@ from shared.control.formation import (
     unicycle_to_point,
 )
 from shared.control.limit_cycle import (
+    SCALE_FREE_MAX_RADIUS_M,
     Cycle,
     Obstacle,
     build_cycles,
@@ -388,3 +389,13 @@ def test_the_batch_zoh_kernel_equals_the_reference_step_through_halts_and_straig
             dt = min(h, max(0.0, run_s[i] - k * h))
             x, y, th = unicycle_step(x, y, th, v[i], omega[i], dt)
             assert out[k, i] == pytest.approx((x, y, th), abs=1e-12)
+
+
+def test_the_scale_free_field_is_used_only_on_small_cycles() -> None:
+    # ALGORITHMS.md S-12: scale-free below ~1 m (the same field at 1 m); the paper's field above, where
+    # the scale-free one would leave the leader on a long outward spiral round a merged cycle.
+    small, big = Cycle(0.0, 0.0, 0.5), Cycle(0.0, 0.0, 2.0)
+    assert field(small, 0.8, 0.0, 1, True) != field(small, 0.8, 0.0, 1, False)
+    assert field(big, 2.5, 0.3, 1, True) == field(big, 2.5, 0.3, 1, False)
+    edge = Cycle(0.0, 0.0, SCALE_FREE_MAX_RADIUS_M)
+    assert field(edge, 1.3, 0.4, -1, True) == pytest.approx(field(edge, 1.3, 0.4, -1, False))

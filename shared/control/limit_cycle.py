@@ -117,10 +117,20 @@ def rotation_sign(cycle: Cycle, px: float, py: float, gx: float, gy: float, head
     return -1 if cross > 0.0 else 1
 
 
+SCALE_FREE_MAX_RADIUS_M = 1.0
+"""The scale-free field (S-12) is for small cycles: below 1 m it tilts the reference in towards the
+cycle faster than the paper's, at 1 m the two are the same field, and above it the paper's g = R^2 -
+rho^2 pulls in harder, where the scale-free one would leave the leader on a long outward spiral."""
+
+
+def _scale(cycle: Cycle, scale_free: bool) -> float:
+    return cycle.radius_m if scale_free and cycle.radius_m < SCALE_FREE_MAX_RADIUS_M else 1.0
+
+
 def field(cycle: Cycle, px: float, py: float, sign: int, scale_free: bool) -> tuple[float, float]:
     """S-12: the limit-cycle vector field at p, in world axes (the field is rotation-equivariant, so the
     paper's alpha frame is not needed)."""
-    scale = cycle.radius_m if scale_free else 1.0
+    scale = _scale(cycle, scale_free)
     xs, ys = (px - cycle.x) / scale, (py - cycle.y) / scale
     r2 = (cycle.radius_m / scale) ** 2
     g = r2 - xs * xs - ys * ys
@@ -132,7 +142,7 @@ def field_turn_rate(
 ) -> tuple[float, float, float]:
     """S-13 and S-14: reference heading and its analytic turn rate omega_r when p moves along the
     normalised field at `speed`.  Returns (theta_r, omega_r, |f|)."""
-    scale = cycle.radius_m if scale_free else 1.0
+    scale = _scale(cycle, scale_free)
     xs, ys = (px - cycle.x) / scale, (py - cycle.y) / scale
     r2 = (cycle.radius_m / scale) ** 2
     g = r2 - xs * xs - ys * ys

@@ -101,6 +101,55 @@ class CameraModel:
         s = (np.asarray(height_m, np.float64) - c[2]) / rays[:, 2]
         return c[:2] + s[:, None] * rays[:, :2]
 
+    def sees(self, points: np.ndarray, margin_px: float) -> bool:
+        """Whether every floor point (N, 3) is in the picture, at least `margin_px` inside its edges."""
+        w, h = self.resolution
+        px = self.project(points)
+        inside = (px[:, 0] >= margin_px) & (px[:, 0] <= w - margin_px)
+        return bool(np.all(inside & (px[:, 1] >= margin_px) & (px[:, 1] <= h - margin_px)))
+
+    def visible_floor(self, height_m: float, margin_px: float) -> tuple[float, float, float, float]:
+        """The floor rectangle (xmin, ymin, xmax, ymax) the camera sees whole: every point of it, at
+        `height_m` (a robot's tags), lies `margin_px` inside the picture (its edges sampled every 1/40
+        of a side).  The picture's border, inset by the margin, is mapped onto that plane; its bounding
+        box is shrunk about the image centre's floor point until it is seen, and then each side in turn
+        is pushed back out as far as it stays seen (bisections), twice round: a large rectangle, the
+        largest for a camera that looks straight down, not always for a steeply tilted one."""
+        w, h = self.resolution
+        ts = np.linspace(0.0, 1.0, 41)
+        lo, hi = margin_px, (w - margin_px, h - margin_px)
+        border = np.concatenate(
+            [np.column_stack([lo + ts * (hi[0] - lo), np.full_like(ts, y)]) for y in (lo, hi[1])]
+            + [np.column_stack([np.full_like(ts, x), lo + ts * (hi[1] - lo)]) for x in (lo, hi[0])]
+        )
+        ring = self.pixels_to_floor(border, height_m)
+        centre = self.pixels_to_floor(np.array([[w / 2, h / 2]]), height_m)[0]
+        inner = [float(centre[0]), float(centre[1])] * 2
+        outer = [float(v) for v in (*ring.min(0), *ring.max(0))]
+
+        def seen(box: list[float]) -> bool:
+            x0, y0, x1, y1 = box
+            xs, ys = x0 + ts * (x1 - x0), y0 + ts * (y1 - y0)
+            edges = np.concatenate(
+                [np.column_stack([xs, np.full_like(ts, y)]) for y in (y0, y1)]
+                + [np.column_stack([np.full_like(ts, x), ys]) for x in (x0, x1)]
+            )
+            return self.sees(np.column_stack([edges, np.full(len(edges), height_m)]), margin_px - 0.5)
+
+        def widest(box: list[float], sides: list[int]) -> list[float]:
+            """`box` with `sides` moved together as far towards `outer` as it stays seen."""
+            good, bad = 0.0, 1.0
+            for _ in range(30):
+                mid = (good + bad) / 2
+                trial = [outer[k] * mid + box[k] * (1 - mid) if k in sides else box[k] for k in range(4)]
+                good, bad = (mid, bad) if seen(trial) else (good, mid)
+            return [outer[k] * good + box[k] * (1 - good) if k in sides else box[k] for k in range(4)]
+
+        box = widest(inner, [0, 1, 2, 3])
+        for side in [0, 1, 2, 3] * 2:
+            box = widest(box, [side])
+        return box[0], box[1], box[2], box[3]
+
     def metres_per_pixel(self, height_m: float) -> float:
         """The floor size of one pixel at the image centre for features at `height_m` (a scale for
         thresholds: blob areas, search radii)."""

@@ -32,6 +32,10 @@ log = logging.getLogger(__name__)
 WAITING_AFTER_S = 1.0  # no frame for this long (and no failure): status "waiting"
 
 
+VIEW_MARGIN = 0.015
+"""How far inside the picture (a fraction of its width) the floor it publishes ends: a tag disc."""
+
+
 @dataclass(frozen=True, slots=True)
 class NodeOptions:
     swarm: str = "demo"
@@ -69,6 +73,11 @@ class CameraNode:
         self._next_obstacles = 0.0
         self._next_health = 0.0
         self._next_error_log = 0.0
+        camera = calib.camera
+        # The floor the robots may use is the floor this camera sees whole: a robot's tag disc at the
+        # edge of it is still inside the picture (the peers' barriers keep every body on it, S-27).
+        margin = VIEW_MARGIN * camera.resolution[0]
+        self.floor = camera.visible_floor(calib.robots.height_m, margin) if camera.has_pose else None
 
     def process(self, frame: Frame) -> Detection | None:
         """Detect one frame and publish what it shows; None for a corrupt frame (nothing published)."""
@@ -113,7 +122,7 @@ class CameraNode:
         margin = self.calib.obstacles.safety_margin_m if o.safety_margin_m is None else o.safety_margin_m
         robot = self.calib.robots.body_radius_m if o.robot_radius_m is None else o.robot_radius_m
         obstacles = tuple(Obstacle(x, y, r, r + margin, robot) for x, y, r in found.obstacles)
-        self.session.put(self.keys.obstacles, ObstaclesMsg.of(t, obstacles).encode())
+        self.session.put(self.keys.obstacles, ObstaclesMsg.of(t, obstacles, self.floor).encode())
 
     def health(self) -> CameraMsg:
         now = time.monotonic()

@@ -304,6 +304,26 @@ def test_camera_publishes_poses_frames_and_health_with_frame_numbers(port_block,
     assert any(isinstance(h, CameraMsg) and h.status == "ok" and h.frame > 0 for h in health)
     obstacles = observer.get("obstacles")
     assert obstacles and len(obstacles[-1].obstacles) == 1
+    # The floor the peers may use is the floor the calibrated camera sees whole, at tag height.
+    floor = obstacles[-1].floor
+    camera = virtual_camera(BOUNDS, (640, 480)).camera
+    assert floor is not None and floor == pytest.approx(camera.visible_floor(0.071, 0.015 * 640), abs=2e-3)
+    assert floor[0] <= BOUNDS[0] and floor[1] <= BOUNDS[1] and floor[2] >= BOUNDS[2] and floor[3] >= BOUNDS[3]
+
+
+def test_the_visible_floor_is_the_rectangle_the_camera_sees_whole() -> None:
+    for bounds, tilt in (((0.0, 0.0, 4.0, 3.0), (1.2, -0.8)), ((0.0, 0.0, 8.0, 5.0), (8.0, -5.0))):
+        camera = virtual_camera(bounds, tilt_deg=tilt).camera
+        x0, y0, x1, y1 = camera.visible_floor(0.071, 12.0)
+        grid = [[x, y, 0.071] for x in np.linspace(x0, x1, 9) for y in np.linspace(y0, y1, 9)]
+        assert camera.sees(np.array(grid), 11.5)  # all of it, 12 px inside the picture
+        xs, ys = np.linspace(x0 - 0.05, x1 + 0.05, 41), np.linspace(y0 - 0.05, y1 + 0.05, 41)
+        grown = [[x, y, 0.071] for x in xs for y in ys]
+        assert not camera.sees(np.array(grown), 12.0)  # and 5 cm more on every side is not
+        assert (x1 - x0) * (y1 - y0) > (bounds[2] - bounds[0]) * (bounds[3] - bounds[1])
+    # A camera looking (nearly) straight down, fitted to an arena, sees all of it.
+    x0, y0, x1, y1 = virtual_camera((0.0, 0.0, 4.0, 3.0)).camera.visible_floor(0.071, 12.0)
+    assert x0 <= 0.0 and y0 <= 0.0 and x1 >= 4.0 and y1 >= 3.0
 
 
 def test_camera_reports_retrying_on_corrupt_frames_and_publishes_no_pose_for_them(

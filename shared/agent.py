@@ -27,7 +27,15 @@ from shared.control.formation import (
     unicycle_to_point,
 )
 from shared.control.limit_cycle import Cycle, Obstacle, build_cycles
-from shared.control.safety import Plane, SafetyParams, floor_planes, obstacle_plane, robot_plane, solve_planes
+from shared.control.safety import (
+    Plane,
+    SafetyParams,
+    floor_centre_planes,
+    floor_planes,
+    obstacle_plane,
+    robot_plane,
+    solve_planes,
+)
 from shared.control.tracking import (
     GoalReferenceParams,
     GoalReferenceState,
@@ -290,6 +298,7 @@ def _guard(
     if view.floor is not None:
         keep_in = config.robot.body_radius_m + d + safety.obstacle_margin_m
         labelled += floor_planes(px, py, view.floor, keep_in, safety.alpha)
+        labelled += floor_centre_planes(me, view.floor, keep_in - d, safety.alpha)
     if not labelled and not trusted:
         return pdx, pdy, False, ""
     fx, fy, active = (

@@ -187,6 +187,7 @@ class RobotLoop:
         self._core_roles: Roles | None = None
         self._order: tuple[int, ...] | None = None  # the slot assignment in force (`_slot_order`)
         self._order_key: tuple[frozenset[int], Formation] | None = None  # what the leader assigned for
+        self._leading = False  # it leads: it assigns the slots and publishes the order
         reach = robot_barrier_reach_m(self.config)
         self.enter_m = reach + TRACK_SLACK_M  # a robot sighted this near is needed
         self._keep_m = reach + 2.0 * TRACK_SLACK_M
@@ -246,6 +247,7 @@ class RobotLoop:
         its state; the followers take the order their leader published.  Before there is one, the
         slots go in id order, as they do for everyone without a mission."""
         live, mission = inputs.live, inputs.mission
+        self._leading = False
         if mission is None or not live or self.config.slots == "id":
             return None
         leader = min(live)
@@ -253,6 +255,7 @@ class RobotLoop:
             self._order_key = None
             heard = inputs.heard.get(leader)
             return None if heard is None else heard.order
+        self._leading = True
         key = (live, mission.formation)
         if key == self._order_key:
             return self._order
@@ -261,7 +264,12 @@ class RobotLoop:
         pose = me if me is not None else None if own is None else own.pose
         if pose is None:
             return None
-        positions = {rid: (h.x, h.y) for rid in live if rid != self.me and (h := inputs.heard.get(rid))}
+        positions: dict[int, tuple[float, float]] = {}
+        for rid in live:
+            if rid != self.me and (s := inputs.sightings.get(rid)) is not None:
+                positions[rid] = (s.pose.x, s.pose.y)  # (the leader reads every row: `_feed`)
+            elif rid != self.me and (h := inputs.heard.get(rid)) is not None:
+                positions[rid] = (h.x, h.y)
         if len(positions) < len(live) - 1:
             return self._order  # (until every live follower has said where it is: a tick or two)
         self._order_key = key
@@ -304,8 +312,9 @@ class RobotLoop:
             s = sightings.get(rid)
             if s is not None and (est.time_s is None or s.t > est.time_s):
                 est.update(s.pose, s.t)
-        if me is not None:
-            self.interest = Interest(me.x, me.y, self._interest_m, needed, live)
+        if me is not None:  # (the leader reads every camera row: it assigns the slots from them)
+            leads = roles is not None and roles.leader == me_id
+            self.interest = Interest(me.x, me.y, math.inf if leads else self._interest_m, needed, live)
         self.needed = needed
 
     def _needed(self, inputs: LoopInputs, roles: Roles | None, me: Pose | None) -> frozenset[int]:
@@ -426,7 +435,7 @@ class RobotLoop:
     ) -> LoopOutput:
         """The step's output; the robot's own filter takes the command it drives from now on."""
         v, omega = (out.v, out.omega) if out is not None else (0.0, 0.0)
-        order = self._order if self._order_key is not None else None  # (the leader's, to publish)
+        order = self._order if self._leading else None  # (the leader's, to publish)
         own = self.filters.by_id.get(self.me)
         if own is None:
             return LoopOutput(action, v, omega, mode, reason, watch_due=due, order=order)

@@ -52,9 +52,9 @@ CATALOG = formation_catalog(3)
 # Validation: pure functions, no network
 
 
-def _mission(body: str, obstacles: tuple[Obstacle, ...] = ()) -> tuple[str, tuple[tuple[float, float], ...]]:
+def _mission(body: str) -> tuple[str, tuple[tuple[float, float], ...]]:
     data = actions.parse_body(body.encode(), ("formation", "goal", "waypoints"), ("formation",))
-    entry, route = actions.parse_mission_request(data, ARENA, CATALOG, obstacles)
+    entry, route = actions.parse_mission_request(data, ARENA, CATALOG)
     return entry.name, route
 
 
@@ -89,13 +89,11 @@ def test_a_valid_goal_or_path_becomes_a_route_ending_at_the_goal() -> None:
         ('{"formation": "line", "formation": "wedge", "goal": [1, 1]}', "appears twice"),
         ('{"formation": "line", "goal": ', "not JSON"),
         ('[["line", 1, 1]]', "must be a JSON object, got list"),
-        ('{"formation": "line", "goal": [2, 1.5]}', "inside obstacle 1"),
     ],
 )
 def test_a_bad_mission_request_is_refused_naming_the_problem(body: str, problem: str) -> None:
-    obstacle = (Obstacle(2.0, 1.5, 0.3, 0.2, 0.1),)
     with pytest.raises(RequestError) as caught:
-        _mission(body, obstacle)
+        _mission(body)
     assert problem in str(caught.value)
     assert caught.value.status == 400
 
@@ -161,6 +159,10 @@ def test_a_mission_is_checked_as_the_leader_will_fly_it_before_it_is_sent() -> N
         CATALOG["line"], ((2.1, 2.0),), 0.1, highest_seq=1, now=1.8e9, ground=ground
     )
     assert msg.route[0][0] > 2.1 and len(notes) == 1 and "too near obstacle 0's safety circle" in notes[0]
+    inside, _ = actions.new_mission(
+        CATALOG["line"], ((2.0, 2.05),), 0.1, highest_seq=1, now=1.8e9, ground=ground
+    )  # inside the obstacle's body: moved out all the same, by the one check
+    assert math.hypot(inside.route[0][0] - 2.0, inside.route[0][1] - 2.0) > 0.3 + 0.08
     tiny = actions.Ground((), (0.0, 0.0, 0.5, 0.5), 3, RobotParams())
     with pytest.raises(RequestError, match="cannot fly this mission: no place for the formation") as caught:
         actions.new_mission(CATALOG["line"], ((0.25, 0.25),), 0.1, highest_seq=1, now=1.8e9, ground=tiny)
@@ -448,6 +450,23 @@ def _check_bad_input_publishes_nothing(
     assert all("estop" not in rig.latest_states()[rid].reason for rid in ids), "a refused estop acted"
 
 
+def _check_a_moved_goal_says_why(page: Page, rig: Rig, tmp_path: Path) -> None:
+    """A goal inside a safety circle: the mission goes out with the goal moved clear, and the page
+    says where to and why (the core's check, `shared.missions`)."""
+    rock = rig.scenario.obstacles[0]
+    inside_circle = _floor_to_client(page, rock.x, rock.y + 0.9 * rock.safety_radius_m)
+    page.select_option("#formation", index=0)  # (the refusals left an unknown formation chosen)
+    before = _banner(page)[1]
+    page.mouse.click(inside_circle["x"], inside_circle["y"])
+    page.wait_for_function(
+        "b => document.querySelector('#banner-text').textContent !== b", arg=before, timeout=10000
+    )
+    kind, text = _banner(page)
+    assert "warn" in kind, (kind, text)
+    assert "moved" in text and "too near obstacle 0's safety circle for the formation" in text, (kind, text)
+    page.screenshot(path=str(tmp_path / "dashboard-moved.png"))
+
+
 def _estop_and_check_every_wheel_stops(page: Page, rig: Rig, dashboard: Dashboard, tmp_path: Path) -> None:
     """ESTOP: every robot's wheels go to zero within 1 s."""
     ids = tuple(rig.scenario.robot_ids)
@@ -492,6 +511,7 @@ def test_the_page_shows_the_live_swarm_sends_a_mission_refuses_bad_input_and_est
                 held = _click_a_goal_and_check_every_peer_holds_it(page, rig, dashboard, tmp_path)
                 _stop_then_start(page, rig, dashboard, missions, held)
                 _check_bad_input_publishes_nothing(page, rig, dashboard, missions, tmp_path)
+                _check_a_moved_goal_says_why(page, rig, tmp_path)
                 _estop_and_check_every_wheel_stops(page, rig, dashboard, tmp_path)
                 assert not outside_requests, f"the page asked outside hosts: {outside_requests}"
             finally:

@@ -157,3 +157,64 @@ def test_swarm_launch_plays_the_operator_session_of_the_file(tmp_path: Path, por
     assert stopped.size and (stopped == MODES.index("stopped")).all()
     again = load_scenario(out / "session.toml")  # swarm report's session of it runs in lockstep
     assert [e.kind for e in again.events] == ["formation", "estop", "release", "obstacle_add"]
+
+
+FAILOVER = (ROOT / "configs/scenarios/swarm_obstacle_noisy.toml").read_text(encoding="utf-8").replace(
+    "duration_s = 60", "duration_s = 75"
+) + (
+    # The leader's program dies mid-run and comes back 4 s later; then robot 2, one of robot 3's two
+    # formation parents (robot 3 keeps l-l to robots 1 and 2), freezes for 1.5 s.
+    "\n[[events]]\nt_s = 8.0\nkind = 'kill'\nrobot = 1\nfor_s = 4.0\n"
+    "\n[[events]]\nt_s = 22.0\nkind = 'freeze'\nrobot = 2\nfor_s = 1.5\n"
+)
+
+
+def _launch(argv: list[str], out: Path, timeout: float) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "tools.cli", "launch", *argv, "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=ROOT,
+        env=dict(os.environ, PYTHONPATH=str(ROOT)),
+    )
+
+
+def test_live_leader_killed_and_back_and_a_frozen_parent_keep_the_bodies_apart(
+    tmp_path: Path, port_block: int
+) -> None:
+    scenario_file = tmp_path / "failover.toml"
+    scenario_file.write_text(FAILOVER, encoding="utf-8")
+    out = tmp_path / "run"
+    argv = [str(scenario_file), "--camera", "truth", "--port", str(port_block), "--swarm", "failover"]
+    proc = _launch(argv, out, 150)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
+    assert "kill robot 1 for 4 s" in proc.stdout and "end of freeze" in proc.stdout
+    metrics = json.loads((out / "metrics.json").read_text())
+    print(json.dumps(metrics, indent=1))
+    assert metrics["collisions"] == 0 and metrics["min_inter_robot_distance_m"] >= 0.16
+    assert metrics["min_safety_clearance_m"] >= 0.0 and metrics["max_arena_exit_m"] == 0.0
+    assert metrics["reached_goal"] and metrics["goal_error_m"] <= 0.01
+    # Robot 2 led while robot 1 was dead, and robot 1 led again once it was back.
+    record = record_from_recording(out / "recording.mcap")
+    lead = {rid: record.t[record.slot[:, record.robot_ids.index(rid)] == 0] for rid in (1, 2)}
+    assert ((lead[2] > 8.0) & (lead[2] < 12.5)).any() and (lead[1] > 13.0).any()
+
+
+def test_live_formation_switches_through_the_catalogue_with_the_camera(
+    tmp_path: Path, port_block: int
+) -> None:
+    out = tmp_path / "run"
+    argv = ["formation_switches", "--port", str(port_block), "--swarm", "switches", "--duration", "85"]
+    proc = _launch(argv, out, 200)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
+    metrics = json.loads((out / "metrics.json").read_text())
+    print(json.dumps(metrics, indent=1))
+    assert metrics["collisions"] == 0 and metrics["min_inter_robot_distance_m"] >= 0.16
+    assert metrics["max_arena_exit_m"] == 0.0  # (no obstacles: no safety circle to keep out of)
+    details = json.loads((out / "details.json").read_text())
+    switched = [p for p in details["phases"] if p["events"]]
+    assert len(switched) == 7, details["phases"]
+    formed = [(p["events"], p["time_to_form_s"], p["max_formation_error_m"]) for p in switched]
+    print(formed)
+    assert all(t is not None and t <= 10.0 for _, t, _ in formed), formed

@@ -338,6 +338,12 @@ def test_followers_drive_the_mission_only_once_their_leader_has_taken_it(rig: Ri
     rig.wait_for(lambda: rig.latest_states().keys() == {1, 2, 3}, 15, "every robot to see itself")
     rig.publish_mission()
     rig.wait_driving((1, 2, 3))
+
+    def following() -> bool:  # (a wheels message can come in before the state of the same step)
+        with rig.lock:
+            return all(any(s.msg.id == rid and s.msg.mode in FOLLOWING for s in rig.states) for rid in (2, 3))
+
+    rig.wait_for(following, 5.0, "robots 2 and 3 to report their formation")
     with rig.lock:
         states = sorted((seen.msg for seen in rig.states), key=lambda s: s.t)
     lead = next(s for s in states if s.id == 1 and s.mission_seq == 1)

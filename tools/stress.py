@@ -26,11 +26,13 @@ from pathlib import Path
 from typing import Any
 
 from runtime.files import formation_catalog, load_scenario
+from shared.control.limit_cycle import Obstacle
 from shared.events import Operator
-from shared.geometry import RobotParams
+from shared.geometry import Pose, RobotParams
 from shared.metrics import compute_metrics
 from shared.missions import check_mission
 from shared.record import MODES, RunRecord
+from shared.strays import stray_obstacles
 from tools.sim import Sim
 
 BODY_M = RobotParams().body_radius_m
@@ -257,9 +259,22 @@ class Outcome:
         return breach + (10.0 if self.problems else 0.0) - min(self.min_gap_m, 1.0) * 1e-3
 
 
+def _flown_goals(
+    operator: Operator, floor: Any, robots: int, robot: RobotParams, strays: tuple[Obstacle, ...] = ()
+) -> list[tuple[float, float]]:
+    """Where the leader's check puts the goal, for any number of live robots."""
+    goals = []
+    for count in range(1, robots + 1):
+        checked = check_mission(operator.mission, operator.obstacles + strays, floor, count, robot)
+        if not checked.refused and checked.mission.route:
+            goals.append(checked.mission.route[-1])
+    return goals
+
+
 def _arrivals(record: RunRecord, scenario: Any) -> list[str]:
     """Ticks where a leader reported `arrived` farther than 1 cm from the goal it flies (its goal as
-    `check_mission` moves it, for any number of live robots), at most one line per phase."""
+    `check_mission` moves it, for any number of live robots, with or without the robots that are
+    silent then as strays among the obstacles), at most one line per robot in a row."""
     arrived = MODES.index("arrived")
     events = list(scenario.events)
     operator = Operator.start(scenario.mission, scenario.obstacles)
@@ -271,26 +286,23 @@ def _arrivals(record: RunRecord, scenario: Any) -> list[str]:
         while events and events[0].t_s <= t + 1e-9:
             operator, changed = operator.apply(events.pop(0)), True
         if changed:
-            goals = [
-                checked.mission.route[-1]
-                for count in range(1, n + 1)
-                if not (
-                    checked := check_mission(operator.mission, operator.obstacles, floor, count, robot)
-                ).refused
-                and checked.mission.route
-            ]
+            goals = _flown_goals(operator, floor, n, robot)
         said = record.mode[k] == arrived
         if record.published is not None:  # (a frozen or dead program's last word is not a claim)
             said &= record.published[k]
         for col in said.nonzero()[0]:
             x, y = record.pose[k, col, :2]
             gap = min((math.hypot(x - gx, y - gy) for gx, gy in goals), default=math.inf)
-            if gap > ARRIVED_M and (
-                not problems or not problems[-1].startswith(f"robot {record.robot_ids[col]}")
-            ):
+            if gap > ARRIVED_M and record.published is not None:
+                seen = {rid: Pose(*record.pose[k, c]) for c, rid in enumerate(record.robot_ids)}
+                live = [rid for c, rid in enumerate(record.robot_ids) if record.published[k, c]]
+                strays = stray_obstacles(seen, live, robot)
+                near = _flown_goals(operator, floor, n, robot, strays)
+                gap = min((math.hypot(x - gx, y - gy) for gx, gy in near), default=gap)
+            rid = record.robot_ids[col]
+            if gap > ARRIVED_M and (not problems or not problems[-1].startswith(f"robot {rid}")):
                 problems.append(
-                    f"robot {record.robot_ids[col]} reported arrived {gap * 1000:.0f} mm from its goal "
-                    f"at {t:.1f} s"
+                    f"robot {rid} reported arrived {gap * 1000:.0f} mm from its goal at {t:.1f} s"
                 )
     return problems[:3]
 

@@ -73,6 +73,36 @@ FLOOR_ACTIVATION_M = 0.5
 """An arena edge farther than this beyond its keep-in distance puts no barrier on a robot."""
 
 
+def floor_centre_planes(
+    me: Pose, floor: tuple[float, float, float, float], keep_in_m: float, alpha: float
+) -> list[tuple[Plane, str]]:
+    """The boundary barriers (S-27) on the centre C itself, which moves only along the heading e
+    (C_dot = (e . u) e): ((n . e) e) . u >= -alpha (n . C - c - keep_in) for the edges within
+    FLOOR_ACTIVATION_M of binding.  The planes on P keep the body on the floor only while P moves
+    smoothly; a robot hemmed in at an edge that turns hard on the spot swings P about C a tick at a
+    time, and C crept out past the edge in reverse (34 mm in a stress session) with P's planes held."""
+    ex, ey = math.cos(me.theta), math.sin(me.theta)
+    out = []
+    for (nx, ny), gap, what in _edges(me.x, me.y, floor):
+        if gap - keep_in_m < FLOOR_ACTIVATION_M:
+            along = nx * ex + ny * ey
+            out.append(((along * ex, along * ey, -alpha * (gap - keep_in_m)), what))
+    return out
+
+
+def _edges(
+    px: float, py: float, floor: tuple[float, float, float, float]
+) -> tuple[tuple[tuple[float, float], float, str], ...]:
+    """Each edge of the floor rectangle: its inward normal, the distance of (px, py) inside it, its name."""
+    xmin, ymin, xmax, ymax = floor
+    return (
+        ((1.0, 0.0), px - xmin, "the arena's west edge"),
+        ((-1.0, 0.0), xmax - px, "the arena's east edge"),
+        ((0.0, 1.0), py - ymin, "the arena's south edge"),
+        ((0.0, -1.0), ymax - py, "the arena's north edge"),
+    )
+
+
 def floor_planes(
     px: float, py: float, floor: tuple[float, float, float, float], keep_in_m: float, alpha: float
 ) -> list[tuple[Plane, str]]:
@@ -80,16 +110,9 @@ def floor_planes(
     n . u >= -alpha (n . P - c - keep_in) for each edge with inward normal n (n . p >= c inside), for
     the edges within FLOOR_ACTIVATION_M of binding.  keep_in = r_b + d + margin keeps the whole body on
     the floor whatever the heading (the centre is d behind P)."""
-    xmin, ymin, xmax, ymax = floor
-    edges = (
-        ((1.0, 0.0), px - xmin, "the arena's west edge"),
-        ((-1.0, 0.0), xmax - px, "the arena's east edge"),
-        ((0.0, 1.0), py - ymin, "the arena's south edge"),
-        ((0.0, -1.0), ymax - py, "the arena's north edge"),
-    )
     return [
         ((nx, ny, -alpha * (gap - keep_in_m)), what)
-        for (nx, ny), gap, what in edges
+        for (nx, ny), gap, what in _edges(px, py, floor)
         if gap - keep_in_m < FLOOR_ACTIVATION_M
     ]
 

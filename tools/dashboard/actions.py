@@ -84,10 +84,9 @@ def parse_flag(data: Mapping[str, Any], key: str) -> bool:
     return value
 
 
-def parse_point(
-    value: Any, name: str, arena: Arena, obstacles: tuple[Obstacle, ...] = ()
-) -> tuple[float, float]:
-    """[x, y] in metres, on the arena's floor and not inside an obstacle (a point no robot can reach)."""
+def parse_point(value: Any, name: str, arena: Arena) -> tuple[float, float]:
+    """[x, y] in metres, on the arena's floor.  Where the formation fits is the core's to say
+    (`new_mission`, `shared.missions.check_mission`): a goal inside an obstacle is moved out of it."""
     if not isinstance(value, list) or len(value) != 2:
         raise RequestError(f"{name} must be [x, y] in metres, got {json.dumps(value)[:60]}")
     coords = []
@@ -103,21 +102,11 @@ def parse_point(
             f"{name} ({x:.2f}, {y:.2f}) is outside the arena "
             f"x {arena.xmin:.2f}..{arena.xmax:.2f}, y {arena.ymin:.2f}..{arena.ymax:.2f} m"
         )
-    for i, o in enumerate(obstacles, start=1):
-        reach = o.radius_m + o.robot_radius_m
-        if math.hypot(x - o.x, y - o.y) < reach:
-            raise RequestError(
-                f"{name} ({x:.2f}, {y:.2f}) is inside obstacle {i} at ({o.x:.2f}, {o.y:.2f}): "
-                f"a robot centre cannot come closer than {reach:.2f} m"
-            )
     return x, y
 
 
 def parse_mission_request(
-    data: Mapping[str, Any],
-    arena: Arena,
-    catalog: Mapping[str, FormationFile],
-    obstacles: tuple[Obstacle, ...] = (),
+    data: Mapping[str, Any], arena: Arena, catalog: Mapping[str, FormationFile]
 ) -> tuple[FormationFile, tuple[tuple[float, float], ...]]:
     """`{"formation": name, "goal": [x, y]}` or `{"formation": name, "waypoints": [[x, y], ...]}` (the
     body already went through `parse_body`): the catalog entry and the route, goal last."""
@@ -131,12 +120,12 @@ def parse_mission_request(
     if has_goal == has_waypoints:
         raise RequestError("give either goal [x, y] or waypoints [[x, y], ...], not both or neither")
     if has_goal:
-        return entry, (parse_point(data["goal"], "goal", arena, obstacles),)
+        return entry, (parse_point(data["goal"], "goal", arena),)
     waypoints = data["waypoints"]
     if not isinstance(waypoints, list) or not 1 <= len(waypoints) <= MAX_WAYPOINTS:
         count = len(waypoints) if isinstance(waypoints, list) else type(waypoints).__name__
         raise RequestError(f"waypoints must be a list of 1 to {MAX_WAYPOINTS} points [x, y], got {count}")
-    route = tuple(parse_point(p, f"waypoints[{i}]", arena, obstacles) for i, p in enumerate(waypoints))
+    route = tuple(parse_point(p, f"waypoints[{i}]", arena) for i, p in enumerate(waypoints))
     return entry, route
 
 

@@ -179,7 +179,7 @@ class DashboardServer(ThreadingHTTPServer):
         with view.action_lock:
             catalog = self._catalog(view.robot_count())
             obstacles = view.obstacles()
-            entry, route = actions.parse_mission_request(data, self.arena, catalog, obstacles)
+            entry, route = actions.parse_mission_request(data, self.arena, catalog)
             ground = actions.Ground(obstacles, self.arena.bounds, max(view.robot_count(), 1), view.robot)
             message, notes = actions.new_mission(
                 entry, route, view.cruise_speed_mps(), view.highest_seq(), time.time(), ground

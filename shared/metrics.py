@@ -379,15 +379,21 @@ def _formed(record: RunRecord, cols: IntArray) -> tuple[FloatArray, BoolArray]:
     return dist, formed
 
 
+PHASE_EDGE_TICKS = 2
+"""The last ticks of a phase that its formation errors leave out (see `_formation_metrics`)."""
+
+
 def _formation_metrics(record: RunRecord, metrics: dict[str, Any], details: dict[str, Any]) -> None:
     """Link errors after each phase's formation first forms, the time it took, the final shape and
     jitter (phase by phase in `details["phases"]`)."""
     windows, phases = [], []
     pieces = [piece for piece in record.segments() if piece.links]
-    for piece in pieces:
+    for n, piece in enumerate(pieces):
         dist, formed = _formed(piece, slot_columns(piece))
         start = np.flatnonzero(formed)
         window = dist[start[0] :] if len(start) else dist
+        if n < len(pieces) - 1:  # the robots act on the next mission as it arrives, a recorder may log
+            window = window[:-PHASE_EDGE_TICKS]  # it a tick or two after: that tick is the next phase's
         windows.append(window[np.isfinite(window)])
         phases.append(
             {

@@ -218,3 +218,4 @@ def test_live_formation_switches_through_the_catalogue_with_the_camera(
     formed = [(p["events"], p["time_to_form_s"], p["max_formation_error_m"]) for p in switched]
     print(formed)
     assert all(t is not None and t <= 10.0 for _, t, _ in formed), formed
+    assert metrics["formation_rms_error_m"] <= 0.005 and all(e < 0.05 for _, _, e in formed), formed

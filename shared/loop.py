@@ -224,7 +224,7 @@ class RobotLoop:
                 own = None  # a pose it has stepped on already does not clock a step again
             else:
                 self.own_pose_t = own.t
-        self._order = self._slot_order(inputs)
+        self._order = self._slot_order(inputs, local)
         roles = self.roles(live, inputs.mission)
         self._feed(inputs, roles, now)
         stop = self._watchdog(inputs, roles, now, local)
@@ -240,7 +240,7 @@ class RobotLoop:
         self._memory = out.memory
         return self._finish(DRIVE, now, out.mode, out.reason, out, due)
 
-    def _slot_order(self, inputs: LoopInputs) -> tuple[int, ...] | None:
+    def _slot_order(self, inputs: LoopInputs, local: float) -> tuple[int, ...] | None:
         """Which follower holds which slot (docs/PROTOCOL.md, "Slots").  The leader assigns them
         (`slot_order`: least squared travel, so that the robots' ways to their slots do not cross) from
         where it and the others are, once for each formation and live set, and publishes the order in
@@ -265,11 +265,12 @@ class RobotLoop:
         if pose is None:
             return None
         positions: dict[int, tuple[float, float]] = {}
+        fresh = self.timing.leader_timeout_s
         for rid in live:
             if rid != self.me and (s := inputs.sightings.get(rid)) is not None:
                 positions[rid] = (s.pose.x, s.pose.y)  # (the leader reads every row: `_feed`)
-            elif rid != self.me and (h := inputs.heard.get(rid)) is not None:
-                positions[rid] = (h.x, h.y)
+            elif rid != self.me and (h := inputs.heard.get(rid)) is not None and local - h.rx < fresh:
+                positions[rid] = (h.x, h.y)  # (a state it still hears; an old one may be metres off)
         if len(positions) < len(live) - 1:
             return self._order  # (until every live follower has said where it is: a tick or two)
         self._order_key = key

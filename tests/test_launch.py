@@ -10,6 +10,7 @@ import sys
 from collections import Counter
 from pathlib import Path
 
+import pytest
 from conftest import simulated
 from rig import ROOT
 
@@ -18,6 +19,7 @@ from shared.record import MODES
 from tools.recording import read_recording, record_from_recording
 
 
+@pytest.mark.xdist_group("heavy")  # (not beside the stress run: a live camera needs its core)
 def test_live_swarm_obstacle_with_noise_meets_the_acceptance(tmp_path: Path, port_block: int) -> None:
     out = tmp_path / "run"
     proc = subprocess.run(
@@ -180,6 +182,7 @@ def _launch(argv: list[str], out: Path, timeout: float) -> subprocess.CompletedP
     )
 
 
+@pytest.mark.xdist_group("heavy")  # (not beside the stress run: a live camera needs its core)
 def test_live_leader_killed_and_back_and_a_frozen_parent_keep_the_bodies_apart(
     tmp_path: Path, port_block: int
 ) -> None:
@@ -201,6 +204,7 @@ def test_live_leader_killed_and_back_and_a_frozen_parent_keep_the_bodies_apart(
     assert ((lead[2] > 8.0) & (lead[2] < 12.5)).any() and (lead[1] > 13.0).any()
 
 
+@pytest.mark.xdist_group("heavy")  # (not beside the stress run: a live camera needs its core)
 def test_live_formation_switches_through_the_catalogue_with_the_camera(
     tmp_path: Path, port_block: int
 ) -> None:

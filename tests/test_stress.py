@@ -11,6 +11,8 @@ import sys
 import tomllib
 from pathlib import Path
 
+import pytest
+
 from tools.stress import judge, session
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -22,6 +24,7 @@ def swarm(*args: str, timeout: float = 600) -> subprocess.CompletedProcess[str]:
     )
 
 
+@pytest.mark.xdist_group("heavy")  # (it takes both cores: the live runs must not share them with it)
 def test_two_hundred_random_operator_sessions_keep_every_promise(tmp_path: Path) -> None:
     out = tmp_path / "stress"
     result = swarm("stress", "--sessions", "200", "--seed", "1", "--workers", "2", "--out", str(out))

@@ -80,7 +80,7 @@ def floor_centre_planes(
     (C_dot = (e . u) e): ((n . e) e) . u >= -alpha (n . C - c - keep_in) for the edges within
     FLOOR_ACTIVATION_M of binding.  The planes on P keep the body on the floor only while P moves
     smoothly; a robot hemmed in at an edge that turns hard on the spot swings P about C a tick at a
-    time, and C crept out past the edge in reverse (34 mm in a stress session) with P's planes held."""
+    time, and C can creep out past the edge in reverse while the planes on P hold."""
     ex, ey = math.cos(me.theta), math.sin(me.theta)
     out = []
     for (nx, ny), gap, what in _edges(me.x, me.y, floor):

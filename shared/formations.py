@@ -12,6 +12,8 @@ import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
+from scipy.optimize import linear_sum_assignment  # type: ignore[import-untyped]
+
 from shared.control.formation import ll_conditioning
 from shared.geometry import Pose
 
@@ -277,9 +279,6 @@ def slot_order(
     they can: an assignment whose paths cross can always be uncrossed for less.  Robots left without
     a slot (more followers than slots) come last, in id order.  Only the first slots are filled, as
     `assign_roles` fills them."""
-    # (Imported here: scipy takes a second to import, and only a leader assigns, once per formation.)
-    from scipy.optimize import linear_sum_assignment  # type: ignore[import-untyped]
-
     ids = sorted(positions)
     used = formation.offsets[1 : len(ids) + 1]
     if not used:

@@ -305,7 +305,8 @@ class RenderSource(FrameSource):
         msg = self.rejections.decode(sample, "truth", found[1])
         if msg is not None:
             with self._lock:
-                self._truth[msg.id] = (msg.t, Pose(msg.x, msg.y, msg.theta))
+                # (no later than now: a truth dated ahead would hold off every real one until then)
+                self._truth[msg.id] = (min(msg.t, self.rejections.clock()), Pose(msg.x, msg.y, msg.theta))
 
     def _on_obstacles(self, sample: zenoh.Sample) -> None:
         msg = self.rejections.decode(sample, "obstacles")

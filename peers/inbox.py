@@ -23,7 +23,7 @@ from runtime.health import Rejections
 from shared.control.limit_cycle import Obstacle
 from shared.geometry import Pose
 from shared.loop import Heard, Interest, Sighting, keep_rows
-from shared.protocol import EstopMsg, Keys, MissionMsg, ObstaclesMsg
+from shared.protocol import EstopMsg, Keys, MissionMsg, ObstaclesMsg, latch_estop, supersedes
 from shared.timing import Timing
 
 log = logging.getLogger("peers.peer")
@@ -154,14 +154,20 @@ class Inbox:
     def _on_pose(self, sample: zenoh.Sample) -> None:
         msg = self.rejections.decode(sample, "pose", self.me)
         if msg is not None:
-            self._take({msg.id: Sighting(msg.t, msg.pose)}, framed=False)
+            self._take({msg.id: Sighting(self._arrived(msg.t), msg.pose)}, framed=False)
 
     def _on_frame(self, sample: zenoh.Sample) -> None:
         frame = self.rejections.decode(sample, "frame")
         if frame is not None:  # only the rows a step can use: far robots cost every peer every frame
-            t = frame.t
+            t = self._arrived(frame.t)
             rows = keep_rows(frame.poses, self.interest())
             self._take({rid: Sighting(t, Pose(x, y, th)) for rid, x, y, th in rows}, framed=True)
+
+    def _arrived(self, t: float) -> float:
+        """A capture time no later than now: one dated ahead (within the tolerance the decoder allows)
+        counts as captured on arrival, so that it neither outranks the real poses that follow nor
+        holds off the stale-pose watchdog."""
+        return min(t, self.rejections.clock())
 
     def _take(self, sightings: dict[int, Sighting], framed: bool) -> None:
         """Keep the newest sighting of each robot; an own pose newer than any before clocks a step (one
@@ -204,15 +210,15 @@ class Inbox:
     def _on_mission(self, sample: zenoh.Sample) -> None:
         msg = self.rejections.decode(sample, "mission")
         with self.lock:
-            if msg is not None and (self.mission is None or msg.seq > self.mission.seq):
+            if msg is not None and supersedes(msg, self.mission):
                 self.mission = msg
         self.wake.set()
 
     def _on_estop(self, sample: zenoh.Sample) -> None:
         msg = self.rejections.decode(sample, "estop")
         with self.lock:
-            if msg is not None and (self._estop is None or msg.t >= self._estop.t):
-                self._estop = msg
+            if msg is not None:
+                self._estop = latch_estop(self._estop, msg)
         self.wake.set()
 
     def _on_obstacles(self, sample: zenoh.Sample) -> None:

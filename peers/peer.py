@@ -25,7 +25,7 @@ import zenoh
 
 from peers.inbox import Inbox
 from peers.motors import Motors
-from runtime.health import RateMeter
+from runtime.health import Failures, RateMeter
 from runtime.program import SIGNAL_POLL_S
 from shared.config import RobotConfig
 from shared.geometry import body_to_wheels, wheels_to_body
@@ -70,6 +70,7 @@ class Peer:
         self.rejections = self.inbox.rejections
         self.pose_rate, self.state_rate = RateMeter(), RateMeter()
         self.steps = self.overruns = self.errors = 0
+        self.failures = Failures(log)
         self._tick_lock = threading.Lock()  # pose callbacks and the fallback loop both tick
         self._running = False
         self._mission: Mission | None = None
@@ -141,7 +142,7 @@ class Peer:
             except Exception as exc:
                 self._watch_due = None
                 self.errors += 1
-                log.exception("robot %d: control step failed; motors stopped", self.me)
+                self.failures.report(f"robot {self.me}: control step failed; motors stopped", exc)
                 now = time.time()
                 estimate, pose_t = self.loop.filters.estimate(self.me, now), self.loop.own_pose_t
                 reason = f"exception: {type(exc).__name__}"

@@ -4,14 +4,16 @@ what is rejected."""
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from typing import Any
 
 import zenoh
 
-from shared.protocol import ProtocolError, decode, decode_robot
+from shared.protocol import ProtocolError, check_not_ahead, decode, decode_robot
 
 
 class RateMeter:
@@ -41,11 +43,15 @@ class RateMeter:
 
 class Rejections:
     """Counts dropped messages and logs them at most once per `interval_s` per topic, so a hostile or
-    broken publisher cannot flood the log (nor slow the callbacks)."""
+    broken publisher cannot flood the log (nor slow the callbacks).  `clock` is the receiver's clock
+    in epoch seconds, which no message may be dated ahead of (`check_not_ahead`)."""
 
-    def __init__(self, log: logging.Logger, interval_s: float = 2.0) -> None:
+    def __init__(
+        self, log: logging.Logger, interval_s: float = 2.0, clock: Callable[[], float] = time.time
+    ) -> None:
         self._log = log
         self._interval = interval_s
+        self.clock = clock
         self._lock = threading.Lock()
         self.total = 0
         self.by_topic: dict[str, int] = {}
@@ -73,9 +79,36 @@ class Rejections:
         message class."""
         try:
             payload = sample.payload.to_bytes()
-            if robot_id is None:
-                return decode(topic, payload)
-            return decode_robot(topic, payload, robot_id)
+            message = decode(topic, payload) if robot_id is None else decode_robot(topic, payload, robot_id)
+            return check_not_ahead(message, self.clock())
         except ProtocolError as exc:
             self.reject(topic, str(sample.key_expr), str(exc))
             return None
+
+
+class Failures:
+    """Logs an exception with its traceback the first time it is met, and after that one line per
+    `interval_s` with how many more there were: a control step that fails on every frame must not write
+    a traceback 30 times a second."""
+
+    MAX_KINDS = 64
+
+    def __init__(self, log: logging.Logger, interval_s: float = 5.0) -> None:
+        self._log, self._interval = log, interval_s
+        self._seen: set[tuple[str, str]] = set()
+        self._repeats = 0
+        self._last = -math.inf
+
+    def report(self, what: str, exc: BaseException) -> None:
+        kind = (type(exc).__name__, str(exc)[:200])
+        if kind not in self._seen:
+            if len(self._seen) >= self.MAX_KINDS:
+                self._seen.clear()
+            self._seen.add(kind)
+            self._log.error(what, exc_info=exc)
+            return
+        self._repeats += 1
+        now = time.monotonic()
+        if now - self._last >= self._interval:
+            self._last = now
+            self._log.error("%s: %s: %s (%d times since the traceback above)", what, *kind, self._repeats)

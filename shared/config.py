@@ -24,6 +24,7 @@ from shared.control.tracking import (
     LineReference,
     TimedReference,
     TrackingGains,
+    path_problem,
 )
 from shared.estimation import ESTIMATORS, EstimatorParams
 from shared.events import EVENT_KINDS, Event, Operator
@@ -408,6 +409,10 @@ def _path(t: _Table) -> TimedReference:
             math.radians(t.number("theta_deg", 0.0)),
         )
     t.done()
+    if problem := path_problem(ref):
+        size = {"line": "speed_mps", "circle": "radius_m", "figure_eight": "size_m"}[kind]
+        name = "speed_mps" if problem.startswith("speed_mps") else size
+        raise t.error(name, f"the {kind} {problem}", "give it a size and speed a robot can fly")
     return ref
 
 

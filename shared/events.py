@@ -8,7 +8,7 @@ testable, and re-runnable from a live recording.
 
 `Operator` is the state the events build up (the mission, the obstacles, the estop), and `apply` the
 one place that turns an event into a new state; both players use it.  A mission an event makes
-supersedes the one before (its `seq` is one higher), as the dashboard's do.  Kill and freeze act on
+supersedes the one before (its `seq` is the next), as the dashboard's do.  Kill and freeze act on
 programs, not on that state: the players turn them into faults (the simulator) or signals (the
 launcher).  Times are counted from the mission's start, as every figure of a run is.
 """
@@ -20,7 +20,7 @@ from dataclasses import dataclass, replace
 
 from shared.control.limit_cycle import Obstacle
 from shared.formations import Formation
-from shared.missions import Mission
+from shared.missions import Mission, next_seq
 
 MISSION_KINDS = ("formation", "goal", "route", "stop", "start")
 ESTOP_KINDS = ("estop", "release")
@@ -118,7 +118,7 @@ class Operator:
                 changed = replace(mission, route=event.route, path=None, running=True, start_time_s=event.t_s)
             else:
                 changed = replace(mission, running=kind == "start")
-            return replace(self, mission=replace(changed, seq=mission.seq + 1))
+            return replace(self, mission=replace(changed, seq=next_seq(mission.seq)))
         if kind in ESTOP_KINDS:
             return replace(self, estop=kind == "estop")
         if kind == "obstacle_add":

@@ -36,7 +36,7 @@ from shared.control.tracking import ReferenceState
 from shared.estimation import Filters
 from shared.formations import Formation, Roles, slot_order
 from shared.geometry import Pose, slot_init
-from shared.missions import Mission
+from shared.missions import Mission, seq_after
 from shared.strays import stray_obstacles
 from shared.timing import Timing
 
@@ -366,7 +366,7 @@ class RobotLoop:
                 return "stopped", f"{who} {rid} state stale"
         h = inputs.heard[leader]
         if (
-            h.mission_seq < inputs.mission.seq
+            seq_after(inputs.mission.seq, h.mission_seq)
             and abs(h.v) < STATIC_SPEED_MPS
             and abs(h.omega) < STATIC_TURN_RPS
         ):  # a start from rest: its standing-still command says nothing of the turn it is taking

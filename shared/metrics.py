@@ -351,8 +351,9 @@ def _slot_gap(
     return min(gaps)
 
 
-def _final_shape(record: RunRecord, cols: IntArray) -> tuple[float, float]:
-    """Shape error (m) and heading spread (deg) at the last tick, centres against the leader's slots."""
+def _final_shape(record: RunRecord, cols: IntArray) -> tuple[float, float | None]:
+    """Shape error (m) and heading spread (deg; None with no robot in a slot) at the last tick, centres
+    against the leader's slots."""
     final = np.asarray(record.pose[-1], dtype=np.float64)
     lead = final[cols[-1, 0]]
     mirrored = {link.slot: link.parents for link in record.links if link.kind == "ll"}
@@ -364,6 +365,8 @@ def _final_shape(record: RunRecord, cols: IntArray) -> tuple[float, float]:
             continue
         worst = max(worst, _slot_gap(record, slot, lead, final[col], mirrored.get(slot)))
         spread.append(float(final[col, 2]))
+    if not spread:
+        return worst, None
     headings = np.array(spread)
     mean = math.atan2(np.sin(headings).mean(), np.cos(headings).mean())
     return worst, math.degrees(float(np.max(np.abs(wrap_array(headings - mean)))))

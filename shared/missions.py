@@ -31,6 +31,9 @@ MOVED_M = 1e-6
 """A point moved less than this was not moved."""
 
 Floor = tuple[float, float, float, float]
+SEQ_MODULUS = 2**62
+"""Mission sequence numbers run modulo this and compare as serial numbers (RFC 1982): after the largest
+comes 0, so no mission, forged or not, can leave the operators without a newer number to send."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -49,6 +52,19 @@ class Mission:
     @property
     def goal(self) -> tuple[float, float] | None:
         return self.route[-1] if self.route else None
+
+
+def seq_after(a: int, b: int) -> bool:
+    """Whether mission `seq` `a` comes after `b`: serial number arithmetic modulo SEQ_MODULUS (RFC
+    1982), so the numbers never run out.  A negative `seq` stands for none, which every seq follows."""
+    if a < 0 or b < 0:
+        return b < 0 <= a
+    return 0 < (a - b) % SEQ_MODULUS < SEQ_MODULUS // 2
+
+
+def next_seq(seq: int) -> int:
+    """The `seq` of the mission that supersedes one numbered `seq` (1 after none)."""
+    return 1 if seq < 0 else (seq + 1) % SEQ_MODULUS
 
 
 @dataclass(frozen=True, slots=True)

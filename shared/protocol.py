@@ -34,10 +34,16 @@ import msgspec
 from msgspec import Meta
 
 from shared.control.limit_cycle import Obstacle
-from shared.control.tracking import CircleReference, FigureEightReference, LineReference, TimedReference
+from shared.control.tracking import (
+    CircleReference,
+    FigureEightReference,
+    LineReference,
+    TimedReference,
+    path_problem,
+)
 from shared.formations import FormationError, from_offsets
 from shared.geometry import Pose
-from shared.missions import Mission
+from shared.missions import SEQ_MODULUS, Mission, seq_after
 from shared.record import MODES
 
 SCHEMA_VERSION = 1
@@ -49,6 +55,9 @@ MAX_TURN_RPS = 100.0
 MAX_ROBOT_ID = 65535
 BIG = 2**62
 """Stands for "practically unbounded" in the integer ranges."""
+MAX_AHEAD_S = 0.5
+"""A message dated more than this ahead of its receiver's clock is refused (`check_not_ahead`): kept as
+"newest", it would outrank every real message until its time came."""
 ROLES = ("leader", "follower", "none")
 _NAME = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 
@@ -296,7 +305,7 @@ class StateMsg(Message, frozen=True):
     role: Role
     leader: RobotId | None
     slot: Annotated[int, Meta(ge=-1, le=10000)]
-    mission_seq: Annotated[int, Meta(ge=-1, le=BIG)]
+    mission_seq: Annotated[int, Meta(ge=-1, lt=SEQ_MODULUS, description="the mission it flies, -1: none")]
     saturated: bool
     safety: Annotated[bool, Doc("the safety filter changed the command")]
     reason: Annotated[Text, Doc("why the robot is stopped ('' while driving)")]
@@ -390,10 +399,12 @@ class PathWire(TypedDict):
 
 
 class MissionMsg(Message, frozen=True):
-    """What the swarm is asked to do (``mission``).  The highest `seq` wins."""
+    """What the swarm is asked to do (``mission``).  The newest `seq` wins (`supersedes`)."""
 
     TOPIC: ClassVar[str] = "mission"
-    seq: Annotated[Count, Doc("increases with every new mission")]
+    seq: Annotated[
+        int, Meta(ge=0, lt=SEQ_MODULUS, description="one more (modulo 2^62) with every new mission")
+    ]
     t: Annotated[Time, Doc("when it was issued")]
     running: Annotated[bool, Doc("false: every robot stops and holds")]
     formation: Annotated[FormationWire, Doc("slot offsets in the leader frame and each slot's parents")]
@@ -458,7 +469,10 @@ class MissionMsg(Message, frozen=True):
                 raise ProtocolError(f"path.params: {positive} must be positive")
         if self.route:
             raise ProtocolError("route: give either a path or a route, not both")
-        return ref_type(**values)
+        path = ref_type(**values)
+        if problem := path_problem(path):
+            raise ProtocolError(f"path.params: the {self.path['kind']} {problem}")
+        return path
 
 
 class EstopMsg(Message, frozen=True):
@@ -535,6 +549,40 @@ def time_fields(kind: type[Message]) -> tuple[str, ...]:
     """The fields of a message type that hold epoch times (what a replay shifts to the present)."""
     hints = get_type_hints(kind, include_extras=True)
     return tuple(n for n in kind.__struct_fields__ if _TIME_META in getattr(hints[n], "__metadata__", ()))
+
+
+# ---------------------------------------------------------------------------------------------------
+# Which message is in force: the rules every receiver applies (peers, world, dashboard, recorder)
+
+
+def check_not_ahead(message: Message, now: float, tolerance_s: float = MAX_AHEAD_S) -> Message:
+    """`message`, unless its time (`t`, or a state's `pose_t`) is more than `tolerance_s` ahead of the
+    receiver's clock `now`: ProtocolError naming the field.  A future-dated pose would be its robot's
+    newest until its time came (the robot ignoring every real one), and its age negative."""
+    for name in ("t", "pose_t"):
+        stamp = getattr(message, name, None)
+        if stamp is not None and stamp > now + tolerance_s:
+            raise ProtocolError(
+                f"{message.TOPIC}.{name}: {stamp - now:.3g} s ahead of this receiver's clock (at most "
+                f"{tolerance_s:g} s): a clock that is wrong, or a forgery"
+            )
+    return message
+
+
+def supersedes(new: MissionMsg, held: MissionMsg | None) -> bool:
+    """Whether mission `new` replaces the one in force, `held`."""
+    return held is None or seq_after(new.seq, held.seq)
+
+
+def latch_estop(held: EstopMsg | None, new: EstopMsg) -> EstopMsg:
+    """The estop in force once `new` arrives where `held` was.  An estop always wins, and the newest
+    pressed stays in force; a release takes effect only if it is newer than what it releases, so a
+    release that arrives late, or one dated ahead, cannot cancel a later press."""
+    if held is None:
+        return new
+    if new.active:
+        return held if held.active and held.t > new.t else new
+    return new if new.t > held.t else held
 
 
 # ---------------------------------------------------------------------------------------------------

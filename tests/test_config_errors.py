@@ -260,6 +260,22 @@ CASES = [
         ("must exceed k_rho", "raise k_alpha"),
         cli=False,
     ),
+    Case(  # the same check as a mission's on the wire (test_hostile)
+        "degenerate-figure-eight",
+        TRACK.replace(
+            'kind = "line"\nx = 2.0\ny = 1.0\ntheta_deg = 45\n',
+            'kind = "figure_eight"\ncx = 2.0\ncy = 1.0\nsize_m = 5e-324\n',
+        ),
+        "mission.path.size_m",
+        ("the figure_eight does not compute a finite reference", "a size and speed a robot can fly"),
+    ),
+    Case(
+        "vanishing-path-speed",
+        edit(TRACK, "speed_mps = 0.04", "speed_mps = 1e-300"),
+        "mission.path.speed_mps",
+        ("the line speed_mps 1e-300 is outside [0.001, 10] m/s",),
+        cli=False,
+    ),
 ]
 
 CLI_CASES = [c for c in CASES if c.cli]

@@ -35,7 +35,7 @@ from shared.control.tracking import sample_path
 from shared.events import ESTOP_SOURCE, Event, Operator, mission_events, obstacle_events
 from shared.geometry import RobotParams, wrap
 from shared.metrics import wrap_array
-from shared.missions import Mission
+from shared.missions import Mission, seq_after
 from shared.protocol import (
     MESSAGES,
     EstopMsg,
@@ -202,7 +202,8 @@ class Recorder:
             return self._reject(key, f"log time {log_time_ns!r} is not a non-negative integer (ns)")
         data = message.encode_json()
         stamp = getattr(message, "t", None)
-        publish_ns = _ns(stamp) if isinstance(stamp, float) else log_time_ns
+        # (MCAP times are u64 ns, which end in 2554; the protocol's times go further)
+        publish_ns = min(_ns(stamp), 2**64 - 1) if isinstance(stamp, float) else log_time_ns
         with self._lock:
             if self._closed:
                 return self._reject(key, "the recorder is closed")
@@ -564,6 +565,11 @@ def _settings(meta: dict[str, str], path: Path) -> _Settings:
     )
 
 
+MISDATED_S = 60.0
+"""A state or truth dated further than this from its log time (after the recording's median offset
+between the two) is left out of a run: a clock that far off, or a forgery."""
+
+
 @dataclass(slots=True)
 class _Swarm:
     """The messages of one swarm that a RunRecord is built from; the missions (each with a seq above
@@ -576,25 +582,44 @@ class _Swarm:
     floors: list[tuple[float, tuple[float, float, float, float]]] = field(default_factory=list)
     estops: list[tuple[float, bool]] = field(default_factory=list)
 
+    def take(self, message: Message, at: float, offset: float) -> bool:
+        """Keep `message`, logged at `at`; False for a state or truth whose time is over MISDATED_S
+        off its log time plus the recording's typical `offset` between the two (a run's time axis is
+        built from them: one dated years off would stretch it over the gap)."""
+        if isinstance(message, StateMsg | TruthMsg) and abs(message.t - at - offset) > MISDATED_S:
+            return False
+        if isinstance(message, StateMsg):
+            self.states[message.id].append(message)
+        elif isinstance(message, TruthMsg):
+            self.truth[message.id].append(message)
+        elif isinstance(message, MissionMsg):
+            if not self.missions or seq_after(message.seq, self.missions[-1][1].seq):
+                self.missions.append((at, message.to_mission()))
+        elif isinstance(message, ObstaclesMsg):
+            self.obstacles.append((at, message.to_obstacles()))
+            if message.floor is not None:
+                self.floors.append((at, message.floor))
+        elif isinstance(message, EstopMsg):
+            self.estops.append((at, message.active))
+        return True
+
 
 def _collect(samples: Iterable[Sample], swarm: str | None, path: Path) -> _Swarm:
     """Sort the messages by swarm and pick the swarm of the run: the metadata's, or the only one."""
     swarms: dict[str, _Swarm] = defaultdict(_Swarm)
-    for key, message, log_ns in sorted(samples, key=lambda sample: sample.log_time_ns):
-        into, at = swarms[key.split("/")[1]], log_ns * 1e-9
-        if isinstance(message, StateMsg):
-            into.states[message.id].append(message)
-        elif isinstance(message, TruthMsg):
-            into.truth[message.id].append(message)
-        elif isinstance(message, MissionMsg):
-            if not into.missions or message.seq > into.missions[-1][1].seq:
-                into.missions.append((at, message.to_mission()))
-        elif isinstance(message, ObstaclesMsg):
-            into.obstacles.append((at, message.to_obstacles()))
-            if message.floor is not None:
-                into.floors.append((at, message.floor))
-        elif isinstance(message, EstopMsg):
-            into.estops.append((at, message.active))
+    ordered = sorted(samples, key=lambda sample: sample.log_time_ns)
+    offsets = [m.t - ns * 1e-9 for _, m, ns in ordered if isinstance(m, StateMsg | TruthMsg)]
+    offset = sorted(offsets)[len(offsets) // 2] if offsets else 0.0  # (log times may count from anywhere)
+    misdated = 0
+    for key, message, log_ns in ordered:
+        misdated += not swarms[key.split("/")[1]].take(message, log_ns * 1e-9, offset)
+    if misdated:
+        log.warning(
+            "%s: left out %d states or truths dated over %g s off when they were recorded",
+            path,
+            misdated,
+            MISDATED_S,
+        )
     if swarm is None:
         if len(swarms) > 1:
             raise RecordingError(
@@ -604,7 +629,14 @@ def _collect(samples: Iterable[Sample], swarm: str | None, path: Path) -> _Swarm
         swarm = next(iter(swarms), "")
     found = swarms.get(swarm)
     if found is None or not found.states:
-        raise RecordingError(f"{path}: has no robot states (swarm/{swarm}/robot/<id>/state) to build a run")
+        why = (
+            f" ({misdated} dated over {MISDATED_S:g} s off their log times were left out)"
+            if misdated
+            else ""
+        )
+        raise RecordingError(
+            f"{path}: has no robot states (swarm/{swarm}/robot/<id>/state) to build a run{why}"
+        )
     return found
 
 

@@ -207,8 +207,12 @@ def _time_axis(
 
 
 def _label_events(ax: Axes, record: RunRecord) -> None:
-    """What each operator event was, along a dotted line at its time."""
+    """What each operator event was, along a dotted line at its time (those within the run: a label
+    far outside the axes would be rasterised there)."""
+    t = np.asarray(record.t, dtype=float)
     for event in record.events:
+        if not (t.size and t[0] <= event.t_s <= t[-1]):
+            continue
         ax.axvline(event.t_s, color=EVENT_COLOUR, ls=":", lw=0.9, zorder=3)
         ax.text(
             event.t_s,

@@ -144,6 +144,36 @@ def lap_s(path: TimedReference) -> float | None:
     return None
 
 
+PATH_SPEED_MPS = (0.001, 10.0)
+"""The speeds a time-parameterised path may have (the wire's cruise speed range)."""
+PATH_TURN_RPS = 100.0
+"""The fastest turn a path may ask for (the wire's turn-rate bound)."""
+PATH_CHECK_SAMPLES = 64
+
+
+def path_problem(path: TimedReference) -> str | None:
+    """Why `path` cannot be flown as given, or None.  Its speed must lie in PATH_SPEED_MPS, and at
+    every sampled time of a lap (a line: of its first 1000 s) it must compute a finite pose, speed and
+    turn rate, the turn no faster than PATH_TURN_RPS.  Scenarios and missions both pass through this,
+    so a parameter that has the right type but breaks the maths (a figure eight 5e-324 m wide) is
+    refused where it is given, not in the leader's loop 30 times a second."""
+    low, high = PATH_SPEED_MPS
+    if not low <= path.speed_mps <= high:
+        return f"speed_mps {path.speed_mps:g} is outside [{low:g}, {high:g}] m/s"
+    try:
+        lap = lap_s(path)
+        span = 1000.0 if lap is None else lap
+        for k in range(PATH_CHECK_SAMPLES + 1):
+            r = path.at(span * k / PATH_CHECK_SAMPLES)
+            if not all(math.isfinite(value) for value in (r.x, r.y, r.theta, r.v, r.omega)):
+                return f"does not compute a finite reference at t = {span * k / PATH_CHECK_SAMPLES:.3g} s"
+            if abs(r.omega) > PATH_TURN_RPS:
+                return f"turns at {abs(r.omega):.3g} rad/s (at most {PATH_TURN_RPS:g}): small for its speed"
+    except (ArithmeticError, ValueError) as exc:
+        return f"cannot be computed ({exc})"
+    return None
+
+
 def sample_path(path: TimedReference, start_s: float, end_s: float, samples: int = 400) -> np.ndarray:
     """(samples, 2): the reference's positions at evenly spaced mission times from start to end."""
     times = np.linspace(start_s, end_s, samples)

@@ -20,7 +20,7 @@ import msgspec
 from shared.config import Arena, FormationFile
 from shared.control.limit_cycle import Obstacle
 from shared.geometry import RobotParams
-from shared.missions import Mission, check_mission
+from shared.missions import Mission, check_mission, next_seq
 from shared.protocol import EstopMsg, MissionMsg, ProtocolError, decode
 
 MAX_BODY_BYTES = 64 * 1024
@@ -147,7 +147,7 @@ def new_mission(
     now: float,
     ground: Ground,
 ) -> tuple[MissionMsg, tuple[str, ...]]:
-    """A running mission that supersedes every one seen (`seq` one higher), timed from `now`, as the
+    """A running mission that supersedes every one seen (`seq` the next, `next_seq`), timed from `now`, as the
     leader will fly it on `ground` (`shared.missions.check_mission`: a goal the formation does not fit
     moved, with notes for the operator); RequestError when it cannot be flown at all."""
     mission = Mission(
@@ -155,7 +155,7 @@ def new_mission(
         route=route,
         cruise_speed_mps=cruise_speed_mps,
         running=True,
-        seq=max(highest_seq + 1, 1),
+        seq=next_seq(highest_seq),
         start_time_s=now,
     )
     checked = check_mission(mission, ground.obstacles, ground.floor, ground.robots, ground.robot)
@@ -179,7 +179,7 @@ def reissue(current: MissionMsg | None, running: bool, highest_seq: int, now: fl
     """Start or stop: the mission in force again, with the new `running` flag and a higher `seq`."""
     if current is None:
         raise RequestError("no mission is known yet: set a goal or a path first", 409)
-    return _checked(msgspec.structs.replace(current, seq=max(highest_seq + 1, 1), t=now, running=running))
+    return _checked(msgspec.structs.replace(current, seq=next_seq(highest_seq), t=now, running=running))
 
 
 def estop(active: bool, now: float) -> EstopMsg:

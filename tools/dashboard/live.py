@@ -29,6 +29,7 @@ from shared.config import FormationFile
 from shared.control.limit_cycle import Obstacle
 from shared.control.tracking import lap_s, sample_path
 from shared.geometry import RobotParams
+from shared.missions import seq_after
 from shared.protocol import (
     CameraMsg,
     EstopMsg,
@@ -40,6 +41,8 @@ from shared.protocol import (
     StateMsg,
     TruthMsg,
     WheelsMsg,
+    latch_estop,
+    supersedes,
 )
 from shared.timing import Timing
 
@@ -192,7 +195,8 @@ class SwarmView:
             robot = self._robots.setdefault(message.id, _Robot())
             if isinstance(message, StateMsg):
                 robot.state, robot.state_rx = message, rx
-                self._max_state_seq = max(self._max_state_seq, message.mission_seq)
+                if seq_after(message.mission_seq, self._max_state_seq):
+                    self._max_state_seq = message.mission_seq
             elif isinstance(message, TruthMsg):
                 robot.truth, robot.truth_rx = message, rx
             else:
@@ -200,11 +204,12 @@ class SwarmView:
 
     def _ingest_swarm(self, message: Any, rx: float) -> None:
         if isinstance(message, MissionMsg):
-            if self._mission is None or message.seq > self._mission.seq:
+            if supersedes(message, self._mission):
                 self._mission, self._mission_rx = message, rx
         elif isinstance(message, EstopMsg):
-            if self._estop is None or message.t >= self._estop.t:
-                self._estop, self._estop_rx = message, rx
+            latched = latch_estop(self._estop, message)
+            if latched is not self._estop:
+                self._estop, self._estop_rx = latched, rx
         elif isinstance(message, ObstaclesMsg):
             self._obstacles, self._obstacles_rx = message.to_obstacles(), rx
         elif isinstance(message, CameraMsg):
@@ -222,11 +227,11 @@ class SwarmView:
     # Queries for the actions -----------------------------------------------------------------------
 
     def highest_seq(self) -> int:
-        """The highest mission `seq` anyone is known to hold: the missions seen, and the peers' states
-        (a mission published before the dashboard started may only show there)."""
+        """The newest mission `seq` anyone is known to hold (`seq_after`): the missions seen, and the
+        peers' states (a mission published before the dashboard started may only show there)."""
         with self._lock:
             seen = self._mission.seq if self._mission is not None else -1
-            return max(seen, self._max_state_seq)
+            return self._max_state_seq if seq_after(self._max_state_seq, seen) else seen
 
     def mission(self) -> MissionMsg | None:
         with self._lock:

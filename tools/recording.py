@@ -630,9 +630,7 @@ def _collect(samples: Iterable[Sample], swarm: str | None, path: Path) -> _Swarm
     found = swarms.get(swarm)
     if found is None or not found.states:
         why = (
-            f" ({misdated} dated over {MISDATED_S:g} s off their log times were left out)"
-            if misdated
-            else ""
+            f" ({misdated} dated over {MISDATED_S:g} s off their log times were left out)" if misdated else ""
         )
         raise RecordingError(
             f"{path}: has no robot states (swarm/{swarm}/robot/<id>/state) to build a run{why}"

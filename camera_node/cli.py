@@ -26,6 +26,7 @@ from camera_node.calib import (
     load_calibration,
     save_calibration,
 )
+from runtime.args import swarm_name
 
 VIDEO_SUFFIXES = (".mkv", ".avi", ".mp4", ".mov", ".webm", ".mjpg", ".mjpeg")
 
@@ -213,7 +214,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     camera.add_argument("--calib", required=True, help="calibration file (docs/CAMERA.md)")
     camera.add_argument("--detector", choices=("tags", "markers"), default="tags")
-    camera.add_argument("--swarm", default="demo", help="swarm name (the key prefix swarm/NAME)")
+    camera.add_argument(
+        "--swarm", type=swarm_name, default="demo", help="swarm name (the key prefix swarm/NAME)"
+    )
     camera.add_argument("--fps", type=float, help="camera rate, or replay rate (0: as fast as processed)")
     camera.add_argument("--loop", action="store_true", help="replay a video or image folder forever")
     camera.add_argument("--obstacles", choices=("publish", "off"), default="publish")

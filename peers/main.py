@@ -8,6 +8,7 @@ from pathlib import Path
 
 from peers.motors import BACKENDS, make_motors
 from peers.peer import Peer, PeerOptions
+from runtime.args import seconds, swarm_name
 from runtime.files import load_robot_config, load_scenario
 from runtime.net import add_net_args, net_options
 from runtime.program import Program
@@ -18,13 +19,15 @@ log = logging.getLogger("swarm.peer")
 
 def add_peer_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--id", type=int, required=True, help="this robot's id (1..65535)")
-    parser.add_argument("--swarm", default="demo", help="swarm name, the second part of every key")
+    parser.add_argument(
+        "--swarm", type=swarm_name, default="demo", help="swarm name, the second part of every key"
+    )
     parser.add_argument("--motors", choices=BACKENDS, default="virtual", help="motor backend")
     config = parser.add_mutually_exclusive_group()
     config.add_argument("--robot-config", type=Path, help="robot file ([robot], [control], [motors])")
     config.add_argument("--scenario", help="take [robot] and [control] from this scenario")
     parser.add_argument(
-        "--duration", type=float, help="stop after this many seconds (default: run until a signal)"
+        "--duration", type=seconds, help="stop after this many seconds (default: run until a signal)"
     )
     add_net_args(parser)
 

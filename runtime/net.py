@@ -12,6 +12,8 @@ from pathlib import Path
 
 import zenoh
 
+from runtime.args import endpoint
+
 log = logging.getLogger(__name__)
 
 ZENOH_CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs" / "zenoh"
@@ -46,6 +48,7 @@ def add_net_args(parser: argparse.ArgumentParser, mode: str = "peer") -> None:
     group.add_argument(
         "--listen",
         action="append",
+        type=endpoint,
         default=[],
         metavar="ENDPOINT",
         help="endpoint to listen on, e.g. tcp/127.0.0.1:7448 (repeatable)",
@@ -53,6 +56,7 @@ def add_net_args(parser: argparse.ArgumentParser, mode: str = "peer") -> None:
     group.add_argument(
         "--connect",
         action="append",
+        type=endpoint,
         default=[],
         metavar="ENDPOINT",
         help="endpoint of a seed peer or router, e.g. tcp/127.0.0.1:7447 (repeatable)",

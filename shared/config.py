@@ -29,7 +29,7 @@ from shared.control.tracking import (
 from shared.estimation import ESTIMATORS, EstimatorParams
 from shared.events import EVENT_KINDS, Event, Operator
 from shared.formations import BUILTIN_SHAPES, Formation, FormationError, builtin, from_offsets, from_paper
-from shared.geometry import Pose, RobotParams, rotate
+from shared.geometry import MAX_COORD_M, Pose, RobotParams, rotate
 from shared.missions import Mission
 from shared.timing import Timing
 
@@ -256,9 +256,14 @@ class _Table:
             raise self.error(
                 name, f"must be a point [x, y] in metres, got {value!r}", "write e.g. [1.0, 2.0]"
             )
-        return self._check_number(name, value[0], None, None, False), self._check_number(
-            name, value[1], None, None, False
+        low, high = -MAX_COORD_M, MAX_COORD_M
+        return self._check_number(name, value[0], low, high, False), self._check_number(
+            name, value[1], low, high, False
         )
+
+    def coordinate(self, name: str) -> float:
+        """A floor coordinate, m (required), within MAX_COORD_M of the origin."""
+        return self.number(name, low=-MAX_COORD_M, high=MAX_COORD_M)
 
     def table(self, name: str) -> _Table:
         value = self.raw(name)
@@ -384,16 +389,16 @@ def _path(t: _Table) -> TimedReference:
     if kind == "line":
         _expect(t, "kind", "x", "y", "theta_deg", "speed_mps")
         ref: TimedReference = LineReference(
-            t.number("x"),
-            t.number("y"),
+            t.coordinate("x"),
+            t.coordinate("y"),
             math.radians(t.number("theta_deg", 0.0)),
             t.number("speed_mps", positive=True),
         )
     elif kind == "circle":
         _expect(t, "kind", "cx", "cy", "radius_m", "speed_mps", "ccw", "phase_deg")
         ref = CircleReference(
-            t.number("cx"),
-            t.number("cy"),
+            t.coordinate("cx"),
+            t.coordinate("cy"),
             t.number("radius_m", positive=True),
             t.number("speed_mps", positive=True),
             t.boolean("ccw", True),
@@ -402,8 +407,8 @@ def _path(t: _Table) -> TimedReference:
     else:
         _expect(t, "kind", "cx", "cy", "size_m", "speed_mps", "theta_deg")
         ref = FigureEightReference(
-            t.number("cx"),
-            t.number("cy"),
+            t.coordinate("cx"),
+            t.coordinate("cy"),
             t.number("size_m", positive=True),
             t.number("speed_mps", positive=True),
             math.radians(t.number("theta_deg", 0.0)),
@@ -555,7 +560,7 @@ def _fault(t: _Table, ids: set[int]) -> Fault:
     rid = t.integer("id", low=1, high=65535)
     if rid in ids:
         raise t.error("id", f"robot {rid} is one of the scenario's robots", "give the stray an id of its own")
-    pose = Pose(t.number("x"), t.number("y"), math.radians(t.number("theta_deg", 0.0)))
+    pose = Pose(t.coordinate("x"), t.coordinate("y"), math.radians(t.number("theta_deg", 0.0)))
     t.done()
     return Fault(kind, (rid,), from_s, until_s, pose)
 
@@ -647,7 +652,7 @@ def _event_obstacle(t: _Table, kind: str, ctx: _EventContext, state: Operator) -
     if safety <= radius:
         raise t.error("safety_radius_m", f"{safety:g} m must exceed radius_m {radius:g} m", "enlarge it")
     robot_radius = t.number("robot_radius_m", old.robot_radius_m, positive=True)
-    return index, Obstacle(t.number("x"), t.number("y"), radius, safety, robot_radius)
+    return index, Obstacle(t.coordinate("x"), t.coordinate("y"), radius, safety, robot_radius)
 
 
 def _event(t: _Table, ctx: _EventContext, state: Operator) -> Event:
@@ -699,7 +704,7 @@ def _robots(entries: list[_Table]) -> list[tuple[int, Pose | None, _Table]]:
         seen.add(rid)
         pose = None
         if t.has("x") or t.has("y") or t.has("theta_deg"):
-            pose = Pose(t.number("x"), t.number("y"), math.radians(t.number("theta_deg", 0.0)))
+            pose = Pose(t.coordinate("x"), t.coordinate("y"), math.radians(t.number("theta_deg", 0.0)))
         t.done()
         out.append((rid, pose, t))
     return out
@@ -715,7 +720,7 @@ def _obstacle(t: _Table, robot: RobotParams) -> Obstacle:
             f"{safety:g} m must exceed the body radius_m {radius:g} m",
             "the safety circle (delta) encloses the obstacle",
         )
-    x, y = t.number("x"), t.number("y")
+    x, y = t.coordinate("x"), t.coordinate("y")
     obstacle = Obstacle(x, y, radius, safety, t.number("robot_radius_m", robot.body_radius_m, positive=True))
     t.done()
     return obstacle

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 from typing import TypeVar
 
 TWO_PI = 2.0 * math.pi
+MAX_COORD_M = 1000.0
+"""Floor coordinates beyond this are not an arena: the wire and the config files refuse them."""
 
 _T = TypeVar("_T")
 

@@ -42,14 +42,12 @@ from shared.control.tracking import (
     path_problem,
 )
 from shared.formations import FormationError, from_offsets
-from shared.geometry import Pose
+from shared.geometry import MAX_COORD_M, Pose
 from shared.missions import SEQ_MODULUS, Mission, seq_after
 from shared.record import MODES
 
 SCHEMA_VERSION = 1
 MAX_PAYLOAD_BYTES = 64 * 1024
-MAX_COORD_M = 1000.0
-"""Floor coordinates beyond this are not an arena: the message is rejected."""
 MAX_SPEED_MPS = 10.0
 MAX_TURN_RPS = 100.0
 MAX_ROBOT_ID = 65535

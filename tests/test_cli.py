@@ -55,3 +55,52 @@ def test_scenarios_lists_the_bundled_files():
     assert result.returncode == 0
     for name in ("track_single", "swarm_obstacle", "n10_wedge", "exp_obstacle_paper"):
         assert name in result.stdout
+
+
+BAD_ARGUMENTS = [
+    (["peer", "--id", "1", "--swarm", "a/b"], "argument --swarm: swarm name 'a/b' must be"),
+    (["peer", "--id", "1", "--swarm", ""], "argument --swarm: swarm name '' must be"),
+    (["world", "swarm_obstacle", "--swarm", "*"], "argument --swarm: swarm name '*' must be"),
+    (["launch", "swarm_obstacle", "--swarm", "a/b"], "argument --swarm: swarm name 'a/b' must be"),
+    (["dashboard", "--port", "-1"], "argument --port: '-1': a port is 1-65535"),
+    (["dashboard", "--port", "70000"], "argument --port: '70000': a port is 1-65535"),
+    (["peer", "--id", "1", "--connect", "tcp/127.0.0.1:abc"], "a tcp endpoint is tcp/HOST:PORT"),
+    (["world", "swarm_obstacle", "--listen", "127.0.0.1:7447"], "is not an endpoint"),
+    (["peer", "--id", "1", "--duration", "-1"], "argument --duration: '-1': give a positive, finite"),
+    (["peer", "--id", "1", "--duration", "nan"], "argument --duration: 'nan': give a positive, finite"),
+    (["launch", "swarm_obstacle", "--duration", "-5"], "argument --duration: '-5'"),
+    (["launch", "swarm_obstacle", "--duration", "nan"], "argument --duration: 'nan'"),
+    (["launch", "swarm_obstacle", "--on-crash", "ignore"], "argument --on-crash: invalid choice"),
+    (["record", "--swarm", "x/y", "--out", "r.mcap"], "argument --swarm: swarm name 'x/y' must be"),
+    (["camera", "--source", "render", "--calib", "c.json", "--swarm", "#"], "argument --swarm"),
+]
+
+
+def test_bad_arguments_get_one_line_and_exit_code_2(capsys) -> None:
+    """Through the command's own parser, in-process (each case as `swarm ...` would parse it)."""
+    import pytest
+
+    from tools.cli import build_parser
+
+    parser = build_parser()
+    for argv, expected in BAD_ARGUMENTS:
+        with pytest.raises(SystemExit) as stop:
+            parser.parse_args(argv)
+        err = capsys.readouterr().err
+        assert stop.value.code == 2, argv
+        assert expected in err and "Traceback" not in err, (argv, err)
+        assert err.strip().splitlines()[-1].startswith(f"swarm {argv[0]}: error: "), err
+
+
+def test_endpoints_of_every_form_zenoh_takes_are_accepted() -> None:
+    from runtime.args import endpoint
+
+    for text in ("tcp/127.0.0.1:7447", "tcp/[::1]:7447", "udp/10.0.0.2:0", "tls/robot-1.local:7447",
+                 "tcp/127.0.0.1:7447#iface=eth0", "unixsock-stream//tmp/zenoh.sock"):  # fmt: skip
+        assert endpoint(text) == text
+
+
+def test_a_launch_with_a_bad_duration_starts_nothing() -> None:
+    result = swarm("launch", "swarm_obstacle", "--duration", "nan", "--port", "7")
+    assert result.returncode == 2 and result.stdout == ""
+    assert result.stderr.strip().splitlines()[-1].startswith("swarm launch: error: argument --duration")

@@ -260,6 +260,12 @@ CASES = [
         ("must exceed k_rho", "raise k_alpha"),
         cli=False,
     ),
+    Case(
+        "coordinate-beyond-any-arena",
+        edit(SWARM, "x = 3.0", "x = 1e9"),
+        "robots[0].x",
+        ("must be <= 1000, got 1e+09",),
+    ),
     Case(  # the same check as a mission's on the wire (test_hostile)
         "degenerate-figure-eight",
         TRACK.replace(

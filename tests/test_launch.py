@@ -223,3 +223,70 @@ def test_live_formation_switches_through_the_catalogue_with_the_camera(
     print(formed)
     assert all(t is not None and t <= 10.0 for _, t, _ in formed), formed
     assert metrics["formation_rms_error_m"] <= 0.005 and all(e < 0.05 for _, _, e in formed), formed
+
+
+def _children_of(pid: int) -> dict[int, str]:
+    """The processes whose parent is `pid`, with their command lines (from /proc)."""
+    found = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / "stat").read_text()
+                cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                found[int(entry.name)] = cmdline
+    return found
+
+
+@pytest.mark.parametrize("on_crash", ["stop", "continue"])
+def test_a_crashed_peer_is_reported_and_the_launch_exits_1(
+    tmp_path: Path, port_block: int, on_crash: str
+) -> None:
+    """kill -9 of one peer (by the test, not the session): the launcher says so with the end of its
+    log; "stop" estops the swarm and ends the run, "continue" flies the mission without it; both write
+    the report and exit 1."""
+    from rig import short_scenario_file
+
+    scenario = short_scenario_file(tmp_path, duration_s=40.0)
+    out = tmp_path / "run"
+    argv = [
+        str(scenario),
+        "--camera",
+        "truth",
+        "--port",
+        str(port_block),
+        "--on-crash",
+        on_crash,
+        "--out",
+        str(out),
+    ]
+    launcher = subprocess.Popen(
+        [sys.executable, "-m", "tools.cli", "launch", *argv],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+        env=dict(os.environ, PYTHONPATH=str(ROOT)),
+    )  # fmt: skip
+    try:
+        assert launcher.stdout is not None
+        for line in launcher.stdout:  # until the mission is out
+            if "mission published" in line:
+                break
+        victim = next(pid for pid, cmd in _children_of(launcher.pid).items() if "peer --id 3" in cmd)
+        os.kill(victim, 9)
+        stdout, stderr = launcher.communicate(timeout=90)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.wait()
+    assert launcher.returncode == 1, stdout[-2000:] + stderr[-2000:]
+    then = "estop sent, stopping the run" if on_crash == "stop" else "the swarm goes on without it"
+    assert f"peer 3 crashed (signal SIGKILL); {then}" in stdout, stdout
+    assert "swarm: crashed during the run: peer 3 (-9)" in stderr
+    metrics = json.loads((out / "metrics.json").read_text())
+    estops = [s.message for s in read_recording(out / "recording.mcap") if s.key.endswith("/estop")]
+    if on_crash == "stop":
+        assert [e.source for e in estops] == ["launcher"] and estops[0].active
+        assert metrics["reached_goal"] is False
+    else:
+        assert not estops and metrics["reached_goal"] is True

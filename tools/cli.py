@@ -31,9 +31,10 @@ import time
 from pathlib import Path
 
 from peers.motors import MotorError
+from runtime.args import port, seconds, swarm_name
 from runtime.net import NetError
 from shared.config import ConfigError, Scenario
-from tools.launch import LaunchError
+from tools.launch import ON_CRASH, LaunchError
 from tools.recording import RecordingError
 
 log = logging.getLogger("swarm")
@@ -82,15 +83,20 @@ def _cmd_launch(args: argparse.Namespace) -> int:
         report=not args.no_report,
         dashboard_port=args.dashboard,
         camera=args.camera,
+        on_crash=args.on_crash,
     )
-    metrics = launch(scenario, str(resolve(args.scenario)), options)
-    if metrics:
+    result = launch(scenario, str(resolve(args.scenario)), options)
+    if metrics := result.metrics:
         from tools.run_output import summary
 
         print(summary(metrics))
         print(f"  recording: {out / 'recording.mcap'}")
         if not args.no_report:
             print(f"  report: {out / 'report.png'}")
+    if result.crashed:
+        listed = ", ".join(f"{name} ({code})" for name, code in sorted(result.crashed.items()))
+        print(f"swarm: crashed during the run: {listed}; see their logs in {out}/", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -205,13 +211,20 @@ def _cmd_scenarios(_: argparse.Namespace) -> int:
 
 def _add_live_args(parser: argparse.ArgumentParser) -> None:
     """The options `swarm demo` and `swarm launch` share."""
-    parser.add_argument("--port", type=int, default=7447, help="first of the loopback ports it uses (N + 3)")
+    parser.add_argument("--port", type=port, default=7447, help="first of the loopback ports it uses (N + 3)")
     parser.add_argument(
         "--camera",
         choices=("render", "truth"),
         default="render",
         help="render (default): the world's truth is drawn by a synthetic overhead camera and the robots "
         "are found by the tag detector; truth: the world publishes noisy poses itself (faster)",
+    )
+    parser.add_argument(
+        "--on-crash",
+        choices=ON_CRASH,
+        default="stop",
+        help="a peer that crashes: stop (default) estops the swarm and ends the run; continue goes on "
+        "without it (either way the command exits 1)",
     )
     parser.add_argument(
         "--dashboard",
@@ -239,10 +252,12 @@ def _add_run_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
 
     launch = sub.add_parser("launch", help="run a scenario live: the world and one peer process per robot")
     launch.add_argument("scenario", help="a scenario file or the name of a bundled one")
-    launch.add_argument("--swarm", default="demo", help="swarm name (the key prefix swarm/NAME)")
+    launch.add_argument(
+        "--swarm", type=swarm_name, default="demo", help="swarm name (the key prefix swarm/NAME)"
+    )
     _add_live_args(launch)
     launch.add_argument("--out", help="run folder (default runs/NAME_live)")
-    launch.add_argument("--duration", type=float, help="longest run, s (default: the scenario's)")
+    launch.add_argument("--duration", type=seconds, help="longest run, s (default: the scenario's)")
     launch.add_argument("--no-report", action="store_true", help="record only")
     launch.set_defaults(func=_cmd_launch)
 
@@ -261,7 +276,7 @@ def _add_program_commands(sub: argparse._SubParsersAction[argparse.ArgumentParse
 
     world = sub.add_parser("world", help="the virtual world: integrates robots from their wheel commands")
     world.add_argument("scenario", help="a scenario file or the name of a bundled one")
-    world.add_argument("--swarm", default="demo", help="swarm name")
+    world.add_argument("--swarm", type=swarm_name, default="demo", help="swarm name")
     world.add_argument(
         "--camera",
         choices=("truth", "none"),
@@ -269,7 +284,7 @@ def _add_program_commands(sub: argparse._SubParsersAction[argparse.ArgumentParse
         help="truth: publish noisy poses itself; none: leave poses to `swarm camera`",
     )
     world.add_argument("--seed", type=int, help="override the scenario's seed")
-    world.add_argument("--duration", type=float, help="stop after this many seconds")
+    world.add_argument("--duration", type=seconds, help="stop after this many seconds")
     add_net_args(world)
     world.set_defaults(func=_cmd_world, fast_exit=True)
 

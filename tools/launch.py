@@ -22,6 +22,8 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
+from contextlib import suppress
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -69,6 +71,20 @@ class LaunchOptions:
     report: bool = True
     dashboard_port: int | None = None  # also serve `swarm dashboard`; the run then lasts until Ctrl-C
     camera: str = "render"  # "render": world truth -> synthetic camera -> tag detector; "truth": the world's
+    on_crash: str = "stop"  # a child that dies unplanned: "stop" estops and ends the run, "continue" goes on
+    # without it (a peer only: without the world or the camera nothing can run)
+
+
+ON_CRASH = ("stop", "continue")
+
+
+@dataclass(frozen=True, slots=True)
+class LaunchResult:
+    """The run's metrics (empty without a report) and the children that died unplanned, with their exit
+    codes (the command exits non-zero when there are any)."""
+
+    metrics: dict[str, Any]
+    crashed: dict[str, int]
 
 
 class _Observer:
@@ -109,8 +125,8 @@ class _Observer:
             query.reply(self.keys.mission, self.mission.encode())
 
 
-def launch(scenario: Scenario, scenario_path: str, options: LaunchOptions) -> dict[str, Any]:
-    """Run the scenario live and return the metrics computed from its recording.
+def launch(scenario: Scenario, scenario_path: str, options: LaunchOptions) -> LaunchResult:
+    """Run the scenario live and return the metrics computed from its recording, and what crashed.
 
     SIGTERM ends the run like Ctrl-C (the children run in sessions of their own, so nothing else would
     stop them), and Ctrl-C works even where the launcher was started with SIGINT ignored (`cmd &`)."""
@@ -122,6 +138,7 @@ def launch(scenario: Scenario, scenario_path: str, options: LaunchOptions) -> di
     seed = local_endpoint(options.port)
     recording = out / "recording.mcap"
     stopped_by_user = False
+    crashed: dict[str, int] = {}
     with Program(NetOptions("peer", listen=(seed,)), interrupt=True) as program:
         print(
             f"zenoh endpoint: {seed}  (swarm {options.swarm!r}; e.g. zenoh --mode client --connect {seed} "
@@ -137,7 +154,7 @@ def launch(scenario: Scenario, scenario_path: str, options: LaunchOptions) -> di
         observer = _Observer(program, keys)
         children = Children(out)
         try:
-            _run(program, observer, children, scenario, str(Path(scenario_path).resolve()), options)
+            crashed = _run(program, observer, children, scenario, str(Path(scenario_path).resolve()), options)
         except KeyboardInterrupt:
             stopped_by_user = True
             print("\ninterrupted: stopping the swarm", flush=True)
@@ -147,17 +164,18 @@ def launch(scenario: Scenario, scenario_path: str, options: LaunchOptions) -> di
             tap.close()
             codes = children.stop(timeout_s=3.0)
     bad = {name: code for name, code in codes.items() if code not in (0, -signal.SIGTERM)}
-    if bad:
+    if bad.keys() - crashed.keys():
         log.warning("children exited badly: %s (see the logs in %s)", bad, out)
+    crashed = {**bad, **crashed}
     if not options.report:
-        return {}
+        return LaunchResult({}, crashed)
     try:
-        return write_report_from_recording(recording, out)
+        return LaunchResult(write_report_from_recording(recording, out), crashed)
     except RecordingError as exc:
-        if not stopped_by_user:
+        if not (stopped_by_user or crashed):
             raise
         print(f"no report: {exc}", flush=True)  # stopped before a control step
-        return {}
+        return LaunchResult({}, crashed)
 
 
 def _run(
@@ -167,8 +185,9 @@ def _run(
     scenario: Scenario,
     scenario_path: str,
     options: LaunchOptions,
-) -> None:
-    """Start the children, wait until every robot is ready, publish the mission and watch the run."""
+) -> dict[str, int]:
+    """Start the children, wait until every robot is ready, publish the mission and watch the run; the
+    children that died unplanned, with their exit codes."""
     _spawn(children, scenario, scenario_path, options)
     ids = scenario.robot_ids
     _wait_ready(observer.watch, observer.lock, set(ids), children.procs)
@@ -192,7 +211,9 @@ def _run(
             f"dashboard: http://127.0.0.1:{options.dashboard_port}/  (the run lasts until Ctrl-C)", flush=True
         )
         duration = math.inf
-    _watch_run(observer.watch, observer.lock, ids, player, duration, options, children.procs)
+    crashes = Crashes(children, options.on_crash, lambda: send(EstopMsg(time.time(), True, "launcher")))
+    _watch_run(observer.watch, observer.lock, ids, player, duration, options, crashes)
+    return crashes.crashed
 
 
 def _spawn(children: Children, scenario: Scenario, scenario_path: str, options: LaunchOptions) -> None:
@@ -282,7 +303,7 @@ def _watch_run(
     player: SessionPlayer,
     duration: float,
     options: LaunchOptions,
-    children: dict[str, subprocess.Popen[bytes]],
+    crashes: Crashes,
 ) -> None:
     start = time.monotonic()
     next_print = start
@@ -310,13 +331,42 @@ def _watch_run(
                 flush=True,
             )
             next_print += 1.0 if tty else 5.0
-        dead = [name for name, proc in children.items() if proc.poll() is not None]
-        if dead:
-            log.warning("%s exited early; stopping the run", ", ".join(dead))
+        if crashes.end_run(elapsed):
             break
         time.sleep(0.05)
     if options.progress and tty:
         print()
+
+
+class Crashes:
+    """The children that die while the run goes on (a kill the session plays is no crash: the player
+    takes that child out of `children` first).  Each is reported with the end of its log; with
+    ``on_crash = "stop"``, or when the world or the camera dies, `estop()` stops every robot at once
+    and the run ends, and with "continue" the swarm goes on without the dead peer."""
+
+    def __init__(self, children: Children, on_crash: str, estop: Callable[[], None]) -> None:
+        self.children, self.on_crash, self.estop = children, on_crash, estop
+        self.crashed: dict[str, int] = {}
+
+    def end_run(self, elapsed: float) -> bool:
+        """Report what died since the last call; whether the run must end."""
+        end = False
+        for name, proc in self.children.procs.items():
+            code = proc.poll()
+            if code is None or name in self.crashed:
+                continue
+            self.crashed[name] = code
+            how = f"signal {-code}" if code < 0 else f"code {code}"
+            with suppress(ValueError):
+                how = f"signal {signal.Signals(-code).name}" if code < 0 else how
+            must_stop = self.on_crash == "stop" or not name.startswith("peer ")
+            then = "estop sent, stopping the run" if must_stop else "the swarm goes on without it"
+            print(f"  t {elapsed:5.1f} s: {name} crashed ({how}); {then}. Its log ends:", flush=True)
+            print(self.children.log_tail(name), flush=True)
+            end |= must_stop
+        if end:
+            self.estop()
+        return end
 
 
 def _progress(

@@ -23,6 +23,7 @@ from pathlib import Path
 import msgspec
 import zenoh
 
+from runtime.args import seconds, swarm_name
 from runtime.net import add_net_args, net_options
 from runtime.program import Program
 from shared.protocol import Keys, Message, time_fields
@@ -154,11 +155,11 @@ def run_report(args: argparse.Namespace) -> int:
 
 def add_record_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("out", help="the recording to write (.mcap)")
-    parser.add_argument("--swarm", help="record only swarm/NAME/** (default: every swarm)")
+    parser.add_argument("--swarm", type=swarm_name, help="record only swarm/NAME/** (default: every swarm)")
     parser.add_argument(
         "--scenario", help="the scenario being run: its robot geometry goes into the metadata for reports"
     )
-    parser.add_argument("--duration", type=float, help="stop after this many seconds")
+    parser.add_argument("--duration", type=seconds, help="stop after this many seconds")
     add_net_args(parser)
 
 

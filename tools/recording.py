@@ -253,7 +253,10 @@ class SampleTap:
             self.event.wait(0.2)
             self.event.clear()
             while self.queue:
-                self.recorder.write(*self.queue.popleft())
+                try:
+                    self.recorder.write(*self.queue.popleft())
+                except Exception:  # (a disk that fills, say: the run goes on, and the log says so)
+                    log.exception("recording: a sample could not be written")
             if self.done.is_set() and not self.queue:
                 return
 

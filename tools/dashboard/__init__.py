@@ -13,6 +13,7 @@ import logging
 import math
 import sys
 
+from runtime.args import port, swarm_name
 from runtime.net import DEFAULT_PORT, NetError, NetOptions, add_net_args, local_endpoint, net_options
 from runtime.program import Program
 from shared.config import Arena, ConfigError
@@ -29,14 +30,16 @@ DESCRIPTION = (
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--port", type=int, default=8080, help="HTTP port of the page (default 8080)")
+    parser.add_argument("--port", type=port, default=8080, help="HTTP port of the page (default 8080)")
     parser.add_argument(
         "--host",
         default="127.0.0.1",
         help="address to serve on (default 127.0.0.1, this machine only). Any other address exposes "
         "control of the robots (missions, estop) to everyone who can reach it",
     )
-    parser.add_argument("--swarm", default="demo", help="swarm name, the second part of every key")
+    parser.add_argument(
+        "--swarm", type=swarm_name, default="demo", help="swarm name, the second part of every key"
+    )
     parser.add_argument(
         "--scenario",
         default=DEFAULT_SCENARIO,
@@ -86,10 +89,7 @@ def run(args: argparse.Namespace) -> int:
 
     if not 5.0 <= args.rate <= 30.0:
         raise ConfigError("--rate", "", f"{args.rate:g} is outside 5..30", "give snapshots per second")
-    try:
-        keys = Keys(args.swarm)
-    except ValueError as exc:
-        raise ConfigError("--swarm", "", str(exc), "") from None
+    keys = Keys(args.swarm)  # (checked by the argument's type)
     scenario = load_scenario(args.scenario)
     arena = _arena(args, scenario.arena)
     with Program(_net(args)) as program:

@@ -1,0 +1,60 @@
+"""Command-line value types the programs share, so that a bad value is one line and exit code 2 from
+argparse (``swarm peer: error: argument --swarm: ...``), never a traceback or a value taken silently."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import re
+
+from shared.protocol import Keys
+
+HOST_PORT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+_HOST_PORT = re.compile(r"^(?P<host>\[[0-9A-Fa-f:.]+\]|[^:\[\]/]+):(?P<port>[^:]*)$")
+
+
+def swarm_name(text: str) -> str:
+    """A swarm name that makes valid keys (`shared.protocol.Keys`)."""
+    try:
+        Keys(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def seconds(text: str) -> float:
+    """A positive, finite number of seconds."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    if not (math.isfinite(value) and value > 0.0):
+        raise argparse.ArgumentTypeError(f"{text!r}: give a positive, finite number of seconds")
+    return value
+
+
+def port(text: str) -> int:
+    """A TCP port, 1-65535."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
+    if not 1 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"{text!r}: a port is 1-65535")
+    return value
+
+
+def endpoint(text: str) -> str:
+    """A Zenoh endpoint, PROTOCOL/ADDRESS; for tcp, udp, tls, quic and ws the address is HOST:PORT
+    with a port of 0-65535 (0: any, when listening).  Metadata after ``?`` or ``#`` is kept."""
+    protocol, slash, address = text.partition("/")
+    if not slash or not protocol or not address:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an endpoint; write e.g. tcp/127.0.0.1:7447")
+    if protocol in HOST_PORT_PROTOCOLS:
+        found = _HOST_PORT.match(re.split(r"[?#]", address, maxsplit=1)[0])
+        number = found["port"] if found else ""
+        if not (number.isdigit() and int(number) <= 65535):
+            raise argparse.ArgumentTypeError(
+                f"{text!r}: a {protocol} endpoint is {protocol}/HOST:PORT with a port of 0-65535"
+            )
+    return text

@@ -85,6 +85,7 @@ def build_config(opts: NetOptions) -> zenoh.Config:
         raise NetError(f"{path}: cannot read the Zenoh config ({exc.strerror})") from None
     except zenoh.ZError as exc:
         raise NetError(f"{path}: not a valid Zenoh config: {exc}") from None
+    _resolve_tls_files(conf, path.parent)
     overrides = {} if opts.mode is None else {"mode": json.dumps(opts.mode)}
     if opts.listen:
         overrides["listen/endpoints"] = json.dumps(list(opts.listen))
@@ -103,6 +104,24 @@ def build_config(opts: NetOptions) -> zenoh.Config:
     return conf
 
 
+TLS_FILES = (
+    "root_ca_certificate",
+    "listen_private_key",
+    "listen_certificate",
+    "connect_private_key",
+    "connect_certificate",
+)
+
+
+def _resolve_tls_files(conf: zenoh.Config, folder: Path) -> None:
+    """Read relative TLS file names from the config's own folder (Zenoh would read them from the
+    working directory), so that a host's keys and config can be copied anywhere together."""
+    for name in TLS_FILES:
+        value = json.loads(conf.get_json(f"transport/link/tls/{name}"))
+        if isinstance(value, str) and not Path(value).is_absolute():
+            conf.insert_json5(f"transport/link/tls/{name}", json.dumps(str(folder.resolve() / value)))
+
+
 def open_session(opts: NetOptions) -> zenoh.Session:
     conf = build_config(opts)
     try:
@@ -115,5 +134,5 @@ def open_session(opts: NetOptions) -> zenoh.Session:
         ) from None
 
 
-def local_endpoint(port: int) -> str:
-    return f"tcp/127.0.0.1:{port}"
+def local_endpoint(port: int, scheme: str = "tcp") -> str:
+    return f"{scheme}/127.0.0.1:{port}"

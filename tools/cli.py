@@ -84,6 +84,7 @@ def _cmd_launch(args: argparse.Namespace) -> int:
         dashboard_port=args.dashboard,
         camera=args.camera,
         on_crash=args.on_crash,
+        secure=args.secure,
     )
     result = launch(scenario, str(resolve(args.scenario)), options)
     if metrics := result.metrics:
@@ -200,6 +201,22 @@ def _positive(text: str) -> int:
     return value
 
 
+def _cmd_keys(args: argparse.Namespace) -> int:
+    from tools import keys
+
+    try:
+        if args.keys == "init":
+            print(f"certificate authority: {keys.init(args.dir)} (keep {args.dir / 'ca.key'} off the robots)")
+            return 0
+        who = keys.identity(args.robot, args.camera, args.world, args.operator)
+        config = keys.issue(args.dir, who, tuple(args.host))
+    except (keys.KeysError, OSError) as exc:
+        print(f"swarm keys: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"{who.name}: {config} (with {who.name}.pem, {who.name}.key and ca.pem; use --zenoh-config)")
+    return 0
+
+
 def _cmd_scenarios(_: argparse.Namespace) -> int:
     from runtime.files import bundled_scenarios, load_scenario
 
@@ -218,6 +235,11 @@ def _add_live_args(parser: argparse.ArgumentParser) -> None:
         default="render",
         help="render (default): the world's truth is drawn by a synthetic overhead camera and the robots "
         "are found by the tag detector; truth: the world publishes noisy poses itself (faster)",
+    )
+    parser.add_argument(
+        "--secure",
+        action="store_true",
+        help="mutual TLS and access control on every link, with keys made for the run in OUT/keys",
     )
     parser.add_argument(
         "--on-crash",
@@ -334,6 +356,20 @@ def _add_tool_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser])
     stress.add_argument("--out", type=Path, default=Path("runs/stress"), help="worst cases and summary.json")
     stress.add_argument("--workers", type=_positive, default=None, help="processes (default: every core)")
     stress.set_defaults(func=_cmd_stress)
+
+    keys = sub.add_parser("keys", help="certificates and Zenoh configs of a secured site")
+    keys_sub = keys.add_subparsers(dest="keys", required=True)
+    init = keys_sub.add_parser("init", help="a new certificate authority in DIR")
+    init.add_argument("dir", type=Path)
+    issue = keys_sub.add_parser("issue", help="a certificate and Zenoh config for one identity")
+    issue.add_argument("dir", type=Path, help="the folder `swarm keys init` made")
+    who = issue.add_mutually_exclusive_group(required=True)
+    who.add_argument("--robot", type=_positive, metavar="N", help="robot N's peer")
+    who.add_argument("--camera", action="store_true", help="the camera host")
+    who.add_argument("--world", action="store_true", help="the virtual world (a simulated site)")
+    who.add_argument("--operator", metavar="NAME", help="an operator's dashboard or tools")
+    issue.add_argument("--host", action="append", default=[], help="a name or address it is reached by")
+    keys.set_defaults(func=_cmd_keys)
 
     scenarios = sub.add_parser("scenarios", help="list the bundled scenarios")
     scenarios.set_defaults(func=_cmd_scenarios)

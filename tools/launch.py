@@ -71,6 +71,7 @@ class LaunchOptions:
     report: bool = True
     dashboard_port: int | None = None  # also serve `swarm dashboard`; the run then lasts until Ctrl-C
     camera: str = "render"  # "render": world truth -> synthetic camera -> tag detector; "truth": the world's
+    secure: bool = False  # mutual TLS and access control, keys made into the run folder (`site_keys`)
     on_crash: str = "stop"  # a child that dies unplanned: "stop" estops and ends the run, "continue" goes on
     # without it (a peer only: without the world or the camera nothing can run)
 
@@ -135,16 +136,23 @@ def launch(scenario: Scenario, scenario_path: str, options: LaunchOptions) -> La
 
     out = options.out_dir
     out.mkdir(parents=True, exist_ok=True)
-    seed = local_endpoint(options.port)
+    seed = local_endpoint(options.port, "tls" if options.secure else "tcp")
+    net = NetOptions("peer", listen=(seed,))
+    if options.secure:
+        net = replace(
+            net, config_file=site_keys(scenario, options, out / KEYS_DIR) / "operator-launcher.json5"
+        )
     recording = out / "recording.mcap"
     stopped_by_user = False
     crashed: dict[str, int] = {}
-    with Program(NetOptions("peer", listen=(seed,)), interrupt=True) as program:
-        print(
-            f"zenoh endpoint: {seed}  (swarm {options.swarm!r}; e.g. zenoh --mode client --connect {seed} "
-            f"--cfg scouting/multicast/enabled:false subscribe -k 'swarm/**' --decoder msgpack)",
-            flush=True,
+    with Program(net, interrupt=True) as program:
+        hint = (
+            f"secured: a client needs a certificate from {out / KEYS_DIR}/ca.pem, docs/PROTOCOL.md"
+            if options.secure
+            else f"e.g. zenoh --mode client --connect {seed} --cfg scouting/multicast/enabled:false "
+            "subscribe -k 'swarm/**' --decoder msgpack"
         )
+        print(f"zenoh endpoint: {seed}  (swarm {options.swarm!r}; {hint})", flush=True)
         recorder = Recorder(recording, recording_metadata(scenario, options.swarm, "launch"))
         program.defer(recorder.close)
         tap = SampleTap(recorder)
@@ -219,14 +227,15 @@ def _run(
 def _spawn(children: Children, scenario: Scenario, scenario_path: str, options: LaunchOptions) -> None:
     """The world, the camera (with --camera render), one peer per robot and the dashboard (if asked),
     each on its own loopback port after the launcher's seed."""
-    port, ids = options.port, scenario.robot_ids
-    common = ["--swarm", options.swarm, "--connect", local_endpoint(port)]
+    port, ids, scheme = options.port, scenario.robot_ids, "tls" if options.secure else "tcp"
+    common = ["--swarm", options.swarm, "--connect", local_endpoint(port, scheme)]
 
-    def listen(offset: int) -> list[str]:
-        return ["--listen", local_endpoint(port + offset)]
+    def listen(offset: int, who: str) -> list[str]:
+        keys = ["--zenoh-config", str((children.log_dir / KEYS_DIR / f"{who}.json5").resolve())]
+        return ["--listen", local_endpoint(port + offset, scheme), *(keys if options.secure else [])]
 
     world_camera = "truth" if options.camera == "truth" else "none"
-    children.spawn("world", ["world", scenario_path, *common, "--camera", world_camera, *listen(1)])
+    children.spawn("world", ["world", scenario_path, *common, "--camera", world_camera, *listen(1, "world")])
     if options.camera == "render":
         calib = str(scenario_camera(scenario, children.log_dir).resolve())
         # The obstacles are the world's surveyed map: the renderer draws them from it, so a camera
@@ -242,16 +251,36 @@ def _spawn(children: Children, scenario: Scenario, scenario_path: str, options: 
             "--obstacles",
             "off",
         ]
-        children.spawn("camera", [*camera, *common, *listen(2 + len(ids) + 1)])
+        children.spawn("camera", [*camera, *common, *listen(2 + len(ids) + 1, "camera")])
     for i, rid in enumerate(ids):
         peer = ["peer", "--id", str(rid), "--scenario", scenario_path]
-        children.spawn(peer_name(rid), [*peer, *common, *listen(2 + i)])
+        children.spawn(peer_name(rid), [*peer, *common, *listen(2 + i, f"robot-{rid}")])
     if options.dashboard_port is not None:
         dashboard = ["dashboard", "--port", str(options.dashboard_port), "--scenario", scenario_path]
-        children.spawn("dashboard", [*dashboard, *common, *listen(2 + len(ids))])
+        children.spawn("dashboard", [*dashboard, *common, *listen(2 + len(ids), "operator-dashboard")])
 
 
 CAMERA_RESOLUTION = (1280, 720)
+KEYS_DIR = "keys"
+
+
+def site_keys(scenario: Scenario, options: LaunchOptions, folder: Path) -> Path:
+    """A new certificate authority in `folder` and an identity for each program of the run: every
+    robot, the world, the camera, the launcher and the dashboard (`tools.keys`)."""
+    from tools import keys
+
+    if folder.exists():  # (a run folder used again: its old site is no use)
+        for old in folder.iterdir():
+            old.unlink()
+    keys.init(folder)
+    names = [keys.identity(robot=rid) for rid in scenario.robot_ids]
+    names += [keys.identity(world=True), keys.identity(operator="launcher")]
+    if options.camera == "render":
+        names.append(keys.identity(camera=True))
+    if options.dashboard_port is not None:
+        names.append(keys.identity(operator="dashboard"))
+    keys.issue_all(folder, names)
+    return folder
 
 
 def scenario_camera(scenario: Scenario, out: Path) -> Path:

@@ -384,6 +384,11 @@ def load_calibration(path: Path | str) -> Calibration:
         raise CalibrationError(f"{path}: cannot read the calibration ({exc.strerror})") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise CalibrationError(f"{path}: not JSON: {exc}") from None
+    return calibration_of(data, path)
+
+
+def calibration_of(data: Any, path: Path) -> Calibration:
+    """Validate the JSON data of the calibration file at `path` (named in every message)."""
     if not isinstance(data, dict):
         raise CalibrationError(f"{path}: expected a JSON object")
     root = _Reader(path, data)
@@ -462,7 +467,9 @@ def _tags(r: _Reader) -> TagConfig:
         where = f"ids.{key}"
         if not key.isdigit() or not 1 <= int(key) <= 65535:
             raise r.fail(where, "robot ids are whole numbers 1-65535")
-        if not (isinstance(pair, list) and len(pair) == 2 and all(p in names for p in pair)):
+        if not (
+            isinstance(pair, list) and len(pair) == 2 and all(isinstance(p, str) and p in names for p in pair)
+        ):
             raise r.fail(where, f"expected [front, rear], two of {', '.join(sorted(names))}")
         if pair[0] == pair[1]:
             raise r.fail(where, "the two colours must differ: the tag order gives the heading")

@@ -9,9 +9,14 @@ The same page therefore works against the virtual world, a replay and real hardw
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import logging
 import math
+import secrets
+import ssl
 import sys
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 from runtime.args import port, swarm_name
 from runtime.net import DEFAULT_PORT, NetError, NetOptions, add_net_args, local_endpoint, net_options
@@ -19,7 +24,11 @@ from runtime.program import Program
 from shared.config import Arena, ConfigError
 from shared.protocol import Keys
 
+if TYPE_CHECKING:
+    from tools.dashboard.server import Remote
+
 log = logging.getLogger(__name__)
+MIN_TOKEN_CHARS = 16
 
 DEFAULT_SCENARIO = "swarm_obstacle_noisy"
 DEFAULT_LISTEN = "tcp/127.0.0.1:0"
@@ -34,8 +43,13 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--host",
         default="127.0.0.1",
-        help="address to serve on (default 127.0.0.1, this machine only). Any other address exposes "
-        "control of the robots (missions, estop) to everyone who can reach it",
+        help="address to serve on (default 127.0.0.1, this machine only). Any other address serves "
+        "over TLS (--tls-cert, --tls-key) to holders of the token only",
+    )
+    parser.add_argument("--tls-cert", type=Path, help="certificate to serve with beyond this machine")
+    parser.add_argument("--tls-key", type=Path, help="its private key")
+    parser.add_argument(
+        "--token-file", type=Path, help="the token a remote page must give (default: a new one, printed)"
     )
     parser.add_argument(
         "--swarm", type=swarm_name, default="demo", help="swarm name, the second part of every key"
@@ -70,6 +84,51 @@ def _arena(args: argparse.Namespace, scenario_arena: Arena) -> Arena:
     return Arena(xmin, ymin, xmax, ymax)
 
 
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+def _remote(args: argparse.Namespace) -> Remote | None:
+    """Beyond loopback, the token and the TLS certificate the page is served with; ConfigError naming
+    what is missing, so that the dashboard never serves the robots' controls in the clear."""
+    from tools.dashboard.server import Remote
+
+    if is_loopback(args.host):
+        return None
+    if args.tls_cert is None or args.tls_key is None:
+        raise ConfigError(
+            "--host",
+            "",
+            f"serving on {args.host} exposes the robots' controls beyond this machine",
+            "give --tls-cert and --tls-key (e.g. from `swarm keys issue DIR --operator NAME --host HOST`)",
+        )
+    token = secrets.token_urlsafe(24)
+    if args.token_file is not None:
+        try:
+            token = args.token_file.read_text(encoding="utf-8").strip()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ConfigError(
+                str(args.token_file), "", f"cannot be read ({exc})", "give a text file"
+            ) from None
+        if len(token) < MIN_TOKEN_CHARS or not token.isprintable() or ";" in token:
+            raise ConfigError(
+                str(args.token_file), "", f"holds no usable token (at least {MIN_TOKEN_CHARS} characters)", ""
+            )
+    remote = Remote(token, args.tls_cert, args.tls_key)
+    try:
+        remote.context()
+    except (OSError, ssl.SSLError) as exc:
+        raise ConfigError(
+            "--tls-cert", "", f"{args.tls_cert} and {args.tls_key} do not load ({exc})", ""
+        ) from None
+    return remote
+
+
 def _net(args: argparse.Namespace) -> NetOptions:
     """Without a config file, the dashboard joins the demo's mesh (`swarm demo` seeds on port 7447) and
     listens on a port the kernel picks: the bundled peer config listens on 7447 itself, which the
@@ -90,6 +149,7 @@ def run(args: argparse.Namespace) -> int:
     if not 5.0 <= args.rate <= 30.0:
         raise ConfigError("--rate", "", f"{args.rate:g} is outside 5..30", "give snapshots per second")
     keys = Keys(args.swarm)  # (checked by the argument's type)
+    remote = _remote(args)
     scenario = load_scenario(args.scenario)
     arena = _arena(args, scenario.arena)
     with Program(_net(args)) as program:
@@ -97,7 +157,7 @@ def run(args: argparse.Namespace) -> int:
         view = SwarmView(program.session, keys, robot, cruise, scenario.timing)
         view.catalog(len(scenario.robots))  # a broken formation file fails here, not on a click
         try:
-            server = DashboardServer((args.host, args.port), view, arena, args.rate)
+            server = DashboardServer((args.host, args.port), view, arena, args.rate, remote)
         except OSError as exc:
             print(
                 f"swarm dashboard: error: cannot serve on {args.host}:{args.port}: {exc.strerror or exc}; "
@@ -110,10 +170,12 @@ def run(args: argparse.Namespace) -> int:
         program.defer(server.close)
         server.serve()
         host = f"[{args.host}]" if ":" in args.host else args.host
-        print(
-            f"dashboard for swarm {keys.swarm!r} on http://{host}:{server.port}/ (Ctrl-C stops it)",
-            flush=True,
+        where = (
+            f"http://{host}:{server.port}/"
+            if remote is None
+            else f"https://{host}:{server.port}/?token={remote.token}"
         )
+        print(f"dashboard for swarm {keys.swarm!r} on {where} (Ctrl-C stops it)", flush=True)
         program.stop.wait()
     return 0
 

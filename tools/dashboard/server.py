@@ -10,15 +10,22 @@ The shell holds no control logic.  It also refuses what a browser may be tricked
 actions need ``Content-Type: application/json`` (a cross-site page cannot send that without a CORS
 preflight, which this server never grants), a foreign ``Origin`` is refused, and on a loopback address
 the ``Host`` must be a loopback name (against DNS rebinding).
+
+Served on any other address (`Remote`), every request needs the token, over TLS: a browser opens
+``https://HOST:PORT/?token=TOKEN`` once and keeps it in a cookie (HttpOnly, Secure, SameSite=Strict);
+other clients send ``Authorization: Bearer TOKEN``.
 """
 
 from __future__ import annotations
 
+import hmac
 import json
 import logging
+import ssl
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
@@ -49,6 +56,25 @@ SECURITY_HEADERS = {
     "X-Frame-Options": "DENY",
     "Cache-Control": "no-store",
 }
+
+
+TOKEN_COOKIE = "swarm_token"
+
+
+@dataclass(frozen=True, slots=True)
+class Remote:
+    """What serving beyond this machine takes: the token every request must carry, and the TLS
+    certificate and key the page is served with (an operator's, from `swarm keys issue --operator`)."""
+
+    token: str
+    certificate: Path
+    key: Path
+
+    def context(self) -> ssl.SSLContext:
+        context = ssl.create_default_context(ssl.Purpose.CLIENT_AUTH)
+        context.minimum_version = ssl.TLSVersion.TLSv1_2
+        context.load_cert_chain(self.certificate, self.key)
+        return context
 
 
 def host_name(header: str) -> str:
@@ -118,8 +144,14 @@ class DashboardServer(ThreadingHTTPServer):
         view: SwarmView,
         arena: Arena,
         rate_hz: float = 15.0,
+        remote: Remote | None = None,
     ) -> None:
         super().__init__(address, Handler)
+        self.remote = remote
+        if remote is not None:  # every connection is TLS from its first byte; the handshake runs in the
+            # request's thread, under its timeout, not in the one that accepts
+            context = remote.context()
+            self.socket = context.wrap_socket(self.socket, server_side=True, do_handshake_on_connect=False)
         self.view = view
         self.arena = arena
         self.stop = threading.Event()
@@ -247,9 +279,39 @@ class Handler(BaseHTTPRequestHandler):
             return True
         return host_name(self.headers.get("Host") or "") in LOOPBACK_HOSTS
 
+    def _authorised(self) -> bool:
+        """Served beyond this machine, the request carries the token (cookie or bearer header)."""
+        remote = self.server.remote
+        if remote is None:
+            return True
+        given = ""
+        bearer = self.headers.get("Authorization") or ""
+        if bearer.startswith("Bearer "):
+            given = bearer[len("Bearer ") :].strip()
+        for part in (self.headers.get("Cookie") or "").split(";"):
+            name, _, value = part.strip().partition("=")
+            if name == TOKEN_COOKIE:
+                given = given or value
+        return hmac.compare_digest(given.encode(), remote.token.encode())
+
+    def _log_in(self) -> bool:
+        """``/?token=TOKEN``: the right token becomes a cookie and the page loads without it in the URL."""
+        remote = self.server.remote
+        query = self.path.split("?", 1)[1] if "?" in self.path else ""
+        token = next((v for k, _, v in (p.partition("=") for p in query.split("&")) if k == "token"), None)
+        if remote is None or token is None or not hmac.compare_digest(token.encode(), remote.token.encode()):
+            return False
+        cookie = f"{TOKEN_COOKIE}={remote.token}; HttpOnly; Secure; SameSite=Strict; Path=/"
+        self._send(HTTPStatus.SEE_OTHER, b"", "text/plain", {"Location": "/", "Set-Cookie": cookie})
+        return True
+
     def do_GET(self) -> None:
         if not self._host_ok():
             self._error(HTTPStatus.FORBIDDEN, "this dashboard answers only to its loopback address")
+            return
+        if not self._authorised():
+            if not self._log_in():
+                self._error(HTTPStatus.UNAUTHORIZED, "open the link with the token the dashboard printed")
             return
         path = self.path.split("?", 1)[0]
         if path in ("/", "/index.html"):
@@ -336,8 +398,11 @@ class Handler(BaseHTTPRequestHandler):
         """Why this POST is refused before its body is read, or None."""
         if not self._host_ok():
             return HTTPStatus.FORBIDDEN, "this dashboard answers only to its loopback address"
+        if not self._authorised():
+            return HTTPStatus.UNAUTHORIZED, "send the dashboard's token (Authorization: Bearer TOKEN)"
         origin = self.headers.get("Origin")
-        if origin is not None and origin != f"http://{self.headers.get('Host')}":
+        scheme = "http" if self.server.remote is None else "https"
+        if origin is not None and origin != f"{scheme}://{self.headers.get('Host')}":
             return HTTPStatus.FORBIDDEN, f"requests from {origin[:100]} may not control this swarm"
         content_type = (self.headers.get("Content-Type") or "").split(";", 1)[0].strip().lower()
         if content_type != "application/json":

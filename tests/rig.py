@@ -155,7 +155,12 @@ class Rig:
             ],
         )
 
-    def start_peer(self, rid: int, *extra: str) -> subprocess.Popen[bytes]:
+    def start_peer(self, rid: int, *extra: str, via: int | None = None) -> subprocess.Popen[bytes]:
+        """Robot `rid`'s peer; with `via`, a client of the router through 127.0.0.1:`via` (a relay)."""
+        net = self._net(1 + rid)
+        if via is not None:
+            assert self.router, "a relayed peer is a client of the rig's router"
+            net = ["--mode", "client", "--connect", local_endpoint(via)]
         return self.spawn(
             f"peer {rid}",
             [
@@ -166,7 +171,7 @@ class Rig:
                 self.keys.swarm,
                 "--scenario",
                 self.scenario_path,
-                *self._net(1 + rid),
+                *net,
                 *extra,
             ],
         )

@@ -201,6 +201,16 @@ def _positive(text: str) -> int:
     return value
 
 
+def _cmd_relay(args: argparse.Namespace) -> int:
+    from tools.relay import run_relay
+
+    try:
+        return run_relay(args)
+    except ValueError as exc:
+        print(f"swarm relay: error: {exc}", file=sys.stderr)
+        return 2
+
+
 def _cmd_keys(args: argparse.Namespace) -> int:
     from tools import keys
 
@@ -324,6 +334,7 @@ def _add_program_commands(sub: argparse._SubParsersAction[argparse.ArgumentParse
 def _add_tool_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """bench, record, replay, report, scenarios."""
     from tools.record_replay import add_record_args, add_replay_args, add_report_args
+    from tools.relay import add_relay_args
 
     bench = sub.add_parser("bench", help="benchmarks")
     bench_sub = bench.add_subparsers(dest="bench", required=True)
@@ -356,6 +367,10 @@ def _add_tool_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser])
     stress.add_argument("--out", type=Path, default=Path("runs/stress"), help="worst cases and summary.json")
     stress.add_argument("--workers", type=_positive, default=None, help="processes (default: every core)")
     stress.set_defaults(func=_cmd_stress)
+
+    relay = sub.add_parser("relay", help="a loopback TCP relay that delays, jitters or loses (tests, trials)")
+    add_relay_args(relay)
+    relay.set_defaults(func=_cmd_relay)
 
     keys = sub.add_parser("keys", help="certificates and Zenoh configs of a secured site")
     keys_sub = keys.add_subparsers(dest="keys", required=True)

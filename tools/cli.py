@@ -201,6 +201,12 @@ def _positive(text: str) -> int:
     return value
 
 
+def _cmd_soak(args: argparse.Namespace) -> int:
+    from tools.soak import main as soak
+
+    return soak(args)
+
+
 def _cmd_relay(args: argparse.Namespace) -> int:
     from tools.relay import run_relay
 
@@ -335,6 +341,7 @@ def _add_tool_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser])
     """bench, record, replay, report, scenarios."""
     from tools.record_replay import add_record_args, add_replay_args, add_report_args
     from tools.relay import add_relay_args
+    from tools.soak import add_soak_args
 
     bench = sub.add_parser("bench", help="benchmarks")
     bench_sub = bench.add_subparsers(dest="bench", required=True)
@@ -368,10 +375,22 @@ def _add_tool_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser])
     stress.add_argument("--workers", type=_positive, default=None, help="processes (default: every core)")
     stress.set_defaults(func=_cmd_stress)
 
+    soak = sub.add_parser("soak", help="a live swarm for M minutes under random operator events and faults")
+    add_soak_args(soak)
+    soak.set_defaults(func=_cmd_soak)
+
     relay = sub.add_parser("relay", help="a loopback TCP relay that delays, jitters or loses (tests, trials)")
     add_relay_args(relay)
     relay.set_defaults(func=_cmd_relay)
 
+    _add_keys_command(sub)
+
+    scenarios = sub.add_parser("scenarios", help="list the bundled scenarios")
+    scenarios.set_defaults(func=_cmd_scenarios)
+
+
+def _add_keys_command(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """swarm keys init | issue."""
     keys = sub.add_parser("keys", help="certificates and Zenoh configs of a secured site")
     keys_sub = keys.add_subparsers(dest="keys", required=True)
     init = keys_sub.add_parser("init", help="a new certificate authority in DIR")
@@ -385,9 +404,6 @@ def _add_tool_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser])
     who.add_argument("--operator", metavar="NAME", help="an operator's dashboard or tools")
     issue.add_argument("--host", action="append", default=[], help="a name or address it is reached by")
     keys.set_defaults(func=_cmd_keys)
-
-    scenarios = sub.add_parser("scenarios", help="list the bundled scenarios")
-    scenarios.set_defaults(func=_cmd_scenarios)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -246,7 +246,7 @@ def test_zenoh_cli_prints_a_live_state_with_our_codec(rig: Rig) -> None:
     ]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        out, err = proc.communicate(timeout=4.0)
+        out, err = proc.communicate(timeout=8.0)  # (its start, our codec's imports, loaded: 2-4 s)
     except subprocess.TimeoutExpired:
         proc.send_signal(signal.SIGINT)
         try:

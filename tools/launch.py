@@ -34,7 +34,7 @@ from runtime.net import NetOptions, local_endpoint
 from runtime.program import Program
 from shared.config import Scenario
 from shared.events import Operator
-from shared.protocol import EstopMsg, Keys, MissionMsg, ProtocolError, StateMsg, decode
+from shared.protocol import EstopMsg, Keys, MissionMsg, ProtocolError, StateMsg, check_not_ahead, decode_robot
 from tools.player import SessionPlayer, peer_name
 from tools.procs import Children
 
@@ -104,11 +104,13 @@ class _Observer:
 
     def _on_state(self, sample: zenoh.Sample) -> None:
         found = self.keys.topic_of(str(sample.key_expr))
+        if found is None or found[1] is None:
+            return
         try:
-            msg = decode("state", sample.payload.to_bytes())
+            msg = check_not_ahead(decode_robot("state", sample.payload.to_bytes(), found[1]), time.time())
         except ProtocolError:
             return
-        if found is not None and found[1] is not None and isinstance(msg, StateMsg):
+        if isinstance(msg, StateMsg):
             with self.lock:
                 self.watch.states[found[1]] = msg
                 self.watch.first_state.setdefault(found[1], time.monotonic())

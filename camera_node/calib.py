@@ -502,7 +502,7 @@ def _markers(r: _Reader) -> MarkerConfig:
     r.unknown(("dictionary", "size_m", "height_m"))
     d = MarkerConfig()
     dictionary = r.data.get("dictionary", d.dictionary)
-    if dictionary not in MARKER_DICTIONARIES:
+    if not isinstance(dictionary, str) or dictionary not in MARKER_DICTIONARIES:
         raise r.fail("dictionary", f"{dictionary!r} is not one of {', '.join(MARKER_DICTIONARIES)}")
     return MarkerConfig(
         dictionary, r.number("size_m", d.size_m, 0.005, 2.0), r.number("height_m", d.height_m, 0.0, 2.0)

@@ -226,3 +226,22 @@ def test_the_calibration_parser_refuses_by_name_or_parses() -> None:
             assert str(exc).startswith("fuzz.json")
 
     fuzz()
+
+
+# Cases the fuzzers found ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("section", "change", "problem"),
+    [
+        ("tags", {"ids": {"1": [[], "orange"]}}, "tags.ids"),  # a list for a colour: was TypeError
+        ("markers", {"dictionary": ["DICT_4X4_50"]}, "markers.dictionary"),  # a list: was TypeError
+    ],
+)
+def test_found_calibration_cases_are_refused_by_name(
+    section: str, change: dict[str, Any], problem: str
+) -> None:
+    data = json.loads((ROOT / "configs/camera/live.json").read_text(encoding="utf-8"))
+    data.setdefault(section, {}).update(change)
+    with pytest.raises(CalibrationError, match=rf"^fuzz\.json: {problem}"):
+        calibration_of(data, Path("fuzz.json"))

@@ -188,6 +188,7 @@ class RobotLoop:
         self._order: tuple[int, ...] | None = None  # the slot assignment in force (`_slot_order`)
         self._order_key: tuple[frozenset[int], Formation] | None = None  # what the leader assigned for
         self._leading = False  # it leads: it assigns the slots and publishes the order
+        self._watched_since: dict[int, float] = {}  # local time each watched robot became one
         reach = robot_barrier_reach_m(self.config)
         self.enter_m = reach + TRACK_SLACK_M  # a robot sighted this near is needed
         self._keep_m = reach + 2.0 * TRACK_SLACK_M
@@ -233,7 +234,7 @@ class RobotLoop:
         assert roles is not None and self.own_pose_t is not None and inputs.mission is not None
         due = local + (self.own_pose_t + self.timing.pose_timeout_s - now)
         for rid in self._watched(inputs, roles):
-            due = min(due, inputs.heard[rid].rx + self.timing.leader_timeout_s)
+            due = min(due, self._last_heard(inputs, rid, local) + self.timing.leader_timeout_s)
         if own is None:
             return self._finish(KEEP, now, "", "", due=due)
         out = agent_step(self._memory, self._view(inputs, own, now, local), self.config)
@@ -359,19 +360,29 @@ class RobotLoop:
         leader = roles.leader
         if leader is None or leader == self.me:
             return None
-        for rid in self._watched(inputs, roles):  # its leader, then its other formation parents
-            h = inputs.heard.get(rid)
-            if h is None or local - h.rx > timing.leader_timeout_s:
+        watched = self._watched(inputs, roles)  # its leader, then its other formation parents
+        self._watched_since = {rid: self._watched_since.get(rid, local) for rid in watched}
+        for rid in watched:
+            if local - self._last_heard(inputs, rid, local) > timing.leader_timeout_s:
                 who = "leader" if rid == leader else "formation parent"
                 return "stopped", f"{who} {rid} state stale"
-        h = inputs.heard[leader]
+        h = inputs.heard.get(leader)
         if (
-            seq_after(inputs.mission.seq, h.mission_seq)
+            h is not None
+            and seq_after(inputs.mission.seq, h.mission_seq)
             and abs(h.v) < STATIC_SPEED_MPS
             and abs(h.omega) < STATIC_TURN_RPS
         ):  # a start from rest: its standing-still command says nothing of the turn it is taking
             return "stopped", f"leader {leader} not yet on mission {inputs.mission.seq}"
         return None
+
+    def _last_heard(self, inputs: LoopInputs, rid: int, local: float) -> float:
+        """When robot `rid`'s state was last heard, or, if it has not been heard since it became one
+        this robot watches, when it did: a new parent or leader (a formation switch, a leader lost)
+        gets the same time to be heard as one that falls silent, instead of a stop on the first tick,
+        before its state could arrive on the subscription its new child has just made."""
+        h = inputs.heard.get(rid)
+        return h.rx if h is not None else self._watched_since.get(rid, local)
 
     def _watched(self, inputs: LoopInputs, roles: Roles) -> list[int]:
         """The robots whose states a follower drives on: its leader (feed-forward and docking) and its

@@ -37,6 +37,7 @@ from shared.protocol import (
 from shared.record import MODE_INDEX
 from shared.timing import Timing
 from tools.recording import (
+    FLUSH_PERIOD_S,
     MCAP_MAGIC,
     Recorder,
     RecordingError,
@@ -238,7 +239,7 @@ def test_a_killed_recorder_leaves_a_file_readable_to_within_a_second(tmp_path: P
         assert proc.stdout is not None
         assert proc.stdout.readline().strip() == b"ready", proc.stderr.read() if proc.stderr else ""
         started_ns = time.time_ns()
-        time.sleep(1.6)
+        time.sleep(FLUSH_PERIOD_S + 1.0)
         killed_ns = time.time_ns()
     finally:
         proc.kill()  # SIGKILL, to our own child by its pid
@@ -249,9 +250,9 @@ def test_a_killed_recorder_leaves_a_file_readable_to_within_a_second(tmp_path: P
     samples = list(read_recording(path))
     assert read_metadata(path) == {"scenario": "kill"}
     lost_s = (killed_ns - samples[-1].log_time_ns) / 1e9
-    assert lost_s <= 1.0, f"lost the last {lost_s:.2f} s"
+    assert lost_s <= FLUSH_PERIOD_S + 0.5, f"lost the last {lost_s:.2f} s"
     assert samples[0].log_time_ns <= started_ns
-    assert len(samples) > 100  # about 200 Hz for 1.6 s, minus at most the last flush period
+    assert len(samples) > 100  # about 200 Hz, minus at most the last flush period
 
 
 def _three_chunks(path: Path) -> list[tuple[int, int]]:

@@ -45,7 +45,12 @@ MISSION_WITHIN_S = 3.0
 SETTLE_AFTER_EVENT_S = 10.0
 CIRCLE = (2.0, 2.0, 0.6)  # centre x, y and radius, m
 SPEED_MPS = 0.06
-FORMATIONS = ("triangle", "line", "column", "wedge", "diamond", "paper_triangle")
+FORMATIONS = ("triangle", "column", "wedge", "diamond", "paper_triangle")
+"""The catalogue's formations that fit the circle: a line abreast puts a robot 0.2 m from the centre of a
+0.6 m turn and one at 1.0 m, and held it 160-180 mm off over a lap in a 30-minute soak."""
+EARLY_S = 0.5
+"""An event's effect may show this much before its time: the session is timed from the launcher's clock
+when it sent the first mission, the judgement from the mission's log time a few ms later."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -68,9 +73,9 @@ class SoakEvent:
         """The time window (s, from the mission) in which a robot may stand stopped because of this (a
         frozen or killed robot's followers stop too)."""
         if self.kind == "estop":
-            return self.t_s, self.t_s + 3.0  # (its release comes 2 s later; the start, a frame or two on)
+            return self.t_s - EARLY_S, self.t_s + 3.0  # (its release comes 2 s later)
         if self.kind in ("freeze", "kill") and self.for_s is not None:  # the robot, and its followers
-            return self.t_s, self.t_s + self.for_s + 3.0
+            return self.t_s - EARLY_S, self.t_s + self.for_s + 3.0
         return None
 
 

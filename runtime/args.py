@@ -33,15 +33,24 @@ def seconds(text: str) -> float:
     return value
 
 
-def port(text: str) -> int:
-    """A TCP port, 1-65535."""
+def _whole(text: str, low: int, high: int, what: str) -> int:
     try:
         value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
-    if not 1 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"{text!r}: a port is 1-65535")
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if not low <= value <= high:
+        raise argparse.ArgumentTypeError(f"{text!r}: {what}")
     return value
+
+
+def port(text: str) -> int:
+    """A TCP port, 1-65535."""
+    return _whole(text, 1, 65535, "a port is 1-65535")
+
+
+def positive_int(text: str) -> int:
+    """A whole number of at least 1."""
+    return _whole(text, 1, 2**63, "give 1 or more")
 
 
 def endpoint(text: str) -> str:

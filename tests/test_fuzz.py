@@ -89,13 +89,8 @@ def _thaw(value: Any) -> Any:
     return value
 
 
-@st.composite
-def mutated(draw: st.DrawFn, base: dict[str, Any]) -> Any:
-    """A valid map with one to three places replaced by any value, deleted, or given a new key; now and
-    then something that is not a map at all."""
-    if draw(st.integers(0, 19)) == 0:
-        return draw(VALUES)
-    data = _thaw(copy.deepcopy(base))
+def _mutate(draw: st.DrawFn, data: Any, values: st.SearchStrategy[Any]) -> Any:
+    """`data` with one to three places replaced by one of `values`, deleted, or given a new key."""
     for _ in range(draw(st.integers(1, 3))):
         paths = [p for p in _paths(data) if p]
         if not paths:
@@ -108,10 +103,19 @@ def mutated(draw: st.DrawFn, base: dict[str, Any]) -> Any:
         if action == 0 and isinstance(parent, dict):
             del parent[path[-1]]
         elif action == 1 and isinstance(parent, dict):
-            parent[draw(st.text(max_size=8))] = draw(VALUES)
+            parent[draw(st.text(max_size=8))] = draw(values)
         else:
-            parent[path[-1]] = draw(VALUES)
+            parent[path[-1]] = draw(values)
     return data
+
+
+@st.composite
+def mutated(draw: st.DrawFn, base: dict[str, Any]) -> Any:
+    """A valid map with one to three places replaced by any value, deleted, or given a new key; now and
+    then something that is not a map at all."""
+    if draw(st.integers(0, 19)) == 0:
+        return draw(VALUES)
+    return _mutate(draw, _thaw(copy.deepcopy(base)), VALUES)
 
 
 def _check_accepted(topic: str, message: Any) -> None:
@@ -168,23 +172,7 @@ TOML_VALUES = st.recursive(
 @st.composite
 def mutated_table(draw: st.DrawFn, bases: list[dict[str, Any]]) -> dict[str, Any]:
     """A bundled file's table with one to three places replaced, deleted or added to."""
-    data = copy.deepcopy(draw(st.sampled_from(bases)))
-    for _ in range(draw(st.integers(1, 3))):
-        paths = [p for p in _paths(data) if p]
-        if not paths:
-            break
-        path = draw(st.sampled_from(paths))
-        parent = data
-        for step in path[:-1]:
-            parent = parent[step]
-        action = draw(st.integers(0, 4))
-        if action == 0 and isinstance(parent, dict):
-            del parent[path[-1]]
-        elif action == 1 and isinstance(parent, dict):
-            parent[draw(st.text(max_size=10))] = draw(TOML_VALUES)
-        else:
-            parent[path[-1]] = draw(TOML_VALUES)
-    return data
+    return _mutate(draw, copy.deepcopy(draw(st.sampled_from(bases))), TOML_VALUES)
 
 
 def test_the_scenario_parser_refuses_by_name_or_parses() -> None:

@@ -31,7 +31,7 @@ import time
 from pathlib import Path
 
 from peers.motors import MotorError
-from runtime.args import port, seconds, swarm_name
+from runtime.args import port, positive_int, seconds, swarm_name
 from runtime.net import NetError
 from shared.config import ConfigError, Scenario
 from tools.launch import ON_CRASH, LaunchError
@@ -189,16 +189,6 @@ def _robot_range(text: str) -> tuple[int, int]:
     if not 1 <= pair[0] <= pair[1] <= 30:
         raise argparse.ArgumentTypeError(f"{text!r}: give A-B with 1 <= A <= B <= 30")
     return pair
-
-
-def _positive(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: give 1 or more")
-    return value
 
 
 def _cmd_soak(args: argparse.Namespace) -> int:
@@ -368,11 +358,11 @@ def _add_tool_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser])
     report.set_defaults(func=_cmd_report)
 
     stress = sub.add_parser("stress", help="random arenas and operator sessions in lockstep, on every core")
-    stress.add_argument("--sessions", type=_positive, default=200, help="how many sessions (default 200)")
+    stress.add_argument("--sessions", type=positive_int, default=200, help="how many sessions (default 200)")
     stress.add_argument("--seed", type=int, default=1, help="the first session's seed (default 1)")
     stress.add_argument("--robots", type=_robot_range, default=(2, 10), help="robots per session, A-B (2-10)")
     stress.add_argument("--out", type=Path, default=Path("runs/stress"), help="worst cases and summary.json")
-    stress.add_argument("--workers", type=_positive, default=None, help="processes (default: every core)")
+    stress.add_argument("--workers", type=positive_int, default=None, help="processes (default: every core)")
     stress.set_defaults(func=_cmd_stress)
 
     soak = sub.add_parser("soak", help="a live swarm for M minutes under random operator events and faults")
@@ -398,7 +388,7 @@ def _add_keys_command(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
     issue = keys_sub.add_parser("issue", help="a certificate and Zenoh config for one identity")
     issue.add_argument("dir", type=Path, help="the folder `swarm keys init` made")
     who = issue.add_mutually_exclusive_group(required=True)
-    who.add_argument("--robot", type=_positive, metavar="N", help="robot N's peer")
+    who.add_argument("--robot", type=positive_int, metavar="N", help="robot N's peer")
     who.add_argument("--camera", action="store_true", help="the camera host")
     who.add_argument("--world", action="store_true", help="the virtual world (a simulated site)")
     who.add_argument("--operator", metavar="NAME", help="an operator's dashboard or tools")

@@ -4,7 +4,8 @@ always work.
 
 * `virtual`: nothing local to drive; the virtual world moves the robot from the wheels key.
 * `none`: a dry run; the peer computes and publishes its state, but nothing moves.
-* `jetbot`: the JetBot's motor driver (the `jetbot` package on the robot).
+* `i2c`: the JetBot's motor board over I2C (`peers.boards`: a PCA9685 motor HAT or SparkFun's SCMD).
+* `jetbot`: the JetBot's motor driver through NVIDIA's `jetbot` package, if the robot has it.
 """
 
 from __future__ import annotations
@@ -13,11 +14,12 @@ import logging
 from collections.abc import Callable
 from typing import Any, Protocol
 
+from peers.boards import BoardError, Bus, find_board, open_bus
 from shared.config import MotorOptions
 
 log = logging.getLogger(__name__)
 
-BACKENDS = ("virtual", "none", "jetbot")
+BACKENDS = ("virtual", "none", "i2c", "jetbot")
 
 Wheels = tuple[float, float]
 """(left, right) rim speeds, m/s."""
@@ -56,21 +58,13 @@ class VirtualMotors(NoMotors):
     publishes_wheels = True
 
 
-class JetbotMotors:
+class DutyMotors:
     """Open-loop duty commands: duty = trim * speed / max_wheel_speed, clipped to max_duty.  What it
-    reports applied is the speed that the clipped duty stands for."""
+    reports applied is the speed that the clipped duty stands for.  Subclasses set the duties."""
 
     publishes_wheels = True
 
     def __init__(self, max_wheel_speed_mps: float, options: MotorOptions) -> None:
-        try:
-            from jetbot import Robot  # (only on a JetBot)
-        except ImportError:
-            raise MotorError(
-                "--motors jetbot needs the `jetbot` package (NVIDIA-AI-IOT/jetbot) on the robot; "
-                "use --motors virtual with `swarm world`, or --motors none for a dry run"
-            ) from None
-        self._robot: Any = Robot()
         self._max_speed = max_wheel_speed_mps
         self._options = options
 
@@ -81,20 +75,63 @@ class JetbotMotors:
     def drive(self, left_mps: float, right_mps: float) -> Wheels:
         o = self._options
         left, right = self._duty(left_mps, o.left_trim), self._duty(right_mps, o.right_trim)
-        self._robot.set_motors(left, right)
+        self._set(left, right)
         return left * self._max_speed / o.left_trim, right * self._max_speed / o.right_trim
 
+    def _set(self, left: float, right: float) -> None:
+        raise NotImplementedError
+
     def stop(self) -> None:
-        self._robot.stop()
+        self._set(0.0, 0.0)
 
     def close(self) -> None:
         self.stop()
+
+
+class I2CMotors(DutyMotors):
+    """The motor board on the robot's I2C bus (`peers.boards.find_board`)."""
+
+    def __init__(self, max_wheel_speed_mps: float, options: MotorOptions, bus: Bus | None = None) -> None:
+        super().__init__(max_wheel_speed_mps, options)
+        try:
+            self.board = find_board(bus or open_bus(options.bus), options.board, options.address)
+        except (BoardError, OSError) as exc:
+            raise MotorError(f"--motors i2c: {exc}") from None
+        log.info("motor board %s at %#04x", self.board.name, self.board.address)
+
+    def _set(self, left: float, right: float) -> None:
+        self.board.set(left, right)
+
+    def close(self) -> None:
+        self.board.close()
+
+
+class JetbotMotors(DutyMotors):
+    """NVIDIA's `jetbot` package's Robot, for robots that have it."""
+
+    def __init__(self, max_wheel_speed_mps: float, options: MotorOptions) -> None:
+        super().__init__(max_wheel_speed_mps, options)
+        try:
+            from jetbot import Robot  # (only on a JetBot)
+        except ImportError:
+            raise MotorError(
+                "--motors jetbot needs the `jetbot` package (NVIDIA-AI-IOT/jetbot) on the robot; "
+                "use --motors virtual with `swarm world`, or --motors none for a dry run"
+            ) from None
+        self._robot: Any = Robot()
+
+    def _set(self, left: float, right: float) -> None:
+        self._robot.set_motors(left, right)
+
+    def stop(self) -> None:
+        self._robot.stop()
 
 
 def make_motors(kind: str, max_wheel_speed_mps: float, options: MotorOptions) -> Motors:
     factories: dict[str, Callable[[], Motors]] = {
         "virtual": VirtualMotors,
         "none": NoMotors,
+        "i2c": lambda: I2CMotors(max_wheel_speed_mps, options),
         "jetbot": lambda: JetbotMotors(max_wheel_speed_mps, options),
     }
     if kind not in factories:

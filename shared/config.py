@@ -950,6 +950,12 @@ class MotorOptions:
     left_trim: float = 1.0  # duty per (m/s / max_wheel_speed_mps); corrects a weaker motor
     right_trim: float = 1.0
     max_duty: float = 1.0
+    board: str = "auto"  # --motors i2c: the board, found by probing its address ("auto") or named
+    bus: int = 1  # /dev/i2c-N (a Jetson Nano's 40-pin header is bus 1)
+    address: int | None = None  # the board's I2C address; None: its usual one (0x60, 0x5D)
+
+
+MOTOR_BOARDS = ("auto", "pca9685", "scmd")
 
 
 @dataclass(frozen=True, slots=True)
@@ -966,11 +972,14 @@ def parse_robot_config(data: dict[str, Any], source: str) -> RobotConfig:
     top = _expect(_Table(data, "", source), "robot", "control", "motors")
     robot = _robot_params(top.table("robot"))
     control = _control(top.table("control"), robot)
-    m = _expect(top.table("motors"), "left_trim", "right_trim", "max_duty")
+    m = _expect(top.table("motors"), "left_trim", "right_trim", "max_duty", "board", "bus", "address")
     motors = MotorOptions(
         m.number("left_trim", 1.0, low=0.1, high=10.0),
         m.number("right_trim", 1.0, low=0.1, high=10.0),
         m.number("max_duty", 1.0, low=0.05, high=1.0),
+        m.text("board", "auto", MOTOR_BOARDS),
+        m.integer("bus", 1, low=0, high=255),
+        m.integer("address", low=0x03, high=0x77) if m.has("address") else None,  # (7-bit, unreserved)
     )
     m.done()
     top.done()

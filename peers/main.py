@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import argparse
 import logging
+from dataclasses import replace
 from pathlib import Path
 
-from peers.motors import BACKENDS, make_motors
+from peers.motors import BACKENDS, GUARD_SOCKET, make_motors
 from peers.peer import Peer, PeerOptions
 from runtime.args import seconds, swarm_name
 from runtime.files import load_robot_config, load_scenario
@@ -23,6 +24,12 @@ def add_peer_args(parser: argparse.ArgumentParser) -> None:
         "--swarm", type=swarm_name, default="demo", help="swarm name, the second part of every key"
     )
     parser.add_argument("--motors", choices=BACKENDS, default="virtual", help="motor backend")
+    parser.add_argument(
+        "--guard-socket",
+        type=Path,
+        default=GUARD_SOCKET,
+        help=f"--motors guard: the motor guard's socket (default {GUARD_SOCKET})",
+    )
     config = parser.add_mutually_exclusive_group()
     config.add_argument("--robot-config", type=Path, help="robot file ([robot], [control], [motors])")
     config.add_argument("--scenario", help="take [robot] and [control] from this scenario")
@@ -43,7 +50,8 @@ def run_peer(args: argparse.Namespace) -> int:
         raise ConfigError("--id", "", f"{args.id} is not a robot id", "give 1..65535")
     config = robot_config(args)
     options = PeerOptions(args.id, args.swarm, config)
-    motors = make_motors(args.motors, config.agent.robot.max_wheel_speed_mps, config.motors)
+    motor_options = replace(config.motors, guard_socket=str(args.guard_socket))
+    motors = make_motors(args.motors, config.agent.robot.max_wheel_speed_mps, motor_options)
     with Program(net_options(args)) as program:
         program.defer(motors.close)  # runs after the peer's entities go: the motors stop last
         peer = Peer(program.session, options, motors)

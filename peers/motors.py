@@ -5,6 +5,8 @@ always work.
 * `virtual`: nothing local to drive; the virtual world moves the robot from the wheels key.
 * `none`: a dry run; the peer computes and publishes its state, but nothing moves.
 * `i2c`: the JetBot's motor board over I2C (`peers.boards`: a PCA9685 motor HAT or SparkFun's SCMD).
+* `guard`: through `swarm motor-guard` (`peers.guard`), a process of its own that owns the board and
+  releases the motors when the commands stop: also when this peer is frozen or killed.
 * `jetbot`: the JetBot's motor driver through NVIDIA's `jetbot` package, if the robot has it.
 """
 
@@ -12,14 +14,17 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, Protocol
 
 from peers.boards import BoardError, Bus, find_board, open_bus
+from peers.guard import GuardClient, GuardError
 from shared.config import MotorOptions
 
 log = logging.getLogger(__name__)
 
-BACKENDS = ("virtual", "none", "i2c", "jetbot")
+BACKENDS = ("virtual", "none", "i2c", "guard", "jetbot")
+GUARD_SOCKET = Path(MotorOptions().guard_socket)
 
 Wheels = tuple[float, float]
 """(left, right) rim speeds, m/s."""
@@ -74,11 +79,11 @@ class DutyMotors:
 
     def drive(self, left_mps: float, right_mps: float) -> Wheels:
         o = self._options
-        left, right = self._duty(left_mps, o.left_trim), self._duty(right_mps, o.right_trim)
-        self._set(left, right)
+        left, right = self._set(self._duty(left_mps, o.left_trim), self._duty(right_mps, o.right_trim))
         return left * self._max_speed / o.left_trim, right * self._max_speed / o.right_trim
 
-    def _set(self, left: float, right: float) -> None:
+    def _set(self, left: float, right: float) -> tuple[float, float]:
+        """Put the duties on the motors; the duties they got."""
         raise NotImplementedError
 
     def stop(self) -> None:
@@ -99,11 +104,35 @@ class I2CMotors(DutyMotors):
             raise MotorError(f"--motors i2c: {exc}") from None
         log.info("motor board %s at %#04x", self.board.name, self.board.address)
 
-    def _set(self, left: float, right: float) -> None:
+    def _set(self, left: float, right: float) -> tuple[float, float]:
         self.board.set(left, right)
+        return left, right
 
     def close(self) -> None:
         self.board.close()
+
+
+class GuardMotors(DutyMotors):
+    """Duties to `swarm motor-guard`, which applies them and says what it applied (`peers.guard`)."""
+
+    def __init__(self, max_wheel_speed_mps: float, options: MotorOptions) -> None:
+        super().__init__(max_wheel_speed_mps, options)
+        try:
+            self._guard = GuardClient(Path(options.guard_socket))
+        except GuardError as exc:
+            raise MotorError(f"--motors guard: {exc}") from None
+
+    def _set(self, left: float, right: float) -> tuple[float, float]:
+        return self._guard.set(left, right)
+
+    def stop(self) -> None:
+        try:
+            self._guard.set(0.0, 0.0)
+        except GuardError as exc:  # (the guard releases the motors by itself when commands stop)
+            log.error("motor guard: %s", exc)
+
+    def close(self) -> None:
+        self._guard.close()
 
 
 class JetbotMotors(DutyMotors):
@@ -120,8 +149,9 @@ class JetbotMotors(DutyMotors):
             ) from None
         self._robot: Any = Robot()
 
-    def _set(self, left: float, right: float) -> None:
+    def _set(self, left: float, right: float) -> tuple[float, float]:
         self._robot.set_motors(left, right)
+        return left, right
 
     def stop(self) -> None:
         self._robot.stop()
@@ -132,6 +162,7 @@ def make_motors(kind: str, max_wheel_speed_mps: float, options: MotorOptions) ->
         "virtual": VirtualMotors,
         "none": NoMotors,
         "i2c": lambda: I2CMotors(max_wheel_speed_mps, options),
+        "guard": lambda: GuardMotors(max_wheel_speed_mps, options),
         "jetbot": lambda: JetbotMotors(max_wheel_speed_mps, options),
     }
     if kind not in factories:

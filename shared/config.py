@@ -953,6 +953,7 @@ class MotorOptions:
     board: str = "auto"  # --motors i2c: the board, found by probing its address ("auto") or named
     bus: int = 1  # /dev/i2c-N (a Jetson Nano's 40-pin header is bus 1)
     address: int | None = None  # the board's I2C address; None: its usual one (0x60, 0x5D)
+    guard_socket: str = "/tmp/zenoh-swarm-motors.sock"  # --motors guard: where `swarm motor-guard` listens
 
 
 MOTOR_BOARDS = ("auto", "pca9685", "scmd")

@@ -125,6 +125,12 @@ def _cmd_peer(args: argparse.Namespace) -> int:
     return run_peer(args)
 
 
+def _cmd_guard(args: argparse.Namespace) -> int:
+    from peers.guard import run_guard
+
+    return run_guard(args)
+
+
 def _cmd_world(args: argparse.Namespace) -> int:
     from tools.world import run_world
 
@@ -293,6 +299,7 @@ def _add_run_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
 def _add_program_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """peer, world, router, camera, calibrate, detect, dashboard: the programs of a swarm."""
     from camera_node.cli import register as register_camera
+    from peers.guard import add_guard_args
     from peers.main import add_peer_args
     from runtime.net import add_net_args
     from tools.dashboard import add_args as add_dashboard_args
@@ -315,6 +322,12 @@ def _add_program_commands(sub: argparse._SubParsersAction[argparse.ArgumentParse
     world.add_argument("--duration", type=seconds, help="stop after this many seconds")
     add_net_args(world)
     world.set_defaults(func=_cmd_world, fast_exit=True)
+
+    guard = sub.add_parser(
+        "motor-guard", help="owns the motor board; releases it when the peer's commands stop"
+    )
+    add_guard_args(guard)
+    guard.set_defaults(func=_cmd_guard, fast_exit=True)
 
     router = sub.add_parser("router", help="a Zenoh router (robots then use --mode client)")
     add_net_args(router, mode="router")

@@ -44,6 +44,9 @@ STARTUP_TIMEOUT_S = 20.0
 READY_AFTER_S = 0.5
 """Every robot has been publishing states this long before the mission goes out (`_wait_ready`)."""
 SETTLE_S = 3.0
+ESTOP_SETTLE_S = 0.3
+"""After the estop a crash sends, the run goes on this long: every robot takes it (in 100 ms) and the
+recording holds it, before the swarm is shut down."""
 
 
 class LaunchError(RuntimeError):
@@ -173,7 +176,8 @@ def launch(scenario: Scenario, scenario_path: str, options: LaunchOptions) -> La
             # the peers go, one by one, the next would take the lead for its last ticks).
             tap.close()
             codes = children.stop(timeout_s=3.0)
-    bad = {name: code for name, code in codes.items() if code not in (0, -signal.SIGTERM)}
+    # A child that outlasted its SIGTERM was killed (and said so): slow, not crashed.
+    bad = {name: code for name, code in codes.items() if code not in (0, -signal.SIGTERM, -signal.SIGKILL)}
     if bad.keys() - crashed.keys():
         log.warning("children exited badly: %s (see the logs in %s)", bad, out)
     crashed = {**bad, **crashed}
@@ -397,6 +401,7 @@ class Crashes:
             end |= must_stop
         if end:
             self.estop()
+            time.sleep(ESTOP_SETTLE_S)
         return end
 
 

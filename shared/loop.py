@@ -363,13 +363,14 @@ class RobotLoop:
         watched = self._watched(inputs, roles)  # its leader, then its other formation parents
         self._watched_since = {rid: self._watched_since.get(rid, local) for rid in watched}
         for rid in watched:
+            who = "leader" if rid == leader else "formation parent"
             if local - self._last_heard(inputs, rid, local) > timing.leader_timeout_s:
-                who = "leader" if rid == leader else "formation parent"
                 return "stopped", f"{who} {rid} state stale"
-        h = inputs.heard.get(leader)
+            if rid not in inputs.heard:  # (a new one: it holds until the command it feeds forward is in)
+                return "stopped", f"{who} {rid} not heard yet"
+        h = inputs.heard[leader]
         if (
-            h is not None
-            and seq_after(inputs.mission.seq, h.mission_seq)
+            seq_after(inputs.mission.seq, h.mission_seq)
             and abs(h.v) < STATIC_SPEED_MPS
             and abs(h.omega) < STATIC_TURN_RPS
         ):  # a start from rest: its standing-still command says nothing of the turn it is taking
@@ -379,8 +380,8 @@ class RobotLoop:
     def _last_heard(self, inputs: LoopInputs, rid: int, local: float) -> float:
         """When robot `rid`'s state was last heard, or, if it has not been heard since it became one
         this robot watches, when it did: a new parent or leader (a formation switch, a leader lost)
-        gets the same time to be heard as one that falls silent, instead of a stop on the first tick,
-        before its state could arrive on the subscription its new child has just made."""
+        gets the time a silent one gets before it counts as stale (the robot holds meanwhile, "not
+        heard yet", since its state arrives on a subscription made on that tick)."""
         h = inputs.heard.get(rid)
         return h.rx if h is not None else self._watched_since.get(rid, local)
 

@@ -229,7 +229,8 @@ def _stops(states: dict[int, list[tuple[float, StateMsg]]], events: list[SoakEve
         for t, state in rows:
             if state.mode == "stopped" and was not in (None, "stopped"):
                 count += 1
-                if not any(a <= t <= b for a, b in windows):
+                handover = "not heard yet" in state.reason or "not yet on mission" in state.reason
+                if not handover and not any(a <= t <= b for a, b in windows):
                     unexplained.append(f"robot {rid} at {t:.1f} s: {state.reason}")
             was = state.mode
     return count, unexplained

@@ -229,7 +229,7 @@ def test_live_formation_switches_through_the_catalogue_with_the_camera(
     formed = [(p["events"], p["time_to_form_s"], p["max_formation_error_m"]) for p in switched]
     print(formed)
     assert all(t is not None and t <= 10.0 for _, t, _ in formed), formed
-    # (2-3 mm alone; 9.3 mm was seen once with the suite's other worker on the second core)
+    # (the bound leaves room for the suite's other worker on the second core)
     assert metrics["formation_rms_error_m"] <= 0.01 and all(e < 0.05 for _, _, e in formed), formed
 
 

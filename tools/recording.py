@@ -68,8 +68,8 @@ SCHEMA_ENCODING = "jsonschema"
 LIBRARY = "zenoh-swarm"
 FLUSH_PERIOD_S = 2.0
 """How often the open chunk goes to the file: at most this much (plus one write) is lost to a kill.
-Each flush ends a chunk, whose index the writer holds until the summary: about 1.2 KB for 16
-channels, so flushing twice a second grew a launcher by 7.4 MB in a 30-minute soak."""
+Each flush ends a chunk, whose index the writer holds in memory until the summary (about 1.2 KB for
+16 channels): flushing more often makes a long-running recorder grow."""
 SIM_EPOCH_S = 1.7e9
 """Lockstep time 0 in a recording: wire times are seconds since the Unix epoch and must be positive."""
 EDGE_S = 1e-4

@@ -47,7 +47,7 @@ CIRCLE = (2.0, 2.0, 0.6)  # centre x, y and radius, m
 SPEED_MPS = 0.06
 FORMATIONS = ("triangle", "column", "wedge", "diamond", "paper_triangle")
 """The catalogue's formations that fit the circle: a line abreast puts a robot 0.2 m from the centre of a
-0.6 m turn and one at 1.0 m, and held it 160-180 mm off over a lap in a 30-minute soak."""
+0.6 m turn and one at 1.0 m, which cannot hold their slots."""
 EARLY_S = 0.5
 """An event's effect may show this much before its time: the session is timed from the launcher's clock
 when it sent the first mission, the judgement from the mission's log time a few ms later."""

@@ -204,8 +204,11 @@ def cmd_camera(args: argparse.Namespace) -> int:
     return run_camera(args)
 
 
-def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    """Add `camera`, `calibrate` and `detect` to the swarm CLI's subparsers."""
+def register(
+    sub: argparse._SubParsersAction[argparse.ArgumentParser],
+) -> argparse._SubParsersAction[argparse.ArgumentParser]:
+    """Add `camera`, `calibrate` and `detect` to the swarm CLI's subparsers; returns the calibration
+    steps, for the steps that are not the camera's (`swarm calibrate wheels`)."""
     from runtime.net import add_net_args
 
     camera = sub.add_parser("camera", help="the camera node: frames -> robot poses and obstacles on Zenoh")
@@ -260,3 +263,4 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     detect.add_argument("--json", action="store_true", help="print JSON")
     detect.add_argument("--overlay", help="write an overlay image (OUT_0001.png, ... for several)")
     detect.set_defaults(func=cmd_detect)
+    return steps

@@ -6,7 +6,9 @@ read their neighbours from).  Obstacles are detected and published once a second
 (CameraMsg: fps, processing time, detections, dropped frames, errors) once a second and whenever the
 status changes.  A frame is published once or never: when the source fails the node publishes no poses
 (the source retries with back-off and the health says "retrying"), so a peer's pose-age watchdog sees
-the camera go quiet instead of a frozen pose.
+the camera go quiet instead of a frozen pose.  The node also answers queries on ``clock`` with its
+clock (`runtime.clock.serve_clock`): the capture times are on it, and the peers estimate their offset
+to it.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import zenoh
 from camera_node.calib import Calibration, load_calibration
 from camera_node.detect import Detection, Detector, make_detector
 from camera_node.sources import Frame, FrameSource, open_source
+from runtime.clock import serve_clock
 from shared.control.limit_cycle import Obstacle
 from shared.protocol import CameraMsg, FrameMsg, Keys, ObstaclesMsg, PoseMsg
 
@@ -62,6 +65,8 @@ class CameraNode:
         self.keys = Keys(self.options.swarm)
         self._pose_pubs: dict[int, zenoh.Publisher] = {}
         self._frame_pub = session.declare_publisher(self.keys.frame)
+        # The capture times are on this host's clock: the peers ask it (the swarm's time base).
+        self._clock_server = serve_clock(session, self.keys, source.name)
         self._recent: deque[tuple[float, float]] = deque()  # (monotonic time, processing s) of last 1 s
         self.last_frame = 0
         self.last_robots = 0

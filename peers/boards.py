@@ -10,12 +10,17 @@ A board is found by probing its address (or the one the robot file gives) on the
 with smbus2's ``read_byte_data`` / ``write_byte_data``: smbus2 itself on the robot (imported only
 there), an in-memory model of the registers in the tests.  Each board takes a signed duty in [-1, 1]
 per wheel.
+
+Waveshare's JetBot also carries an INA219 current and voltage monitor at 0x41 on the same bus, across
+its three-cell pack (Waveshare's stats display shows that pack from 9.0 V, empty, to 12.6 V, full).
+`read_battery_v` reads the chip's bus-voltage register, and only reads: its power-on configuration
+measures the bus voltage continuously, calibrated or not.
 """
 
 from __future__ import annotations
 
 import time
-from typing import ClassVar, Protocol
+from typing import ClassVar, Protocol, runtime_checkable
 
 from shared.config import MOTOR_BOARDS
 
@@ -30,6 +35,20 @@ class Bus(Protocol):
     def read_byte_data(self, i2c_addr: int, register: int) -> int: ...
 
     def write_byte_data(self, i2c_addr: int, register: int, value: int) -> None: ...
+
+
+@runtime_checkable
+class BlockBus(Protocol):
+    """A bus that reads several bytes in one transfer (smbus2's ``read_i2c_block_data``): what a 16-bit
+    register, the INA219's, needs."""
+
+    def read_i2c_block_data(self, i2c_addr: int, register: int, length: int) -> list[int]: ...
+
+
+class I2CBus(Bus, BlockBus, Protocol):
+    """An open /dev/i2c-N (smbus2's SMBus)."""
+
+    def close(self) -> None: ...
 
 
 class Board(Protocol):
@@ -157,9 +176,21 @@ def _answers(bus: Bus, address: int, register: int) -> int | None:
         return None
 
 
+def identify_board(bus: Bus, kind: str = "auto", address: int | None = None) -> tuple[str, int]:
+    """(name, address) of the board `find_board` would take, found by reading only: nothing is written,
+    so `swarm doctor` may look while a peer or the guard drives the board."""
+    board, where = _identify(bus, kind, address)
+    return board.name, where
+
+
 def find_board(bus: Bus, kind: str = "auto", address: int | None = None) -> Board:
     """The board on `bus`: `kind` at `address` (default: its usual one), or with "auto" the first that
     answers at its usual address (or at `address`), the SCMD by its id."""
+    board, where = _identify(bus, kind, address)
+    return board(bus, where)
+
+
+def _identify(bus: Bus, kind: str, address: int | None) -> tuple[type[Scmd] | type[Pca9685], int]:
     if kind not in BOARDS:
         raise BoardError(f"unknown motor board {kind!r}; use one of {', '.join(BOARDS)}")
     tried = []
@@ -172,20 +203,39 @@ def find_board(bus: Bus, kind: str = "auto", address: int | None = None) -> Boar
         value = _answers(bus, where, probe)
         if value is None or (board is Scmd and kind == "auto" and value != Scmd.ID_VALUE):
             continue
-        return board(bus, where)
+        return board, where
     raise BoardError(
         f"no motor board answered ({', '.join(tried)}); check the wiring, or set [motors] board/address"
     )
 
 
-def open_bus(number: int) -> Bus:
+INA219_ADDRESS = 0x41
+"""Waveshare's JetBot: the INA219 on the battery side (A0 high)."""
+INA219_BUS_VOLTAGE = 0x02
+INA219_LSB_V = 0.004
+INA219_MAX_V = 26.0
+"""The chip's rated bus voltage: a reading above it comes from something that is not an INA219."""
+
+
+def read_battery_v(bus: BlockBus, address: int = INA219_ADDRESS) -> float | None:
+    """The battery voltage from an INA219 at `address` (its bus-voltage register: the top 13 bits, 4 mV
+    each, the MSB first), or None when nothing answers there or the value cannot be a voltage."""
+    try:
+        high, low = bus.read_i2c_block_data(address, INA219_BUS_VOLTAGE, 2)
+    except (OSError, ValueError):  # (a NACK: no chip there; or a short read)
+        return None
+    volts = round(((high << 8 | low) >> 3) * INA219_LSB_V, 3)
+    return volts if 0.0 <= volts <= INA219_MAX_V else None
+
+
+def open_bus(number: int) -> I2CBus:
     """The robot's I2C bus `number` (/dev/i2c-N) through smbus2, imported only here (on the robot)."""
     try:
-        from smbus2 import SMBus  # type: ignore[import-not-found]  # (on the robot only)
+        from smbus2 import SMBus  # (imported only when a bus is opened)
     except ImportError:
         raise BoardError("--motors i2c needs smbus2 on the robot: pip install smbus2") from None
     try:
-        bus: Bus = SMBus(number)
+        bus: I2CBus = SMBus(number)
     except OSError as exc:
         raise BoardError(f"cannot open I2C bus {number} (/dev/i2c-{number}): {exc.strerror}") from None
     return bus

@@ -48,7 +48,8 @@ class Snapshot:
 class Inbox:
     """The receiving side of robot `me` on `session` (see the module docstring).  `on_own_pose(t)` is
     called, in the callback's thread, when an own pose newer than any before arrives; `wake` is set
-    on a mission, estop or liveliness change."""
+    on a mission, estop or liveliness change.  `clock` is the swarm's time (the peer's estimate of the
+    camera's clock): what the inbox dates and judges messages by."""
 
     def __init__(
         self,
@@ -58,10 +59,11 @@ class Inbox:
         timing: Timing,
         interest: Callable[[], Interest | None],
         on_own_pose: Callable[[float], None],
+        clock: Callable[[], float] = time.time,
     ) -> None:
         self.session, self.keys, self.me, self.timing = session, keys, me, timing
         self.interest, self.on_own_pose = interest, on_own_pose
-        self.rejections = Rejections(log)
+        self.rejections = Rejections(log, clock=clock)  # (nothing may be dated ahead of the swarm's time)
         self.wake = threading.Event()
         self.lock = threading.Lock()
         self.state_arrived = threading.Condition(self.lock)
@@ -149,7 +151,8 @@ class Inbox:
 
     def _obstacles_payload(self) -> bytes | None:
         obstacles, floor = self._obstacles, self._floor
-        return ObstaclesMsg.of(time.time(), obstacles, floor).encode() if obstacles or floor else None
+        t = self.rejections.clock()
+        return ObstaclesMsg.of(t, obstacles, floor).encode() if obstacles or floor else None
 
     def _on_pose(self, sample: zenoh.Sample) -> None:
         msg = self.rejections.decode(sample, "pose", self.me)

@@ -36,12 +36,30 @@ def add_peer_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--duration", type=seconds, help="stop after this many seconds (default: run until a signal)"
     )
+    parser.add_argument(
+        "--clock-offset-s",
+        type=_clock_shift,
+        default=0.0,
+        metavar="S",
+        help="a trial tool: run this robot's own clock S seconds off; the peer estimates the camera's "
+        "clock and flies on it all the same (docs/PROTOCOL.md, Clocks)",
+    )
     add_net_args(parser)
+
+
+def _clock_shift(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    if not abs(value) <= 1e6:  # (also false for NaN)
+        raise argparse.ArgumentTypeError(f"{text!r}: give a finite shift of at most 1e6 s either way")
+    return value
 
 
 def robot_config(args: argparse.Namespace) -> RobotConfig:
     if args.scenario:
-        return robot_config_of(load_scenario(args.scenario))
+        return robot_config_of(load_scenario(args.scenario), args.id)
     return load_robot_config(args.robot_config)
 
 
@@ -49,7 +67,7 @@ def run_peer(args: argparse.Namespace) -> int:
     if not 1 <= args.id <= 65535:
         raise ConfigError("--id", "", f"{args.id} is not a robot id", "give 1..65535")
     config = robot_config(args)
-    options = PeerOptions(args.id, args.swarm, config)
+    options = PeerOptions(args.id, args.swarm, config, clock_shift_s=args.clock_offset_s)
     motor_options = replace(config.motors, guard_socket=str(args.guard_socket))
     motors = make_motors(args.motors, config.agent.robot.max_wheel_speed_mps, motor_options)
     with Program(net_options(args)) as program:

@@ -25,6 +25,7 @@ import zenoh
 
 from peers.inbox import Inbox
 from peers.motors import Motors
+from runtime.clock import SwarmClock
 from runtime.health import Failures, RateMeter
 from runtime.program import SIGNAL_POLL_S
 from shared.config import RobotConfig
@@ -49,6 +50,8 @@ watchdog could fire, if the robot drives): a frame that comes a little late must
 FALLBACK_AFTER_PERIODS_IDLE = 1.0
 WATCH_MARGIN_S = 0.002
 """The fallback loop wakes this long after a watchdog's deadline, so that the watchdog then fires."""
+BATTERY_PERIOD_S = 5.0
+"""The battery is read this often, on a thread of its own (an I2C read never delays a control step)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -56,6 +59,8 @@ class PeerOptions:
     robot_id: int
     swarm: str
     config: RobotConfig
+    clock_shift_s: float = 0.0  # run this robot's own clock that far off (a trial tool)
+    clock_sync: bool = True  # estimate the camera's clock (off: this robot's own clock is the swarm's)
 
 
 class Peer:
@@ -64,8 +69,17 @@ class Peer:
         self.me, self.keys = options.robot_id, Keys(options.swarm)
         self.timing = options.config.timing
         self.loop = RobotLoop(self.me, options.config)
+        # Every wall time the peer reads or sends is the swarm's (the camera's clock, estimated).
+        self.clock = SwarmClock(session, self.keys, shift_s=options.clock_shift_s, sync=options.clock_sync)
+        self._clock_steps = 0
         self.inbox = Inbox(
-            session, self.keys, self.me, self.timing, lambda: self.loop.interest, self._on_own_pose
+            session,
+            self.keys,
+            self.me,
+            self.timing,
+            lambda: self.loop.interest,
+            self._on_own_pose,
+            clock=self.clock.now,
         )
         self.rejections = self.inbox.rejections
         self.pose_rate, self.state_rate = RateMeter(), RateMeter()
@@ -77,6 +91,9 @@ class Peer:
         self._fallback_due = -math.inf  # monotonic time the fallback loop ticks unless a pose does
         self._watch_due: float | None = None  # when a watchdog can next fire (monotonic)
         self._entities = ExitStack()
+        self.battery_v: float | None = None  # the newest reading (`motors.battery_v`), None: none
+        self._battery_stop = threading.Event()
+        self._battery_thread = threading.Thread(target=self._read_battery, name="battery", daemon=True)
 
     @property
     def wake(self) -> threading.Event:
@@ -89,17 +106,36 @@ class Peer:
         self.inbox.wake = event
 
     def start(self) -> None:
-        """Publishers, the inbox (with its late-joiner queries), then the liveliness token."""
+        """Publishers, the camera's clock, the inbox (with its late-joiner queries), then the liveliness
+        token."""
         k, declare = self.keys, self._entities.enter_context
         self._state_pub = declare(self.session.declare_publisher(k.state(self.me)))
         self._wheels_pub = declare(self.session.declare_publisher(k.wheels(self.me)))
+        self.clock.start()
         self.inbox.start()
         declare(self.session.liveliness().declare_token(k.alive(self.me)))
+        self._battery_thread.start()
         log.info("robot %d up on swarm %r", self.me, self.options.swarm)
 
     def close(self) -> None:
+        self._battery_stop.set()
+        if self._battery_thread.is_alive():  # (before the motors close the bus it reads)
+            self._battery_thread.join(1.0)
+        self.clock.close()
         self._entities.close()
         self.inbox.close()
+
+    def _read_battery(self) -> None:
+        """Every BATTERY_PERIOD_S until close: a failing read is None, logged, never raised."""
+        failures = Failures(log, interval_s=60.0)
+        while True:
+            try:
+                self.battery_v = self.motors.battery_v()
+            except Exception as exc:
+                self.battery_v = None
+                failures.report(f"robot {self.me}: reading the battery failed", exc)
+            if self._battery_stop.wait(BATTERY_PERIOD_S):
+                return
 
     def _on_own_pose(self, t: float) -> None:
         self.pose_rate.tick()
@@ -138,12 +174,12 @@ class Peer:
                 if frame_t is not None:
                     self._wait_for_parents(frame_t)
                     started = time.perf_counter()  # waiting is not computing: not an overrun
-                self.tick(time.time())
+                self.tick(self.clock.now())
             except Exception as exc:
                 self._watch_due = None
                 self.errors += 1
                 self.failures.report(f"robot {self.me}: control step failed; motors stopped", exc)
-                now = time.time()
+                now = self.clock.now()
                 estimate, pose_t = self.loop.filters.estimate(self.me, now), self.loop.own_pose_t
                 reason = f"exception: {type(exc).__name__}"
                 self._apply(
@@ -171,6 +207,9 @@ class Peer:
     def tick(self, now: float) -> None:
         """One step of the loop on what the callbacks stored, then the motors and the state."""
         self._adopt_mission()
+        if self.clock.steps != self._clock_steps:  # what the loop stamped on the old time is off
+            self._clock_steps = self.clock.steps
+            self.loop.clock_stepped()
         got = self.inbox.snapshot()
         pressed = got.estop.source if got.estop is not None and got.estop.active else None
         inputs = LoopInputs(
@@ -197,7 +236,7 @@ class Peer:
             left = right = 0.0
         self.steps += 1
         if self.motors.publishes_wheels:
-            self._wheels_pub.put(WheelsMsg(self.me, now, left, right, out.reason).encode())
+            self._wheels_pub.put(WheelsMsg(self.me, now, left, right, out.reason, self.motors.duty).encode())
         if out.estimate is not None:
             self._state_pub.put(self._state(now, out, v, omega, stale).encode())
             self.state_rate.tick()
@@ -214,6 +253,7 @@ class Peer:
             overruns=self.overruns,
             errors=self.errors,
             stale=stale,
+            battery_v=self.battery_v,
         )
         reference = None if ref is None else (ref.x, ref.y, ref.theta, ref.v, ref.omega)
         seq = -1 if self._mission is None else self._mission.seq
@@ -245,4 +285,4 @@ class Peer:
             self.motors.stop()
         finally:
             if self.motors.publishes_wheels:
-                self._wheels_pub.put(WheelsMsg(self.me, time.time(), 0.0, 0.0, reason).encode())
+                self._wheels_pub.put(WheelsMsg(self.me, self.clock.now(), 0.0, 0.0, reason).encode())

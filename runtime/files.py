@@ -19,7 +19,7 @@ from shared.config import (
 from shared.formations import BUILTIN_SHAPES, builtin
 from shared.geometry import RobotParams
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+CONFIG_DIR = Path(__file__).resolve().parent / "configs"  # (a link to the checkout's configs/)
 SCENARIO_DIR = CONFIG_DIR / "scenarios"
 FORMATION_DIR = CONFIG_DIR / "formations"
 

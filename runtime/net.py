@@ -16,7 +16,7 @@ from runtime.args import endpoint
 
 log = logging.getLogger(__name__)
 
-ZENOH_CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs" / "zenoh"
+ZENOH_CONFIG_DIR = Path(__file__).resolve().parent / "configs" / "zenoh"  # (configs/zenoh in a checkout)
 DEFAULT_PORT = 7447
 MODES = ("peer", "client", "router")
 

@@ -23,3 +23,11 @@ _.log_message
 _.do_GET
 _.do_POST
 _.close_connection
+
+# pytest reads a test module's marks (tests/test_robot_install.py); argparse its prefix characters,
+# which a stand-in command clears (tools/cli.py, `_takes_anything`).
+pytestmark
+_.prefix_chars
+
+# Held so that the clock's queryable lives as long as the camera node (camera_node/node.py).
+_._clock_server

@@ -14,6 +14,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
 
+import numpy as np
+
 from shared.agent import AgentConfig
 from shared.control.formation import FormationGains
 from shared.control.limit_cycle import Obstacle, build_cycles
@@ -32,6 +34,7 @@ from shared.formations import BUILTIN_SHAPES, Formation, FormationError, builtin
 from shared.geometry import MAX_COORD_M, Pose, RobotParams, rotate
 from shared.missions import Mission
 from shared.timing import Timing
+from shared.wheels import IDEAL, IDEAL_PLANT, MAX_DEAD_BAND, Plant, WheelCurve
 
 
 class ConfigError(ValueError):
@@ -138,10 +141,14 @@ class Scenario:
     arena: Arena = Arena(-1.0, -1.0, 1.0, 1.0)
     timing: Timing = field(default_factory=Timing)
     events: tuple[Event, ...] = ()  # the operator session, in time order
+    wheels: tuple[tuple[int, RobotWheels], ...] = ()  # robots whose plant or motors are not ideal
 
     @property
     def robot_ids(self) -> list[int]:
         return [rid for rid, _ in self.robots]
+
+    def wheels_of(self, rid: int) -> RobotWheels:
+        return dict(self.wheels).get(rid, IDEAL_WHEELS)
 
 
 class _Table:
@@ -693,11 +700,11 @@ def _events(
     return tuple(out)
 
 
-def _robots(entries: list[_Table]) -> list[tuple[int, Pose | None, _Table]]:
-    out = []
+def _robots(entries: list[_Table]) -> tuple[list[tuple[int, Pose | None, _Table]], dict[int, RobotWheels]]:
+    out, wheels = [], {}
     seen: set[int] = set()
     for t in entries:
-        _expect(t, "id", "x", "y", "theta_deg")
+        _expect(t, "id", "x", "y", "theta_deg", "plant", "motors")
         rid = t.integer("id", low=1)
         if rid in seen:
             raise t.error("id", f"robot id {rid} is used twice", "give every robot its own id")
@@ -705,9 +712,11 @@ def _robots(entries: list[_Table]) -> list[tuple[int, Pose | None, _Table]]:
         pose = None
         if t.has("x") or t.has("y") or t.has("theta_deg"):
             pose = Pose(t.coordinate("x"), t.coordinate("y"), math.radians(t.number("theta_deg", 0.0)))
+        if t.has("plant") or t.has("motors"):
+            wheels[rid] = RobotWheels(_plant(t.table("plant")), _motor_options(t.table("motors")))
         t.done()
         out.append((rid, pose, t))
-    return out
+    return out, wheels
 
 
 def _obstacle(t: _Table, robot: RobotParams) -> Obstacle:
@@ -780,7 +789,7 @@ def parse_scenario(
     robot_entries = top.tables("robots")
     if not robot_entries:
         raise ConfigError(source, "robots", "no robots given", "add at least one [[robots]] entry with an id")
-    entries = _robots(robot_entries)
+    entries, wheels = _robots(robot_entries)
     formation, start_in_formation = _formation(top.table("formation"), len(entries), robot)
     mission = _mission(top.table("mission"), formation)
     if mission.cruise_speed_mps > robot.max_wheel_speed_mps:
@@ -817,6 +826,7 @@ def parse_scenario(
         arena,
         control.timing,
         events,
+        tuple(sorted(wheels.items())),
     )
 
 
@@ -945,15 +955,73 @@ def parse_formation_file(
 
 @dataclass(frozen=True, slots=True)
 class MotorOptions:
-    """How wheel speeds become motor commands on hardware (JetBot: duty in [-1, 1], no encoders)."""
+    """How wheel speeds become motor commands on hardware (JetBot: duty in [-1, 1], no encoders): each
+    wheel's curve (`shared.wheels`, measured by `swarm calibrate wheels`) and the board."""
 
-    left_trim: float = 1.0  # duty per (m/s / max_wheel_speed_mps); corrects a weaker motor
-    right_trim: float = 1.0
+    left: WheelCurve = IDEAL
+    right: WheelCurve = IDEAL
+    fit_residual_mps: float | None = None  # what the calibration left unexplained (None: not calibrated)
     max_duty: float = 1.0
     board: str = "auto"  # --motors i2c: the board, found by probing its address ("auto") or named
     bus: int = 1  # /dev/i2c-N (a Jetson Nano's 40-pin header is bus 1)
     address: int | None = None  # the board's I2C address; None: its usual one (0x60, 0x5D)
     guard_socket: str = "/tmp/zenoh-swarm-motors.sock"  # --motors guard: where `swarm motor-guard` listens
+
+
+@dataclass(frozen=True, slots=True)
+class RobotWheels:
+    """A scenario robot's wheels: as they are (`plant`, what the simulator and the world drive) and as
+    its peer believes them (`motors`, a robot file's [motors])."""
+
+    plant: Plant = IDEAL_PLANT
+    motors: MotorOptions = MotorOptions()
+
+
+IDEAL_WHEELS = RobotWheels()
+
+
+WHEEL_KEYS = tuple(
+    f"{side}_{name}" for side in ("left", "right") for name in ("gain", "dead_band", "direction")
+)
+"""A wheel curve's keys, in a robot file's [motors] and a scenario robot's plant and motors tables."""
+
+
+def _wheel_curve(t: _Table, side: str) -> WheelCurve:
+    direction = t.integer(f"{side}_direction", 1, low=-1, high=1)
+    if direction == 0:
+        raise t.error(f"{side}_direction", "must be 1 or -1", "write -1 for a motor wired reversed")
+    return WheelCurve(
+        t.number(f"{side}_gain", 1.0, low=0.1, high=10.0),
+        t.number(f"{side}_dead_band", 0.0, low=0.0, high=MAX_DEAD_BAND),
+        direction,
+    )
+
+
+def _plant(t: _Table) -> Plant:
+    _expect(t, *WHEEL_KEYS, "lag_s", "noise_mps")
+    plant = Plant(
+        _wheel_curve(t, "left"),
+        _wheel_curve(t, "right"),
+        t.number("lag_s", 0.0, low=0.0, high=2.0),
+        t.number("noise_mps", 0.0, low=0.0, high=1.0),
+    )
+    t.done()
+    return plant
+
+
+def _motor_options(t: _Table) -> MotorOptions:
+    _expect(t, *WHEEL_KEYS, "fit_residual_mps", "max_duty", "board", "bus", "address")
+    options = MotorOptions(
+        _wheel_curve(t, "left"),
+        _wheel_curve(t, "right"),
+        t.number("fit_residual_mps", low=0.0, high=10.0) if t.has("fit_residual_mps") else None,
+        t.number("max_duty", 1.0, low=0.05, high=1.0),
+        t.text("board", "auto", MOTOR_BOARDS),
+        t.integer("bus", 1, low=0, high=255),
+        t.integer("address", low=0x03, high=0x77) if t.has("address") else None,  # (7-bit, unreserved)
+    )
+    t.done()
+    return options
 
 
 MOTOR_BOARDS = ("auto", "pca9685", "scmd")
@@ -973,20 +1041,31 @@ def parse_robot_config(data: dict[str, Any], source: str) -> RobotConfig:
     top = _expect(_Table(data, "", source), "robot", "control", "motors")
     robot = _robot_params(top.table("robot"))
     control = _control(top.table("control"), robot)
-    m = _expect(top.table("motors"), "left_trim", "right_trim", "max_duty", "board", "bus", "address")
-    motors = MotorOptions(
-        m.number("left_trim", 1.0, low=0.1, high=10.0),
-        m.number("right_trim", 1.0, low=0.1, high=10.0),
-        m.number("max_duty", 1.0, low=0.05, high=1.0),
-        m.text("board", "auto", MOTOR_BOARDS),
-        m.integer("bus", 1, low=0, high=255),
-        m.integer("address", low=0x03, high=0x77) if m.has("address") else None,  # (7-bit, unreserved)
-    )
-    m.done()
+    motors = _motor_options(top.table("motors"))
     top.done()
     return RobotConfig(control.agent, control.estimator, control.estimator_params, motors, control.timing)
 
 
-def robot_config_of(scenario: Scenario) -> RobotConfig:
-    """The robot config a scenario gives its robots (the launcher's peers use it)."""
-    return RobotConfig(scenario.agent, scenario.estimator, scenario.estimator_params, timing=scenario.timing)
+def wheel_plants(scenario: Scenario, rng: np.random.Generator) -> dict[int, Plant]:
+    """Every robot's plant: its `[robots.plant]` table's, with the random gain mismatch of
+    `[sim.actuator]` drawn from `rng` (left, then right, robot by robot)."""
+    sigma = scenario.sim.wheel_gain_sigma
+    out = {}
+    for rid, _ in scenario.robots:
+        plant = scenario.wheels_of(rid).plant
+        if sigma > 0:
+            left, right = (1.0 + rng.normal(0.0, sigma) for _ in range(2))
+            plant = replace(
+                plant,
+                left=replace(plant.left, gain=plant.left.gain * left),
+                right=replace(plant.right, gain=plant.right.gain * right),
+            )
+        out[rid] = plant
+    return out
+
+
+def robot_config_of(scenario: Scenario, rid: int | None = None) -> RobotConfig:
+    """The robot config a scenario gives robot `rid` (the launcher's peers use it); its motors are the
+    robot's `[robots.motors]` table."""
+    motors = scenario.wheels_of(rid).motors if rid is not None else MotorOptions()
+    return RobotConfig(scenario.agent, scenario.estimator, scenario.estimator_params, motors, scenario.timing)

@@ -9,9 +9,11 @@ while) and runs `shared.agent.agent_step`.  The live peer (peers/peer.py) calls 
 callbacks with what they stored; the lockstep simulator (tools/sim.py) calls it for every robot on
 every tick.  A dropped frame, a stale leader or a stray therefore meet the same code in both.
 
-Two clocks: `now` is the camera's (pose capture times are on it: the own-pose watchdog compares them),
-`local` is the robot's own monotonic clock, on which it stamps what it receives (the leader watchdog).
-The simulator has one clock and passes the same time for both.
+Two clocks: `now` is the camera's (pose capture times are on it: the own-pose watchdog compares them,
+the filters predict to it, the robot stamps its commands with it), `local` is the robot's own monotonic
+clock, on which it stamps what it receives (the leader watchdog).  A live peer's `now` is its estimate
+of the camera's clock (runtime/clock.py), whatever its own wall clock says.  The simulator has one
+clock and passes the same time for both.
 """
 
 from __future__ import annotations
@@ -276,6 +278,13 @@ class RobotLoop:
             return self._order  # (until every live follower has said where it is: a tick or two)
         self._order_key = key
         return slot_order(pose, mission.formation, positions)
+
+    def clock_stepped(self) -> None:
+        """`now` jumped (a peer's first estimate of the camera's clock, or a correction of it beyond a
+        few milliseconds): the filters hold commands stamped on the old time, and one stamped ahead
+        would hold off every newer command until its time came.  They start again from the next poses."""
+        for rid in list(self.filters.by_id):
+            self.filters.drop(rid)
 
     def stale(self, heard: Mapping[int, Heard], now: float, local: float) -> tuple[str, ...]:
         """What is overdue, for the health report: the own pose, and the states of the robots it needs

@@ -15,8 +15,10 @@ onto msgspec:
   becomes a float;
 * cross-field checks (unique frame ids, the mission's formation and path) run in ``__post_init__``.
 
-Times are seconds since the Unix epoch (the camera's capture time for poses): the peers, the world and
-the camera share a clock (one machine, or NTP/chrony on hardware).
+Times are seconds since the Unix epoch on one time base, the clock of the host that publishes the
+poses (the camera's capture time for poses).  That host answers queries on ``clock`` (`ClockMsg`), and
+every peer stamps what it sends with its estimate of that clock (runtime/clock.py), so the robots'
+own clocks need not agree with it (docs/PROTOCOL.md, "Clocks").
 """
 
 from __future__ import annotations
@@ -131,6 +133,11 @@ class Keys:
         return f"{self.root}/camera"
 
     @property
+    def clock(self) -> str:
+        """The pose publisher's clock, answered to queries (`ClockMsg`): the swarm's time base."""
+        return f"{self.root}/clock"
+
+    @property
     def everything(self) -> str:
         return f"{self.root}/**"
 
@@ -185,6 +192,7 @@ TurnRate = Annotated[float, Meta(ge=-MAX_TURN_RPS, le=MAX_TURN_RPS)]
 Rate = Annotated[float, Meta(ge=0.0, le=1e4)]
 Radius = Annotated[float, Meta(ge=0.0, le=100.0)]
 Param = Annotated[float, Meta(ge=-1e6, le=1e6)]
+Duty = Annotated[float, Meta(ge=-1.0, le=1.0)]
 Millis = Annotated[float, Meta(ge=0.0, le=1e6)]
 Count = Annotated[int, Meta(ge=0, le=BIG)]
 RobotId = Annotated[int, Meta(ge=1, le=MAX_ROBOT_ID)]
@@ -272,6 +280,10 @@ class WheelsMsg(Message, frozen=True):
     left: Annotated[Speed, Doc("m/s at the rim, as the motor backend applied it")]
     right: Annotated[Speed, Doc("m/s at the rim, as the motor backend applied it")]
     reason: Annotated[Text, Doc("why the motors are stopped ('' while driving)")]
+    duty: Annotated[
+        tuple[Duty, Duty] | None,
+        Doc("left and right duties the backend set, or null; the virtual world drives its plant by them"),
+    ] = None
 
 
 class Health(TypedDict):
@@ -285,6 +297,9 @@ class Health(TypedDict):
     overruns: Count
     errors: Count
     stale: Annotated[tuple[Annotated[str, Meta(max_length=40)], ...], Meta(max_length=16)]
+    battery_v: typing.NotRequired[Annotated[float, Meta(ge=0.0, le=30.0, description="battery, V")] | None]
+    """Optional: the battery voltage where the robot's board reports it (`peers.boards.read_battery_v`);
+    null, or absent from an older peer, where it does not (a virtual robot)."""
 
 
 class StateMsg(Message, frozen=True):
@@ -534,12 +549,32 @@ class CameraMsg(Message, frozen=True):
     detail: Annotated[Text, Doc("the last problem, '' when none")]
 
 
+class ClockMsg(Message, frozen=True):
+    """A pose publisher's answer to a query on ``clock``: its clock as it answered.  The peers time the
+    exchange and estimate their offset to the swarm's time base from it (runtime/clock.py)."""
+
+    TOPIC: ClassVar[str] = "clock"
+    t: Annotated[Time, Doc("the answerer's clock when it answered, s since the epoch")]
+    source: Annotated[Name, Doc("who answered: world, or a camera's frame source")]
+
+
 MESSAGES: dict[str, type[Message]] = {
     m.TOPIC: m
-    for m in (PoseMsg, TruthMsg, WheelsMsg, StateMsg, ObstaclesMsg, MissionMsg, EstopMsg, FrameMsg, CameraMsg)
+    for m in (
+        PoseMsg,
+        TruthMsg,
+        WheelsMsg,
+        StateMsg,
+        ObstaclesMsg,
+        MissionMsg,
+        EstopMsg,
+        FrameMsg,
+        CameraMsg,
+        ClockMsg,
+    )
 }
 ROBOT_TOPICS = ("pose", "state", "wheels", "truth")
-SWARM_TOPICS = ("obstacles", "mission", "estop", "frame", "camera")
+SWARM_TOPICS = ("obstacles", "mission", "estop", "frame", "camera", "clock")
 
 
 @functools.cache

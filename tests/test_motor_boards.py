@@ -9,16 +9,19 @@ import pytest
 from peers.boards import BoardError, Pca9685, Scmd, find_board
 from peers.motors import I2CMotors, MotorError
 from shared.config import MotorOptions, parse_robot_config
+from shared.wheels import WheelCurve
 
 MAX_SPEED = 0.3
 
 
 class FakeBus:
-    """Devices at addresses, each 256 registers; reading an empty address fails as a NACK does."""
+    """Devices at addresses, each 256 registers; reading an empty address fails as a NACK does.  `words`
+    holds the devices whose registers are 16 bits wide (an INA219: `ina219`), read in blocks."""
 
     def __init__(self, **devices: dict[int, int]) -> None:
         self.devices = {int(address, 16): dict(registers) for address, registers in devices.items()}
         self.writes: list[tuple[int, int, int]] = []
+        self.words: dict[int, dict[int, int]] = {}
 
     def read_byte_data(self, i2c_addr: int, register: int) -> int:
         if i2c_addr not in self.devices:
@@ -31,6 +34,24 @@ class FakeBus:
         assert 0 <= value <= 255, f"a byte out of range: {value} to {register:#04x}"
         self.devices[i2c_addr][register] = value
         self.writes.append((i2c_addr, register, value))
+
+    def read_i2c_block_data(self, i2c_addr: int, register: int, length: int) -> list[int]:
+        """smbus2's block read: a 16-bit register MSB first (as an INA219 sends it), else the byte
+        registers from `register` on."""
+        if i2c_addr in self.words:
+            value = self.words[i2c_addr].get(register, 0)
+            return [value >> 8, value & 0xFF][:length]
+        if i2c_addr not in self.devices:
+            raise OSError(121, "Remote I/O error")
+        return [self.devices[i2c_addr].get(register + i, 0) for i in range(length)]
+
+
+def ina219(bus: FakeBus, volts: float, address: int = 0x41) -> FakeBus:
+    """An INA219 at `address` on `bus` (Waveshare's JetBot: 0x41) reading `volts` in its bus-voltage
+    register 0x02, as the datasheet lays it out: the 13-bit count of 4 mV in bits 15..3, bit 1 the
+    conversion-ready flag; the configuration register 0x00 at its power-on value."""
+    bus.words[address] = {0x00: 0x399F, 0x02: round(volts / 0.004) << 3 | 0b010}
+    return bus
 
 
 def pca_channel(bus: FakeBus, address: int, channel: int) -> float:
@@ -103,12 +124,12 @@ def test_an_address_override_and_the_errors_that_name_what_was_tried() -> None:
         find_board(wrong)  # (auto: a device at 0x5d that is no SCMD is not taken for one)
 
 
-def test_the_backend_maps_speeds_to_duties_with_trim_and_limit_and_reports_what_it_applied() -> None:
+def test_the_backend_maps_speeds_to_duties_by_curve_and_limit_and_reports_what_it_applied() -> None:
     bus = scmd_bus()
-    options = MotorOptions(left_trim=1.2, right_trim=1.0, max_duty=0.8, board="scmd")
+    options = MotorOptions(WheelCurve(gain=1 / 1.2), max_duty=0.8, board="scmd")
     motors = I2CMotors(MAX_SPEED, options, bus)
     applied = motors.drive(0.15, -0.3)
-    assert scmd_motor(bus, 0x5D, 1) == pytest.approx(0.6, abs=0.01)  # 1.2 * 0.15 / 0.3
+    assert scmd_motor(bus, 0x5D, 1) == pytest.approx(0.6, abs=0.01)  # 0.15 / (0.3 / 1.2)
     assert scmd_motor(bus, 0x5D, 0) == pytest.approx(-0.8, abs=0.01)  # clipped to max_duty
     assert applied == pytest.approx((0.15, -0.24))  # the right wheel's speed at the clipped duty
     motors.close()
@@ -128,3 +149,47 @@ def test_the_robot_file_names_the_board_bus_and_address() -> None:
         parse_robot_config({"motors": {"address": 0x80}}, "robot.toml")
     with pytest.raises(ConfigError, match=r"robot.toml: motors.board"):
         parse_robot_config({"motors": {"board": "l298n"}}, "robot.toml")
+
+
+def test_the_backend_compensates_each_wheels_dead_band_direction_and_gain() -> None:
+    """A calibrated robot: the left wheel turns only past 0.2 duty and reaches 0.24 m/s at full duty
+    (gain 0.8), the right is wired reversed.  Each commanded speed gets the duty that gives it."""
+    bus = scmd_bus()
+    left, right = WheelCurve(0.8, 0.2, 1), WheelCurve(1.0, 0.1, -1)
+    motors = I2CMotors(MAX_SPEED, MotorOptions(left, right, board="scmd"), bus)
+    assert motors.drive(0.12, 0.135) == pytest.approx((0.12, 0.135))
+    # left: 0.2 + 0.8 * 0.12 / 0.24 = 0.6; right: -(0.1 + 0.9 * 0.135 / 0.3) = -0.505
+    assert scmd_motor(bus, 0x5D, 1) == pytest.approx(0.6, abs=0.01)
+    assert scmd_motor(bus, 0x5D, 0) == pytest.approx(-0.505, abs=0.01)
+    assert left.speed(left.duty(-0.05, MAX_SPEED), MAX_SPEED) == pytest.approx(-0.05)
+    assert left.speed(0.19, MAX_SPEED) == 0.0  # inside the dead band
+    assert motors.drive(0.0, 0.0) == (0.0, 0.0)  # a zero speed is a zero duty, not the dead band
+    assert scmd_motor(bus, 0x5D, 0) == scmd_motor(bus, 0x5D, 1) == 0.0
+    assert motors.drive(0.3, 0.0) == pytest.approx((0.24, 0.0))  # past the left wheel's reach: clipped
+    motors.close()
+
+
+def test_the_robot_file_holds_the_wheel_curves_and_refuses_impossible_ones() -> None:
+    from shared.config import ConfigError
+
+    motors = parse_robot_config(
+        {
+            "motors": {
+                "left_gain": 0.9,
+                "right_dead_band": 0.15,
+                "right_direction": -1,
+                "fit_residual_mps": 0.004,
+            }
+        },
+        "robot.toml",
+    ).motors
+    assert (motors.left, motors.right) == (WheelCurve(0.9, 0.0, 1), WheelCurve(1.0, 0.15, -1))
+    assert motors.fit_residual_mps == 0.004
+    for bad, key in [
+        ({"left_direction": 0}, "left_direction"),
+        ({"right_dead_band": 0.95}, "right_dead_band"),
+        ({"left_gain": 0.0}, "left_gain"),
+        ({"left_trim": 1.2}, "left_trim"),
+    ]:
+        with pytest.raises(ConfigError, match=rf"robot.toml: motors.{key}"):
+            parse_robot_config({"motors": bad}, "robot.toml")

@@ -20,6 +20,7 @@ from runtime.net import NetOptions, local_endpoint, open_session
 from shared.config import MotorOptions, robot_config_of
 from shared.geometry import wheels_to_body
 from shared.protocol import Keys, MissionMsg, PoseMsg, StateMsg, WheelsMsg, decode
+from shared.wheels import WheelCurve
 
 
 @contextmanager
@@ -37,7 +38,7 @@ def _single_peer(
         keys.wheels(1), lambda s: wheels.append(decode("wheels", s.payload.to_bytes()))
     )
     config = robot_config_of(scenario)
-    peer = Peer(session, PeerOptions(1, keys.swarm, config), motors or VirtualMotors())
+    peer = Peer(session, PeerOptions(1, keys.swarm, config), motors or VirtualMotors(0.3, MotorOptions()))
     if wake is not None:
         peer.wake = wake
     stop = threading.Event()
@@ -154,7 +155,7 @@ def test_the_wheels_and_the_state_carry_what_the_motors_applied(port_block: int)
     """A driver that clips: the wheels message says what it applied, not what the step asked for,
     and the state's command (what the others feed forward) is the applied one."""
     states: list[StateMsg] = []
-    with _single_peer(port_block, motors=_WeakMotors()) as (peer, wheels, feed):
+    with _single_peer(port_block, motors=_WeakMotors(0.3, MotorOptions())) as (peer, wheels, feed):
         sub = peer.session.declare_subscriber(
             peer.keys.state(1), lambda s: states.append(decode("state", s.payload.to_bytes()))
         )
@@ -170,7 +171,7 @@ def test_the_wheels_and_the_state_carry_what_the_motors_applied(port_block: int)
         assert (state.v, state.omega) == pytest.approx(wheels_to_body(wheel.left, wheel.right, base))
 
 
-def test_jetbot_duties_are_trimmed_and_clipped_and_reported_as_applied(monkeypatch) -> None:
+def test_jetbot_duties_follow_the_wheel_curve_and_are_clipped_and_reported_as_applied(monkeypatch) -> None:
     """The JetBot backend against a stand-in for NVIDIA's `jetbot.Robot` (the hardware boundary)."""
     applied: list[tuple[float, float]] = []
 
@@ -182,9 +183,9 @@ def test_jetbot_duties_are_trimmed_and_clipped_and_reported_as_applied(monkeypat
             applied.append((0.0, 0.0))
 
     monkeypatch.setitem(sys.modules, "jetbot", types.SimpleNamespace(Robot=Robot))
-    motors = JetbotMotors(0.3, MotorOptions(left_trim=1.2, right_trim=1.0, max_duty=0.5))
+    motors = JetbotMotors(0.3, MotorOptions(WheelCurve(gain=1 / 1.2), max_duty=0.5))
     assert motors.drive(0.1, -0.3) == pytest.approx((0.1, -0.15))  # right clipped to 0.5 duty
-    assert applied[-1] == pytest.approx((0.4, -0.5))  # duty = trim * speed / 0.3, clipped
+    assert applied[-1] == pytest.approx((0.4, -0.5))  # duty = speed / (gain * 0.3), clipped
     assert motors.drive(0.2, 0.1) == pytest.approx((0.125, 0.1))  # left: 0.8 duty clipped to 0.5
     motors.close()
     assert applied[-1] == (0.0, 0.0)

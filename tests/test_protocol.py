@@ -15,6 +15,7 @@ from shared.protocol import (
     MESSAGES,
     SCHEMA_VERSION,
     CameraMsg,
+    ClockMsg,
     EstopMsg,
     FrameMsg,
     Keys,
@@ -51,6 +52,7 @@ def samples() -> list[object]:
         PoseMsg(2, T, 7, 1.5, -0.25, 3.0),
         TruthMsg(2, T, 1.5, -0.25, -3.0),
         WheelsMsg(2, T, 0.1, -0.1, ""),
+        WheelsMsg(2, T, 0.1, -0.1, "", (0.4, -0.35)),
         StateMsg(
             2,
             T,
@@ -98,6 +100,7 @@ def samples() -> list[object]:
         FrameMsg(T, 7, "world", ((1, 1.0, 2.0, 0.1), (2, 1.5, -0.25, 3.0))),
         FrameMsg(T, 8, "camera0", ()),
         CameraMsg(T, "usb:0", "retrying", 120, 0.0, 4.2, 6.9, 0, 0, 3, 2, "no frame from /dev/video0"),
+        ClockMsg(T, "world"),
     ]
 
 
@@ -320,7 +323,7 @@ def test_json_schemas_describe_every_field() -> None:
 
 
 def test_zenoh_cli_codec() -> None:
-    state = samples()[3]
+    state = next(m for m in samples() if isinstance(m, StateMsg))
     line = cli_decode("swarm/t/robot/2/state", state.encode())
     assert json.loads(line)["mode"] == "formation" and "\n" not in line
     estop = cli_encode("swarm/t/estop", json.dumps(EstopMsg(T, True, "cli").to_wire()))

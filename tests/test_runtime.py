@@ -409,7 +409,7 @@ def test_the_world_integrates_each_command_exactly_until_it_turns_stale(
         start = robot.pose
         world._advance(robot, 10.0)  # the clock starts: no motion before the first command
         robot.left, robot.right, robot.wheels_rx = 0.10, 0.14, 10.0
-        v, omega = wheels_to_body(0.10 * robot.left_gain, 0.14 * robot.right_gain, world.wheel_base)
+        v, omega = wheels_to_body(0.10, 0.14, world.wheel_base)  # (the speeds the plant turns)
         world._advance(robot, 10.1)
         world._advance(robot, 10.05)  # an older time (another thread's clock read) changes nothing
         expected = unicycle_step(start.x, start.y, start.theta, v, omega, 0.1)

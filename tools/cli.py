@@ -8,6 +8,9 @@
     swarm router [--listen EP]                  a Zenoh router for sites bigger than a peer mesh
     swarm camera --source S --calib F           the overhead camera: robots and obstacles to poses on Zenoh
     swarm calibrate intrinsics|floor|colors     camera calibration from chessboard views, floor markers, tags
+    swarm calibrate wheels --id N               each wheel's gain, dead band and direction, by the camera
+    swarm motors test --id N                    spin each wheel in turn, to check its direction
+    swarm doctor [--id N]                       a robot's or the camera host's checklist, with fixes
     swarm detect IMAGE... --calib F --json      offline detection, with an overlay
     swarm dashboard [--port 8080]               the operator's web page: live map, health, missions, estop
     swarm record OUT.mcap [--swarm NAME]        record every swarm sample on Zenoh
@@ -16,6 +19,7 @@
     swarm bench sim [--robots 3 10 30 100]      simulator speed and real-time factor
     swarm bench latency | scale [OPTIONS]       pose-to-state latency; peers per core, mesh and router
     swarm bench vision [--json]                 camera-node speed and accuracy on rendered frames
+    swarm bench plant                           wheel calibration on virtual plants; formation error after
     swarm scenarios                             list the bundled scenarios
 
 Errors in scenario files print one line naming the file, the key and the fix, and exit with code 2.
@@ -24,20 +28,85 @@ Errors in scenario files print one line naming the file, the key and the fix, an
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import logging
 import os
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import TypeAlias
 
 from peers.motors import MotorError
 from runtime.args import port, positive_int, seconds, swarm_name
 from runtime.net import NetError
 from shared.config import ConfigError, Scenario
 from tools.launch import ON_CRASH, LaunchError
-from tools.recording import RecordingError
+
+try:
+    from tools.recording import RecordingError
+except ModuleNotFoundError as missing:  # a robot's install has no mcap, and so nothing raises one
+    if missing.name != "mcap":
+        raise
+
+    class RecordingError(Exception):  # type: ignore[no-redef]
+        """Stands in for tools.recording's, which needs the 'station' extra."""
+
 
 log = logging.getLogger("swarm")
+_Subparsers: TypeAlias = "argparse._SubParsersAction[argparse.ArgumentParser]"
+
+
+# What a command needs beyond the robot set, as (extra, module, ...), declared on its parser (`needs`).
+RECORDINGS = (("station", "mcap"),)
+REPORTS = (("station", "mcap", "matplotlib"),)
+KEYS = (("station", "cryptography"),)
+
+
+def _lacks(command: str, *needs: tuple[str, ...]) -> bool:
+    """Whether `command` lacks an extra it needs, each given as (extra, module, ...); if so, says in one
+    line what to install.  A robot's install has none of them (docs/ROBOT-INSTALL.md)."""
+    found = importlib.util.find_spec
+    extras = list(dict.fromkeys(e for e, *modules in needs if not all(map(found, modules))))
+    if extras:
+        names = " and ".join(f"'{e}'" for e in extras) + (" extras" if len(extras) > 1 else " extra")
+        hint = f"pip install 'zenoh-swarm[{','.join(extras)}]'"
+        print(f"swarm {command} needs the {names}: {hint}", file=sys.stderr)
+    return bool(extras)
+
+
+def _takes_anything(parser: argparse.ArgumentParser) -> None:
+    """The options of a command whose extra is missing: none, so that whatever it is given, it runs
+    and says what to install rather than failing on an option it cannot know."""
+    parser.prefix_chars = "\0"  # `--out DIR` and `-h` are words too
+    parser.add_argument("words", nargs="*", help=argparse.SUPPRESS)
+
+
+def _camera_commands() -> Callable[[_Subparsers], _Subparsers]:
+    """camera_node's `register` (camera, calibrate, detect), or without OpenCV stand-ins that say so."""
+    if importlib.util.find_spec("cv2"):
+        from camera_node.cli import register
+
+        return register
+    return _camera_stand_ins
+
+
+def _camera_stand_ins(sub: _Subparsers) -> _Subparsers:
+    """`camera`, `detect` and the camera's calibration steps, each only saying what to install; the
+    calibration steps are returned for the ones a robot runs without OpenCV (`calibrate wheels`)."""
+    calibrate = sub.add_parser("calibrate", help="calibration steps (the camera's need the 'camera' extra)")
+    steps = calibrate.add_subparsers(dest="step", required=True)
+    for parent, names in ((sub, ("camera", "detect")), (steps, ("intrinsics", "floor", "colors"))):
+        for name in names:
+            stand_in = parent.add_parser(name, help="(needs the 'camera' extra)")
+            _takes_anything(stand_in)
+            stand_in.set_defaults(func=_cmd_needs_camera)
+    return steps
+
+
+def _cmd_needs_camera(args: argparse.Namespace) -> int:
+    _lacks(" ".join(filter(None, (args.command, getattr(args, "step", None)))), ("camera", "cv2"))
+    return 2
 
 
 def _warn_coverage(scenario: Scenario) -> None:
@@ -68,7 +137,18 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def _lacks_live(args: argparse.Namespace) -> bool:
+    """What `swarm launch` and `swarm demo` need: recordings and reports, keys with --secure, and OpenCV
+    for the synthetic camera."""
+    needs = [("station", "mcap", "matplotlib") + (("cryptography",) if args.secure else ())]
+    if args.camera == "render":
+        needs.append(("camera", "cv2"))
+    return _lacks(args.command, *needs)
+
+
 def _cmd_launch(args: argparse.Namespace) -> int:
+    if _lacks_live(args):
+        return 2
     from runtime.files import load_scenario, resolve
     from tools.launch import LaunchOptions, launch
 
@@ -102,6 +182,8 @@ def _cmd_launch(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
+    if _lacks_live(args):
+        return 2
     args.scenario = "swarm_obstacle_noisy"
     args.swarm = "demo"
     args.duration = None
@@ -120,8 +202,12 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_peer(args: argparse.Namespace) -> int:
-    from peers.main import run_peer
+    from peers.main import robot_config, run_peer
 
+    # `estimator = "cv"` runs on filterpy, an extra: say so now rather than at the first pose.
+    if not importlib.util.find_spec("filterpy") and robot_config(args).estimator == "cv":
+        _lacks("peer", ("cv-estimator", "filterpy"))
+        return 2
     return run_peer(args)
 
 
@@ -158,6 +244,8 @@ def _cmd_bench_live(args: argparse.Namespace) -> int:
     """The live benches parse their own options (`swarm bench latency --help`)."""
     import importlib
 
+    if args.bench == "vision" and _lacks("bench vision", ("camera", "cv2")):
+        return 2
     return int(importlib.import_module(f"tools.bench.{args.bench}").main(args.options))
 
 
@@ -277,7 +365,7 @@ def _add_run_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
     sim.add_argument("--out", help="run folder (default runs/NAME)")
     sim.add_argument("--seed", type=int, help="override the scenario's seed")
     sim.add_argument("--no-report", action="store_true", help="skip report.png (faster)")
-    sim.set_defaults(func=_cmd_sim)
+    sim.set_defaults(needs=REPORTS, func=_cmd_sim)
 
     demo = sub.add_parser("demo", help="a live 3-peer swarm on the paper's obstacle case, with a summary")
     demo.add_argument("--out", help="run folder (default runs/demo)")
@@ -298,13 +386,15 @@ def _add_run_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
 
 def _add_program_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """peer, world, router, camera, calibrate, detect, dashboard: the programs of a swarm."""
-    from camera_node.cli import register as register_camera
     from peers.guard import add_guard_args
     from peers.main import add_peer_args
     from runtime.net import add_net_args
     from tools.dashboard import add_args as add_dashboard_args
     from tools.dashboard import run as run_dashboard
+    from tools.doctor import add_doctor_command
+    from tools.wheels import add_wheel_commands
 
+    register_camera = _camera_commands()
     peer = sub.add_parser("peer", help="one robot's program")
     add_peer_args(peer)
     peer.set_defaults(func=_cmd_peer, fast_exit=True)
@@ -333,7 +423,8 @@ def _add_program_commands(sub: argparse._SubParsersAction[argparse.ArgumentParse
     add_net_args(router, mode="router")
     router.set_defaults(func=_cmd_router, fast_exit=True)
 
-    register_camera(sub)
+    add_wheel_commands(sub, register_camera(sub))
+    add_doctor_command(sub)
 
     dashboard = sub.add_parser("dashboard", help="the operator's web page over Zenoh (127.0.0.1:8080)")
     add_dashboard_args(dashboard)
@@ -342,9 +433,13 @@ def _add_program_commands(sub: argparse._SubParsersAction[argparse.ArgumentParse
 
 def _add_tool_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """bench, record, replay, report, scenarios."""
-    from tools.record_replay import add_record_args, add_replay_args, add_report_args
     from tools.relay import add_relay_args
-    from tools.soak import add_soak_args
+
+    if importlib.util.find_spec("mcap"):
+        from tools.record_replay import add_record_args, add_replay_args, add_report_args
+        from tools.soak import add_soak_args
+    else:  # no 'station' extra: these commands only say so
+        add_record_args = add_replay_args = add_report_args = add_soak_args = _takes_anything
 
     bench = sub.add_parser("bench", help="benchmarks")
     bench_sub = bench.add_subparsers(dest="bench", required=True)
@@ -356,19 +451,20 @@ def _add_tool_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser])
         ("latency", "pose put to state put through a real peer, against the raw Zenoh round trip"),
         ("scale", "CPU per peer, delivery and overruns for swarms in a mesh and behind a router"),
         ("vision", "camera-node detection speed and accuracy on rendered frames, against a baseline"),
+        ("plant", "wheel calibration on random virtual plants, and the formation error it gets back"),
     ):
         live = bench_sub.add_parser(name, help=text, add_help=False)
         live.set_defaults(func=_cmd_bench_live)
 
     record = sub.add_parser("record", help="record every swarm sample on Zenoh to an MCAP file")
     add_record_args(record)
-    record.set_defaults(func=_cmd_record, fast_exit=True)
+    record.set_defaults(needs=RECORDINGS, func=_cmd_record, fast_exit=True)
     replay = sub.add_parser("replay", help="publish a recording on Zenoh with its original timing")
     add_replay_args(replay)
-    replay.set_defaults(func=_cmd_replay, fast_exit=True)
+    replay.set_defaults(needs=RECORDINGS, func=_cmd_replay, fast_exit=True)
     report = sub.add_parser("report", help="metrics.json and report.png of any recording")
     add_report_args(report)
-    report.set_defaults(func=_cmd_report)
+    report.set_defaults(needs=REPORTS, func=_cmd_report)
 
     stress = sub.add_parser("stress", help="random arenas and operator sessions in lockstep, on every core")
     stress.add_argument("--sessions", type=positive_int, default=200, help="how many sessions (default 200)")
@@ -380,7 +476,7 @@ def _add_tool_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser])
 
     soak = sub.add_parser("soak", help="a live swarm for M minutes under random operator events and faults")
     add_soak_args(soak)
-    soak.set_defaults(func=_cmd_soak)
+    soak.set_defaults(needs=REPORTS, func=_cmd_soak)
 
     relay = sub.add_parser("relay", help="a loopback TCP relay that delays, jitters or loses (tests, trials)")
     add_relay_args(relay)
@@ -406,7 +502,7 @@ def _add_keys_command(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
     who.add_argument("--world", action="store_true", help="the virtual world (a simulated site)")
     who.add_argument("--operator", metavar="NAME", help="an operator's dashboard or tools")
     issue.add_argument("--host", action="append", default=[], help="a name or address it is reached by")
-    keys.set_defaults(func=_cmd_keys)
+    keys.set_defaults(needs=KEYS, func=_cmd_keys)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -436,6 +532,8 @@ def main(argv: list[str] | None = None) -> int:
         args.options = extra
     elif extra:
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
+    if _lacks(args.command, *getattr(args, "needs", ())):
+        return 2
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.WARNING, format="%(name)s: %(message)s"
     )

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from shared.config import Fault, Scenario, SimOptions, robot_config_of
+from shared.config import Fault, MotorOptions, Scenario, SimOptions, robot_config_of, wheel_plants
 from shared.control.tracking import sample_path
 from shared.estimation import Filters
 from shared.events import ESTOP_SOURCE, PROGRAM_KINDS, Event, Operator
@@ -37,6 +37,7 @@ from shared.kernels import zoh_substeps
 from shared.loop import KEEP, Heard, LoopInputs, LoopOutput, RobotLoop, Sighting, Sightings
 from shared.missions import Mission
 from shared.record import MODE_INDEX, Judged, Phase, RunRecord, phases_of
+from shared.wheels import IDEAL_PLANT, Plant, duty_for, relax
 
 log = logging.getLogger(__name__)
 
@@ -49,13 +50,22 @@ for the robots' "who is near me" queries; below, plain floats are cheaper."""
 
 @dataclass(slots=True)
 class _Wheels:
-    """The command a robot's wheels hold, since when, and the actuator mismatch of its wheels."""
+    """The command a robot's wheels hold, since when, and the wheels themselves: what its peer believes
+    (`motors`, the duties it sets) and what they are (`plant`)."""
 
     v: float = 0.0
     omega: float = 0.0
     since_s: float = -math.inf
-    left_gain: float = 1.0
-    right_gain: float = 1.0
+    motors: MotorOptions = field(default_factory=MotorOptions)
+    plant: Plant = IDEAL_PLANT
+    duty: tuple[float, float] = (0.0, 0.0)
+    turning: tuple[float, float] = (0.0, 0.0)  # the speeds the wheels turn at (behind by the motor lag)
+
+    @property
+    def exact(self) -> bool:
+        """Ideal wheels and an ideal backend: the command is what the wheels turn at."""
+        m = self.motors
+        return self.plant.ideal and m.left.ideal and m.right.ideal and m.max_duty == 1.0
 
 
 class _Faults:
@@ -149,15 +159,9 @@ class Sim:
         self.loops = {rid: self._new_loop(rid) for rid in self.ids}
         self.operator = Operator.start(scenario.mission, scenario.obstacles)
         self._events = list(scenario.events)  # those still to come, in time order
-        sigma = self.opts.wheel_gain_sigma
-        self.wheels = {
-            rid: _Wheels(
-                left_gain=1.0 + self.rng.normal(0.0, sigma), right_gain=1.0 + self.rng.normal(0.0, sigma)
-            )
-            if sigma > 0.0
-            else _Wheels()
-            for rid in self.ids
-        }
+        self.wheels = {rid: _Wheels(motors=robot_config_of(scenario, rid).motors) for rid in self.ids}
+        for rid, plant in wheel_plants(scenario, self.rng).items():
+            self.wheels[rid].plant = plant
         start = dict(scenario.robots)
         self.truth = [(p.x, p.y, p.theta) for p in (start[rid] for rid in self.ids)]
         self.camera = CameraModel(self.opts)
@@ -217,15 +221,34 @@ class Sim:
             out = self.loops[rid].step(inputs, t)
             if out.action == KEEP:
                 continue  # the wheels keep the command; nothing is published
-            wheels = self.wheels[rid]
-            wheels.v, wheels.omega, wheels.since_s = out.v, out.omega, t
+            v, omega = self._command(rid, out, t)
             if out.estimate is not None:  # the state a peer publishes
                 assert out.pose_t is not None
                 e = out.estimate
-                self.heard[rid] = Heard(t, out.pose_t, out.v, out.omega, mission.seq, t, e.x, e.y, out.order)
+                self.heard[rid] = Heard(t, out.pose_t, v, omega, mission.seq, t, e.x, e.y, out.order)
                 self.last[rid] = out
         self._keep(t)
         self.truth = self._move(t)
+
+    def _command(self, rid: int, out: LoopOutput, t: float) -> tuple[float, float]:
+        """Put a step's command on the robot's wheels as its motor backend would (`peers.motors`): the
+        duties its calibration gives, clipped; what they stand for is what it drives and publishes."""
+        wheels = self.wheels[rid]
+        v, omega = out.v, out.omega
+        if not wheels.exact:
+            base, vmax = self.scenario.agent.robot.wheel_base_m, self.scenario.agent.robot.max_wheel_speed_mps
+            wanted = body_to_wheels(v, omega, base)
+            m = wheels.motors
+            (left_duty, left), (right_duty, right) = (
+                duty_for(curve, speed, vmax, m.max_duty)
+                for curve, speed in zip((m.left, m.right), wanted, strict=True)
+            )
+            wheels.duty = (left_duty, right_duty)
+            if (left, right) != wanted:  # the backend clipped
+                v, omega = wheels_to_body(left, right, base)
+                self.loops[rid].applied(t, v, omega)
+        wheels.v, wheels.omega, wheels.since_s = v, omega, t
+        return v, omega
 
     def _live_at(self, t: float) -> frozenset[int]:
         """The robots whose liveliness token is up at t: the same set object while it does not change
@@ -310,14 +333,28 @@ class Sim:
         return poses
 
     def _true_speeds(self, wheels: _Wheels, t: float) -> tuple[float, float, float]:
-        """(v, omega) the robot really drives this period, and for how long before its driver halts it."""
+        """(v, omega) the robot really drives this period, and for how long before its driver halts it:
+        its duties through its plant, with the wheel noise, and the motor lag's mean over the period."""
         base = self.scenario.agent.robot.wheel_base_m
-        left, right = body_to_wheels(wheels.v, wheels.omega, base)
-        left, right = left * wheels.left_gain, right * wheels.right_gain
+        run_s = min(self.period, max(0.0, wheels.since_s + self.scenario.timing.wheel_timeout_s - t))
+        if wheels.exact:
+            left, right = body_to_wheels(wheels.v, wheels.omega, base)
+        else:
+            plant, vmax = wheels.plant, self.scenario.agent.robot.max_wheel_speed_mps
+            left, right = plant.left.speed(wheels.duty[0], vmax), plant.right.speed(wheels.duty[1], vmax)
+            if plant.noise_mps > 0.0 and (left or right):
+                left += self.rng.normal(0.0, plant.noise_mps)
+                right += self.rng.normal(0.0, plant.noise_mps)
+            if plant.lag_s > 0.0 and run_s > 0.0:
+                (left, left_end), (right, right_end) = (
+                    relax(now, target, run_s, plant.lag_s)
+                    for now, target in zip(wheels.turning, (left, right), strict=True)
+                )
+                # (a driver's timeout within the period brakes the wheels)
+                wheels.turning = (left_end, right_end) if run_s == self.period else (0.0, 0.0)
         if (noise := self.opts.wheel_noise_mps) > 0.0:
             left += self.rng.normal(0.0, noise)
             right += self.rng.normal(0.0, noise)
-        run_s = min(self.period, max(0.0, wheels.since_s + self.scenario.timing.wheel_timeout_s - t))
         return (*wheels_to_body(left, right, base), run_s)
 
     # ----------------------------------------------------------------------------------------------

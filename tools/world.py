@@ -1,8 +1,11 @@
 """`swarm world SCENARIO`: the virtual floor the peers drive on.
 
-It integrates every robot from the wheel speeds its peer publishes, exactly: the speeds are constant
+It integrates every robot from the wheel commands its peer publishes, exactly: the duties are constant
 between two commands (zero-order hold), so each robot moves on the S-4 arc from one event to the next
-(a new command, a camera frame, the stale-command halt) with no physics rate at all.  It halts a robot
+(a new command, a camera frame, the stale-command halt) with no physics rate at all.  The duties turn
+the wheels through the robot's plant (`shared.wheels.Plant`: each wheel's gain, dead band and
+direction, the motor's first-order lag and speed noise; `[robots.plant]` in the scenario), so a peer's
+calibration meets the wheels it would meet on the floor.  It halts a robot
 whose wheel commands go stale (as a real motor driver's timeout does), at the moment they do.  Its
 camera runs at the scenario's rate (`Timing.period_s`), and it publishes:
 
@@ -31,10 +34,11 @@ import numpy as np
 import zenoh
 
 from runtime.health import Rejections
-from shared.config import Scenario
+from shared.config import Scenario, wheel_plants
 from shared.events import OBSTACLE_KINDS, Operator
 from shared.geometry import Pose, unicycle_step, wheels_to_body
 from shared.protocol import FrameMsg, Keys, MissionMsg, ObstaclesMsg, PoseMsg, TruthMsg, WheelsMsg
+from shared.wheels import IDEAL_PLANT, Plant, relax
 from tools.sim import CameraModel
 
 log = logging.getLogger(__name__)
@@ -45,10 +49,10 @@ CAMERAS = ("truth", "none")
 @dataclass(slots=True)
 class _Robot:
     pose: Pose
-    left_gain: float = 1.0
-    right_gain: float = 1.0
-    left: float = 0.0
+    plant: Plant = IDEAL_PLANT
+    left: float = 0.0  # the speeds the wheels head for (the plant's answer to the duties in force)
     right: float = 0.0
+    turning: tuple[float, float] = (0.0, 0.0)  # the speeds they turn at (behind by the motor lag)
     wheels_rx: float = -math.inf  # monotonic time of the last wheels message
     t: float = -math.inf  # monotonic time `pose` is at (-inf: not started)
 
@@ -71,13 +75,9 @@ class World:
         self.camera_dt = scenario.timing.period_s
         self.wheel_timeout_s = scenario.timing.wheel_timeout_s
         rng = np.random.default_rng(scenario.sim.seed if seed is None else seed)
-        sigma = scenario.sim.wheel_gain_sigma
-        self.robots = {
-            rid: _Robot(pose, 1.0 + rng.normal(0.0, sigma), 1.0 + rng.normal(0.0, sigma))
-            if sigma > 0
-            else _Robot(pose)
-            for rid, pose in scenario.robots
-        }
+        plants = wheel_plants(scenario, rng)
+        self.robots = {rid: _Robot(pose, plants[rid]) for rid, pose in scenario.robots}
+        self.max_speed = scenario.agent.robot.max_wheel_speed_mps
         self.camera = CameraModel(scenario.sim) if camera == "truth" else None
         self._rng = rng
         self.wheel_base = scenario.agent.robot.wheel_base_m
@@ -99,6 +99,9 @@ class World:
         self._pub_frame = declare(s.declare_publisher(k.frame))
         declare(s.declare_subscriber(k.all_robots("wheels"), self._on_wheels))
         declare(s.declare_queryable(k.obstacles, self._serve_obstacles))
+        from runtime.clock import serve_clock  # (its poses and truth are on this host's clock)
+
+        declare(serve_clock(s, k, "world"))
         if self._floor_events:
             declare(s.declare_subscriber(k.mission, self._on_mission))
 
@@ -139,7 +142,18 @@ class World:
             robot = self.robots[msg.id]
             now = time.monotonic()
             self._advance(robot, now)  # the old command up to now, the new one from now on
-            robot.left, robot.right, robot.wheels_rx = msg.left, msg.right, now
+            robot.left, robot.right = self._plant_speeds(robot.plant, msg)
+            robot.wheels_rx = now
+
+    def _plant_speeds(self, plant: Plant, msg: WheelsMsg) -> tuple[float, float]:
+        """The speeds the robot's wheels head for under a command: its duties through the plant (a
+        sender without duties stands for an ideal backend: duty = speed / max), plus the plant's noise."""
+        vmax = self.max_speed
+        duty = msg.duty or (msg.left / vmax, msg.right / vmax)
+        left, right = plant.left.speed(duty[0], vmax), plant.right.speed(duty[1], vmax)
+        if plant.noise_mps > 0.0 and (left or right):
+            left, right = (s + self._rng.normal(0.0, plant.noise_mps) for s in (left, right))
+        return left, right
 
     def _advance(self, robot: _Robot, t: float) -> None:
         """Move `robot` to monotonic time t with the wheel speeds in force, halting it when its last
@@ -148,19 +162,25 @@ class World:
         if t <= start:
             return  # never back in time
         robot.t = t
-        if start == -math.inf or not (robot.left or robot.right):  # not started, or standing
-            return
+        if start == -math.inf or not (robot.left or robot.right or any(robot.turning)):
+            return  # not started, or standing
         stale_at = robot.wheels_rx + self.wheel_timeout_s
         end = min(t, stale_at)
         if end > start:
-            v, omega = wheels_to_body(
-                robot.left * robot.left_gain, robot.right * robot.right_gain, self.wheel_base
+            # The motor lag: the mean speed over the interval moves the wheel its exact distance.
+            lag = robot.plant.lag_s
+            (left, left_end), (right, right_end) = (
+                relax(now, target, end - start, lag)
+                for now, target in zip(robot.turning, (robot.left, robot.right), strict=True)
             )
+            robot.turning = (left_end, right_end)
+            v, omega = wheels_to_body(left, right, self.wheel_base)
             p = robot.pose
             robot.pose = Pose(*unicycle_step(p.x, p.y, p.theta, v, omega, end - start))
         if t >= stale_at:
             self.halts += 1
             robot.left = robot.right = 0.0
+            robot.turning = (0.0, 0.0)  # (the driver's timeout brakes the motors)
 
     def truth(self) -> dict[int, Pose]:
         """Every robot's pose now (the clock is read under the lock, so time only goes forward)."""

@@ -23,6 +23,7 @@ from typing import Any
 
 import zenoh
 
+from runtime.clock import SwarmClock
 from runtime.files import formation_catalog
 from runtime.health import Rejections
 from shared.config import FormationFile
@@ -116,7 +117,10 @@ class SwarmView:
         self.robot = robot
         self.default_cruise_mps = default_cruise_mps
         self.timing = timing or Timing()
-        self.rejections = Rejections(log)
+        # The camera host's clock, as the peers keep it: what the page's actions are dated by and
+        # what "from the future" means here (this machine's clock may be seconds off; runtime/clock.py).
+        self.clock = SwarmClock(session, keys, logger=log)
+        self.rejections = Rejections(log, clock=self.clock.now)
         self.action_lock = threading.Lock()
         """Held while an action picks its `seq` and publishes, so two clicks never share a seq."""
         self._lock = threading.Lock()
@@ -142,6 +146,8 @@ class SwarmView:
         """Subscribe, then ask the peers (and the world) for what they hold: the mission, estop and
         obstacles are published only on change or once a second, and the page needs them now."""
         s, k, declare = self.session, self.keys, self._entities.enter_context
+        self.clock.start()
+        self._entities.callback(self.clock.close)
         declare(s.declare_subscriber(f"{k.root}/**", self._on_sample))
         declare(s.liveliness().declare_subscriber(k.all_alive, self._on_alive, history=True))
         for key in (k.mission, k.estop, k.obstacles):
@@ -285,7 +291,7 @@ class SwarmView:
             for rid, r in sorted(robots.items())
         ]
         return {
-            "t": time.time(),
+            "t": self.clock.now(),
             "swarm": self.keys.swarm,
             "robot_count": _count(robots, alive if tokens_seen else None, now),
             "robots": [row for row in rows if row is not None],

@@ -214,7 +214,7 @@ class DashboardServer(ThreadingHTTPServer):
             entry, route = actions.parse_mission_request(data, self.arena, catalog)
             ground = actions.Ground(obstacles, self.arena.bounds, max(view.robot_count(), 1), view.robot)
             message, notes = actions.new_mission(
-                entry, route, view.cruise_speed_mps(), view.highest_seq(), time.time(), ground
+                entry, route, view.cruise_speed_mps(), view.highest_seq(), view.clock.now(), ground
             )
             view.publish(view.keys.mission, message)
         return self._published(message) | {"notes": list(notes)}
@@ -223,13 +223,13 @@ class DashboardServer(ThreadingHTTPServer):
         running = actions.parse_flag(actions.parse_body(body, ("running",), ("running",)), "running")
         view = self.view
         with view.action_lock:
-            message = actions.reissue(view.mission(), running, view.highest_seq(), time.time())
+            message = actions.reissue(view.mission(), running, view.highest_seq(), view.clock.now())
             view.publish(view.keys.mission, message)
         return self._published(message)
 
     def post_estop(self, body: bytes) -> dict[str, Any]:
         active = actions.parse_flag(actions.parse_body(body, ("active",), ("active",)), "active")
-        message = actions.estop(active, time.time())
+        message = actions.estop(active, self.view.clock.now())
         with self.view.action_lock:
             self.view.publish(self.view.keys.estop, message)
         log.info("estop %s", "pressed" if active else "released")

@@ -470,7 +470,7 @@
       const tr = document.createElement("tr");
       tr.className = "empty";
       const td = cell("no robot has reported yet");
-      td.colSpan = 14;
+      td.colSpan = 15;
       tr.append(td);
       body.append(tr);
       return;
@@ -504,6 +504,8 @@
       tr.append(cell(h.rejected === undefined ? "—" : String(h.rejected), `num ${h.rejected > 0 ? "warn" : ""}`));
       tr.append(cell(h.overruns === undefined ? "—" : String(h.overruns), `num ${h.overruns > 0 ? "warn" : ""}`));
       tr.append(cell(h.errors === undefined ? "—" : String(h.errors), `num ${h.errors > 0 ? "bad" : ""}`));
+      // battery_v: null (or absent, from an older peer) where the robot's board does not report it.
+      tr.append(cell(h.battery_v === null || h.battery_v === undefined ? "—" : `${h.battery_v.toFixed(2)} V`, "num"));
       const warn = document.createElement("td");
       warn.className = "warnings";
       for (const s of h.stale || []) warn.append(chip(`stale ${s}`, "bad"));

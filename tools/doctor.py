@@ -61,8 +61,11 @@ CPUS = Path("/sys/devices/system/cpu")
 CONNECT_TIMEOUT_S = 1.0
 POSE_WINDOW_S = 0.5
 """After the first pose, how much longer poses are gathered (for the count)."""
-CLOCK_WARN_S, CLOCK_FAIL_S = 0.05, 0.5
-CLOCK_FIX = "install chrony/NTP on the robots and the camera host, or rely on the peer's estimate"
+CLOCK_WARN_S = 0.05
+CLOCK_FIX = (
+    "nothing is needed for flying (the peers keep the camera's clock); for logs that agree, install "
+    "chrony/NTP on the robots and the camera host"
+)
 BATTERY_LOW_V, BATTERY_EMPTY_V = 10.0, 9.0
 """Waveshare's JetBot, a three-cell pack: its stats display shows 9.0 V as empty and 12.6 V as full."""
 TEMP_WARN_C, TEMP_FAIL_C = 80.0, 95.0
@@ -270,8 +273,9 @@ def check_clock(session: zenoh.Session, swarm: str) -> tuple[Check, ClockReading
             "predates the clock key",
             "start `swarm camera` for this swarm (poses are aged on this machine's clock until it answers)",
         ), None
-    offset = abs(reading.offset_s)
-    status = FAIL if offset > CLOCK_FAIL_S else WARN if offset > CLOCK_WARN_S else OK
+    # Only a warning, however far off: the peers fly on their estimate of the camera's clock, so an
+    # offset costs nothing but logs from the hosts that disagree.
+    status = WARN if abs(reading.offset_s) > CLOCK_WARN_S else OK
     return Check("clock", status, reading.describe(), "" if status == OK else CLOCK_FIX), reading
 
 

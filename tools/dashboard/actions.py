@@ -24,6 +24,8 @@ from shared.missions import Mission, check_mission, next_seq
 from shared.protocol import EstopMsg, MissionMsg, ProtocolError, decode
 
 MAX_BODY_BYTES = 64 * 1024
+MAX_DEPTH = 8
+"""The deepest a request may nest: a waypoint list is 3 deep (object, list, pair)."""
 """A request body larger than this is refused unread: 1000 waypoints in JSON take about 40 KiB."""
 MAX_WAYPOINTS = 1000
 """The protocol's limit on a mission's route."""
@@ -51,6 +53,18 @@ def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     return out
 
 
+def _depth(value: Any) -> int:
+    """How deep arrays and objects nest (a scalar 0, [] 1, [[1]] 2), counted up to MAX_DEPTH + 1."""
+    depth, level = 0, [value]
+    while depth <= MAX_DEPTH:
+        containers = [v for v in level if isinstance(v, dict | list)]
+        if not containers:
+            return depth
+        depth += 1
+        level = [c for v in containers for c in (v.values() if isinstance(v, dict) else v)]
+    return depth
+
+
 def parse_body(body: bytes, allowed: tuple[str, ...], required: tuple[str, ...] = ()) -> dict[str, Any]:
     """A JSON object with only `allowed` keys and every `required` one.  NaN, Infinity and duplicate keys
     are refused: Python's json accepts them, but they are never what an operator meant."""
@@ -66,6 +80,10 @@ def parse_body(body: bytes, allowed: tuple[str, ...], required: tuple[str, ...] 
         raise RequestError(
             f"request body is not JSON: {exc.msg} at line {exc.lineno} column {exc.colno}"
         ) from None
+    except RecursionError:  # (Python's parser recurses per level)
+        raise RequestError(f"request body nests deeper than {MAX_DEPTH} levels") from None
+    if _depth(data) > MAX_DEPTH:
+        raise RequestError(f"request body nests deeper than {MAX_DEPTH} levels")
     if not isinstance(data, dict):
         raise RequestError(f"request body must be a JSON object, got {type(data).__name__}")
     unknown = sorted(set(data) - set(allowed))

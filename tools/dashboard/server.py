@@ -18,6 +18,7 @@ other clients send ``Authorization: Bearer TOKEN``.
 
 from __future__ import annotations
 
+import contextlib
 import hmac
 import json
 import logging
@@ -48,6 +49,7 @@ CONTENT_TYPES = {
     ".png": "image/png",
 }
 DRAIN_LIMIT_BYTES = 1024 * 1024
+BODY_TIMEOUT_S = 2.0
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "[::1]")
 SECURITY_HEADERS = {
     # Nothing but this server: the page cannot load (or leak to) any outside URL, even by mistake.
@@ -121,6 +123,11 @@ class Broadcaster:
             next_t = max(next_t, time.monotonic() - self.period_s)  # no burst after a stall
         with self._cond:
             self._cond.notify_all()
+
+    @property
+    def version(self) -> int:
+        with self._cond:
+            return self._version
 
     def listen(self, delta: int) -> None:
         with self._cond:
@@ -269,9 +276,48 @@ class Handler(BaseHTTPRequestHandler):
     def _json(self, status: int, data: dict[str, Any]) -> None:
         self._send(status, json.dumps(data).encode(), "application/json")
 
-    def _error(self, status: int, message: str) -> None:
-        log.info("refused %s %s: %s", self.command, self.path, message)
-        self._json(status, {"error": message})
+    def _error(self, status: int, message: str, extra: dict[str, str] | None = None) -> None:
+        # (a request line too malformed to parse leaves no method and no path)
+        log.info("refused %s %s: %s", self.command, getattr(self, "path", "")[:100], message)
+        self._send(status, json.dumps({"error": message}).encode(), "application/json", extra)
+
+    def send_error(self, code: int, message: str | None = None, explain: str | None = None) -> None:
+        """What the standard library answers itself (a malformed request line, an unknown method, a
+        header too long), as JSON like every other answer rather than its HTML page."""
+        self.close_connection = True
+        if self.request_version == "HTTP/0.9":  # (what an unparsable request line is taken for)
+            self.request_version = "HTTP/1.1"  # so the answer gets its status line and headers
+        try:
+            status = HTTPStatus(code)
+        except ValueError:
+            status = HTTPStatus.BAD_REQUEST
+        if status == HTTPStatus.NOT_IMPLEMENTED:  # a method nobody serves
+            self._not_allowed()
+            return
+        self._error(status, message or status.phrase)
+
+    def _not_allowed(self) -> None:
+        self._error(
+            HTTPStatus.METHOD_NOT_ALLOWED,
+            f"{str(self.command)[:20]} is not served here: use GET or POST",
+            {"Allow": "GET, POST"},
+        )
+
+    do_PUT = do_DELETE = do_PATCH = do_OPTIONS = do_HEAD = _not_allowed
+
+    def _guarded(self, handle: Callable[[], None]) -> None:
+        """A bug answers 500 with JSON and is logged; it never leaves a request unanswered."""
+        try:
+            handle()
+        except (BrokenPipeError, ConnectionResetError):
+            self.close_connection = True
+        except Exception:
+            log.exception("%s %s failed", self.command, self.path[:100])
+            self.close_connection = True
+            with contextlib.suppress(OSError):  # (the client may be gone too)
+                self._error(
+                    HTTPStatus.INTERNAL_SERVER_ERROR, "the dashboard failed on this request; see its log"
+                )
 
     def _host_ok(self) -> bool:
         """On loopback, only loopback names (a DNS-rebinding page would arrive with its own name)."""
@@ -306,6 +352,12 @@ class Handler(BaseHTTPRequestHandler):
         return True
 
     def do_GET(self) -> None:
+        self._guarded(self._get)
+
+    def do_POST(self) -> None:
+        self._guarded(self._post)
+
+    def _get(self) -> None:
         if not self._host_ok():
             self._error(HTTPStatus.FORBIDDEN, "this dashboard answers only to its loopback address")
             return
@@ -348,8 +400,11 @@ class Handler(BaseHTTPRequestHandler):
         self.end_headers()
         broadcaster.listen(+1)
         try:
-            self.wfile.write(b"retry: 1000\n\n")
-            version = -1
+            # The first event is this client's own full snapshot: the shared one may not exist yet.
+            version = broadcaster.version
+            first = json.dumps(self.server.view.snapshot(), separators=(",", ":")).encode()
+            self.wfile.write(b"retry: 1000\n\ndata: " + first + b"\n\n")
+            self.wfile.flush()
             while not self.server.stop.is_set():
                 got = broadcaster.wait_next(version, 1.0)
                 if got is None:
@@ -364,7 +419,7 @@ class Handler(BaseHTTPRequestHandler):
             broadcaster.listen(-1)
             self.close_connection = True
 
-    def do_POST(self) -> None:
+    def _post(self) -> None:
         routes: dict[str, Callable[[bytes], dict[str, Any]]] = {
             "/api/mission": self.server.post_mission,
             "/api/run": self.server.post_run,
@@ -379,20 +434,48 @@ class Handler(BaseHTTPRequestHandler):
             self._drain()
             self._error(*problem)
             return
-        length = int(self.headers.get("Content-Length", "0"))
+        body = self._body(int(self.headers.get("Content-Length", "0")))
+        if body is None:
+            return
         try:
-            result = action(self.rfile.read(length))
+            result = action(body)
         except RequestError as exc:
             self._error(exc.status, str(exc))
             return
         self._json(HTTPStatus.OK, result)
+
+    def _body(self, length: int) -> bytes | None:
+        """The body, or None after answering 408: a client that promised more bytes than it sends gets
+        its answer in BODY_TIMEOUT_S, not the connection's whole timeout in silence."""
+        self.connection.settimeout(BODY_TIMEOUT_S)
+        try:
+            body = self.rfile.read(length)
+        except TimeoutError:
+            body = None
+        finally:
+            self.connection.settimeout(self.timeout)
+        if body is None or len(body) < length:
+            self.close_connection = True
+            got = "" if body is None else f" ({len(body)} arrived)"
+            self._error(
+                HTTPStatus.REQUEST_TIMEOUT,
+                f"the body of {length} bytes did not arrive in {BODY_TIMEOUT_S:g} s{got}",
+            )
+            return None
+        return body
 
     def _drain(self) -> None:
         """Read (and drop) a refused body of reasonable size: closing a socket with unread data resets
         the connection, and the client would see a reset instead of our error."""
         length = self.headers.get("Content-Length") or ""
         if length.isdigit() and int(length) <= DRAIN_LIMIT_BYTES:
-            self.rfile.read(int(length))
+            self.connection.settimeout(BODY_TIMEOUT_S)  # (a body that never comes is not waited for)
+            try:
+                self.rfile.read(int(length))
+            except TimeoutError:
+                self.close_connection = True
+            finally:
+                self.connection.settimeout(self.timeout)
 
     def _refuse_post(self) -> tuple[int, str] | None:
         """Why this POST is refused before its body is read, or None."""

@@ -22,6 +22,13 @@ _.server_version
 _.log_message
 _.do_GET
 _.do_POST
+_.do_PUT
+_.do_DELETE
+_.do_PATCH
+_.do_OPTIONS
+_.do_HEAD
+_.send_error
+explain  # (send_error's parameter, as the library passes it)
 _.close_connection
 
 # pytest reads a test module's marks (tests/test_robot_install.py); argparse its prefix characters,

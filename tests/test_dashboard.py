@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -351,10 +352,12 @@ def _click_a_goal_and_check_every_peer_holds_it(
     for msg in held:
         assert (msg.seq, msg.formation["name"], msg.running) == (2, "line", True)
         assert math.dist(msg.route[-1], goal) < 0.01, f"goal {msg.route[-1]}, clicked {goal}"
+    # The banner says what the robots confirmed, not what was sent.
     page.wait_for_function(
-        "document.querySelector('#banner-text').textContent.includes('Mission #2 sent')",
+        "document.querySelector('#banner-text').textContent.includes('Mission #2: ')",
         timeout=3000,
     )
+    assert re.search(r"3/3 robots on mission #2 in \d+ ms", _banner(page)[1]), _banner(page)
     page.wait_for_function("document.querySelector('#mission-indicator').dataset.seq === '2'", timeout=3000)
     time.sleep(4.0)  # the new formation shows
     shot = tmp_path / "dashboard.png"
@@ -488,6 +491,10 @@ def _estop_and_check_every_wheel_stops(page: Page, rig: Rig, dashboard: Dashboar
     for rid in ids:
         assert "estop (dashboard)" in rig.last_wheels(rid).reason
     page.wait_for_function("document.body.classList.contains('estopped')", timeout=3000)
+    page.wait_for_function("document.querySelector('#banner-text').textContent.includes('robots stopped')")
+    text = _banner(page)[1]
+    assert re.fullmatch(r"ESTOP: 3/3 robots stopped in \d+ ms", text), text
+    print(f"the page's estop acknowledgement: {text!r}")
     assert page.is_visible("#estop-release")
     page.screenshot(path=str(tmp_path / "dashboard-estop.png"))
 
@@ -520,6 +527,39 @@ def test_the_page_shows_the_live_swarm_sends_a_mission_refuses_bad_input_and_est
         watch.undeclare()
         code = dashboard.stop()
     assert code == 0, dashboard.log()[-2000:]
+
+
+def test_with_no_robots_the_estop_says_so_and_escape_in_a_menu_only_closes_it(
+    swarm: Rig, tmp_path: Path
+) -> None:
+    """Joined to no swarm at all, the estop banner claims nothing: it says no robot confirmed.  Escape
+    with the formation menu focused closes the menu; anywhere else it presses the estop."""
+    dashboard = Dashboard(swarm, tmp_path)
+    estops: list[bytes] = []
+    watch = swarm.session.declare_subscriber(swarm.keys.estop, lambda s: estops.append(s.payload.to_bytes()))
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS)
+            try:
+                page, _ = _open_dashboard(browser, dashboard)
+                page.wait_for_function("window.__dashboard.eventRate() > 0", timeout=10_000)
+                page.focus("#formation")
+                page.keyboard.press("Escape")
+                time.sleep(0.5)
+                assert not estops, "Escape in the formation menu pressed the estop"
+                page.evaluate("document.activeElement.blur()")
+                page.keyboard.press("Escape")
+                page.wait_for_function(
+                    "document.querySelector('#banner-text').textContent.includes('no robots')"
+                )
+                text = _banner(page)[1]
+                assert text == "ESTOP: no robots: none is live on this swarm", text
+                assert len(estops) == 1
+            finally:
+                browser.close()
+    finally:
+        watch.undeclare()
+        assert dashboard.stop() == 0, dashboard.log()[-2000:]
 
 
 def make_docs_screenshot(out: Path, port: int) -> None:

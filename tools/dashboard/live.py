@@ -17,6 +17,7 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 from contextlib import ExitStack
 from dataclasses import dataclass, replace
 from typing import Any
@@ -84,6 +85,71 @@ def _count(robots: dict[int, _Robot], alive: set[int] | None, now: float) -> int
     return sum(1 for r in robots.values() if now - r.state_rx < PRESENT_S)
 
 
+ACK_TIMEOUT_S = 1.5
+"""How long an action waits for the robots to confirm it: a peer answers within a frame or two."""
+
+
+@dataclass(frozen=True, slots=True)
+class Ack:
+    """What the robots confirmed of an action: each confirming robot's delay, and the silent ones."""
+
+    confirmed: dict[int, float]  # robot id -> ms from the action to its confirming message
+    silent: tuple[int, ...]
+
+    def describe(self, done: str) -> str:
+        """'3/3 robots stopped in 74 ms', '2/3 robots on mission #12 in 90 ms; robot 3 not answering'."""
+        n = len(self.confirmed) + len(self.silent)
+        if n == 0:
+            return "no robots: none is live on this swarm"
+        text = f"{len(self.confirmed)}/{n} robots {done}"
+        if self.confirmed:
+            text += f" in {max(self.confirmed.values()):.0f} ms"
+        if self.silent:
+            who = ", ".join(str(rid) for rid in self.silent)
+            text += f"; robot{'s' if len(self.silent) > 1 else ''} {who} not answering"
+        return text
+
+    def to_json(self, done: str) -> dict[str, Any]:
+        return {
+            "confirmed": {str(k): round(v, 1) for k, v in sorted(self.confirmed.items())},
+            "silent": list(self.silent),
+            "text": self.describe(done),
+        }
+
+
+Confirms = Callable[[_Robot, float], float | None]
+"""Whether a robot's messages since an action (monotonic time) confirm it: the confirming message's
+receive time, or None."""
+
+
+def estop_confirmed(active: bool) -> Confirms:
+    """A state or wheels message after the action that is stopped by the estop (or, on release, not)."""
+
+    def check(robot: _Robot, since: float) -> float | None:
+        for message, rx in ((robot.wheels, robot.wheels_rx), (robot.state, robot.state_rx)):
+            if message is not None and rx > since and message.reason.startswith("estop") == active:
+                return rx
+        return None
+
+    return check
+
+
+def mission_confirmed(seq: int) -> Confirms:
+    """A state after the action that flies mission `seq` (or a later one)."""
+
+    def check(robot: _Robot, since: float) -> float | None:
+        s = robot.state
+        if (
+            s is not None
+            and robot.state_rx > since
+            and (s.mission_seq == seq or seq_after(s.mission_seq, seq))
+        ):
+            return robot.state_rx
+        return None
+
+    return check
+
+
 LINE_SPAN_S = 600.0
 
 
@@ -124,6 +190,7 @@ class SwarmView:
         self.action_lock = threading.Lock()
         """Held while an action picks its `seq` and publishes, so two clicks never share a seq."""
         self._lock = threading.Lock()
+        self._changed = threading.Condition(self._lock)  # (notified on every message kept)
         self._robots: dict[int, _Robot] = {}
         self._alive: set[int] = set()
         self._tokens_seen = False
@@ -185,11 +252,36 @@ class SwarmView:
     def ingest(self, message: Any, rx: float) -> None:
         """Keep `message` if it is the newest of its kind (also used for what the dashboard itself
         publishes, so its own action shows at once)."""
-        with self._lock:
+        with self._changed:
             if isinstance(message, StateMsg | PoseMsg | FrameMsg | TruthMsg | WheelsMsg):
                 self._ingest_robot(message, rx)
             else:
                 self._ingest_swarm(message, rx)
+            self._changed.notify_all()
+
+    def confirm(self, since: float, confirms: Confirms, timeout_s: float = ACK_TIMEOUT_S) -> Ack:
+        """Wait until every robot taking part (the live tokens, or the robots with fresh states) has
+        confirmed an action taken at monotonic time `since`, or for `timeout_s`."""
+        deadline = since + timeout_s
+        confirmed: dict[int, float] = {}
+        with self._changed:
+            now = time.monotonic()
+            expected = sorted(
+                self._alive
+                if self._tokens_seen
+                else {rid for rid, r in self._robots.items() if now - r.state_rx < PRESENT_S}
+            )
+            while True:
+                for rid in expected:
+                    robot = self._robots.get(rid)
+                    rx = None if rid in confirmed or robot is None else confirms(robot, since)
+                    if rx is not None:
+                        confirmed[rid] = 1000.0 * (rx - since)
+                left = deadline - time.monotonic()
+                if len(confirmed) == len(expected) or left <= 0:
+                    break
+                self._changed.wait(left)
+        return Ack(confirmed, tuple(rid for rid in expected if rid not in confirmed))
 
     def _ingest_robot(self, message: StateMsg | PoseMsg | FrameMsg | TruthMsg | WheelsMsg, rx: float) -> None:
         if isinstance(message, PoseMsg):

@@ -36,7 +36,7 @@ from shared.config import Arena, ConfigError, FormationFile
 from shared.protocol import MissionMsg
 from tools.dashboard import actions
 from tools.dashboard.actions import RequestError
-from tools.dashboard.live import SwarmView
+from tools.dashboard.live import SwarmView, estop_confirmed, mission_confirmed
 
 log = logging.getLogger(__name__)
 
@@ -223,31 +223,40 @@ class DashboardServer(ThreadingHTTPServer):
             message, notes = actions.new_mission(
                 entry, route, view.cruise_speed_mps(), view.highest_seq(), view.clock.now(), ground
             )
+            sent = time.monotonic()
             view.publish(view.keys.mission, message)
-        return self._published(message) | {"notes": list(notes)}
+        return self._published(message, sent) | {"notes": list(notes)}
 
     def post_run(self, body: bytes) -> dict[str, Any]:
         running = actions.parse_flag(actions.parse_body(body, ("running",), ("running",)), "running")
         view = self.view
         with view.action_lock:
             message = actions.reissue(view.mission(), running, view.highest_seq(), view.clock.now())
+            sent = time.monotonic()
             view.publish(view.keys.mission, message)
-        return self._published(message)
+        return self._published(message, sent)
 
     def post_estop(self, body: bytes) -> dict[str, Any]:
+        """Publish at once; then (the lock released, so that a second press is never held up) wait for
+        what the robots confirm: each one's next state or wheels message, stopped by the estop."""
         active = actions.parse_flag(actions.parse_body(body, ("active",), ("active",)), "active")
         message = actions.estop(active, self.view.clock.now())
         with self.view.action_lock:
+            sent = time.monotonic()
             self.view.publish(self.view.keys.estop, message)
         log.info("estop %s", "pressed" if active else "released")
-        return {"ok": True, "active": active}
+        ack = self.view.confirm(sent, estop_confirmed(active))
+        return {"ok": True, "active": active, "ack": ack.to_json("stopped" if active else "released")}
 
-    def _published(self, message: MissionMsg) -> dict[str, Any]:
+    def _published(self, message: MissionMsg, sent: float) -> dict[str, Any]:
+        """The reply to a mission action, with what the robots confirmed (each one's next state on it)."""
         log.info(
             "mission %d published (%s, running %s)", message.seq, message.formation["name"], message.running
         )
+        ack = self.view.confirm(sent, mission_confirmed(message.seq))
         return {
             "ok": True,
+            "ack": ack.to_json(f"on mission #{message.seq}"),
             "seq": message.seq,
             "running": message.running,
             "formation": message.formation["name"],

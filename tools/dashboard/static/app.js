@@ -718,7 +718,8 @@
     if (reply) {
       // The swarm checks every mission (shared/missions.py): a goal the formation does not fit is moved.
       const notes = reply.notes && reply.notes.length ? ` (${reply.notes.join("; ")})` : "";
-      showBanner(notes ? "warn" : "ok", `Mission #${reply.seq} sent: ${reply.formation}, ${what}${notes}`);
+      const kind = notes || reply.ack.silent.length || !Object.keys(reply.ack.confirmed).length ? "warn" : "ok";
+      showBanner(kind, `Mission #${reply.seq}: ${reply.formation}, ${what}: ${reply.ack.text}${notes}`);
     }
     return reply;
   }
@@ -825,25 +826,33 @@
     }
   });
   $("formation").addEventListener("change", describeFormation);
+  // Every action's banner says what the robots confirmed (the server waits for their next messages),
+  // never what was only sent.
+  const complete = (ack) => !ack.silent.length && Object.keys(ack.confirmed).length > 0;
   $("start").addEventListener("click", async () => {
     const reply = await post("/api/run", { running: true });
-    if (reply) showBanner("ok", `Mission #${reply.seq} started`);
+    if (reply) showBanner(complete(reply.ack) ? "ok" : "warn", `Mission #${reply.seq} started: ${reply.ack.text}`);
   });
   $("stop").addEventListener("click", async () => {
     const reply = await post("/api/run", { running: false });
-    if (reply) showBanner("ok", `Mission #${reply.seq}: stopped, every robot holds`);
+    if (reply) showBanner(complete(reply.ack) ? "ok" : "warn", `Mission #${reply.seq} stopped: ${reply.ack.text}`);
   });
 
   async function pressEstop() {
-    if (await post("/api/estop", { active: true })) showBanner("error", "ESTOP pressed: every robot holds its motors at zero");
+    showBanner("error", "ESTOP sent: waiting for the robots to confirm");
+    const reply = await post("/api/estop", { active: true });
+    if (reply) showBanner("error", `ESTOP: ${reply.ack.text}`);
   }
   $("estop").addEventListener("click", pressEstop);
   $("estop-release").addEventListener("click", async () => {
-    if (await post("/api/estop", { active: false })) showBanner("ok", "Estop released");
+    const reply = await post("/api/estop", { active: false });
+    if (reply) showBanner(complete(reply.ack) ? "ok" : "warn", `Estop released: ${reply.ack.text}`);
   });
   $("banner-close").addEventListener("click", hideBanner);
   document.addEventListener("keydown", (event) => {
-    if (event.key === "Escape" || (event.key === " " && event.target === document.body)) {
+    // Escape in a menu or a field closes it, as everywhere; anywhere else it stops the swarm.
+    const inControl = event.target instanceof HTMLSelectElement || event.target instanceof HTMLInputElement;
+    if ((event.key === "Escape" && !inControl) || (event.key === " " && event.target === document.body)) {
       event.preventDefault();
       pressEstop();  // a key only ever stops; releasing takes the button
     }

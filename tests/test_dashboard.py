@@ -562,6 +562,65 @@ def test_with_no_robots_the_estop_says_so_and_escape_in_a_menu_only_closes_it(
         assert dashboard.stop() == 0, dashboard.log()[-2000:]
 
 
+@pytest.mark.xdist_group("heavy")
+def test_the_page_marks_what_is_stale_a_frozen_peer_camera_and_server(swarm: Rig, tmp_path: Path) -> None:
+    """Truthful state (issue 13, item 1): a frozen peer's row keeps its last values as history with no
+    green chip; a frozen world (the camera) shows as no fresh poses; a frozen dashboard server turns
+    the whole view NOT LIVE.  Each comes back when the process continues."""
+    rig = swarm
+    rig.start_all()
+    rig.publish_mission(seq=1)
+    rig.wait_driving(tuple(rig.scenario.robot_ids))
+    dashboard = Dashboard(rig, tmp_path)
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS)
+            try:
+                page, _ = _open_dashboard(browser, dashboard)
+                page.wait_for_function("window.__dashboard.eventRate() >= 10", timeout=10_000)
+                row = "#health-body tr[data-robot-id='3']"
+                page.wait_for_selector(f"{row}:not(.stale)", timeout=3000)  # live
+                rig.signal("peer 3", signal.SIGSTOP)
+                page.wait_for_selector(f"{row}.stale", timeout=3000)
+                assert page.locator(f"{row} .chip.good").count() == 0
+                assert page.inner_text(f"{row} td.mode").startswith("last: ")
+                assert "no state for" in page.inner_text(f"{row} td.warnings")
+                page.screenshot(path=str(tmp_path / "stale-peer.png"))
+                rig.signal("peer 3", signal.SIGCONT)
+                page.wait_for_function(f"!document.querySelector(\"{row}\").classList.contains('stale')")
+
+                rig.signal("world", signal.SIGSTOP)
+                page.wait_for_function(
+                    "document.querySelector('#f-camera').textContent.startsWith('no fresh poses')",
+                    timeout=3000,
+                )
+                assert page.get_attribute("#f-camera", "class") == "bad"
+                rig.signal("world", signal.SIGCONT)
+                page.wait_for_function(
+                    "!document.querySelector('#f-camera').textContent.startsWith('no fresh poses')",
+                    timeout=5000,
+                )
+
+                dashboard.proc.send_signal(signal.SIGSTOP)
+                page.wait_for_function(
+                    "document.querySelector('#not-live').textContent.includes('dashboard server')",
+                    timeout=4000,
+                )
+                assert page.evaluate("document.body.classList.contains('view-not-live')")
+                assert "NOT LIVE · no data from the dashboard server for" in page.inner_text("#not-live")
+                assert page.inner_text("#mi-state") == "NOT LIVE"
+                assert page.locator("#health-body .chip.good").count() == 0
+                page.screenshot(path=str(tmp_path / "not-live.png"))
+                dashboard.proc.send_signal(signal.SIGCONT)
+                page.wait_for_function("!document.body.classList.contains('view-not-live')", timeout=5000)
+                assert page.inner_text("#mi-state") == "RUNNING"
+            finally:
+                browser.close()
+    finally:
+        dashboard.proc.send_signal(signal.SIGCONT)
+        assert dashboard.stop() == 0, dashboard.log()[-2000:]
+
+
 def make_docs_screenshot(out: Path, port: int) -> None:
     """docs/dashboard.png: the demo's scenario live (three peers, camera noise), mid-way round the
     obstacle, with a trail behind every robot."""

@@ -6,7 +6,9 @@
 (() => {
   const TRAIL_S = 20;          // seconds of trail behind each robot
   const STALE_S = 0.5;         // a robot whose last state is older is drawn faded
-  const QUIET_S = 1.5;         // no snapshot for this long: the connection pill turns amber
+  const QUIET_S = 1.5;         // no snapshot for this long: the whole view is marked not live
+  const CAMERA_STALE_S = 2.5;  // no camera health for this long (it publishes once a second): stale
+  const POSE_STALE_S = 0.3;    // a robot's pose age past this is a stale pose (the peers' own limit)
   const ROLE_COLOURS = { leader: "#f5a524", follower: "#38bdf8", none: "#8b97a8" };
 
   const $ = (id) => document.getElementById(id);
@@ -23,6 +25,7 @@
     eventTimes: [],           // arrival times of the last snapshots (performance.now, ms)
     lastEventMs: 0,
     eventCount: 0,
+    quiet: 0,                 // s since the last snapshot: every age shown adds it
     connected: false,
     view: null,               // floor -> canvas transform
     zoom: 1,                  // 1: the arena fits the map
@@ -326,8 +329,12 @@
     }
   }
 
+  // Ages come measured by the server; while no snapshot comes, they keep growing here.
+  const aged = (age) => (age === null || age === undefined ? null : age + ui.quiet);
+
   function robotStale(r) {
-    return r.alive === false || r.state_age_s === null || r.state_age_s === undefined || r.state_age_s > STALE_S;
+    const age = aged(r.state_age_s);
+    return r.alive === false || age === null || age > STALE_S;
   }
 
   function drawRobot(r, snap) {
@@ -376,7 +383,8 @@
     ctx.restore();
     ctx.globalAlpha = 1;
     // id and mode go in a tag beside the body (the role is the colour), placed once every body is known
-    const mode = r.mode || (r.alive === false ? "offline" : "no state");
+    // A stale robot's mode is history: say so rather than show it as current.
+    const mode = r.alive === false ? "offline" : !r.mode ? "no state" : stale ? `no state ${ageText(aged(r.state_age_s))}` : r.mode;
     return { px, py, rp, head: String(r.id), text: mode, colour, textColour: stale ? "#f87171" : "#cbd5e1", stale };
   }
 
@@ -452,6 +460,11 @@
   // ---------------------------------------------------------------------------------------------
   // Panels
 
+  function ageText(age) {
+    if (age === null || age === undefined) return "never";
+    return age < 10 ? `${Math.round(age * 1000)} ms` : `${age.toFixed(0)} s`;
+  }
+
   function fmtNum(value, digits) {
     return value === null || value === undefined ? "—" : Number(value).toFixed(digits);
   }
@@ -476,46 +489,53 @@
       return;
     }
     const seq = snap.mission ? snap.mission.seq : null;
-    for (const r of snap.robots) {
-      const h = r.health || {};
-      const tr = document.createElement("tr");
-      tr.dataset.robotId = String(r.id);
-      const stale = robotStale(r);
-      if (stale) tr.className = "stale";
-      const idCell = document.createElement("td");
-      const swatch = document.createElement("i");
-      swatch.className = `sw ${r.role || "none"}`;
-      idCell.append(swatch, document.createTextNode(` ${r.id}`));
-      if (r.alive === false) idCell.append(chip("offline", "bad"));
-      tr.append(idCell);
-      tr.append(cell(r.role || "—", `role-${r.role || "none"}`));
-      tr.append(cell(r.mode || "—", `mode mode-${r.mode || "none"}`));
-      tr.append(cell(r.slot === undefined || r.slot < 0 ? "—" : String(r.slot)));
-      tr.append(cell(r.mission_seq === undefined ? "—" : String(r.mission_seq),
-        seq !== null && r.mission_seq !== undefined && r.mission_seq !== seq ? "warn" : ""));
-      const poseAge = h.pose_age_s;
-      tr.append(cell(poseAge === null || poseAge === undefined ? "—" : `${Math.round(poseAge * 1000)} ms`,
-        `num ${poseAge === null || poseAge > 0.3 ? "bad" : ""}`));
-      tr.append(cell(fmtNum(h.pose_hz, 1), `num ${h.pose_hz !== undefined && h.pose_hz < 20 ? "warn" : ""}`));
-      tr.append(cell(fmtNum(h.state_hz, 1), `num ${h.state_hz !== undefined && h.state_hz < 20 ? "warn" : ""}`));
-      tr.append(cell(r.state_age_s === null ? "never" : `${Math.round(r.state_age_s * 1000)} ms`,
-        `num ${stale ? "bad" : ""}`));
-      tr.append(cell(r.v === undefined ? "—" : `${(r.v * 100).toFixed(1)} cm/s`, "num"));
-      tr.append(cell(h.rejected === undefined ? "—" : String(h.rejected), `num ${h.rejected > 0 ? "warn" : ""}`));
-      tr.append(cell(h.overruns === undefined ? "—" : String(h.overruns), `num ${h.overruns > 0 ? "warn" : ""}`));
-      tr.append(cell(h.errors === undefined ? "—" : String(h.errors), `num ${h.errors > 0 ? "bad" : ""}`));
-      // battery_v: null (or absent, from an older peer) where the robot's board does not report it.
-      tr.append(cell(h.battery_v === null || h.battery_v === undefined ? "—" : `${h.battery_v.toFixed(2)} V`, "num"));
-      const warn = document.createElement("td");
-      warn.className = "warnings";
-      for (const s of h.stale || []) warn.append(chip(`stale ${s}`, "bad"));
-      if (r.reason) warn.append(chip(r.reason, "info"));
-      if (r.safety) warn.append(chip("safety filter", "info"));
-      if (r.saturated) warn.append(chip("saturated", "info"));
-      if (!warn.childNodes.length) warn.append(chip("ok", "good"));
-      tr.append(warn);
-      body.append(tr);
-    }
+    for (const r of snap.robots) body.append(healthRow(r, seq));
+  }
+
+  // One robot's row.  A stale robot (no state for STALE_S, or its token gone) keeps its last values
+  // greyed as history ("last: track"), and never a green chip.
+  function healthRow(r, seq) {
+    const h = r.health || {};
+    const tr = document.createElement("tr");
+    tr.dataset.robotId = String(r.id);
+    const stale = robotStale(r);
+    if (stale) tr.className = "stale";
+    const old = stale ? "old" : "";
+    const idCell = document.createElement("td");
+    const swatch = document.createElement("i");
+    swatch.className = `sw ${r.role || "none"}`;
+    idCell.append(swatch, document.createTextNode(` ${r.id}`));
+    if (r.alive === false) idCell.append(chip("offline", "bad"));
+    tr.append(idCell);
+    tr.append(cell(r.role || "—", `role-${r.role || "none"} ${old}`));
+    tr.append(cell(r.mode ? (stale ? `last: ${r.mode}` : r.mode) : "—", `mode mode-${r.mode || "none"} ${old}`));
+    tr.append(cell(r.slot === undefined || r.slot < 0 ? "—" : String(r.slot), old));
+    tr.append(cell(r.mission_seq === undefined ? "—" : String(r.mission_seq),
+      `${old} ${seq !== null && r.mission_seq !== undefined && r.mission_seq !== seq ? "warn" : ""}`));
+    // (a stale robot's pose age is as of its last state: it has aged since)
+    const poseAge = stale && h.pose_age_s !== null && h.pose_age_s !== undefined
+      ? h.pose_age_s + aged(r.state_age_s) : h.pose_age_s;
+    tr.append(cell(poseAge === null || poseAge === undefined ? "—" : ageText(poseAge),
+      `num ${poseAge === null || poseAge > POSE_STALE_S ? "bad" : ""}`));
+    tr.append(cell(fmtNum(h.pose_hz, 1), `num ${old} ${h.pose_hz !== undefined && h.pose_hz < 20 ? "warn" : ""}`));
+    tr.append(cell(fmtNum(h.state_hz, 1), `num ${old} ${h.state_hz !== undefined && h.state_hz < 20 ? "warn" : ""}`));
+    tr.append(cell(ageText(aged(r.state_age_s)), `num ${stale ? "bad" : ""}`));
+    tr.append(cell(r.v === undefined ? "—" : `${(r.v * 100).toFixed(1)} cm/s`, `num ${old}`));
+    tr.append(cell(h.rejected === undefined ? "—" : String(h.rejected), `num ${h.rejected > 0 ? "warn" : ""}`));
+    tr.append(cell(h.overruns === undefined ? "—" : String(h.overruns), `num ${h.overruns > 0 ? "warn" : ""}`));
+    tr.append(cell(h.errors === undefined ? "—" : String(h.errors), `num ${h.errors > 0 ? "bad" : ""}`));
+    // battery_v: null (or absent, from an older peer) where the robot's board does not report it.
+    tr.append(cell(h.battery_v === null || h.battery_v === undefined ? "—" : `${h.battery_v.toFixed(2)} V`, `num ${old}`));
+    const warn = document.createElement("td");
+    warn.className = "warnings";
+    if (stale) warn.append(chip(`${r.alive === false ? "token gone, " : ""}no state for ${ageText(aged(r.state_age_s))}`, "bad"));
+    for (const s of h.stale || []) warn.append(chip(`stale ${s}`, "bad"));
+    if (r.reason) warn.append(chip(r.reason, stale ? "old" : "info"));
+    if (r.safety) warn.append(chip("safety filter", "info"));
+    if (r.saturated) warn.append(chip("saturated", "info"));
+    if (!warn.childNodes.length && !stale) warn.append(chip("ok", "good"));
+    tr.append(warn);
+    return tr;
   }
 
   function chip(text, kind) {
@@ -528,7 +548,12 @@
   function renderStatus(snap) {
     const m = snap.mission;
     const mi = $("mission-indicator");
-    if (!m) {
+    const notLive = notLiveReason(snap);
+    if (notLive) {  // what the robots do now is unknown: the last mission seen is history
+      mi.dataset.state = "unknown";
+      $("mi-state").textContent = "NOT LIVE";
+      $("mi-detail").textContent = m ? `last seen: #${m.seq} ${m.running ? "running" : "stopped"}` : notLive;
+    } else if (!m) {
       mi.dataset.state = "none";
       $("mi-state").textContent = "NO MISSION";
       $("mi-detail").textContent = "set a goal on the map";
@@ -556,13 +581,56 @@
     $("f-cruise").textContent = m ? `${(m.cruise_speed_mps * 100).toFixed(0)} cm/s` : `${(ui.info.cruise_speed_mps * 100).toFixed(0)} cm/s (default)`;
     $("f-estop").textContent = snap.estop ? (snap.estop.active ? `ACTIVE (${snap.estop.source})` : `released (${snap.estop.source})`) : "never pressed";
     $("f-estop").className = active ? "bad" : "";
-    const cam = snap.camera;
-    $("f-camera").textContent = cam ? `${cam.status} · ${cam.fps.toFixed(0)} fps · ${cam.source}` : "world (no camera node)";
-    $("f-camera").className = cam && cam.status !== "ok" ? "warn" : "";
+    const [camText, camClass] = cameraFact(snap);
+    $("f-camera").textContent = camText;
+    $("f-camera").className = camClass;
     $("f-obstacles").textContent = String(snap.obstacles.length);
     $("f-dropped").textContent = String(snap.dropped);
     $("f-dropped").title = snap.last_dropped || "";
     $("f-dropped").className = snap.dropped > 0 ? "warn" : "";
+  }
+
+  // The camera as the robots see it: its own health while fresh, and the robots' pose ages, which
+  // show a frozen camera (or the world's) even when no camera node reports.
+  function cameraFact(snap) {
+    const cam = snap.camera;
+    const fresh = snap.robots.filter((r) => !robotStale(r));
+    const stalePoses = fresh.filter((r) => r.health && (r.health.pose_age_s === null || r.health.pose_age_s > POSE_STALE_S));
+    const camAge = cam ? aged(cam.age_s) : null;
+    if (cam && camAge > CAMERA_STALE_S) return [`stale · no camera health for ${ageText(camAge)} (was ${cam.status})`, "bad"];
+    if (fresh.length && stalePoses.length === fresh.length) {
+      return [`no fresh poses: ${stalePoses.length}/${fresh.length} robots report stale poses`, "bad"];
+    }
+    const base = cam ? `${cam.status} · ${cam.fps.toFixed(0)} fps · ${cam.source}` : "world (no camera node)";
+    if (stalePoses.length) return [`${base} · ${stalePoses.length} robots' poses stale`, "warn"];
+    return [base, cam && cam.status !== "ok" ? "warn" : ""];
+  }
+
+  // Why the view is not live, or "": the stream stopped, or every robot that was there went quiet.
+  function notLiveReason(snap) {
+    if (!ui.connected) return "the dashboard server is unreachable";
+    if (ui.quiet > QUIET_S) return `no data from the dashboard server for ${ui.quiet.toFixed(1)} s`;
+    // (by the server's own ages: a stream that only paused is the line above, once it is long enough)
+    const silent = (r) => r.alive === false || r.state_age_s === null || r.state_age_s > STALE_S;
+    if (snap && snap.robots.length && snap.robots.every(silent)) {
+      const newest = Math.min(...snap.robots.map((r) => aged(r.state_age_s) ?? Infinity));
+      return `no robot has reported for ${ageText(Number.isFinite(newest) ? newest : null)}`;
+    }
+    return "";
+  }
+
+  function markView(snap) {
+    const reason = notLiveReason(snap);
+    document.body.classList.toggle("view-not-live", Boolean(reason));
+    $("not-live").classList.toggle("hidden", !reason);
+    $("not-live").textContent = reason ? `NOT LIVE · ${reason}` : "";
+  }
+
+  function render(snap) {
+    renderStatus(snap);
+    renderHealth(snap);
+    markView(snap);
+    ui.dirty = true;
   }
 
   function updateTrails(snap) {
@@ -594,15 +662,14 @@
     while (ui.eventTimes.length && now - ui.eventTimes[0] > 2000) ui.eventTimes.shift();
     ui.lastEventMs = now;
     ui.eventCount += 1;
+    ui.quiet = 0;
     ui.snap = snap;
     updateTrails(snap);
     const inForce = snap.mission ? snap.mission.formation.name : null;
     if (ui.info && (snap.robot_count !== ui.info.robot_count || inForce !== ui.info.current_formation)) {
       loadInfo();  // the choice of formations depends on both
     }
-    renderStatus(snap);
-    renderHealth(snap);
-    ui.dirty = true;
+    render(snap);
   }
 
   function eventRate() {
@@ -614,17 +681,28 @@
   function connect() {
     const source = new EventSource("/events");
     source.onopen = () => { ui.connected = true; setConnection("live", "live"); };
-    source.onerror = () => { ui.connected = false; setConnection("down", "reconnecting…"); };
+    source.onerror = () => {
+      ui.connected = false;
+      setConnection("down", "reconnecting…");
+      if (ui.snap) render(ui.snap);
+    };
     source.onmessage = (event) => onSnapshot(JSON.parse(event.data));
   }
 
+  // Between snapshots the page ages what it shows, so that a stream that stops shows as stopped.
   setInterval(() => {
-    const quiet = (performance.now() - ui.lastEventMs) / 1000;
+    const quiet = ui.eventCount ? (performance.now() - ui.lastEventMs) / 1000 : 0;
     const rate = eventRate();
-    $("f-rate").textContent = ui.eventCount ? `${rate.toFixed(1)} Hz` : "—";
+    const live = ui.connected && quiet <= QUIET_S;
+    $("f-rate").textContent = !ui.eventCount ? "—" : live ? `${rate.toFixed(1)} Hz` : `none for ${quiet.toFixed(1)} s`;
+    $("f-rate").className = live ? "" : "bad";
     if (ui.connected) {
       if (quiet > QUIET_S) setConnection("quiet", "no data");
       else setConnection("live", `live · ${rate.toFixed(0)} Hz`);
+    }
+    if (ui.snap && quiet > 0.4) {
+      ui.quiet = quiet;
+      render(ui.snap);
     }
   }, 500);
 

@@ -621,9 +621,60 @@ def test_the_page_marks_what_is_stale_a_frozen_peer_camera_and_server(swarm: Rig
         assert dashboard.stop() == 0, dashboard.log()[-2000:]
 
 
+def _inside_viewport(page: Page, selector: str) -> bool:
+    return page.evaluate(
+        """(sel) => { const r = document.querySelector(sel).getBoundingClientRect();
+           return r.width > 0 && r.left >= 0 && r.top >= 0
+             && r.right <= innerWidth && r.bottom <= innerHeight; }""",
+        selector,
+    )
+
+
+def test_the_layout_fits_a_phone_with_the_estop_always_in_view_and_uses_a_big_screen(
+    swarm: Rig, tmp_path: Path
+) -> None:
+    """390x844: nothing wider than the screen, the arena most of it, the ESTOP in view at the top and
+    scrolled to the bottom.  1920x1080: the map takes the space."""
+    dashboard = Dashboard(swarm, tmp_path)
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS)
+            try:
+                phone = browser.new_page(viewport={"width": 390, "height": 844}, bypass_csp=True)
+                phone.goto(dashboard.url + "/")
+                phone.wait_for_function("window.__dashboard.eventRate() > 0", timeout=10_000)
+                width = phone.evaluate("document.documentElement.scrollWidth")
+                assert width <= 390, f"the page is {width} px wide on a 390 px phone"
+                assert _inside_viewport(phone, "#estop")
+                phone.screenshot(path=str(tmp_path / "phone.png"))
+                phone.evaluate("window.scrollTo(0, document.body.scrollHeight)")
+                assert _inside_viewport(phone, "#estop"), "the ESTOP scrolled out of view"
+                canvas = phone.evaluate(
+                    "(() => { const r = map.getBoundingClientRect(); return [r.width, r.height]; })()"
+                )
+                assert canvas[0] >= 0.88 * 390 and canvas[1] >= 0.5 * 844, canvas
+                phone.click("#estop")
+                phone.wait_for_function(
+                    "document.querySelector('#banner-text').textContent.includes('no robots')"
+                )
+                desk = browser.new_page(viewport={"width": 1920, "height": 1080}, bypass_csp=True)
+                desk.goto(dashboard.url + "/")
+                desk.wait_for_function("window.__dashboard.eventRate() > 0", timeout=10_000)
+                canvas = desk.evaluate(
+                    "(() => { const r = map.getBoundingClientRect(); return [r.width, r.height]; })()"
+                )
+                assert canvas[0] >= 1300 and canvas[1] >= 600, canvas
+                assert desk.evaluate("document.documentElement.scrollWidth") <= 1920
+                desk.screenshot(path=str(tmp_path / "desktop.png"))
+            finally:
+                browser.close()
+    finally:
+        assert dashboard.stop() == 0, dashboard.log()[-2000:]
+
+
 def make_docs_screenshot(out: Path, port: int) -> None:
     """docs/dashboard.png: the demo's scenario live (three peers, camera noise), mid-way round the
-    obstacle, with a trail behind every robot."""
+    obstacle, with a trail behind every robot; and docs/dashboard-phone.png, the same on a phone."""
     import tempfile
 
     name = "swarm_obstacle_noisy"
@@ -648,6 +699,11 @@ def make_docs_screenshot(out: Path, port: int) -> None:
                         lambda: rig.latest_states()[1].x > 5.0, 40.0, "the leader round the obstacle"
                     )
                     page.screenshot(path=str(out))
+                    phone = browser.new_page(viewport={"width": 390, "height": 844}, bypass_csp=True)
+                    phone.goto(dashboard.url + "/")
+                    phone.wait_for_function("Object.keys(window.__dashboard.positions()).length === 3")
+                    time.sleep(1.0)
+                    phone.screenshot(path=str(out.with_name(f"{out.stem}-phone{out.suffix}")))
                 finally:
                     browser.close()
         finally:

@@ -61,6 +61,7 @@ def _mission(body: str) -> tuple[str, tuple[tuple[float, float], ...]]:
 
 def test_a_valid_goal_or_path_becomes_a_route_ending_at_the_goal() -> None:
     assert _mission('{"formation": "line", "goal": [1, 2.5]}') == ("line", ((1.0, 2.5),))
+    assert _mission('{"formation": "line"}') == ("line", None)  # (a formation on the route in force)
     assert _mission('{"formation": "wedge", "waypoints": [[0.5, 0.5], [4, 3]]}') == (
         "wedge",
         ((0.5, 0.5), (4.0, 3.0)),
@@ -82,7 +83,6 @@ def test_a_valid_goal_or_path_becomes_a_route_ending_at_the_goal() -> None:
         ('{"formation": "line", "goal": {"x": 1}}', "goal must be [x, y]"),
         ('{"formation": 3, "goal": [1, 1]}', "formation must be a name"),
         ('{"goal": [1, 1]}', "missing key 'formation'"),
-        ('{"formation": "line"}', "either goal"),
         ('{"formation": "line", "goal": [1, 1], "waypoints": [[1, 1]]}', "either goal"),
         ('{"formation": "line", "waypoints": []}', "waypoints must be a list of 1 to 1000"),
         ('{"formation": "line", "waypoints": [[1, 1], [9, 9]]}', "waypoints[1] (9.00, 9.00) is outside"),
@@ -168,6 +168,15 @@ def test_a_mission_is_checked_as_the_leader_will_fly_it_before_it_is_sent() -> N
     with pytest.raises(RequestError, match="cannot fly this mission: no place for the formation") as caught:
         actions.new_mission(CATALOG["line"], ((0.25, 0.25),), 0.1, highest_seq=1, now=1.8e9, ground=tiny)
     assert caught.value.status == 422
+
+
+def test_the_active_waypoint_is_the_end_of_the_segment_the_leader_is_on() -> None:
+    route = ((1.0, 0.0), (2.0, 0.0), (2.0, 1.0), (0.0, 1.0))
+    assert actions.active_waypoint(route, (0.0, 0.0)) == 0  # before the first waypoint
+    assert actions.active_waypoint(route, (1.5, 0.02)) == 1
+    assert actions.active_waypoint(route, (2.01, 0.7)) == 2
+    assert actions.active_waypoint(route, (0.3, 1.0)) == 3  # on the last leg, to the goal
+    assert actions.active_waypoint(((3.0, 3.0),), (0.0, 0.0)) == 0
 
 
 def test_host_name_strips_the_port() -> None:
@@ -470,6 +479,30 @@ def _check_a_moved_goal_says_why(page: Page, rig: Rig, tmp_path: Path) -> None:
     page.screenshot(path=str(tmp_path / "dashboard-moved.png"))
 
 
+def _apply_a_formation_to_the_route_in_force(page: Page, rig: Rig) -> None:
+    """Another formation, Apply, no new goal: every peer flies a new mission in it, to the same goal."""
+    ids = tuple(rig.scenario.robot_ids)
+    current = _held_missions(rig)[0]
+    other = next(
+        n
+        for n in page.eval_on_selector_all("#formation option", "os => os.map(o => o.value)")
+        if n != current.formation["name"]
+    )
+    page.select_option("#formation", other)
+    page.click("#apply-formation")
+    rig.wait_for(
+        lambda: all(rig.latest_states()[rid].mission_seq == current.seq + 1 for rid in ids),
+        5.0,
+        "the applied formation",
+    )
+    held = _held_missions(rig)
+    assert {m.formation["name"] for m in held} == {other}
+    assert all(math.dist(m.route[-1], current.route[-1]) < 1e-6 for m in held)  # the same goal
+    page.wait_for_function(
+        "document.querySelector('#banner-text').textContent.includes('the route in force')"
+    )
+
+
 def _estop_and_check_every_wheel_stops(page: Page, rig: Rig, dashboard: Dashboard, tmp_path: Path) -> None:
     """ESTOP: every robot's wheels go to zero within 1 s."""
     ids = tuple(rig.scenario.robot_ids)
@@ -519,6 +552,7 @@ def test_the_page_shows_the_live_swarm_sends_a_mission_refuses_bad_input_and_est
                 _stop_then_start(page, rig, dashboard, missions, held)
                 _check_bad_input_publishes_nothing(page, rig, dashboard, missions, tmp_path)
                 _check_a_moved_goal_says_why(page, rig, tmp_path)
+                _apply_a_formation_to_the_route_in_force(page, rig)
                 _estop_and_check_every_wheel_stops(page, rig, dashboard, tmp_path)
                 assert not outside_requests, f"the page asked outside hosts: {outside_requests}"
             finally:

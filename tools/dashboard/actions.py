@@ -123,11 +123,31 @@ def parse_point(value: Any, name: str, arena: Arena) -> tuple[float, float]:
     return x, y
 
 
+def active_waypoint(
+    route: tuple[tuple[float, float], ...] | list[list[float]], at: tuple[float, float]
+) -> int:
+    """The index of the waypoint a leader at `at` (its reference point) is heading for: the end of the
+    route segment nearest to it (the first waypoint while it is nearer that than any segment)."""
+    if len(route) < 2:
+        return 0
+    px, py = at
+    best, index = math.hypot(px - route[0][0], py - route[0][1]), 0
+    for i in range(1, len(route)):
+        (ax, ay), (bx, by) = route[i - 1], route[i]
+        dx, dy = bx - ax, by - ay
+        u = max(0.0, min(1.0, ((px - ax) * dx + (py - ay) * dy) / (dx * dx + dy * dy or 1.0)))
+        d = math.hypot(px - ax - u * dx, py - ay - u * dy)
+        if d < best - 1e-9:
+            best, index = d, i
+    return index
+
+
 def parse_mission_request(
     data: Mapping[str, Any], arena: Arena, catalog: Mapping[str, FormationFile]
-) -> tuple[FormationFile, tuple[tuple[float, float], ...]]:
+) -> tuple[FormationFile, tuple[tuple[float, float], ...] | None]:
     """`{"formation": name, "goal": [x, y]}` or `{"formation": name, "waypoints": [[x, y], ...]}` (the
-    body already went through `parse_body`): the catalog entry and the route, goal last."""
+    body already went through `parse_body`): the catalog entry and the route, goal last.  A formation
+    alone (`{"formation": name}`) keeps the route in force: None."""
     name = data.get("formation")
     if not isinstance(name, str):
         raise RequestError(f"formation must be a name, got {json.dumps(name)[:40]}")
@@ -135,8 +155,10 @@ def parse_mission_request(
     if entry is None:
         raise RequestError(f"unknown formation {name[:100]!r}; choose one of: {', '.join(catalog)}")
     has_goal, has_waypoints = "goal" in data, "waypoints" in data
-    if has_goal == has_waypoints:
-        raise RequestError("give either goal [x, y] or waypoints [[x, y], ...], not both or neither")
+    if has_goal and has_waypoints:
+        raise RequestError("give either goal [x, y] or waypoints [[x, y], ...], not both")
+    if not has_goal and not has_waypoints:
+        return entry, None
     if has_goal:
         return entry, (parse_point(data["goal"], "goal", arena),)
     waypoints = data["waypoints"]

@@ -47,6 +47,7 @@ from shared.protocol import (
     supersedes,
 )
 from shared.timing import Timing
+from tools.dashboard.actions import active_waypoint
 
 log = logging.getLogger(__name__)
 
@@ -455,6 +456,16 @@ class SwarmView:
             )
         return row
 
+    def active_waypoint(self, mission: MissionMsg) -> int:
+        """The route index the leader heads for, from its reference point (its pose without one)."""
+        with self._lock:
+            states = [r.state for r in self._robots.values() if r.state is not None]
+        leader = next((s for s in states if s.role == "leader" and s.mission_seq == mission.seq), None)
+        if leader is None:
+            return 0
+        at = (leader.reference[0], leader.reference[1]) if leader.reference else (leader.x, leader.y)
+        return active_waypoint(mission.route, at)
+
     def _mission_row(self, mission: MissionMsg | None, rx: float, now: float) -> dict[str, Any] | None:
         if mission is None:
             return None
@@ -467,6 +478,7 @@ class SwarmView:
             "running": mission.running,
             "formation": {"name": mission.formation["name"], "offsets": mission.formation["offsets"]},
             "route": mission.route,
+            "active_waypoint": self.active_waypoint(mission) if mission.route else None,
             "path_kind": None if mission.path is None else mission.path["kind"],
             "path_points": cached[1],
             "cruise_speed_mps": mission.cruise_speed_mps,

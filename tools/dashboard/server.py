@@ -219,6 +219,8 @@ class DashboardServer(ThreadingHTTPServer):
             catalog = self._catalog(view.robot_count())
             obstacles = view.obstacles()
             entry, route = actions.parse_mission_request(data, self.arena, catalog)
+            if route is None:  # a new formation on the route in force, from the waypoint it heads for
+                route = self._remaining_route()
             ground = actions.Ground(obstacles, self.arena.bounds, max(view.robot_count(), 1), view.robot)
             message, notes = actions.new_mission(
                 entry, route, view.cruise_speed_mps(), view.highest_seq(), view.clock.now(), ground
@@ -226,6 +228,13 @@ class DashboardServer(ThreadingHTTPServer):
             sent = time.monotonic()
             view.publish(view.keys.mission, message)
         return self._published(message, sent) | {"notes": list(notes)}
+
+    def _remaining_route(self) -> tuple[tuple[float, float], ...]:
+        mission = self.view.mission()
+        if mission is None or not mission.route:
+            raise RequestError("no route is in force to apply a formation to: set a goal or a path", 409)
+        route = tuple((float(x), float(y)) for x, y in mission.route)
+        return route[self.view.active_waypoint(mission) :]
 
     def post_run(self, body: bytes) -> dict[str, Any]:
         running = actions.parse_flag(actions.parse_body(body, ("running",), ("running",)), "running")

@@ -220,7 +220,9 @@
     }
     if (!m.route.length) return;
     const leader = leaderOf(snap);
-    const points = leader ? [[leader.x, leader.y], ...m.route] : m.route;
+    const active = m.active_waypoint || 0;  // the waypoints before it are flown: drawn grey, off the line
+    const ahead = m.route.slice(active);
+    const points = leader ? [[leader.x, leader.y], ...ahead] : ahead;
     ctx.beginPath();
     points.forEach(([x, y], i) => {
       const [px, py] = toPx(x, y);
@@ -233,7 +235,7 @@
     ctx.stroke();
     ctx.globalAlpha = 1;
     ctx.setLineDash([]);
-    m.route.slice(0, -1).forEach(([x, y], i) => waypointDot(x, y, i + 1, colour));
+    m.route.slice(0, -1).forEach(([x, y], i) => waypointDot(x, y, i + 1, i < active ? "#475569" : colour));
     const [gx, gy] = m.route[m.route.length - 1];
     const [px, py] = toPx(gx, gy);
     ctx.strokeStyle = colour;
@@ -564,7 +566,10 @@
       const what = m.route.length
         ? (m.route.length === 1 ? "goal" : `${m.route.length} waypoints`)
         : (m.path_kind ? `${m.path_kind} path` : "hold");
-      $("mi-detail").textContent = `#${m.seq} · ${m.formation.name} · ${what}`;
+      const progress = m.route.length > 1 && m.active_waypoint !== null
+        ? ` · ${m.active_waypoint === m.route.length - 1 ? "to the goal" : `to waypoint ${m.active_waypoint + 1}/${m.route.length - 1}`}`
+        : "";
+      $("mi-detail").textContent = `#${m.seq} · ${m.formation.name} · ${what}${progress}`;
     }
     mi.dataset.seq = m ? String(m.seq) : "";
     const active = Boolean(snap.estop && snap.estop.active);
@@ -572,6 +577,7 @@
     $("estop").classList.toggle("active", active);
     $("estop-sub").textContent = active ? `active (${snap.estop.source})` : "stop all robots";
     $("estop-release").classList.toggle("hidden", !active);
+    $("apply-formation").disabled = !m || !m.route.length || $("formation").value === m.formation.name;
     $("start").disabled = !m || m.running;
     $("stop").disabled = !m || !m.running;
 
@@ -903,7 +909,11 @@
       updateWaypointPanel();
     }
   });
-  $("formation").addEventListener("change", describeFormation);
+  $("formation").addEventListener("change", () => {
+    describeFormation();
+    if (ui.snap) renderStatus(ui.snap);  // (Apply is for a formation other than the one in force)
+  });
+  $("apply-formation").addEventListener("click", () => sendMission({}, "the route in force"));
   // Every action's banner says what the robots confirmed (the server waits for their next messages),
   // never what was only sent.
   const complete = (ack) => !ack.silent.length && Object.keys(ack.confirmed).length > 0;

@@ -48,6 +48,7 @@ from shared.protocol import (
 )
 from shared.timing import Timing
 from tools.dashboard.actions import active_waypoint
+from tools.dashboard.alerts import Alerts
 
 log = logging.getLogger(__name__)
 
@@ -88,6 +89,8 @@ def _count(robots: dict[int, _Robot], alive: set[int] | None, now: float) -> int
 
 ACK_TIMEOUT_S = 1.5
 """How long an action waits for the robots to confirm it: a peer answers within a frame or two."""
+ALERT_FRESH_S = 0.5
+"""Only robots with a state this recent raise alerts: an older position is history."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -188,6 +191,7 @@ class SwarmView:
         # what "from the future" means here (this machine's clock may be seconds off; runtime/clock.py).
         self.clock = SwarmClock(session, keys, logger=log)
         self.rejections = Rejections(log, clock=self.clock.now)
+        self.alerts: Alerts | None = None  # (the server's, which knows the arena)
         self.action_lock = threading.Lock()
         """Held while an action picks its `seq` and publishes, so two clicks never share a seq."""
         self._lock = threading.Lock()
@@ -383,8 +387,19 @@ class SwarmView:
             )
             for rid, r in sorted(robots.items())
         ]
+        t = self.clock.now()
+        alerts: list[dict[str, Any]] = []
+        if self.alerts is not None:
+            fresh = [
+                r
+                for r in rows
+                if r is not None and r["state_age_s"] is not None and r["state_age_s"] < ALERT_FRESH_S
+            ]
+            self.alerts.update(fresh, t)
+            alerts = self.alerts.recent()
         return {
-            "t": self.clock.now(),
+            "t": t,
+            "alerts": alerts,
             "swarm": self.keys.swarm,
             "robot_count": _count(robots, alive if tokens_seen else None, now),
             "robots": [row for row in rows if row is not None],

@@ -22,6 +22,7 @@ import contextlib
 import hmac
 import json
 import logging
+import math
 import ssl
 import threading
 import time
@@ -36,6 +37,7 @@ from shared.config import Arena, ConfigError, FormationFile
 from shared.protocol import MissionMsg
 from tools.dashboard import actions
 from tools.dashboard.actions import RequestError
+from tools.dashboard.alerts import Alert, Alerts
 from tools.dashboard.live import SwarmView, estop_confirmed, mission_confirmed
 
 log = logging.getLogger(__name__)
@@ -161,6 +163,7 @@ class DashboardServer(ThreadingHTTPServer):
             self.socket = context.wrap_socket(self.socket, server_side=True, do_handshake_on_connect=False)
         self.view = view
         self.arena = arena
+        view.alerts = Alerts(arena, view.robot.body_radius_m)
         self.stop = threading.Event()
         self.broadcaster = Broadcaster(view, rate_hz, self.stop)
         self.loopback = address[0] in ("127.0.0.1", "::1", "localhost") or address[0].startswith("127.")
@@ -213,7 +216,23 @@ class DashboardServer(ThreadingHTTPServer):
         }
 
     def post_mission(self, body: bytes) -> dict[str, Any]:
+        """A new mission; a refused one is also an alert, where the goal was (when it is a point)."""
         data = actions.parse_body(body, ("formation", "goal", "waypoints"), ("formation",))
+        try:
+            return self._mission(data)
+        except RequestError as exc:
+            goal = data.get("goal")
+            where = goal if isinstance(goal, list) and len(goal) == 2 else None
+            x, y = (
+                (float(where[0]), float(where[1]))
+                if where and all(_finite(v) for v in where)
+                else (None, None)
+            )
+            assert self.view.alerts is not None
+            self.view.alerts.add(Alert(self.view.clock.now(), "refused", f"goal refused: {exc}", x, y))
+            raise
+
+    def _mission(self, data: dict[str, Any]) -> dict[str, Any]:
         view = self.view
         with view.action_lock:
             catalog = self._catalog(view.robot_count())
@@ -271,6 +290,10 @@ class DashboardServer(ThreadingHTTPServer):
             "formation": message.formation["name"],
             "route": message.route,
         }
+
+
+def _finite(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
 
 
 class Handler(BaseHTTPRequestHandler):

@@ -75,9 +75,52 @@
       drawTrails(snap);
       const tags = snap.robots.map((r) => drawRobot(r, snap));
       placeTags(tags);
+      drawAlerts(snap);
     }
     drawPending();
     drawHover();
+  }
+
+  // Where the last minute's alerts happened: a ring and a mark, red for the bad ones.
+  const ALERT_MAP_S = 60;
+  function drawAlerts(snap) {
+    for (const a of snap.alerts || []) {
+      if (a.x === null || a.y === null || snap.t - a.t > ALERT_MAP_S) continue;
+      const [px, py] = toPx(a.x, a.y);
+      const colour = a.severity === "bad" ? "#f87171" : "#fbbf24";
+      ctx.globalAlpha = Math.max(0.35, 1 - (snap.t - a.t) / ALERT_MAP_S);
+      ctx.strokeStyle = colour;
+      ctx.lineWidth = 2;
+      ctx.beginPath();
+      ctx.arc(px, py, 11, 0, 2 * Math.PI);
+      ctx.stroke();
+      ctx.fillStyle = colour;
+      ctx.font = "bold 13px ui-sans-serif, system-ui, sans-serif";
+      ctx.textAlign = "center";
+      ctx.textBaseline = "middle";
+      ctx.fillText("!", px, py + 0.5);
+      ctx.globalAlpha = 1;
+    }
+  }
+
+  function renderEvents(snap) {
+    const list = $("events");
+    const alerts = (snap.alerts || []).slice(-40).reverse();
+    if (!alerts.length) return;
+    const key = `${alerts.length}:${alerts[0].t}:${alerts[0].text}`;
+    if (list.dataset.key === key) return;  // (unchanged: keep the operator's scroll position)
+    list.dataset.key = key;
+    list.replaceChildren(...alerts.map((a) => {
+      const li = document.createElement("li");
+      li.className = a.severity;
+      li.dataset.kind = a.kind;
+      const time = document.createElement("time");
+      time.textContent = new Date(a.t * 1000).toLocaleTimeString([], { hour12: false });
+      const text = document.createElement("span");
+      text.textContent = a.text;
+      li.append(time, text);
+      return li;
+    }));
   }
 
   function gridStep() {
@@ -635,6 +678,7 @@
   function render(snap) {
     renderStatus(snap);
     renderHealth(snap);
+    renderEvents(snap);
     markView(snap);
     ui.dirty = true;
   }

@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 
 FORMAT = "zenoh-swarm-camera/1"
-WHITE_BALANCE = ("floor", "none")
+WHITE_BALANCE = ("robots", "floor", "none")
 
 # undistortPoints runs 5 fixed iterations by default, which leaves up to 2.9 px near the corners of a
 # webcam's image (VISION-NOTES.md); iterate to convergence instead.
@@ -204,9 +204,9 @@ class TagConfig:
     diameter_m: float = 0.036
     spacing_m: float = 0.06
     height_m: float = 0.071
-    s_min: int = 140
+    s_min: int = 100
     v_min: int = 40
-    white_balance: str = "floor"  # or "none": see camera_node.detect.balance_to_floor
+    white_balance: str = "robots"  # or "floor" (grey world), "none": see camera_node.detect
 
     def with_default_ids(self) -> TagConfig:
         """Ids 1, 2, ... for every unordered pair of distinct hues, in order (front, rear)."""
@@ -438,10 +438,7 @@ def _tags(r: _Reader) -> TagConfig:
     d = TagConfig()
     hues = d.hues
     if "hues" in r.data:
-        raw = r.data["hues"]
-        if not isinstance(raw, dict) or len(raw) < 2:
-            raise r.fail("hues", "expected a table of at least 2 colours: name -> [[lo, hi], ...]")
-        hues = tuple(_hue(r, name, ranges) for name, ranges in raw.items())
+        hues = _hue_table(r, r.data["hues"])
     tags = TagConfig(
         hues=hues,
         diameter_m=r.number("diameter_m", d.diameter_m, 0.002, 1.0),
@@ -481,6 +478,16 @@ def _tags(r: _Reader) -> TagConfig:
         seen[unordered] = int(key)
         ids[int(key)] = (pair[0], pair[1])
     return replace(tags, ids=ids)
+
+
+def _hue_table(r: _Reader, raw: Any) -> tuple[HueClass, ...]:
+    """The tag colours: at least 2, none sharing a hue with another."""
+    if not isinstance(raw, dict) or len(raw) < 2:
+        raise r.fail("hues", "expected a table of at least 2 colours: name -> [[lo, hi], ...]")
+    hues = tuple(_hue(r, name, ranges) for name, ranges in raw.items())
+    if overlap := hue_overlap(hues):
+        raise r.fail(f"hues.{overlap[0]}", overlap[1])
+    return hues
 
 
 def _hue(r: _Reader, name: str, ranges: Any) -> HueClass:
@@ -574,3 +581,114 @@ def virtual_camera(
         if np.all((px[:, 0] > 1) & (px[:, 0] < w - 2) & (px[:, 1] > 1) & (px[:, 1] < h - 2)):
             return Calibration(cam)
         f *= 0.98
+
+
+# ---------------------------------------------------------------------------------------------------
+# What the camera resolves: hue classes that do not overlap, targets large enough to be found
+
+MIN_TAG_PX = 4.0
+"""Tag discs at least this wide in pixels (in their narrowest direction) are found reliably: on rendered
+frames with 0.6-1.0 px blur, 96-100 % of them from 4 px, 74 % at 3.5 px and 29 % at 2.5 px."""
+MIN_MARKER_CELL_PX = 3.0
+"""Robot markers whose cells (bits and black border) are at least this wide in pixels are found reliably
+(at 3 px, 92-100 % in good light with up to 1 px blur; at 2 px about half)."""
+MIN_SURVEY_CELL_PX = 4.5
+"""Floor-survey markers need cells at least this wide in pixels: every one is found from 4.5 px, with
+1.5 px blur, dim light or noisy JPEG too (docs/CAMERA.md)."""
+VIEW_MARGIN = 0.015
+"""How far inside the picture (a fraction of its width) the floor the camera publishes ends: a tag disc."""
+
+
+def hue_overlap(hues: tuple[HueClass, ...]) -> tuple[str, str] | None:
+    """(colour, problem) for the first colour whose hue ranges share hues with another colour's, or None.
+    A hue in two classes would go to whichever class the detector's lookup table wrote last."""
+    owner: dict[int, str] = {}
+    for hue in hues:
+        mine = {v for lo, hi in hue.ranges for v in range(lo, hi + 1)}
+        for other in {owner[v] for v in mine if v in owner} - {hue.name}:
+            shared = sorted(v for v in mine if owner.get(v) == other)
+            return hue.name, (
+                f"overlaps {other} at hues {shared[0]}-{shared[-1]} "
+                f"({len(shared)} shared); each hue belongs to one colour at most"
+            )
+        owner.update(dict.fromkeys(mine, hue.name))
+    return None
+
+
+def marker_cells(dictionary: str) -> int:
+    """Cells across a marker of `dictionary`: its bits and the one-cell black border on each side."""
+    return int(cv2.aruco.getPredefinedDictionary(MARKER_DICTIONARIES[dictionary]).markerSize) + 2
+
+
+def flat_scale(camera: CameraModel, points: np.ndarray) -> np.ndarray:
+    """Pixels per metre of features lying flat at floor points (N, 3), in the direction in which the view
+    shrinks them most: the smaller singular value of the projection's Jacobian, with the perspective and
+    the lens distortion (which shrinks things towards the corners) included."""
+    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    e = 1e-3
+    dx = (camera.project(pts + [e, 0, 0]) - camera.project(pts - [e, 0, 0])) / (2 * e)
+    dy = (camera.project(pts + [0, e, 0]) - camera.project(pts - [0, e, 0])) / (2 * e)
+    a, b, c, d = dx[:, 0], dy[:, 0], dx[:, 1], dy[:, 1]
+    total, det = a * a + b * b + c * c + d * d, np.abs(a * d - b * c)
+    return np.sqrt(np.maximum(total - np.sqrt(np.maximum(total * total - 4 * det * det, 0.0)), 0.0) / 2)
+
+
+def smallest_scale(
+    camera: CameraModel, rect: tuple[float, float, float, float], height_m: float, n: int = 13
+) -> tuple[float, tuple[float, float]]:
+    """The smallest `flat_scale` over the floor rectangle (xmin, ymin, xmax, ymax) at `height_m` (an n x n
+    grid, edges included), and where it is: usually the corner farthest from the camera, but strong
+    barrel distortion can shrink a ring inside it more."""
+    x0, y0, x1, y1 = rect
+    xs, ys = np.meshgrid(np.linspace(x0, x1, n), np.linspace(y0, y1, n))
+    pts = np.column_stack([xs.ravel(), ys.ravel(), np.full(xs.size, height_m)])
+    scale = flat_scale(camera, pts)
+    k = int(np.argmin(scale))
+    return float(scale[k]), (float(pts[k, 0]), float(pts[k, 1]))
+
+
+@dataclass(frozen=True)
+class Coverage:
+    """How large the robots' targets look where the camera sees them smallest (usually the far corner of
+    its floor; with strong barrel distortion, a ring inside it): the tag discs' and the marker cells'
+    width in pixels, and where that is (floor m)."""
+
+    tag_px: float
+    tag_at: tuple[float, float]
+    cell_px: float
+    cell_at: tuple[float, float]
+
+    def summary(self) -> str:
+        return (
+            f"tags {self.tag_px:.1f} px wide at ({self.tag_at[0]:.2f}, {self.tag_at[1]:.2f}) "
+            f"(found reliably from {MIN_TAG_PX:g}), marker cells {self.cell_px:.1f} px at "
+            f"({self.cell_at[0]:.2f}, {self.cell_at[1]:.2f}) (from {MIN_MARKER_CELL_PX:g})"
+        )
+
+    def problem(self, kind: str) -> str:
+        """'' when the targets of `kind` ("tags" or "markers") are large enough everywhere; else what is
+        too small, where, and the fix, in one line."""
+        if kind == "tags" and self.tag_px < MIN_TAG_PX:
+            what, px, at, need = "tags are", self.tag_px, self.tag_at, MIN_TAG_PX
+        elif kind == "markers" and self.cell_px < MIN_MARKER_CELL_PX:
+            what, px, at, need = "marker cells are", self.cell_px, self.cell_at, MIN_MARKER_CELL_PX
+        else:
+            return ""
+        return (
+            f"{what} {px:.1f} px wide at ({at[0]:.2f}, {at[1]:.2f}), below the {need:g} px they need to be "
+            "found reliably: a higher resolution, a longer focal length or a smaller floor"
+        )
+
+
+def coverage(calib: Calibration, floor: tuple[float, float, float, float] | None = None) -> Coverage:
+    """The targets' smallest size over `floor` (default: the floor the camera node publishes, which the
+    camera sees whole at robot height) for a calibration with a camera pose."""
+    calib.require_pose()
+    cam = calib.camera
+    if floor is None:
+        floor = cam.visible_floor(calib.robots.height_m, VIEW_MARGIN * cam.resolution[0])
+    tags, markers = calib.tags, calib.markers
+    tag_scale, tag_at = smallest_scale(cam, floor, tags.height_m)
+    cell_scale, cell_at = smallest_scale(cam, floor, markers.height_m)
+    cell_m = markers.size_m / marker_cells(markers.dictionary)
+    return Coverage(tag_scale * tags.diameter_m, tag_at, cell_scale * cell_m, cell_at)

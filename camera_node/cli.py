@@ -1,8 +1,10 @@
-"""The camera node's `swarm` subcommands: `camera`, `calibrate {intrinsics,floor,colors}` and `detect`.
+"""The camera node's `swarm` subcommands: `camera`, `calibrate {intrinsics,floor,colors}`, `detect` and
+`targets`.
 
 `register(subparsers)` adds them to the swarm CLI.  Each command returns its exit code; bad input (a
-missing or mismatched calibration, an unreadable image, a video that cannot be opened) prints one line,
-``swarm: error: ...``, and returns 2.
+missing or mismatched calibration, an unreadable image, a video that cannot be opened, an output that
+cannot be written, a board that does not match --board) prints one line, ``swarm: error: ...``, and
+returns 2, before any long work where it can be known before.
 """
 
 from __future__ import annotations
@@ -23,8 +25,10 @@ import numpy as np
 from camera_node.calib import (
     Calibration,
     CameraError,
+    coverage,
     load_calibration,
     save_calibration,
+    virtual_camera,
 )
 from runtime.args import swarm_name
 
@@ -56,6 +60,22 @@ def _size(text: str) -> tuple[int, int]:
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r}: expected COLSxROWS, e.g. 9x6") from None
     return cols, rows
+
+
+def writable(path: Path) -> Path:
+    """`path` if a file can be written there (it is tried, and left as it was), else a CameraError: an
+    output that cannot be written is said before the work, not as a traceback after it."""
+    existed = path.exists()
+    if path.is_dir():
+        raise CameraError(f"{path}: is a folder, not a file to write")
+    try:
+        with path.open("a"):
+            pass
+    except OSError as exc:
+        raise CameraError(f"{path}: cannot write here ({exc.strerror})") from None
+    if not existed:
+        path.unlink()
+    return path
 
 
 def read_image(path: Path) -> np.ndarray:
@@ -134,12 +154,19 @@ def cmd_detect(args: argparse.Namespace) -> int:
 
 @_errors_exit_2
 def cmd_intrinsics(args: argparse.Namespace) -> int:
-    from camera_node.calibrate import calibrate_intrinsics
+    from camera_node.calibrate import calibrate_intrinsics, check_board
 
+    check_board(args.board, args.square)
+    out = writable(Path(args.out))
+    base = load_calibration(out) if out.exists() and out.stat().st_size else None
     images = [read_image(Path(p)) for p in args.images]
-    result = calibrate_intrinsics(images, args.board, args.square, what=f"{len(images)} views")
-    out = Path(args.out)
-    base = load_calibration(out) if out.exists() else None
+
+    def rejected(name: str, reason: str) -> None:
+        print(f"{name}: {reason}", flush=True)
+
+    result = calibrate_intrinsics(
+        images, args.board, args.square, f"{len(images)} views", list(args.images), rejected
+    )
     # New intrinsics invalidate any floor pose solved with the old ones.
     calib = Calibration(result.camera) if base is None else replace(base, camera=result.camera)
     save_calibration(calib, out)
@@ -159,15 +186,18 @@ def cmd_floor(args: argparse.Namespace) -> int:
     from camera_node.calibrate import calibrate_floor, load_floor_markers
 
     calib = load_calibration(args.calib)
+    out = writable(Path(args.out or args.calib))
     image = read_image(Path(args.image))
     calib.check_image(image, args.image)
     survey = load_floor_markers(Path(args.markers))
     result = calibrate_floor(image, calib.camera, survey, args.image)
     posed = replace(calib, camera=replace(calib.camera, rvec=result.rvec, tvec=result.tvec))
-    out = Path(args.out or args.calib)
     save_calibration(posed, out)
     for marker_id, mm in sorted(result.residuals_mm.items()):
-        print(f"marker {marker_id}: residual {mm:.2f} mm")
+        print(
+            f"marker {marker_id}: residual {mm:.2f} mm, cells {result.cell_px[marker_id]:.1f} px, "
+            f"top edge towards {result.facing_deg[marker_id]:.1f} deg"
+        )
     if result.missing:
         print(f"not seen: {', '.join(map(str, result.missing))}")
     centre = posed.camera.centre
@@ -177,23 +207,105 @@ def cmd_floor(args: argparse.Namespace) -> int:
         f"residual mean {values.mean():.2f} mm, "
         f"max {values.max():.2f} mm; written {out}"
     )
+    seen = coverage(posed)
+    print(f"coverage at the far corner of the floor it sees: {seen.summary()}")
+    for kind in ("tags", "markers"):
+        if problem := seen.problem(kind):
+            print(f"warning: with --detector {kind}, {problem}")
     return 0
 
 
 @_errors_exit_2
 def cmd_colors(args: argparse.Namespace) -> int:
-    from camera_node.calibrate import learn_colors
+    from camera_node.calibrate import color_centres, hue_offset, hues_from_centres
 
     calib = load_calibration(args.calib)
     calib.require_pose()
+    out = writable(Path(args.out or args.calib))
     image = read_image(Path(args.image))
     calib.check_image(image, args.image)
-    hues = learn_colors(image, calib, args.image)
-    out = Path(args.out or args.calib)
+    centres = color_centres(image, calib, args.image)
+    hues = hues_from_centres(calib.tags.hues, centres)
     save_calibration(replace(calib, tags=replace(calib.tags, hues=hues)), out)
-    for hue in hues:
-        print(f"{hue.name:8s} {' '.join(f'[{lo}, {hi}]' for lo, hi in hue.ranges)}")
+    print("colour   measured  middle of its range  off          learned ranges")
+    outside = []
+    for old, new in zip(calib.tags.hues, hues, strict=True):
+        off = hue_offset(centres[old.name], old.centre)
+        half = sum(hi - lo + 1 for lo, hi in old.ranges) / 2
+        mark = "outside" if abs(off) > half else ""
+        outside += [old.name] if mark else []
+        ranges = " ".join(f"[{lo}, {hi}]" for lo, hi in new.ranges)
+        where = f"{centres[old.name]:8.1f}  {old.centre:19.1f}  {off:+5.1f} of {half:<3g}{mark:8s}"
+        print(f"{old.name:8s} {where} {ranges}")
+    if outside:
+        print(f"outside their range: {', '.join(outside)}, read as other colours without the learned ranges")
     print(f"written {out}")
+    return 0
+
+
+def _ids(text: str) -> list[int]:
+    """Robot ids: "1-12", "3,5,9" or both ("1-6,9")."""
+    ids: list[int] = []
+    try:
+        for part in text.split(","):
+            lo, _, hi = part.strip().partition("-")
+            ids += range(int(lo), int(hi or lo) + 1)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected robot ids such as 1-12 or 3,5,9") from None
+    if not ids or min(ids) < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected robot ids 1 or more, such as 1-12")
+    return sorted(set(ids))
+
+
+@_errors_exit_2
+def cmd_targets(args: argparse.Namespace) -> int:
+    from camera_node.targets import SURVEY_IDS, straight_down, tag_srgb
+
+    if not (math.isfinite(args.camera_height) and args.camera_height > 0):
+        raise CameraError(f"--camera-height {args.camera_height:g}: expected metres above the floor, > 0")
+    out = writable(Path(args.out))
+    calib = load_calibration(args.calib) if args.calib else virtual_camera()
+    ids = args.ids or sorted(calib.tags.ids)
+    unknown = [i for i in ids if i not in calib.tags.ids]
+    if unknown:
+        raise CameraError(
+            f"--ids: robot {unknown[0]} has no colour pair (the calibration's tags.ids hold "
+            f"{len(calib.tags.ids)} robots, {min(calib.tags.ids)}-{max(calib.tags.ids)})"
+        )
+    survey_camera = None
+    if args.calib:
+        cam = calib.camera
+        survey_camera = cam if cam.has_pose else straight_down(cam, args.camera_height)
+    try:
+        from camera_node.targets import write_targets
+    except ModuleNotFoundError as missing:
+        raise CameraError(
+            f"swarm targets needs {missing.name} (pip install 'zenoh-swarm[station]')"
+        ) from None
+    done = write_targets(out, calib, ids, args.paper, survey_camera)
+    tags = calib.tags
+    print(
+        f"written {out}: {sum(done.pages.values())} pages, {args.paper}, at true size (check the scale bar)"
+    )
+    print(
+        f"  tags     robots {ids[0]}-{ids[-1]}, {done.pages['tags']} pages: discs "
+        f"{tags.diameter_m * 1000:g} mm, {tags.spacing_m * 1000:g} mm apart, printed in (sRGB):"
+    )
+    for hue in tags.hues:
+        r, g, b = tag_srgb(hue)
+        print(f"           {hue.name:8s} #{r:02X}{g:02X}{b:02X}  ({r}, {g}, {b})  hue {hue.centre:.1f}")
+    m = calib.markers
+    print(f"  markers  {m.dictionary}, {m.size_m * 1000:g} mm, {done.pages['markers']} pages")
+    if done.survey is None:
+        print("  survey   none: give --calib with the camera's intrinsics to size the survey markers for it")
+    else:
+        sv = done.survey
+        print(
+            f"  survey   ids {SURVEY_IDS[0]}-{SURVEY_IDS[-1]}, {sv.size_mm:g} mm (size_m "
+            f"{sv.size_mm / 1000:g}): cells {sv.cell_px:.1f} px wide at the far corner "
+            f"({sv.at[0]:.2f}, {sv.at[1]:.2f}), {done.pages['survey']} pages"
+        )
+    print("next: print at 100 %; then `swarm calibrate colors FRAME --calib FILE` on a frame of the tags")
     return 0
 
 
@@ -207,8 +319,7 @@ def cmd_camera(args: argparse.Namespace) -> int:
 def register(
     sub: argparse._SubParsersAction[argparse.ArgumentParser],
 ) -> argparse._SubParsersAction[argparse.ArgumentParser]:
-    """Add `camera`, `calibrate` and `detect` to the swarm CLI's subparsers; returns the calibration
-    steps, for the steps that are not the camera's (`swarm calibrate wheels`)."""
+    """Add `camera`, `calibrate`, `detect`, `targets`; returns the calibration steps (for `wheels`)."""
     from runtime.net import add_net_args
 
     camera = sub.add_parser("camera", help="the camera node: frames -> robot poses and obstacles on Zenoh")
@@ -263,4 +374,20 @@ def register(
     detect.add_argument("--json", action="store_true", help="print JSON")
     detect.add_argument("--overlay", help="write an overlay image (OUT_0001.png, ... for several)")
     detect.set_defaults(func=cmd_detect)
+    _add_targets(sub)
     return steps
+
+
+def _add_targets(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    targets = sub.add_parser("targets", help="the tags, markers and survey markers to print, in a PDF")
+    targets.add_argument("--out", required=True, help="the PDF to write")
+    targets.add_argument("--ids", type=_ids, help="robots, e.g. 1-12 or 1,4,7 (default: every tag pair)")
+    targets.add_argument("--calib", help="calibration: its targets, and its camera sizes the survey markers")
+    targets.add_argument("--paper", choices=("a4", "letter", "a3", "tabloid"), default="a4")
+    targets.add_argument(
+        "--camera-height",
+        type=float,
+        default=2.5,
+        help="m above the floor, to size the survey markers when --calib has no pose yet (default 2.5)",
+    )
+    targets.set_defaults(func=cmd_targets)

@@ -2,16 +2,19 @@
 mapped onto the floor at its own height through the calibrated camera (camera_node.calib).
 
 Colour tags follow the paper (HSV threshold, moments, tag midpoint, tag-to-tag angle), done right
-(VISION-NOTES.md): one saturation/value mask and a hue lookup table, in which red owns two hue ranges;
-connected components with statistics instead of contours (so nothing encloses anything else, and the
-centroid of a tiny blob is never a division by zero); only the tag centroids are undistorted; tags are
-paired by their known spacing in floor metres and the robot footprint, never nearest-first; identity is
-the unordered colour pair and the heading is atan2 of front minus rear tag in floor coordinates.
+(VISION-NOTES.md): seeds from one saturation/value mask, each grown at half its own contrast (so blur
+and pale prints keep a tag's size: no blur cliff), and a hue lookup table, in which red owns two hue
+ranges; white balance measured on the robots' white tops, so that any floor will do; only the tag
+centroids are undistorted; tags are paired by their known spacing in floor metres and the robot
+footprint, never nearest-first, and only where a white top is seen round them; identity is the
+unordered colour pair and the heading is atan2 of front minus rear tag in floor coordinates.
 """
 
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import cv2
@@ -34,12 +37,12 @@ class Detection:
 
 
 def floor_gains(frame: np.ndarray) -> np.ndarray | None:
-    """Grey-world white balance against the floor: per-channel gains, or None when already balanced.
+    """Grey-world white balance (`white_balance: floor`): per-channel gains, or None when balanced.
 
-    The floor and the robot bodies are neutral and cover most of the view, so the channel means of a
-    sparse grid give the colour cast; dividing it out keeps the hues where they were calibrated.  With 9
-    hues 20 units apart a +-30 % white-balance shift or tungsten light otherwise moves tags into the
-    neighbouring class (and saturates the grey floor past the tag threshold)."""
+    If the floor and the robot bodies are neutral and cover most of the view, the channel means of a
+    sparse grid give the colour cast; dividing it out keeps the hues where they were calibrated.  A beige
+    or blue floor is not neutral, and then this is wrong: `white_balance: robots` (white_patch_gains,
+    TagDetector.top_gains) measures the robots' white tops instead."""
     means = frame[::8, ::8].reshape(-1, 3).mean(axis=0)
     if np.any(means < 1.0):
         return None
@@ -47,13 +50,38 @@ def floor_gains(frame: np.ndarray) -> np.ndarray | None:
     return None if np.all(np.abs(gains - 1.0) < 0.03) else gains
 
 
+def neutral_gains(white_bgr: np.ndarray) -> np.ndarray | None:
+    """Per-channel gains that make the colour `white_bgr` of a white surface neutral (its mean kept), or
+    None when it is too dark to measure or already neutral within 3 %."""
+    white = np.asarray(white_bgr, np.float64)
+    if np.any(white < 8.0):
+        return None
+    gains = white.mean() / white
+    return None if np.all(np.abs(gains - 1.0) < 0.03) else gains
+
+
+def white_patch_gains(frame: np.ndarray) -> np.ndarray | None:
+    """White balance against the whitest surfaces in view: the mean colour of the 0.5 % of a sparse
+    grid's pixels whose darkest channel is brightest.  The robots' white tops are those pixels on any
+    floor that is darker or more coloured than white (a white floor is white too), so this needs no
+    robot found yet: TagDetector starts from it and then measures the tops of the robots it finds."""
+    grid = frame[::4, ::4].reshape(-1, 3)
+    whiteness = grid.min(axis=1)
+    count = max(len(grid) // 200, 16)
+    whitest = np.argpartition(whiteness, len(grid) - count)[-count:]
+    return neutral_gains(grid[whitest].mean(axis=0))
+
+
 def apply_gains(image: np.ndarray, gains: np.ndarray | None) -> np.ndarray:
-    return image if gains is None else cv2.multiply(image, (*gains.tolist(), 0.0))
+    """`image` with its channels multiplied by `gains` (saturating), through a per-channel lookup table:
+    several times faster than cv2.multiply on the small windows the tag detector balances."""
+    return image if gains is None else cv2.LUT(image, _gain_table(tuple(np.asarray(gains, float).tolist())))
 
 
-def balance_to_floor(frame: np.ndarray) -> np.ndarray:
-    """The frame with the floor's colour cast divided out (see floor_gains)."""
-    return apply_gains(frame, floor_gains(frame))
+@functools.lru_cache(maxsize=8)
+def _gain_table(gains: tuple[float, ...]) -> np.ndarray:
+    levels = np.arange(256, dtype=np.float64)[:, None] * np.asarray(gains)[None, :]
+    return np.clip(np.round(levels), 0, 255).astype(np.uint8).reshape(256, 1, 3)
 
 
 class ObstacleFinder:
@@ -90,7 +118,11 @@ class ObstacleFinder:
 
 
 class TagDetector:
-    """Two colour discs per robot (camera_node.calib.TagConfig)."""
+    """Two colour discs per robot (camera_node.calib.TagConfig).
+
+    A detector keeps the white balance of the last frame (`gains`): with `white_balance: robots` it is
+    measured on the white tops of the robots it found, so one detector should see one camera's
+    stream."""
 
     kind = "tags"
 
@@ -115,71 +147,245 @@ class TagDetector:
         self._area = (max(4.0, 0.25 * tag_area), 2.5 * tag_area)
         diameter_px = tags.diameter_m / mpp
         self._step = int(min(max(diameter_px // 5, 1), 4))
-        self._bbox_px = (max(0.4 * diameter_px / self._step - 1, 1), 1.8 * diameter_px / self._step + 2)
+        # A seed is the tag's core: blur and pale prints leave it much smaller than the tag.
+        self._bbox_px = (1, 1.8 * diameter_px / self._step + 2)
+        self._pad = self._step + math.ceil(0.25 * diameter_px) + 1
+        self._block = 2 * round(1.5 * diameter_px / self._step) + 1  # three tag diameters
+        self._contrast = 0.5 * tags.s_min
+        self._ring_px = math.ceil(0.5 * diameter_px / self._step) + 1
         self._spacing_tol = max(0.25 * tags.spacing_m, 3.0 * mpp)
         self._lower = np.array([0, tags.s_min, tags.v_min], np.uint8)
         self._upper = np.array([255, 255, 255], np.uint8)
         self.obstacles = ObstacleFinder(calib)
+        self.gains: np.ndarray | None = None
+        """The white-balance gains of the last frame (None: none needed), with `white_balance: robots`."""
+        self._balanced = False  # whether `gains` were measured on robots yet
+        self.white_saturation = 0.0  # of the last frame's whitest pixels (see `tags`)
 
     def tags(self, frame: np.ndarray, gains: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(pixel centroids (N, 2), colour index (N,)) of the tag-sized saturated blobs of a BGR frame.
 
-        Candidates come from a subsampled frame (every `step`-th pixel: tags stay >= 5 px wide there),
-        which cuts the full-frame HSV conversion and labelling, the bulk of the cost, by step^2.  Each
-        candidate is then measured at full resolution in its own window: the binary moments' centroid
-        (m00 guarded) and the majority hue class.  The white-balance `gains` are applied to the small
-        frame and the windows only, not to the whole frame."""
+        Seeds are the blobs of pixels at least `s_min` saturated on a subsampled frame (every `step`-th
+        pixel: tags stay >= 5 px wide there), which cuts the full-frame HSV conversion and labelling, the
+        bulk of the cost, by step^2.  Each seed is then grown at full resolution in its own window, at
+        half its own contrast (see _grow).  The white-balance `gains` are applied to the small frame and
+        the windows only, not to the whole frame."""
         k = self._step
         h, w = frame.shape[:2]
         small = frame if k == 1 else cv2.resize(frame, (w // k, h // k), interpolation=cv2.INTER_NEAREST)
-        mask = cv2.inRange(
-            cv2.cvtColor(apply_gains(small, gains), cv2.COLOR_BGR2HSV), self._lower, self._upper
+        hsv = cv2.cvtColor(apply_gains(small, gains), cv2.COLOR_BGR2HSV)
+        mask = cv2.inRange(hsv, self._lower, self._upper)
+        # ... and more saturated than their neighbourhood by half that: a tag on its white top is, a
+        # coloured floor's grain or noise is not, however close the floor is to s_min.
+        contrast = cv2.adaptiveThreshold(
+            hsv[:, :, 1], 255, cv2.ADAPTIVE_THRESH_MEAN_C, cv2.THRESH_BINARY, self._block, -self._contrast
         )
+        mask = cv2.bitwise_and(mask, contrast)
         # RETR_CCOMP: every outer boundary, also one inside a hole of another blob (RETR_EXTERNAL would
         # lose tags inside a coloured boundary tape); holes are skipped through the hierarchy.
         contours, hierarchy = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
+        outer = [
+            c
+            for c, link in zip(contours, hierarchy[0] if hierarchy is not None else (), strict=False)
+            if link[3] == -1
+        ]
+        boxes = np.array([cv2.boundingRect(c) for c in outer], np.int64).reshape(-1, 4)
         lo_px, hi_px = self._bbox_px
-        a_lo, a_hi = self._area
-        points, classes = [], []
-        for contour, link in zip(contours, hierarchy[0] if hierarchy is not None else (), strict=False):
-            if link[3] != -1:
-                continue
-            x, y, bw, bh = cv2.boundingRect(contour)
-            if not (lo_px <= bw <= hi_px and lo_px <= bh <= hi_px):
-                continue
-            x0, y0 = max(x * k - k, 0), max(y * k - k, 0)
-            x1, y1 = min((x + bw) * k + k, w), min((y + bh) * k + k, h)
-            hsv = cv2.cvtColor(apply_gains(frame[y0:y1, x0:x1], gains), cv2.COLOR_BGR2HSV)
-            inside = cv2.inRange(hsv, self._lower, self._upper)
-            m = cv2.moments(inside, binaryImage=True)
-            if not a_lo <= m["m00"] <= a_hi:
-                continue  # also the guard against m00 = 0
-            votes = np.bincount(cv2.LUT(hsv[:, :, 0], self._lut)[inside > 0], minlength=self._n_classes)
-            votes[0] = 0
-            best = int(votes.argmax())
-            if votes[best] < 0.6 * m["m00"]:
-                continue  # mixed hues: not one tag
-            points.append((x0 + m["m10"] / m["m00"], y0 + m["m01"] / m["m00"]))
-            classes.append(best)
+        sizes = boxes[:, 2:]
+        boxes = boxes[np.all((sizes >= lo_px) & (sizes <= hi_px), axis=1)]
+        # Neutral is measured against the frame's white (the saturation of its brightest pixels): zero
+        # when balanced; with `white_balance: none` under a cast, the cast's (the tops are as tinted).
+        sample = hsv[::4, ::4].reshape(-1, 3)
+        bright = sample[:, 2] >= np.percentile(sample[:, 2], 97)
+        self.white_saturation = float(np.median(sample[bright, 1])) if bright.any() else 0.0
+        boxes = boxes[self._on_neutral(hsv[:, :, 1], boxes)]
+        points: list[tuple[float, float]] = []
+        classes: list[int] = []
+        seen: set[tuple[int, int]] = set()  # a seed broken in two grows into one tag: keep it once
+        for x, y, bw, bh in boxes.tolist():
+            found = self._grow(frame, gains, (x * k, y * k, (x + bw) * k, (y + bh) * k))
+            if found is not None and (key := (round(found[0]), round(found[1]))) not in seen:
+                seen.add(key)
+                points.append(found[:2])
+                classes.append(found[2])
         return np.asarray(points, np.float64).reshape(-1, 2), np.asarray(classes, np.int64)
 
+    def _on_neutral(self, sat: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+        """Which seed boxes (x, y, w, h small-frame pixels, (N, 4)) lie on something neutral, as a tag
+        on its white top does: at most 3 of 8 points round the box, a tag radius out, are saturated
+        beyond s_min / 2.  The seeds a coloured floor leaves along the robots' edges do not, and are not
+        grown."""
+        h, w = sat.shape
+        m = self._ring_px
+        x, y, bw, bh = boxes.T
+        xs = np.stack([np.maximum(x - m, 0), x + bw // 2, np.minimum(x + bw - 1 + m, w - 1)], 1)
+        ys = np.stack([np.maximum(y - m, 0), y + bh // 2, np.minimum(y + bh - 1 + m, h - 1)], 1)
+        ring = [(i, j) for i in range(3) for j in range(3) if (i, j) != (1, 1)]
+        values = np.stack([sat[ys[:, i], xs[:, j]] for i, j in ring], 1)
+        return (values > self._contrast + self.white_saturation).sum(axis=1) <= 3
+
+    def _grow(
+        self, frame: np.ndarray, gains: np.ndarray | None, seed: tuple[int, int, int, int]
+    ) -> tuple[float, float, int] | None:
+        """(u, v, colour index) of the tag around a seed box (x0, y0, x1, y1, full-resolution pixels), or
+        None.  The tag is the connected blob at the seed's peak whose saturation is at least half-way
+        from its surround (the white top) to that peak: where a blurred edge crosses half contrast is
+        where the sharp edge was, so defocus, motion and pale prints keep the tag's full size and an
+        unbiased centroid, where one fixed threshold shrinks a soft tag below its size (the blur cliff).
+        Its colour is the majority class of a 256-entry hue lookup table over the blob's core."""
+        h, w = frame.shape[:2]
+        pad = self._pad
+        x0, y0 = max(seed[0] - pad, 0), max(seed[1] - pad, 0)
+        x1, y1 = min(seed[2] + pad, w), min(seed[3] + pad, h)
+        hsv = cv2.cvtColor(apply_gains(frame[y0:y1, x0:x1], gains), cv2.COLOR_BGR2HSV)
+        sat = hsv[:, :, 1]
+        core = sat[seed[1] - y0 : seed[3] - y0, seed[0] - x0 : seed[2] - x0]
+        _, peak, _, at = cv2.minMaxLoc(core)
+        surround, _, _, _ = cv2.minMaxLoc(sat)
+        level = max(0.5 * (peak + surround), 0.5 * self._lower[1])
+        inside = cv2.inRange(hsv, (0, math.ceil(level), int(self._lower[2])), (255, 255, 255))
+        _, labels, stats, centroids = cv2.connectedComponentsWithStats(inside, connectivity=8)
+        label = labels[at[1] + seed[1] - y0, at[0] + seed[0] - x0]
+        area = stats[label, cv2.CC_STAT_AREA]
+        if label == 0 or not self._area[0] <= area <= self._area[1]:
+            return None
+        # The colour is read in the blob's core (the upper half of its contrast), not on its rim, where
+        # it is mixed with the top and JPEG's and the Bayer mosaic's coarse colour smear it most.
+        core = (labels == label) & (sat >= 0.5 * (level + peak))
+        votes = np.bincount(cv2.LUT(hsv[:, :, 0], self._lut)[core], minlength=self._n_classes)
+        votes[0] = 0
+        best = int(votes.argmax())
+        if votes[best] < 0.6 * votes.sum():
+            return None  # mixed hues: not one tag
+        u, v = centroids[label]
+        return x0 + float(u), y0 + float(v), best
+
     def detect(self, frame: np.ndarray, *, obstacles: bool = True) -> Detection:
-        gains = floor_gains(frame) if self.calib.tags.white_balance == "floor" else None
-        pixels, classes = self.tags(frame, gains)
-        floor = self.calib.camera.pixels_to_floor(pixels, self.calib.tags.height_m)
-        robots, used = self.pair(floor, classes)
+        """The robots and obstacles of a BGR frame.  With `white_balance: robots` the frame is balanced
+        with the gains measured on the last frame's robot tops (or, at first, on its whitest pixels:
+        white_patch_gains); the tops of the robots found are measured again, and when they call for
+        gains more than 5 % different the frame is detected once more with them (the first frame, or a
+        change of light)."""
+        mode = self.calib.tags.white_balance
+        if mode == "floor":
+            gains = floor_gains(frame)
+        elif mode == "robots":
+            gains = self.gains if self._balanced else white_patch_gains(frame)
+        else:
+            gains = None
+        robots, pixels, used = self._robots(frame, gains)
+        if mode == "robots":
+            if not robots and self._balanced:  # the light changed: start again
+                gains = white_patch_gains(frame)
+                robots, pixels, used = self._robots(frame, gains)
+            if robots:
+                measured = self.top_gains(frame, robots)
+                if _differ(measured, gains, 0.05):
+                    again = self._robots(frame, measured)
+                    if len(again[0]) >= len(robots):
+                        gains, (robots, pixels, used) = measured, again
+            self.gains, self._balanced = gains, bool(robots)
         found_obstacles = self.obstacles.find(frame, gains) if obstacles else ()
         features = tuple((float(u), float(v)) for u, v in pixels[sorted(used)]) if used else ()
         return Detection(tuple(robots), found_obstacles, features)
 
-    def pair(self, floor: np.ndarray, classes: np.ndarray) -> tuple[list[RobotRow], set[int]]:
+    def _robots(
+        self, frame: np.ndarray, gains: np.ndarray | None
+    ) -> tuple[list[RobotRow], np.ndarray, set[int]]:
+        pixels, classes = self.tags(frame, gains)
+        floor = self.calib.camera.pixels_to_floor(pixels, self.calib.tags.height_m)
+        # The tops are judged in the colours of the whitest surfaces, whatever the frame's balance.
+        white = gains if self.calib.tags.white_balance == "robots" else white_patch_gains(frame)
+        robots, used = self.pair(floor, classes, functools.partial(self.tops_seen, frame, white))
+        return robots, pixels, used
+
+    def _sample(self, frame: np.ndarray, points: np.ndarray, z: float) -> tuple[np.ndarray, np.ndarray]:
+        """(mean BGR of the 3x3 patch at each floor point (N, 2) at height z, (N, 3); in view (N,))."""
+        px = self.calib.camera.project(np.column_stack([points, np.full(len(points), z)]))
+        h, w = frame.shape[:2]
+        u, v = np.round(px).astype(int).T
+        ok = (u >= 1) & (v >= 1) & (u < w - 1) & (v < h - 1)
+        u, v = np.where(ok, u, 1), np.where(ok, v, 1)
+        near = np.arange(-1, 2)
+        patches = frame[v[:, None, None] + near[None, :, None], u[:, None, None] + near[None, None, :]]
+        return patches.reshape(len(u), 9, 3).mean(axis=1), ok
+
+    def tops_seen(
+        self, frame: np.ndarray, gains: np.ndarray | None, centres: np.ndarray, headings: np.ndarray
+    ) -> np.ndarray:
+        """Whether robots at `centres` (N, 2) with `headings` (N,) show their white top: two spots on
+        it, half a body radius out to either side of the tag line, are neutral (saturation at most
+        s_min / 2 after white balance), and it stands out from the floor round it (at least 3 of 8
+        spots 1.5 body radii out are 8 % darker or s_min / 4 more saturated; other robots' tops may take
+        the rest).  Two tag-like objects lying on the floor at the tag spacing, in two tag colours, make
+        a pair that colour and spacing cannot tell from a robot: this can, except on a floor as white as
+        the tops (the ring as bright as the top, and the top as bright as the frame's white), where a
+        white top is taken as it is: there, as before this check, such a pair is a robot."""
+        n = len(centres)
+        r = self.calib.robots.body_radius_m
+        normal = np.column_stack([-np.sin(headings), np.cos(headings)])
+        angles = headings[:, None] + np.arange(8) * (math.pi / 4)
+        ring = centres[:, None, :] + 1.5 * r * np.stack([np.cos(angles), np.sin(angles)], -1)
+        top, top_in = self._sample(
+            frame,
+            np.vstack([centres + 0.55 * r * normal, centres - 0.55 * r * normal]),
+            self.calib.robots.height_m,
+        )
+        out, out_in = self._sample(frame, ring.reshape(-1, 2), 0.0)
+        g = np.ones(3) if gains is None else np.asarray(gains, np.float64)
+        top_v, top_s = _value_saturation(top * g)
+        out_v, out_s = _value_saturation(out * g)
+        s_min = self.calib.tags.s_min
+        neutral = (
+            (top_s <= 0.5 * s_min + self.white_saturation) & (top_v >= self.calib.tags.v_min)
+        ) | ~top_in
+        neutral = neutral[:n] & neutral[n:]
+        level_v = np.minimum(top_v[:n], top_v[n:])  # both spots: one may lie on a neighbour's top
+        level_s = np.maximum(top_s[:n], top_s[n:])
+        stands_out = (out_v.reshape(n, 8) * 1.08 <= level_v[:, None]) | (
+            out_s.reshape(n, 8) >= level_s[:, None] + 0.25 * s_min
+        )
+        stands_out |= ~out_in.reshape(n, 8)
+        # On a floor as white as the tops nothing can stand out: there a white top is all it can check.
+        # (The frame's white: its brightest pixels, which are the robots' tops, or the floor.)
+        small = frame[::7, ::7].reshape(-1, 3).astype(np.float64) * g
+        white = float(np.percentile(small.max(axis=1), 99.5))
+        white_top = level_v >= 0.8 * white
+        white_floor = np.median(out_v.reshape(n, 8), axis=1) >= 0.9 * level_v
+        return neutral & ((stands_out.sum(axis=1) >= 3) | (white_top & white_floor))
+
+    def top_gains(self, frame: np.ndarray, robots: list[RobotRow]) -> np.ndarray | None:
+        """White-balance gains measured on the white tops of `robots` (found in `frame`): the median
+        colour of 3x3 patches on each top, half a body radius out on either side of the tag line, where
+        neither tag nor body edge reaches; patches with a clipped channel are left out while at least
+        three others remain (under a strong cast the tops clip in the centre of the view, and stay
+        measurable where vignetting darkens them)."""
+        if not robots:
+            return None
+        r = self.calib.robots.body_radius_m
+        rows = np.asarray(robots, np.float64)
+        side = 0.55 * r * np.column_stack([-np.sin(rows[:, 3]), np.cos(rows[:, 3])])
+        spots = np.vstack([rows[:, 1:3] + side, rows[:, 1:3] - side])
+        colours, seen = self._sample(frame, spots, self.calib.robots.height_m)
+        colours = colours[seen]
+        if not len(colours):
+            return None
+        unclipped = colours.max(axis=1) < 250  # a clipped channel is no measure of the light
+        if unclipped.sum() >= 3:
+            colours = colours[unclipped]
+        return neutral_gains(np.median(colours, axis=0))
+
+    def pair(
+        self, floor: np.ndarray, classes: np.ndarray, on_top: Callable[..., np.ndarray] | None = None
+    ) -> tuple[list[RobotRow], set[int]]:
         """Robots from tags in floor metres.  A candidate pair has the known spacing (within tolerance) and
         a colour pair that names a robot; candidates are taken best spacing first, each tag once, each id
         once, and never with the centre inside the body of a robot already found (footprint).  Bodies that
         do not overlap keep tags of different robots at least 2 r_body - spacing apart, far outside the
         window; a false pair of two robots' tags has its centre within 2 x spacing/2 = 60 mm of both.  One
         radius, not more, so that a calibration with the paper's radius (0.1 m) still finds JetBots of the
-        paper's formation, 0.17 m apart."""
+        paper's formation, 0.17 m apart.  `on_top(centres, headings)` (see tops_seen) may veto candidates
+        whose tags do not lie on a robot's top."""
         n = len(floor)
         if n < 2:
             return [], set()
@@ -196,6 +402,12 @@ class TagDetector:
             elif (cj, ci) in self._pair_id:
                 candidates.append((err[i, j], j, i, self._pair_id[(cj, ci)]))
         candidates.sort()
+        if on_top is not None and candidates:
+            front_rear = np.array([(c[1], c[2]) for c in candidates])
+            d = floor[front_rear[:, 0]] - floor[front_rear[:, 1]]
+            mids = (floor[front_rear[:, 0]] + floor[front_rear[:, 1]]) / 2
+            seen = on_top(mids, np.arctan2(d[:, 1], d[:, 0]))
+            candidates = [c for c, ok in zip(candidates, seen, strict=True) if ok]
         min_gap = self.calib.robots.body_radius_m
         used: set[int] = set()
         ids: set[int] = set()
@@ -214,13 +426,63 @@ class TagDetector:
         return robots, used
 
 
+def _value_saturation(bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """HSV value and saturation (0-255) of float BGR colours (N, 3)."""
+    hi, lo = bgr.max(axis=1), bgr.min(axis=1)
+    return hi, np.where(hi > 0, (hi - lo) / np.maximum(hi, 1e-9) * 255.0, 0.0)
+
+
+def _differ(a: np.ndarray | None, b: np.ndarray | None, tolerance: float) -> bool:
+    """Whether two sets of gains (None: all 1) differ by more than `tolerance` in a channel ratio."""
+    ga = np.ones(3) if a is None else np.asarray(a, np.float64)
+    gb = np.ones(3) if b is None else np.asarray(b, np.float64)
+    return bool(np.any(np.abs(ga / gb - 1.0) > tolerance))
+
+
 SINGLE_PASS_CELL_PX = 3.5
 """Marker cells at least this many pixels wide are found with one adaptive-threshold window."""
 
 
+def marker_parameters(cell_px: float, side_px: float, image_px: int) -> cv2.aruco.DetectorParameters:
+    """ArucoDetector parameters for markers whose cells are `cell_px` and whose side is `side_px` pixels
+    in the middle of the view, in an image `image_px` wide (its larger side).  Everything that scales
+    with the marker is derived from these sizes (docs/CAMERA.md has the figures):
+
+    * bits are read from a canonical image of 8 pixels per cell (OpenCV's default 4 lets a blurred cell
+      bleed into its neighbours' samples), ignoring 30 % of each cell at its rim, where blur and motion
+      mix it with the next cell;
+    * the dictionary's full error correction (errorCorrectionRate 1): the codes are far enough apart that
+      correcting that many bits never turns one marker into another, and one blurred bit no longer loses
+      the marker;
+    * cells of SINGLE_PASS_CELL_PX or more are thresholded with one window, the smallest odd one at
+      least a cell wide (5 px at 1280x720: as many markers as 9 px, which costs 0.4 ms more); smaller
+      cells keep two windows, 3 and 13 px;
+    * the contour candidates may be from half to twice the expected perimeter, which skips the
+      polygon fits of everything else;
+    * corners are refined along the contour (CORNER_REFINE_CONTOUR, line fits to the edge points: no
+      extra image pass), which took the mean position error from 1.05 to 0.78 mm at 1280x720, where
+      sub-pixel corner search was slower and did not help."""
+    params = cv2.aruco.DetectorParameters()
+    params.perspectiveRemovePixelPerCell = 8
+    params.perspectiveRemoveIgnoredMarginPerCell = 0.3
+    params.errorCorrectionRate = 1.0
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_CONTOUR
+    if cell_px >= SINGLE_PASS_CELL_PX:
+        window = 2 * math.ceil((cell_px - 1) / 2) + 1  # odd, at least a cell
+        params.adaptiveThreshWinSizeMin = params.adaptiveThreshWinSizeMax = window
+        params.adaptiveThreshConstant = 5
+    else:
+        params.adaptiveThreshWinSizeMin, params.adaptiveThreshWinSizeMax = 3, 13
+        params.adaptiveThreshWinSizeStep = 10
+    perimeter = 4.0 * side_px / image_px
+    params.minMarkerPerimeterRate = 0.5 * perimeter
+    params.maxMarkerPerimeterRate = 2.0 * perimeter
+    return params
+
+
 class MarkerDetector:
-    """One square marker per robot (camera_node.calib.MarkerConfig); marker id = robot id (0 unused).
-    Corner refinement stays off: 15-20x slower and it biased the centre (VISION-NOTES.md)."""
+    """One square marker per robot (camera_node.calib.MarkerConfig); marker id = robot id (0 unused),
+    with OpenCV's ArucoDetector and parameters from the calibrated marker size (marker_parameters)."""
 
     kind = "markers"
 
@@ -228,19 +490,9 @@ class MarkerDetector:
         calib.require_pose()
         self.calib = calib
         dictionary = cv2.aruco.getPredefinedDictionary(MARKER_DICTIONARIES[calib.markers.dictionary])
-        params = cv2.aruco.DetectorParameters()
-        params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
-        if self._cell_px(calib, dictionary) >= SINGLE_PASS_CELL_PX:
-            # Cells of 3.5 px or more: one 5 px threshold window with a lower constant finds as many
-            # markers as the windows 3 and 13 with the default 7, in good, dim, gradient and tungsten
-            # light, in less time (docs/CAMERA.md has the figures).
-            params.adaptiveThreshWinSizeMin = params.adaptiveThreshWinSizeMax = 5
-            params.adaptiveThreshConstant = 4
-        else:
-            # Smaller cells need the 3 px window and the 13 px one, which find more than the single
-            # window does.  The default third window (23 px) finds nothing more on robot-top markers,
-            # and costs a third of the time.
-            params.adaptiveThreshWinSizeMax = 13
+        cells = dictionary.markerSize + 2
+        side = self._cell_px(calib, dictionary) * cells
+        params = marker_parameters(side / cells, side, max(calib.camera.resolution))
         self._detector = cv2.aruco.ArucoDetector(dictionary, params)
         self.obstacles = ObstacleFinder(calib)
 

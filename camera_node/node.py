@@ -4,11 +4,13 @@ Each new frame is detected once and published as one PoseMsg per robot found (``
 the frame's capture time and number) and one FrameMsg with every robot of that frame (what the peers
 read their neighbours from).  Obstacles are detected and published once a second, and the node's health
 (CameraMsg: fps, processing time, detections, dropped frames, errors) once a second and whenever the
-status changes.  A frame is published once or never: when the source fails the node publishes no poses
-(the source retries with back-off and the health says "retrying"), so a peer's pose-age watchdog sees
-the camera go quiet instead of a frozen pose.  The node also answers queries on ``clock`` with its
-clock (`runtime.clock.serve_clock`): the capture times are on it, and the peers estimate their offset
-to it.
+status changes.  The health names the robots it expects (the live set: their liveliness tokens) but
+has not found for a while, and how large the tags and marker cells look at the far corner of its
+floor; either makes the status "degraded".  A frame is published once or never: when the source
+fails the node publishes no poses (the source retries with back-off and the health says "retrying"),
+so a peer's pose-age watchdog sees the camera go quiet instead of a frozen pose.  The node also answers
+queries on ``clock`` with its clock (`runtime.clock.serve_clock`): the capture times are on it, and the
+peers estimate their offset to it.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
-from camera_node.calib import Calibration, load_calibration
+from camera_node.calib import VIEW_MARGIN, Calibration, Coverage, coverage, load_calibration
 from camera_node.detect import Detection, Detector, make_detector
 from camera_node.sources import Frame, FrameSource, open_source
 from runtime.clock import serve_clock
@@ -33,10 +35,9 @@ from shared.protocol import CameraMsg, FrameMsg, Keys, ObstaclesMsg, PoseMsg
 log = logging.getLogger(__name__)
 
 WAITING_AFTER_S = 1.0  # no frame for this long (and no failure): status "waiting"
-
-
-VIEW_MARGIN = 0.015
-"""How far inside the picture (a fraction of its width) the floor it publishes ends: a tag disc."""
+MISSING_GRACE_S = 1.0
+"""A live robot not found in any frame for this long is missing (status "degraded"): not one frame's miss
+(a robot passing under an arm, a blurred frame), but a robot the camera cannot see."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -47,6 +48,7 @@ class NodeOptions:
     robot_radius_m: float | None = None  # None: the calibration's robots.body_radius_m
     health_period_s: float = 1.0
     obstacle_period_s: float = 1.0
+    missing_grace_s: float = MISSING_GRACE_S
 
 
 class CameraNode:
@@ -83,6 +85,53 @@ class CameraNode:
         # edge of it is still inside the picture (the peers' barriers keep every body on it, S-27).
         margin = VIEW_MARGIN * camera.resolution[0]
         self.floor = camera.visible_floor(calib.robots.height_m, margin) if camera.has_pose else None
+        # What it can resolve there, and whom it should see: the robots whose liveliness tokens are up.
+        self.coverage: Coverage | None = None if self.floor is None else coverage(calib, self.floor)
+        self._kind = getattr(detector, "kind", "tags")
+        self._lock = threading.Lock()
+        self._live: set[int] = set()
+        self._unseen_since: dict[int, float] = {}  # live robot -> when last found (or when it came up)
+        self._alive_sub = session.liveliness().declare_subscriber(
+            self.keys.all_alive, self._on_alive, history=True
+        )
+
+    def close(self) -> None:
+        """Stop listening for the robots' tokens (the session's owner closes the session)."""
+        self._alive_sub.undeclare()
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        found = self.keys.topic_of(str(sample.key_expr))
+        if found is None or found[1] is None:
+            return
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._live.add(found[1])
+            else:
+                self._live.discard(found[1])
+
+    def _track(self, seen: set[int], now: float) -> None:
+        """Note which live robots this frame found: a robot's clock starts when it is last seen or when
+        its token came up, whichever is later."""
+        with self._lock:
+            live = set(self._live)
+        for rid in list(self._unseen_since):
+            if rid not in live:
+                del self._unseen_since[rid]
+        for rid in live:
+            if rid in seen:
+                self._unseen_since[rid] = now
+            else:
+                self._unseen_since.setdefault(rid, now)
+
+    def _live_count(self) -> int:
+        with self._lock:
+            return len(self._live)
+
+    def missing(self, now: float | None = None) -> tuple[int, ...]:
+        """The live robots not found for longer than the grace."""
+        now = time.monotonic() if now is None else now
+        grace = self.options.missing_grace_s
+        return tuple(sorted(r for r, t in self._unseen_since.items() if now - t > grace))
 
     def process(self, frame: Frame) -> Detection | None:
         """Detect one frame and publish what it shows; None for a corrupt frame (nothing published)."""
@@ -116,6 +165,7 @@ class CameraNode:
         if poses:
             self._frame_pub.put(FrameMsg.of(self.source.name, frame.t, frame.number, poses).encode())
         self.last_robots = len(poses)
+        self._track({msg.id for msg in poses}, now)
         if want_obstacles:
             self._next_obstacles = now + self.options.obstacle_period_s
             self.last_obstacles = len(found.obstacles)
@@ -147,6 +197,10 @@ class CameraNode:
             dropped=self.source.dropped,
             errors=self.source.errors + self.bad_frames,
             detail=self.detail[:200],
+            expected=min(self._live_count(), 4096),
+            missing=self.missing(now)[:4096],
+            tag_px=None if self.coverage is None else round(self.coverage.tag_px, 2),
+            cell_px=None if self.coverage is None else round(self.coverage.cell_px, 2),
         )
 
     def _update_status(self) -> bool:
@@ -156,11 +210,23 @@ class CameraNode:
             status, self.detail = "retrying", failure
         elif time.monotonic() - self._last_frame_at > WAITING_AFTER_S:
             status = "waiting"
+        elif problem := self._degraded():
+            status, self.detail = "degraded", problem
         else:
             status = "ok"
         changed = status != self.status
         self.status = status
         return changed
+
+    def _degraded(self) -> str:
+        """Why the camera cannot do its job although frames arrive: live robots it does not find, or
+        targets too small at the far corner of its floor; '' when neither."""
+        missing = self.missing()
+        if missing:
+            names = ", ".join(map(str, missing[:12])) + (", ..." if len(missing) > 12 else "")
+            which = f"robot {names} is" if len(missing) == 1 else f"robots {names} are"
+            return f"{which} live but not found for over {self.options.missing_grace_s:g} s"
+        return "" if self.coverage is None else self.coverage.problem(self._kind)
 
     def run(self, stop: threading.Event) -> None:
         """Until `stop` is set or a replay ends.  Reads time out every 0.1 s, so a signal ends the loop
@@ -213,6 +279,7 @@ def run_camera(args: argparse.Namespace) -> int:
             robot_radius_m=args.robot_radius,
         )
         node = CameraNode(program.session, source, detector, calib, options)
+        program.defer(node.close)
         log.info("camera %s -> swarm %s (%s)", source.name, args.swarm, args.detector)
         node.run(program.stop)
     return 0

@@ -24,6 +24,27 @@ from shared.geometry import Pose, wrap
 
 LIGHTS = ("good", "dim", "gradient", "wb_warm", "wb_cool", "tungsten")
 FLOOR_BGR = (172, 174, 170)
+FLOORS = {
+    "grey": FLOOR_BGR,
+    "beige": (150, 190, 214),  # a light wooden or sand-coloured floor
+    "blue": (150, 96, 52),  # a blue foam mat
+    "green": (70, 130, 60),  # a green mat
+    "white": (226, 228, 230),  # white vinyl or painted concrete: as bright as the robots' tops
+}
+"""Floor colours (BGR, before light) for RenderOptions.floor_bgr."""
+PRINTED_SRGB = {
+    "red": (255, 0, 0),
+    "orange": (255, 165, 0),
+    "yellow": (255, 255, 0),
+    "lime": (0, 255, 0),
+    "green": (0, 128, 0),
+    "cyan": (0, 255, 255),
+    "blue": (0, 0, 255),
+    "violet": (238, 130, 238),
+    "magenta": (255, 0, 255),
+}
+"""Tags printed in plain named sRGB colours (CSS names, as RGB) instead of the detector's ideal hues:
+RenderOptions.tag_rgb=PRINTED_SRGB draws what a user who prints "violet" gets."""
 BODY_SIDE_BGR = (150, 150, 155)
 BODY_TOP_BGR = (226, 228, 228)
 OBSTACLE_BGR = (28, 26, 30)
@@ -36,17 +57,30 @@ Row = tuple[int, float, float, float]
 
 @dataclass(frozen=True, slots=True)
 class RenderOptions:
-    """Sensor and light effects.  `light`: good (slight vignetting), dim (45 %), gradient (50-115 %
-    across the image), wb_warm / wb_cool (red and blue gains +-`wb_shift`), tungsten (uncorrected
-    incandescent light: strong orange cast)."""
+    """Scene, sensor and light effects.  `light`: good (slight vignetting), dim (45 %), gradient
+        (50-115 % across the image), wb_warm / wb_cool (red and blue gains +-`wb_shift`), tungsten
+        (uncorrected incandescent light: strong orange cast).  `blur_sigma_px` is a Gaussian blur and
+        `defocus_px` the radius of a disc (pillbox) kernel, what an out-of-focus lens does; `motion_blur_px`
+        smears the whole frame horizontally, while `exposure_s` smears each robot along its own velocity
+        (Renderer.render's `velocities`).  `floor_bgr` is the floor's colour (FLOORS), `tag_rgb` maps tag
+        colour names to the sRGB colours they are drawn in (PRINTED_SRGB; unnamed ones keep their ideal
+        hue).  `crosstalk` mixes that fraction of each colour channel into each of the other two, the
+    desaturation of a real sensor's overlapping colour filters (0.15 takes a pure red to saturation 200 of
+    255), and `bayer` samples the frame through an RGGB mosaic and demosaics it, as a colour camera does."""
 
     light: str = "good"
     wb_shift: float = 0.3
     noise_sigma: float = 2.0
     blur_sigma_px: float = 0.6
+    defocus_px: float = 0.0
     motion_blur_px: float = 0.0
+    exposure_s: float = 0.015
     jpeg_quality: int | None = 90
     target: str = "tags"  # or "markers"
+    floor_bgr: tuple[int, int, int] = FLOOR_BGR
+    tag_rgb: Mapping[str, tuple[int, int, int]] | None = None
+    crosstalk: float = 0.0
+    bayer: bool = False
 
     def __post_init__(self) -> None:
         if self.light not in LIGHTS:
@@ -93,6 +127,8 @@ class Renderer:
         maps = (ideal + self._offset).astype(np.float32).reshape(self.height, self.width, 2)
         self._map1, self._map2 = cv2.convertMaps(maps, None, cv2.CV_16SC2)
         self._tag_bgr = {h.name: hue_bgr(h.centre) for h in calib.tags.hues}
+        for name, (r, g, b) in (self.options.tag_rgb or {}).items():
+            self._tag_bgr[name] = (b, g, r)
         self._gain: dict[str, np.ndarray] = {}
         self._floor_cache: tuple[tuple[Obstacle, ...], np.ndarray] | None = None
         self._markers: dict[int, np.ndarray] = {}
@@ -115,8 +151,9 @@ class Renderer:
         return self.project(pts)
 
     @staticmethod
-    def _fill(img: np.ndarray, poly: np.ndarray, bgr: tuple[int, int, int]) -> None:
-        pts = np.round(poly * _ONE).astype(np.int32)
+    def _fill(img: np.ndarray, poly: np.ndarray, bgr: tuple[int, int, int], origin=(0.0, 0.0)) -> None:
+        """Fill a canvas polygon into `img`, whose pixel (0, 0) is canvas pixel `origin`."""
+        pts = np.round((poly - origin) * _ONE).astype(np.int32)
         cv2.fillPoly(img, [pts], bgr, lineType=cv2.LINE_AA, shift=SHIFT)
 
     # -- scene -----------------------------------------------------------------------------------------
@@ -127,7 +164,7 @@ class Renderer:
             return self._floor_cache[1]
         w, h = self._canvas_size
         img = np.empty((h, w, 3), np.uint8)
-        img[:] = FLOOR_BGR
+        img[:] = self.options.floor_bgr
         # a faint fixed floor texture, so that the floor is not a perfectly flat colour
         texture = np.random.default_rng(7).normal(0.0, 3.0, (h // 8 + 1, w // 8 + 1)).astype(np.float32)
         texture = cv2.resize(texture, (w, h), interpolation=cv2.INTER_LINEAR)
@@ -138,14 +175,22 @@ class Renderer:
         self._floor_cache = (obstacles, img)
         return img
 
-    def _draw_robot(self, img: np.ndarray, rid: int, x: float, y: float, theta: float) -> None:
+    def _draw_robot(
+        self, img: np.ndarray, rid: int, x: float, y: float, theta: float, origin=(0.0, 0.0), part="all"
+    ) -> None:
+        """A robot's `part`: "side" (its body's hull), "top" (the white top with its tags or marker) or
+        "all".  All robots are the same height, so drawing every side before any top is the
+        painter's algorithm done right: a neighbour's side never covers a top."""
         cal = self.calib
         r, top = cal.robots.body_radius_m, cal.robots.height_m
-        hull = cv2.convexHull(
-            np.vstack([self._disc(x, y, 0.0, r), self._disc(x, y, top, r)]).astype(np.float32)
-        ).reshape(-1, 2)
-        self._fill(img, hull, BODY_SIDE_BGR)
-        self._fill(img, self._disc(x, y, top, r), BODY_TOP_BGR)
+        if part != "top":
+            hull = cv2.convexHull(
+                np.vstack([self._disc(x, y, 0.0, r), self._disc(x, y, top, r)]).astype(np.float32)
+            ).reshape(-1, 2)
+            self._fill(img, hull, BODY_SIDE_BGR, origin)
+        if part == "side":
+            return
+        self._fill(img, self._disc(x, y, top, r), BODY_TOP_BGR, origin)
         c, s = math.cos(theta), math.sin(theta)
         if self.options.target == "tags":
             tags = cal.tags
@@ -157,10 +202,46 @@ class Renderer:
                 disc = self._disc(
                     x + sign * half * c, y + sign * half * s, tags.height_m, tags.diameter_m / 2
                 )
-                self._fill(img, disc, self._tag_bgr[name])
+                self._fill(img, disc, self._tag_bgr[name], origin)
         else:
             m = cal.markers
-            self._draw_marker(img, rid, x, y, m.height_m, theta, m.size_m)
+            self._draw_marker(img, rid, x, y, m.height_m, theta, m.size_m, origin)
+
+    def _draw_moving_robot(
+        self, img: np.ndarray, row: Row, velocity: tuple[float, float, float], exposure_s: float, part: str
+    ) -> None:
+        """A robot moving at `velocity` (vx, vy m/s, omega rad/s) while the shutter is open: the mean of
+        sub-frames along its path, centred on its pose (the pose at mid-exposure), drawn over what
+        `img` already shows there.  One sub-frame per 0.5 px of travel of the body's rim."""
+        rid, x, y, theta = row
+        vx, vy, omega = velocity
+        half_t = exposure_s / 2
+        ends = [(x + k * vx * half_t, y + k * vy * half_t, theta + k * omega * half_t) for k in (-1, 1)]
+        rims = [
+            self._disc(ex, ey, self.calib.robots.height_m, self.calib.robots.body_radius_m)
+            for ex, ey, _ in ends
+        ]
+        travel = float(np.max(np.hypot(*(rims[1] - rims[0]).T)))
+        travel += abs(omega) * exposure_s * float(np.ptp(rims[0][:, 0])) / 2
+        if travel < 0.25:
+            self._draw_robot(img, rid, x, y, theta, part=part)
+            return
+        every = np.vstack(
+            rims
+            + [np.vstack([self._disc(ex, ey, 0.0, self.calib.robots.body_radius_m) for ex, ey, _ in ends])]
+        )
+        x0, y0 = np.maximum(np.floor(every.min(axis=0)).astype(int) - 2, 0)
+        x1, y1 = np.minimum(np.ceil(every.max(axis=0)).astype(int) + 3, (img.shape[1], img.shape[0]))
+        if x1 <= x0 or y1 <= y0:
+            return
+        background = img[y0:y1, x0:x1].copy()
+        steps = int(min(max(math.ceil(travel / 0.5) + 1, 2), 32))
+        total = np.zeros(background.shape, np.float32)
+        for t in np.linspace(-half_t, half_t, steps):
+            sub = background.copy()
+            self._draw_robot(sub, rid, x + vx * t, y + vy * t, theta + omega * t, (x0, y0), part)
+            total += sub
+        img[y0:y1, x0:x1] = np.clip(total / steps + 0.5, 0, 255).astype(np.uint8)
 
     def _marker_texture(self, marker_id: int) -> np.ndarray:
         if marker_id not in self._markers:
@@ -171,7 +252,15 @@ class Renderer:
         return self._markers[marker_id]
 
     def _draw_marker(
-        self, img: np.ndarray, marker_id: int, x: float, y: float, z: float, theta: float, size: float
+        self,
+        img: np.ndarray,
+        marker_id: int,
+        x: float,
+        y: float,
+        z: float,
+        theta: float,
+        size: float,
+        origin=(0.0, 0.0),
     ) -> None:
         """A marker lying face up, its top edge (corners 0 -> 1) towards `theta`."""
         if not 0 <= marker_id < self._marker_dict.bytesList.shape[0]:
@@ -180,12 +269,8 @@ class Renderer:
         left = np.array([-math.sin(theta), math.cos(theta)]) * size / 2
         c = np.array([x, y])
         corners = np.array([c + f + left, c + f - left, c - f - left, c - f + left])
-        self.warp_plane(img, self._marker_texture(marker_id), np.column_stack([corners, np.full(4, z)]))
-
-    def warp_plane(self, img: np.ndarray, texture: np.ndarray, corners_xyz: np.ndarray) -> None:
-        """Paint a planar texture whose corners (TL, TR, BR, BL) sit at `corners_xyz` (floor frame)."""
-        dst = self.project(corners_xyz)
-        self.warp_to_pixels(img, texture, dst)
+        dst = self.project(np.column_stack([corners, np.full(4, z)])) - origin
+        self.warp_to_pixels(img, self._marker_texture(marker_id), dst)
 
     @staticmethod
     def warp_to_pixels(img: np.ndarray, texture: np.ndarray, dst: np.ndarray) -> None:
@@ -243,12 +328,18 @@ class Renderer:
         """Ideal canvas -> camera frame: distortion, light, blur, noise, JPEG."""
         opt = self.options
         frame = cv2.remap(ideal, self._map1, self._map2, cv2.INTER_LINEAR)
+        if opt.crosstalk > 0:
+            c = opt.crosstalk
+            mix = np.full((3, 3), c, np.float32) + np.eye(3, dtype=np.float32) * (1.0 - 3.0 * c)
+            frame = cv2.transform(frame, mix)
         frame = cv2.multiply(frame, self._light_gain(light or opt.light), scale=1.0 / 128.0)
         if opt.motion_blur_px > 0:
             n = max(round(opt.motion_blur_px), 1)
             kernel = np.zeros((n, n), np.float32)
             kernel[n // 2, :] = 1.0 / n
             frame = cv2.filter2D(frame, -1, kernel)
+        if opt.defocus_px > 0:
+            frame = cv2.filter2D(frame, -1, disc_kernel(opt.defocus_px))
         if opt.blur_sigma_px > 0:
             frame = cv2.GaussianBlur(frame, (0, 0), opt.blur_sigma_px)
         if opt.noise_sigma > 0:
@@ -256,6 +347,8 @@ class Renderer:
             dx, dy = rng.integers(0, _NOISE_PAD, 2)
             noise = self._noise_bank()[dy : dy + self.height, dx : dx + self.width]
             frame = cv2.addWeighted(frame, 1.0, noise, 1.0, -128.0)
+        if opt.bayer:
+            frame = demosaiced(frame)
         if opt.jpeg_quality is not None:
             _, data = cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, opt.jpeg_quality])
             frame = cv2.imdecode(data, cv2.IMREAD_COLOR)
@@ -270,16 +363,29 @@ class Renderer:
         light: str | None = None,
         floor_markers: Sequence[tuple[int, float, float]] = (),
         floor_marker_size_m: float = 0.1,
+        velocities: Mapping[int, tuple[float, float, float]] | None = None,
+        floor_objects: Sequence[tuple[float, float, float, tuple[int, int, int]]] = (),
     ) -> np.ndarray:
         """One BGR frame of robots (`truth`: {id: Pose} or rows (id, x, y, theta)) and obstacles.
         `floor_markers` (id, x, y) are markers of the calibration's dictionary lying on the floor, top
-        edge towards +y (for floor calibration)."""
+        edge towards +y (for floor calibration).  `velocities` {id: (vx, vy m/s, omega rad/s)} blurs each
+        of those robots along its own motion over the options' exposure (the truth is the pose at
+        mid-exposure).  `floor_objects` (x, y, radius m, BGR) are coloured discs lying on the floor:
+        distractors such as toys, tape or paper."""
         rng = rng if rng is not None else np.random.default_rng()
         ideal = self._floor(tuple(obstacles)).copy()
+        for ox, oy, radius, bgr in floor_objects:
+            self._fill(ideal, self._disc(ox, oy, 0.0, radius), bgr)
         for marker_id, mx, my in floor_markers:
             self._draw_marker(ideal, marker_id, mx, my, 0.0, math.pi / 2, floor_marker_size_m)
-        for rid, x, y, theta in rows_of(truth):
-            self._draw_robot(ideal, rid, x, y, theta)
+        moving = velocities or {}
+        rows = rows_of(truth)
+        for part in ("side", "top"):
+            for row in rows:
+                if row[0] in moving and self.options.exposure_s > 0:
+                    self._draw_moving_robot(ideal, row, moving[row[0]], self.options.exposure_s, part)
+                else:
+                    self._draw_robot(ideal, *row, part=part)
         return self.finish(ideal, rng, light)
 
     def render_board(
@@ -318,6 +424,29 @@ class Renderer:
         return self.finish(ideal, rng)
 
 
+def disc_kernel(radius_px: float) -> np.ndarray:
+    """A normalised disc (pillbox) kernel of `radius_px`, anti-aliased by 4x4 supersampling: the blur of
+    a lens out of focus by a circle of confusion of that radius."""
+    n = math.ceil(radius_px + 0.5)
+    fine = (np.arange(-n * 4, n * 4 + 4) + 0.5) / 4.0 - 0.5
+    xx, yy = np.meshgrid(fine, fine)
+    inside = (np.hypot(xx, yy) <= radius_px).astype(np.float32)
+    kernel = inside.reshape(2 * n + 1, 4, 2 * n + 1, 4).mean(axis=(1, 3))
+    return kernel / kernel.sum()
+
+
+def demosaiced(frame: np.ndarray) -> np.ndarray:
+    """`frame` as a colour sensor sees it: each pixel keeps one channel of an RGGB Bayer mosaic, and the
+    other two are interpolated back (OpenCV's bilinear demosaicing)."""
+    h, w = frame.shape[:2]
+    mosaic = np.empty((h, w), np.uint8)
+    mosaic[0::2, 0::2] = frame[0::2, 0::2, 2]
+    mosaic[0::2, 1::2] = frame[0::2, 1::2, 1]
+    mosaic[1::2, 0::2] = frame[1::2, 0::2, 1]
+    mosaic[1::2, 1::2] = frame[1::2, 1::2, 0]
+    return cv2.cvtColor(mosaic, cv2.COLOR_BayerRGGB2BGR)
+
+
 def random_scene(
     rng: np.random.Generator,
     count: int,
@@ -350,6 +479,57 @@ def random_scene(
     ]
 
 
+def random_velocities(
+    rng: np.random.Generator, truth: Iterable[Row], speed_mps: float, turn_radps: float = 1.0
+) -> dict[int, tuple[float, float, float]]:
+    """Every robot of `truth` moving at `speed_mps` in a random direction and turning at up to
+    `turn_radps`: Renderer.render's `velocities`."""
+    out = {}
+    for rid, *_ in rows_of(truth):
+        a = rng.uniform(-math.pi, math.pi)
+        out[rid] = (speed_mps * math.cos(a), speed_mps * math.sin(a), rng.uniform(-turn_radps, turn_radps))
+    return out
+
+
+def random_floor_objects(
+    rng: np.random.Generator, count: int, bounds: tuple[float, float, float, float]
+) -> list[tuple[float, float, float, tuple[int, int, int]]]:
+    """`count` strongly coloured discs of random hue, 20-60 mm across, lying anywhere on the floor (under
+    robots too): distractors for Renderer.render's `floor_objects`."""
+    out = []
+    for _ in range(count):
+        hsv = np.array([[[rng.integers(0, 180), rng.integers(150, 256), rng.integers(120, 256)]]], np.uint8)
+        b, g, r = cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR)[0, 0]
+        x, y = rng.uniform(bounds[0], bounds[2]), rng.uniform(bounds[1], bounds[3])
+        out.append((float(x), float(y), float(rng.uniform(0.01, 0.03)), (int(b), int(g), int(r))))
+    return out
+
+
+def close_pairs(
+    rng: np.random.Generator,
+    bounds: tuple[float, float, float, float],
+    ids: Sequence[int],
+    gap_m: float = 0.165,
+) -> list[Row]:
+    """Robots in pairs `gap_m` apart (centre to centre), each pair at a random bearing, on a 0.5 x 0.45 m
+    grid over `bounds`; the two of a pair head about the same way (the case that defeats nearest-first
+    pairing)."""
+    rows: list[Row] = []
+    k = 0
+    for gx in np.arange(bounds[0] + 0.3, bounds[2] - 0.2, 0.5):
+        for gy in np.arange(bounds[1] + 0.3, bounds[3] - 0.2, 0.45):
+            if k + 1 >= len(ids):
+                return rows
+            heading, bearing = rng.uniform(-math.pi, math.pi, 2)
+            dx, dy = gap_m / 2 * math.cos(bearing), gap_m / 2 * math.sin(bearing)
+            rows.append((int(ids[k]), float(gx + dx), float(gy + dy), float(heading)))
+            rows.append(
+                (int(ids[k + 1]), float(gx - dx), float(gy - dy), float(heading + rng.uniform(-0.5, 0.5)))
+            )
+            k += 2
+    return rows
+
+
 MATCH_GATE_M = 0.02
 """A detection farther than this from the truth of its id counts as a false robot."""
 
@@ -372,3 +552,13 @@ def match_truth(truth: Sequence[Row], found: Iterable[Row]) -> tuple[list[float]
         assert true is not None
         head.append(abs(wrap(theta - true[3])))
     return pos, head, false
+
+
+def wrong_ids(truth: Sequence[Row], found: Iterable[Row]) -> int:
+    """How many detections sit on a robot (within MATCH_GATE_M) but carry another robot's id; match_truth
+    counts them among its false robots."""
+    wrong = 0
+    for rid, x, y, _ in found:
+        near = [row[0] for row in truth if math.hypot(x - row[1], y - row[2]) <= MATCH_GATE_M]
+        wrong += bool(near) and rid not in near
+    return wrong

@@ -5,6 +5,12 @@ _.cornerRefinementMethod
 _.adaptiveThreshWinSizeMax
 _.adaptiveThreshWinSizeMin
 _.adaptiveThreshConstant
+_.adaptiveThreshWinSizeStep
+_.perspectiveRemovePixelPerCell
+_.perspectiveRemoveIgnoredMarginPerCell
+_.errorCorrectionRate
+_.minMarkerPerimeterRate
+_.maxMarkerPerimeterRate
 
 # filterpy reads its filter matrices by attribute (shared/estimation.py).
 _.F

@@ -194,6 +194,7 @@ Radius = Annotated[float, Meta(ge=0.0, le=100.0)]
 Param = Annotated[float, Meta(ge=-1e6, le=1e6)]
 Duty = Annotated[float, Meta(ge=-1.0, le=1.0)]
 Millis = Annotated[float, Meta(ge=0.0, le=1e6)]
+PixelSize = Annotated[float, Meta(ge=0.0, le=1e5)]
 Count = Annotated[int, Meta(ge=0, le=BIG)]
 RobotId = Annotated[int, Meta(ge=1, le=MAX_ROBOT_ID)]
 Text = Annotated[str, Meta(max_length=200)]
@@ -536,7 +537,8 @@ class CameraMsg(Message, frozen=True):
     t: Time
     source: Annotated[Name, Doc("the frame source, e.g. usb:0, video:run.mkv, render")]
     status: Annotated[
-        Literal["ok", "waiting", "retrying", "failed"], Doc("ok: frames arrive and are detected")
+        Literal["ok", "degraded", "waiting", "retrying", "failed"],
+        Doc("ok: frames arrive and are detected; degraded: expected robots are missing, or too small"),
     ]
     frame: Annotated[Count, Doc("last frame number")]
     fps: Annotated[Rate, Doc("frames processed per second over the last second")]
@@ -547,6 +549,19 @@ class CameraMsg(Message, frozen=True):
     dropped: Annotated[Count, Doc("frames the source dropped because processing was slower (total)")]
     errors: Annotated[Count, Doc("failed reads or corrupt frames (total)")]
     detail: Annotated[Text, Doc("the last problem, '' when none")]
+    expected: Annotated[
+        int, Meta(ge=0, le=4096, description="robots expected in view: the live set (liveliness tokens)")
+    ] = 0
+    missing: Annotated[
+        tuple[RobotId, ...],
+        Meta(max_length=4096, description="expected robots not found for longer than a short grace"),
+    ] = ()
+    tag_px: Annotated[
+        PixelSize | None, Doc("tag disc width where the camera sees its floor smallest, px; null: unknown")
+    ] = None
+    cell_px: Annotated[
+        PixelSize | None, Doc("marker cell width where the camera sees its floor smallest, px; null: unknown")
+    ] = None
 
 
 class ClockMsg(Message, frozen=True):

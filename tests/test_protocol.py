@@ -100,6 +100,9 @@ def samples() -> list[object]:
         FrameMsg(T, 7, "world", ((1, 1.0, 2.0, 0.1), (2, 1.5, -0.25, 3.0))),
         FrameMsg(T, 8, "camera0", ()),
         CameraMsg(T, "usb:0", "retrying", 120, 0.0, 4.2, 6.9, 0, 0, 3, 2, "no frame from /dev/video0"),
+        CameraMsg(
+            T, "render", "degraded", 9, 30.0, 4.2, 6.9, 2, 0, 0, 0, "robots 4 not seen", 3, (4,), 5.2, 1.9
+        ),
         ClockMsg(T, "world"),
     ]
 

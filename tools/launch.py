@@ -139,6 +139,7 @@ def launch(scenario: Scenario, scenario_path: str, options: LaunchOptions) -> La
     from tools.recording import Recorder, RecordingError, SampleTap, recording_metadata
     from tools.run_output import write_report_from_recording
 
+    check_camera(scenario, options.camera)
     out = options.out_dir
     out.mkdir(parents=True, exist_ok=True)
     seed = local_endpoint(options.port, "tls" if options.secure else "tcp")
@@ -266,7 +267,11 @@ def _spawn(children: Children, scenario: Scenario, scenario_path: str, options: 
         children.spawn("dashboard", [*dashboard, *common, *listen(2 + len(ids), "operator-dashboard")])
 
 
-CAMERA_RESOLUTION = (1280, 720)
+CAMERA_RESOLUTIONS = ((1280, 720), (1600, 900), (1920, 1080))
+"""The virtual camera's sizes, smallest first: a scenario gets the smallest that resolves its tags over
+its arena (a bigger frame costs the render camera and the detector more per frame)."""
+
+
 KEYS_DIR = "keys"
 
 
@@ -295,11 +300,46 @@ def scenario_camera(scenario: Scenario, out: Path) -> Path:
     (bodies of the camera default 0.1 m, 0.17 m apart in the paper's formation, would overlap)."""
     from camera_node import save_calibration, virtual_camera
 
-    calib = virtual_camera(scenario.arena.bounds, CAMERA_RESOLUTION)
+    calib = virtual_camera(scenario.arena.bounds, camera_resolution(scenario))
     robots = replace(calib.robots, body_radius_m=scenario.agent.robot.body_radius_m)
     path = out / "camera.json"
     save_calibration(replace(calib, robots=robots), path)
     return path
+
+
+def camera_resolution(scenario: Scenario) -> tuple[int, int]:
+    """The smallest of CAMERA_RESOLUTIONS whose virtual camera over the scenario's arena sees the tags
+    at least camera_node.calib.MIN_TAG_PX wide everywhere (the largest when none does)."""
+    from camera_node import virtual_camera
+    from camera_node.calib import MIN_TAG_PX, coverage
+
+    bounds = scenario.arena.bounds
+    for size in CAMERA_RESOLUTIONS:
+        if coverage(virtual_camera(bounds, size), bounds).tag_px >= MIN_TAG_PX:
+            return size
+    return CAMERA_RESOLUTIONS[-1]
+
+
+def check_camera(scenario: Scenario, camera: str = "render") -> None:
+    """With the `camera` "render", refuse before anything starts a virtual camera that cannot resolve
+    the tags over the scenario's arena, even at its largest size: where its tags are narrower than
+    camera_node.calib.MIN_TAG_PX the camera loses robots, and a robot without poses holds still (a
+    large arena at 1280x720: 2 px tags, robots never found)."""
+    if camera != "render":
+        return
+    from camera_node import virtual_camera
+    from camera_node.calib import MIN_TAG_PX, coverage
+
+    bounds = scenario.arena.bounds
+    w, h = camera_resolution(scenario)
+    seen = coverage(virtual_camera(bounds, (w, h)), bounds)
+    if seen.tag_px < MIN_TAG_PX:
+        x0, y0, x1, y1 = bounds
+        raise LaunchError(
+            f"the virtual {w}x{h} camera over the arena ({x0:.2f}, {y0:.2f})-({x1:.2f}, {y1:.2f}) sees the "
+            f"tags {seen.tag_px:.1f} px wide at its far corner ({seen.tag_at[0]:.2f}, {seen.tag_at[1]:.2f}), "
+            f"below the {MIN_TAG_PX:g} px they need to be found: use --camera truth, or a smaller arena"
+        )
 
 
 def _wait_ready(

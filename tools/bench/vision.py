@@ -5,7 +5,11 @@ For 3, 10 and 30 robots at 640x480, 1280x720 and 1920x1080 it times, on one core
 the colour-tag detector, the marker detector and a baseline (cvtColor, one inRange per hue, connected
 components: the paper's pipeline without mapping or pairing).  The per-frame figures leave out obstacle
 detection, which the node runs once a second.  Accuracy is measured on the 30-robot frames, and tag and
-marker detection under the issue's light conditions at 1280x720.  Each target prints as met or MISSED.
+marker detection under the issue's light conditions at 1280x720.  Then renderer variety, so that the
+figures are not only those of the renderer the detector was tuned on: each robot blurred along its own
+motion, defocus sweeps (Gaussian and disc), a sensor's colour crosstalk, Bayer demosaicing and JPEG,
+beige, blue, green and white floors under neutral and tungsten light, coloured objects on the floor, robots
+0.165 m apart, and tags printed in plain named colours.  Each target prints as met or MISSED.
 """
 
 from __future__ import annotations
@@ -15,13 +19,25 @@ import functools
 import json
 import math
 import time
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
 
 from camera_node.calib import virtual_camera
 from camera_node.detect import BaselineDetector, make_detector
-from camera_node.render import Renderer, RenderOptions, match_truth, random_scene
+from camera_node.render import (
+    FLOORS,
+    PRINTED_SRGB,
+    Renderer,
+    RenderOptions,
+    close_pairs,
+    match_truth,
+    random_floor_objects,
+    random_scene,
+    random_velocities,
+    wrong_ids,
+)
 from shared.control.limit_cycle import Obstacle
 
 BOUNDS = (0.0, 0.0, 2.5, 2.0)
@@ -51,18 +67,21 @@ def _timed(func, frames) -> tuple[list[float], list]:
 
 
 def _accuracy(frames, detections) -> dict:
-    pos, head, truths, false = [], [], 0, 0
+    pos, head, truths, false, wrong = [], [], 0, 0, 0
     for (truth, _), found in zip(frames, detections, strict=True):
         truths += len(truth)
         errors_m, errors_rad, f = match_truth(truth, found.robots)
         pos += [e * 1000.0 for e in errors_m]
         head += [math.degrees(e) for e in errors_rad]
-        false += f
+        w = wrong_ids(truth, found.robots)
+        false += f - w
+        wrong += w
     p, h = np.array(pos or [math.nan]), np.array(head or [math.nan])
     return {
         "frames": len(frames),
         "detected": len(pos) / max(truths, 1),
         "false_robots": false,
+        "wrong_ids": wrong,
         "pos_mean_mm": float(p.mean()),
         "pos_p95_mm": float(np.percentile(p, 95)),
         "pos_max_mm": float(p.max()),
@@ -119,6 +138,99 @@ def run(frames: int, light_frames: int) -> dict:
     return {"speed": speed, "accuracy": accuracy, "light": lights}
 
 
+SENSOR = {"crosstalk": 0.15}
+"""A real sensor's overlapping colour filters: a pure red tag reaches saturation 200, not 255."""
+
+
+@dataclass(frozen=True)
+class Case:
+    """One renderer-variety condition: RenderOptions `options`, every robot moving at `speed` m/s (15 ms
+    exposure), a `scene` (random robots, robots in `close` pairs 0.165 m apart, or random robots among
+    25 coloured `distractors` on the floor), and the detection it must reach (None: reported only)."""
+
+    kind: str
+    name: str
+    options: dict = field(default_factory=dict)
+    speed: float = 0.0
+    scene: str = "random"
+    need: float | None = 0.995
+
+
+_BLUR = {**SENSOR, "blur_sigma_px": 1.5}
+TAG_CASES = (
+    Case("tags", "defocus sigma 1.0 px, sensor", {**SENSOR, "blur_sigma_px": 1.0}),
+    Case("tags", "defocus sigma 1.5 px, sensor", _BLUR),
+    Case("tags", "defocus disc r 2 px, sensor", {**SENSOR, "blur_sigma_px": 0.0, "defocus_px": 2.0}),
+    Case("tags", "motion 1 m/s, sensor", SENSOR, speed=1.0),
+    Case("tags", "motion 1 m/s, defocus 1.5, sensor", _BLUR, speed=1.0),
+    Case("tags", "distractors, defocus 1.5, sensor", _BLUR, scene="distractors"),
+    Case("tags", "0.165 m apart, defocus 1.5, sensor", _BLUR, scene="close"),
+    Case("tags", "crosstalk 0.2, defocus 1.5", {"crosstalk": 0.2, "blur_sigma_px": 1.5}),
+    Case("tags", "beige floor", {"floor_bgr": FLOORS["beige"]}),
+    Case("tags", "beige floor, tungsten", {"floor_bgr": FLOORS["beige"], "light": "tungsten"}),
+    Case("tags", "blue floor", {"floor_bgr": FLOORS["blue"]}),
+    Case("tags", "blue floor, tungsten", {"floor_bgr": FLOORS["blue"], "light": "tungsten"}),
+    Case("tags", "green floor", {"floor_bgr": FLOORS["green"]}),
+    Case("tags", "white floor", {"floor_bgr": FLOORS["white"]}),
+    Case("tags", "Bayer, JPEG 50, sensor", {**SENSOR, "bayer": True, "jpeg_quality": 50}),
+    Case("tags", "printed named colours", {"tag_rgb": PRINTED_SRGB}, need=None),
+)
+MARKER_CASES = tuple(
+    Case("markers", f"{light}, 0.3 m/s", {"light": light}, speed=0.3)
+    for light in ("good", "dim", "gradient", "tungsten", "wb_warm", "wb_cool")
+) + (
+    Case("markers", "defocus sigma 1.0 px, 0.3 m/s", {"blur_sigma_px": 1.0}, speed=0.3),
+    Case(
+        "markers", "sensor, Bayer, JPEG 70, 0.3 m/s", {**SENSOR, "bayer": True, "jpeg_quality": 70}, speed=0.3
+    ),
+)
+MARKER_NEED_SMALL_CELLS = 0.95
+"""Markers at 640x480 (cells of 2.5 px, below the 3.5 px that reads reliably): the target stated."""
+
+
+def _variety_frames(calib, case: Case, count: int, seed: int):
+    """(truth, frame) pairs of one case, drawn as the case says."""
+    drawn = calib
+    if case.scene == "close":  # robots of the scenarios' footprint (0.08 m), which fit 0.165 m apart
+        drawn = replace(calib, robots=replace(calib.robots, body_radius_m=0.08))
+    renderer = Renderer(drawn, RenderOptions(target=case.kind, **case.options))
+    rng = np.random.default_rng(seed)
+    ids = sorted(calib.tags.ids) if case.kind == "tags" else list(range(1, 50))
+    out = []
+    for _ in range(count):
+        chosen = list(rng.permutation(ids)[:30])
+        if case.scene == "close":
+            truth = close_pairs(rng, BOUNDS, chosen)
+        else:
+            truth = random_scene(rng, 30, BOUNDS, chosen, obstacles=OBSTACLES)
+        velocities = random_velocities(rng, truth, case.speed) if case.speed else None
+        objects = random_floor_objects(rng, 25, BOUNDS) if case.scene == "distractors" else ()
+        image = renderer.render(truth, OBSTACLES, rng, velocities=velocities, floor_objects=objects)
+        out.append((truth, image))
+    return out
+
+
+def run_variety(frames: int) -> dict:
+    """The renderer-variety cases at 640x480 and 1280x720, 30 robots, `frames` frames each."""
+    cv2.setNumThreads(1)
+    out = {}
+    for res in RESOLUTIONS[:2]:
+        calib = virtual_camera(BOUNDS, res)
+        for n, case in enumerate(TAG_CASES + MARKER_CASES):
+            shots = _variety_frames(calib, case, frames, seed=1000 + n)
+            detector = make_detector(case.kind, calib)
+            times, found = _timed(functools.partial(detector.detect, obstacles=False), shots)
+            need = case.need
+            if case.kind == "markers" and res == (640, 480):
+                need = MARKER_NEED_SMALL_CELLS
+            out[f"{case.kind} {res[0]}x{res[1]}: {case.name}"] = {
+                **_accuracy(shots, found),
+                **_stats(times),
+                "need": need,
+            }
+    return out
+
+
 def targets(result: dict) -> list[tuple[str, bool]]:
     a720, a480 = result["accuracy"]["tags 1280x720"], result["accuracy"]["tags 640x480"]
     at = {(s["resolution"], s["robots"]): s for s in result["speed"]}
@@ -142,7 +254,21 @@ def targets(result: dict) -> list[tuple[str, bool]]:
     checks.append(
         ("markers 1280x720, 30 robots: median <= 6 ms", at[("1280x720", 30)]["markers"]["median_ms"] <= 6.0)
     )
+    for name, a in result.get("variety", {}).items():
+        if a["need"] is not None:
+            ok = a["detected"] >= a["need"] and a["false_robots"] == 0 and a["wrong_ids"] == 0
+            checks.append((f"{name}: detection >= {a['need']:.1%}, no false robots or wrong ids", ok))
     return checks
+
+
+def _print_variety(variety: dict, frames: int) -> None:
+    print(f"\nrenderer variety, 30 robots, {frames} frames each (sensor = colour crosstalk 0.15)")
+    print(f"{'':58s} {'detected':>8s} {'false':>5s} {'wrong':>5s} {'pos mean/p95 mm':>15s} {'ms':>5s}")
+    for name, a in variety.items():
+        print(
+            f"{name:58s} {a['detected']:8.2%} {a['false_robots']:5d} {a['wrong_ids']:5d} "
+            f"{a['pos_mean_mm']:7.2f}/{a['pos_p95_mm']:5.2f}   {a['median_ms']:5.2f}"
+        )
 
 
 def main(argv: list[str]) -> int:
@@ -153,6 +279,8 @@ def main(argv: list[str]) -> int:
     args = parser.parse_args(argv)
     frames = args.frames or (10 if args.quick else 40)
     result = run(frames, light_frames=4 if args.quick else 15)
+    variety_frames = 2 if args.quick else 6
+    result["variety"] = run_variety(variety_frames)
     checks = targets(result)
     result["targets"] = {name: ok for name, ok in checks}
     if args.json:
@@ -175,6 +303,7 @@ def main(argv: list[str]) -> int:
             f"{a['pos_mean_mm']:6.2f}/{a['pos_p95_mm']:5.2f}/{a['pos_max_mm']:5.2f}     "
             f"{a['heading_mean_deg']:6.2f}/{a['heading_p95_deg']:5.2f}"
         )
+    _print_variety(result["variety"], variety_frames)
     print()
     for name, ok in checks:
         print(f"{'met   ' if ok else 'MISSED'} {name}")

@@ -10,7 +10,9 @@ metrics were computed on: the minimum it plots is the number in metrics.json.
 A run with operator events (`RunRecord.phases`) is judged phase by phase: each stretch against the
 formation, goal and obstacles in force then (`RunRecord.segments`).  The formation errors count from
 the tick each phase's formation first holds (a switch is not an error while the robots move to the new
-slots; `details["phases"]` says how long each took), the goal is the last phase's.
+slots; `details["phases"]` says how long each took), the goal is the last mission's.  `segments` in
+metrics.json judges each mission on its own (`RunRecord.missions`): its formation's errors, and the
+time from the mission to its goal (`segment_metrics`).
 """
 
 from __future__ import annotations
@@ -54,7 +56,14 @@ METRIC_KEYS = (
     "detour_ratio",
     "max_arena_exit_m",
     "time_blocked_s",
+    "arena_exits",
+    "truncated",
+    "segments",
 )
+"""metrics.json, in order.  `arena_exits`: how many times a robot's body went beyond the arena (each
+listed in details.json; None when the arena is not known).  `truncated`: the recording broke off without
+its summary (a killed recorder or a partial copy), so the run may have gone on after its end.
+`segments`: one entry per mission in force (`segment_metrics`)."""
 GOAL_TOLERANCE_M = 0.01
 TRACK_POSITION_TOL_M = 0.01
 TRACK_HEADING_TOL_RAD = math.radians(1.0)
@@ -302,8 +311,8 @@ def _reflect(
 
 def _goal_metrics(record: RunRecord, metrics: dict[str, Any]) -> None:
     """goal_error_m, reached_goal and time_to_goal_s of the leader's final and settled distance to the
-    goal of the last phase."""
-    record = record.segments()[-1]
+    goal of the last mission (as it stood at the end)."""
+    record = record.missions()[-1][1]
     gap = goal_distance(record)
     if gap is None:
         return
@@ -386,9 +395,11 @@ PHASE_EDGE_TICKS = 2
 """The last ticks of a phase that its formation errors leave out (see `_formation_metrics`)."""
 
 
-def _formation_metrics(record: RunRecord, metrics: dict[str, Any], details: dict[str, Any]) -> None:
+def _formation_metrics(
+    record: RunRecord, metrics: dict[str, Any], details: dict[str, Any]
+) -> dict[float, FloatArray]:
     """Link errors after each phase's formation first forms, the time it took, the final shape and
-    jitter (phase by phase in `details["phases"]`)."""
+    jitter (phase by phase in `details["phases"]`); returns each phase's errors by its first tick."""
     windows, phases = [], []
     pieces = [piece for piece in record.segments() if piece.links]
     for n, piece in enumerate(pieces):
@@ -406,7 +417,7 @@ def _formation_metrics(record: RunRecord, metrics: dict[str, Any], details: dict
             }
         )
     if not pieces:
-        return
+        return {}
     first, last = pieces[0], pieces[-1]
     window = np.concatenate(windows)
     metrics["formation_time_to_form_s"] = (
@@ -421,6 +432,7 @@ def _formation_metrics(record: RunRecord, metrics: dict[str, Any], details: dict
     if followers.any() and len(record.t) > 2:
         dw = np.diff(record.command[:, :, 1], axis=0)[followers[1:]]
         details["follower_command_jitter_rps"] = float(np.std(dw))
+    return {float(piece.t[0]): errors for piece, errors in zip(pieces, windows, strict=True)}
 
 
 def _leader_own_cycle_clearance(record: RunRecord) -> float:
@@ -547,9 +559,37 @@ def arena_exit(record: RunRecord) -> FloatArray | None:
     return out
 
 
-def _session_metrics(record: RunRecord, metrics: dict[str, Any], details: dict[str, Any]) -> None:
+def arena_exits(record: RunRecord) -> list[dict[str, Any]] | None:
+    """Each time a robot's body went beyond the arena (the onsets of `arena_exit` > 0, robot by robot):
+    when, who, how far at most and for how long; None when the record does not know the arena."""
+    beyond = arena_exit(record)
+    if beyond is None:
+        return None
+    fine_t, out = np.asarray(record.fine_t, dtype=np.float64), []
+    outside = beyond > 0.0
+    started = outside & np.vstack([np.ones((1, outside.shape[1]), bool), ~outside[:-1]])
+    for k, col in zip(*np.nonzero(started), strict=True):
+        rest = outside[k:, col]
+        end = k + (int(np.argmax(~rest)) if not rest.all() else len(rest))
+        until = fine_t[end] if end < len(fine_t) else fine_t[-1]
+        out.append(
+            {
+                "t_s": float(fine_t[k]),
+                "robot": record.robot_ids[int(col)],
+                "max_m": float(beyond[k:end, col].max()),
+                "for_s": float(until - fine_t[k]),
+                "x": float(record.fine_pose[k:end, col, 0][np.argmax(beyond[k:end, col])]),
+                "y": float(record.fine_pose[k:end, col, 1][np.argmax(beyond[k:end, col])]),
+            }
+        )
+    return sorted(out, key=lambda e: (e["t_s"], e["robot"]))
+
+
+def _session_metrics(
+    record: RunRecord, metrics: dict[str, Any], details: dict[str, Any], windows: dict[float, FloatArray]
+) -> None:
     """What an operator's session asks of the run: the leader's path, the arena, the time held back,
-    and each collision with its time and pair."""
+    each collision and arena exit with its time and robots, and each mission on its own."""
     metrics["leader_path_length_m"] = leader_path_length(record)
     metrics["detour_ratio"] = detour_ratio(record)
     beyond = arena_exit(record)
@@ -557,7 +597,14 @@ def _session_metrics(record: RunRecord, metrics: dict[str, Any], details: dict[s
     blocked = record.mode == MODE_INDEX["blocked"]
     metrics["time_blocked_s"] = float(blocked.sum()) * record.control_period_s
     details["collisions"] = _contacts(record)
+    exits = arena_exits(record)
+    metrics["arena_exits"] = None if exits is None else len(exits)
+    details["arena_exits"] = exits or []
+    metrics["truncated"] = record.truncated is not None
+    if record.truncated is not None:
+        details["truncated"] = record.truncated
     formed = {p["t_s"]: p for p in details.pop("formation_phases", [])}
+    metrics["segments"] = segment_metrics(record, windows, formed)
     if len(record.phases) > 1:
         details["phases"] = [_phase_details(record, piece, formed) for piece in record.segments()]
 
@@ -586,6 +633,68 @@ def _phase_details(
     return entry
 
 
+def _segment_goal(piece: RunRecord, t0: float) -> dict[str, Any]:
+    """The leader against one mission's goal: where it was at the segment's end, and the time from the
+    mission to the tick after which it stayed within GOAL_TOLERANCE_M."""
+    gap = goal_distance(piece)
+    if gap is None or not len(gap) or not np.isfinite(gap[-1]):
+        return {"reached_goal": None, "goal_error_m": None, "time_to_goal_s": None}
+    reached = _holds_from(piece.t, gap < GOAL_TOLERANCE_M)
+    return {
+        "reached_goal": bool(gap[-1] < GOAL_TOLERANCE_M),
+        "goal_error_m": float(gap[-1]),
+        "time_to_goal_s": None if reached is None else reached - t0,
+    }
+
+
+def _segment_formation(
+    windows: dict[float, FloatArray], formed: dict[float, dict[str, Any]], t0: float, end: float
+) -> dict[str, Any]:
+    """One mission's formation: the RMS and largest link error of its phases once formed (the errors
+    `_formation_metrics` pooled), and the time from `t0` until its first phase formed."""
+    inside = sorted(k for k in windows if t0 - 1e-9 <= k < end - 1e-9)
+    window = np.concatenate([windows[k] for k in inside]) if inside else np.zeros(0)
+    first = formed.get(inside[0]) if inside else None
+    took = None if first is None else first["time_to_form_s"]
+    return {
+        "formation_rms_error_m": float(np.sqrt(np.mean(window**2))) if window.size else None,
+        "formation_max_error_m": float(np.max(np.abs(window))) if window.size else None,
+        "time_to_form_s": None if took is None else inside[0] - t0 + took,
+    }
+
+
+def segment_metrics(
+    record: RunRecord, windows: dict[float, FloatArray], formed: dict[float, dict[str, Any]]
+) -> list[dict[str, Any]]:
+    """One entry per mission segment (`RunRecord.missions`), in order: its number (from 1), from `t_s`
+    (when the mission came in force) to `end_s` (the next one's `t_s`, or the run's last tick), in s
+    from the run's start; the events that began it; its formation (None: no mission is known there),
+    the goal the leader flew and the check's notes; the formation's RMS and largest link error once
+    formed and the time from `t_s` until it formed; the leader's distance to the goal at `end_s`, and
+    the time from `t_s` to the goal (None: not reached, or not held to `end_s`)."""
+    pieces = record.missions()
+    starts = [float(record.t[0]) if len(record.t) else 0.0]
+    starts += [next(p.t_s for p in record.phases if p.mission == phase.mission) for phase, _ in pieces[1:]]
+    ends = [*starts[1:], float(record.t[-1]) if len(record.t) else 0.0]
+    out: list[dict[str, Any]] = []
+    for n, ((phase, piece), t0, end) in enumerate(zip(pieces, starts, ends, strict=True)):
+        own = [p for p in record.phases if p.mission == phase.mission] or [phase]
+        out.append(
+            {
+                "number": n + 1,
+                "t_s": t0,
+                "end_s": end,
+                "events": [e.label() for e in record.events if abs(e.t_s - t0) < 1e-9 and n > 0],
+                "formation": phase.formation,
+                "goal": None if piece.goal is None else [float(piece.goal[0]), float(piece.goal[1])],
+                "notes": list(dict.fromkeys(note for p in own for note in p.notes)),
+                **_segment_formation(windows, formed, t0, end),
+                **_segment_goal(piece, t0),
+            }
+        )
+    return out
+
+
 def compute_metrics(record: RunRecord) -> tuple[dict[str, Any], dict[str, Any]]:
     """The metrics.json values of `record` (keys METRIC_KEYS, None where one does not apply) and details."""
     t = record.t
@@ -597,10 +706,10 @@ def compute_metrics(record: RunRecord) -> tuple[dict[str, Any], dict[str, Any]]:
     metrics["duration_s"] = float(t[-1] - t[0]) if len(t) else 0.0
     _goal_metrics(record, metrics)
     _tracking_metrics(record, cols, metrics, details)
-    _formation_metrics(record, metrics, details)
+    windows = _formation_metrics(record, metrics, details)
     contacts = _obstacle_metrics(record, metrics, details)
     contacts += _separation_metrics(record, metrics)
     metrics["collisions"] = contacts
     metrics["wheel_saturation_fraction"] = float(record.saturated.mean()) if record.saturated.size else 0.0
-    _session_metrics(record, metrics, details)
+    _session_metrics(record, metrics, details, windows)
     return metrics, details

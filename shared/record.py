@@ -11,7 +11,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from shared.control.limit_cycle import Obstacle, build_cycles
-from shared.events import Event, Operator
+from shared.events import MISSION_KINDS, Event, Operator
 from shared.geometry import RobotParams
 from shared.missions import Mission, check_mission
 
@@ -71,19 +71,32 @@ class Phase:
     cycles: list[tuple[float, float, float]] = field(default_factory=list)
 
     notes: tuple[str, ...] = ()  # how the leader's check moved the operator's goal (`shared.missions`)
+    # Which mission is in force: 0 the first, n after the n-th change of the mission (a formation, goal,
+    # route, stop or start; an estop or an obstacle begins a phase of the same mission), and the name
+    # of its formation (None: no mission is known, the recording did not hold it).
+    mission: int = 0
+    formation: str | None = None
 
     @classmethod
-    def of(cls, t_s: float, mission: Mission | None, obstacles: tuple[Obstacle, ...], ctx: Judged) -> Phase:
-        """What `mission` asks of the robots among `obstacles`, as the metrics judge it: the slots they
-        fill, their links, the goal the leader flies (the operator's, moved where the formation does not
-        fit it: `shared.missions.check_mission`), and the leader's limit cycles (inflated by the
-        formation's radius, as the leader inflates them).  No mission: no formation and no goal."""
+    def of(
+        cls,
+        t_s: float,
+        mission: Mission | None,
+        obstacles: tuple[Obstacle, ...],
+        ctx: Judged,
+        number: int = 0,
+    ) -> Phase:
+        """What `mission` (the `number`-th of the run) asks of the robots among `obstacles`, as the
+        metrics judge it: the slots they fill, their links, the goal the leader flies (the operator's,
+        moved where the formation does not fit it: `shared.missions.check_mission`), and the leader's
+        limit cycles (inflated by the formation's radius, as the leader inflates them).  No mission: no
+        formation and no goal."""
         infos = [
             ObstacleInfo(o.x, o.y, o.radius_m, o.safety_radius_m, o.robot_radius_m, o.cycle_radius_m)
             for o in obstacles
         ]
         if mission is None:
-            return cls(t_s, {}, [], infos, None)
+            return cls(t_s, {}, [], infos, None, mission=number)
         formation = mission.formation
         occupied = min(ctx.robots, formation.size)
         flown = check_mission(mission, obstacles, ctx.floor, occupied, ctx.robot)
@@ -99,6 +112,8 @@ class Phase:
             goal,
             [(c.x, c.y, c.radius_m) for c in cycles],
             (*flown.notes, *((f"refused: {flown.refused}",) if flown.refused else ())),
+            number,
+            formation.name,
         )
 
 
@@ -119,12 +134,15 @@ def phases_of(start: Operator, events: list[Event] | tuple[Event, ...], ctx: Jud
     the first tick at or after each phase's time).  Empty without events: the run is one phase."""
     if not events:
         return []
-    state = start
+    state, number, changed = start, 0, False
     phases = [Phase.of(0.0, state.mission, state.obstacles, ctx)]
     for k, event in enumerate(events):
         state = state.apply(event)
+        changed |= event.kind in MISSION_KINDS
         if k + 1 == len(events) or events[k + 1].t_s != event.t_s:
-            phases.append(Phase.of(event.t_s, state.mission, state.obstacles, ctx))
+            number += changed
+            phases.append(Phase.of(event.t_s, state.mission, state.obstacles, ctx, number))
+            changed = False
     return phases
 
 
@@ -167,6 +185,9 @@ class RunRecord:
     start: Operator | None = None
     events: list[Event] = field(default_factory=list)
     phases: list[Phase] = field(default_factory=list)
+    # A recording that broke off (no summary: its recorder was killed, or the file is a partial copy):
+    # how, in a few words; None for a whole file or a lockstep run.
+    truncated: str | None = None
 
     def segments(self) -> list[RunRecord]:
         """The record cut at each phase's start, each piece carrying its phase's formation, obstacles,
@@ -174,16 +195,38 @@ class RunRecord:
         next one's, and the plant sub-steps after its first tick up to the next piece's first."""
         if len(self.phases) <= 1:
             return [self]
-        starts = [p.t_s for p in self.phases[1:]]
+        return [piece for _, piece in self._cut([(p.t_s, p) for p in self.phases])]
+
+    def missions(self) -> list[tuple[Phase, RunRecord]]:
+        """The record cut where a new mission comes in force (`Phase.mission`): one piece per mission
+        segment, with the phase in force at its end (its formation, and its goal as the leader's check
+        left it among the obstacles of then).  A run without phases is one segment: itself, with the
+        phase its own fields describe (mission 0)."""
+        if len(self.phases) <= 1:
+            name = None if self.start is None else self.start.mission.formation.name
+            own = Phase(0.0, self.offsets, self.links, self.obstacles, self.goal, self.cycles, formation=name)
+            return [(self.phases[0] if self.phases else own, self)]
+        cuts: list[tuple[float, Phase]] = []
+        for phase in self.phases:
+            if cuts and cuts[-1][1].mission == phase.mission:
+                cuts[-1] = (cuts[-1][0], phase)
+            else:
+                cuts.append((phase.t_s, phase))
+        return self._cut(cuts)
+
+    def _cut(self, cuts: list[tuple[float, Phase]]) -> list[tuple[Phase, RunRecord]]:
+        """Pieces from each cut's time to the next one's, each carrying its cut's phase; empty ones left
+        out."""
+        starts = [t for t, _ in cuts[1:]]
         tick_cuts = [0, *np.searchsorted(self.t, starts, side="left").tolist(), len(self.t)]
         pieces = []
-        for phase, a, b in zip(self.phases, tick_cuts[:-1], tick_cuts[1:], strict=True):
+        for (_, phase), a, b in zip(cuts, tick_cuts[:-1], tick_cuts[1:], strict=True):
             if b <= a:
                 continue
             lo = -np.inf if a == 0 else self.t[a]
             hi = np.inf if b == len(self.t) else self.t[b]
             fine = (self.fine_t > lo) & (self.fine_t <= hi)
-            pieces.append(self._piece(phase, slice(a, b), fine))
+            pieces.append((phase, self._piece(phase, slice(a, b), fine)))
         return pieces
 
     def _piece(self, phase: Phase, ticks: slice, fine: np.ndarray) -> RunRecord:

@@ -93,3 +93,24 @@ def test_the_session_metrics_measure_the_leaders_path_the_arena_and_each_collisi
     (contact,) = track_details["collisions"]
     assert track["collisions"] == 1 and contact["between"] == "R1 and R3" and contact["t_s"] < 0.05
     assert 0.0 < contact["depth_m"] < 0.02
+
+
+def test_formation_switches_is_judged_mission_by_mission() -> None:
+    """Eight missions, each its own formation: every one held to millimetres once formed, where the
+    first formation's yardstick over the whole run reads a tenth of a metre."""
+    import dataclasses
+
+    from shared.metrics import compute_metrics
+
+    record, metrics, _ = simulated("formation_switches")
+    segments = metrics["segments"]
+    names = ["triangle", "line", "column", "wedge", "circle", "diamond", "wide_line", "triangle"]
+    assert [s["formation"] for s in segments] == names
+    assert [s["t_s"] for s in segments] == [10.0 * n for n in range(8)]
+    assert all(s["formation_rms_error_m"] < 0.005 and s["formation_max_error_m"] < 0.02 for s in segments)
+    pooled = np.concatenate([[s["formation_max_error_m"]] for s in segments])
+    assert metrics["formation_max_error_m"] == float(pooled.max())
+    assert [s["reached_goal"] for s in segments] == [False] * 7 + [True]
+    assert abs(metrics["time_to_goal_s"] - (segments[-1]["t_s"] + segments[-1]["time_to_goal_s"])) < 1e-9
+    one, _ = compute_metrics(dataclasses.replace(record, phases=[], events=[]))
+    assert one["formation_rms_error_m"] > 0.1 > 0.005 > metrics["formation_rms_error_m"]

@@ -3,6 +3,7 @@
 A live swarm is recorded by a `swarm record` process; `swarm replay` then publishes that file on a
 separate network where a second `swarm record` records it; the two recordings must give the same
 report.  A recorder killed with SIGKILL must leave a file readable up to at most 1 s before the kill.
+A recorder started mid-run asks for the mission, estop and obstacles in force, as a late joiner does.
 """
 
 from __future__ import annotations
@@ -18,12 +19,13 @@ import urllib.request
 from pathlib import Path
 from typing import Any
 
-from rig import ROOT, Rig
+from rig import ROOT, Rig, short_scenario_file
 
 from runtime.files import load_scenario, resolve
 from runtime.net import local_endpoint
+from shared.formations import builtin
 from shared.metrics import compute_metrics
-from shared.protocol import StateMsg
+from shared.protocol import EstopMsg, MissionMsg, ObstaclesMsg, StateMsg
 from tools.recording import read_recording, record_from_recording, write_sim_recording
 from tools.sim import run
 
@@ -168,18 +170,29 @@ def _assert_every_message_came_back_retimed(original: Path, replayed: Path) -> N
     assert again.t - first.t > 5.0 and (again.x, again.y, again.mode) == (first.x, first.y, first.mode)
 
 
-def _assert_the_same_metrics(original: Path, replayed: Path) -> None:
-    a, b = _metrics(original), _metrics(replayed)
-    print(json.dumps({k: (a[k], b[k]) for k in a}, indent=1))
-    assert a["robots"] == b["robots"] == 3 and a["collisions"] == b["collisions"]
+def _assert_close(a: dict[str, Any], b: dict[str, Any]) -> None:
     for key, value in a.items():
         other = b[key]
         if isinstance(value, float) and math.isfinite(value):
             # Distances agree to the micrometre; times to a millisecond (epoch seconds in floats).
             tol = 1e-3 if key.endswith("_s") else 1e-6
             assert abs(value - other) <= tol, (key, value, other)
+        elif key == "segments":
+            assert len(value) == len(other), (value, other)
+            for one, two in zip(value, other, strict=True):
+                _assert_close(one, two)
+        elif key == "goal" and value is not None:
+            assert max(abs(x - y) for x, y in zip(value, other, strict=True)) <= 1e-9, (value, other)
         else:
             assert value == other, (key, value, other)
+
+
+def _assert_the_same_metrics(original: Path, replayed: Path) -> None:
+    a, b = _metrics(original), _metrics(replayed)
+    print(json.dumps({k: (a[k], b[k]) for k in a}, indent=1))
+    assert a["robots"] == b["robots"] == 3 and a["collisions"] == b["collisions"]
+    assert a["truncated"] is b["truncated"] is False and len(a["segments"]) == 1
+    _assert_close(a, b)
 
 
 def test_a_replayed_recording_gives_the_same_report(tmp_path: Path, port_block: int) -> None:
@@ -277,3 +290,50 @@ def test_the_dashboard_watches_a_replay_as_it_would_a_live_swarm(tmp_path: Path,
     print(f"robots moved {[round(m, 3) for m in moved]} m over {last['t'] - first['t']:.2f} s of snapshots")
     assert all(m > 0.05 for m in moved), moved
     assert all(r["state_age_s"] < 0.5 for r in last["robots"])  # retimed: the replay looks live
+
+
+ROCK = "[[obstacles]]\nx = 1.6\ny = 1.8\nradius_m = 0.1\nsafety_radius_m = 0.15\n"
+
+
+def test_a_recorder_started_mid_run_asks_for_the_mission_estop_and_obstacles(
+    tmp_path: Path, port_block: int
+) -> None:
+    """The swarm flew mission 1, then 2 (a line), and the estop was pressed, all before `swarm record`
+    started: nothing of that is published again, yet the recording knows it from its first message."""
+    path = short_scenario_file(tmp_path, ROCK)
+    rig = Rig(tmp_path, port_block, load_scenario(path), str(path))
+    out = tmp_path / "late.mcap"
+    try:
+        rig.start_all()
+        rig.publish_mission(seq=1)
+        rig.wait_driving((1, 2, 3))
+        rig.publish_mission(seq=2, formation=builtin("line", 3, 0.3))
+        time.sleep(0.5)
+        rig.estop(True)
+        time.sleep(0.5)
+        listen = local_endpoint(port_block + 20)
+        argv = ["record", str(out), "--swarm", "t", "--scenario", str(path), "--connect", rig.seed]
+        rig.spawn("recorder", [*argv, "--listen", listen])
+        rig.wait_for(lambda: "in force:" in rig.log("recorder"), 15.0, "the recorder's first line")
+        time.sleep(2.0)
+        rig.signal("recorder", signal.SIGTERM)
+        assert rig.procs["recorder"].wait(5.0) == 0, rig.log("recorder")
+        rig.forget("recorder")
+    finally:
+        rig.close()
+    said = rig.log("recorder")
+    print(said)
+    assert "in force: mission #2, estop pressed, 1 obstacle" in said
+    samples = list(read_recording(out))
+    held = {type(s.message): s.log_time_ns for s in samples if isinstance(s.message, MissionMsg | EstopMsg)}
+    assert set(held) == {MissionMsg, EstopMsg}  # nobody published them while it recorded
+    first_ns = min(s.log_time_ns for s in samples)
+    assert held[MissionMsg] == held[EstopMsg] < first_ns + 50_000_000  # among the first messages
+    record = record_from_recording(out)
+    assert record.start is not None and record.start.mission.seq == 2 and record.start.estop
+    assert record.start.mission.formation.name == "line" and len(record.links) == 2
+    assert [(o.x, o.y) for o in record.obstacles] == [(1.6, 1.8)] and record.floor is not None
+    assert any(isinstance(s.message, ObstaclesMsg) for s in samples)
+    metrics, _ = compute_metrics(record)
+    assert [(s["number"], s["formation"]) for s in metrics["segments"]] == [(1, "line")]
+    assert metrics["segments"][0]["goal"] == [2.2, 1.0]  # the line's goal, not "single robot, no goal"

@@ -41,6 +41,7 @@ from tools.recording import (
     MCAP_MAGIC,
     Recorder,
     RecordingError,
+    _scan,
     read_metadata,
     read_recording,
     record_from_recording,
@@ -290,11 +291,18 @@ def test_a_truncated_recording_reads_up_to_its_last_complete_chunk(tmp_path: Pat
         assert len(samples) == expected, cut
         assert [s.message.y for s in samples] == [float(i // 10) for i in range(expected)]
         assert read_metadata(path) == {"scenario": "cut"}
+        # Broken off before the end of its data, it says so (`RunRecord.truncated`); cut in its summary,
+        # with every message there, it does not.
+        broke = _scan(path)[1]
+        assert (broke is None) == (cut == len(data) - 20), (cut, broke)
+        assert broke is None or broke.startswith(f"it broke off at byte {cut} ")
+    assert _scan(full)[1] is None
     corrupt = bytearray(data)
     corrupt[last_start + last_length // 2] ^= 0xFF  # one flipped bit pattern inside the last chunk
     damaged = tmp_path / "damaged.mcap"
     damaged.write_bytes(bytes(corrupt))
     assert len(list(read_recording(damaged))) == 20  # the chunk's CRC fails: reading stops before it
+    assert _scan(damaged)[1] is not None
     before_any_chunk = tmp_path / "header_only.mcap"
     before_any_chunk.write_bytes(data[: chunks[0][0] + 3])
     with pytest.raises(RecordingError, match="has no zenoh-swarm channels"):
@@ -458,7 +466,26 @@ TOLERANCES = {
     "time_blocked_s": 1e-9,
 }
 TIMES = ("duration_s", "time_to_goal_s", "tracking_time_to_converge_s", "formation_time_to_form_s")
-EXACT = ("scenario", "robots", "reached_goal", "collisions")
+EXACT = ("scenario", "robots", "reached_goal", "collisions", "arena_exits", "truncated")
+LISTS = ("segments",)
+
+
+def assert_same_segments(again: list[dict], segments: list[dict], period_s: float) -> None:
+    """Mission by mission, the figures of a run and of its recording agree: the names and numbers
+    exactly, distances to TOLERANCES' and times to a control period."""
+    assert [(s["number"], s["formation"], s["events"]) for s in again] == [
+        (s["number"], s["formation"], s["events"]) for s in segments
+    ]
+    for a, b in zip(again, segments, strict=True):
+        for key, value in b.items():
+            if isinstance(value, float):
+                distance = FORMATION_TOL_M if "formation" in key else GOAL_TOL_M
+                tol = period_s if key.endswith("_s") else distance
+                assert a[key] == pytest.approx(value, abs=tol), (b["number"], key)
+            elif key == "goal" and value is not None:
+                assert a[key] == pytest.approx(value, abs=1e-9), b["number"]
+            else:
+                assert a[key] == value, (b["number"], key)
 
 
 @pytest.mark.parametrize("name", ["swarm_obstacle", "track_single"])
@@ -467,7 +494,9 @@ def test_a_lockstep_run_and_its_recording_get_the_same_metrics(tmp_path: Path, n
     scenario = load_scenario(name)
     back = record_from_recording(write_sim_recording(record, scenario, tmp_path / "run.mcap"))
     again, _ = compute_metrics(back)
-    assert set(again) == set(metrics) == set(TOLERANCES) | set(TIMES) | set(EXACT)
+    assert set(again) == set(metrics) == set(TOLERANCES) | set(TIMES) | set(EXACT) | set(LISTS)
+    assert again["truncated"] is False and len(again["segments"]) == 1
+    assert_same_segments(again["segments"], metrics["segments"], record.control_period_s)
     for key in EXACT:
         assert again[key] == metrics[key], key
     for key, tol in TOLERANCES.items():

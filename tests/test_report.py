@@ -7,11 +7,19 @@ import pathlib
 
 import numpy as np
 import pytest
+from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.image import imread
+from matplotlib.patches import Circle
 
-from shared.metrics import link_outputs, nearest_neighbour_distance, obstacle_clearance, tracking_errors
+from shared.metrics import (
+    compute_metrics,
+    link_outputs,
+    nearest_neighbour_distance,
+    obstacle_clearance,
+    tracking_errors,
+)
 from shared.record import MODE_INDEX, LinkInfo, ObstacleInfo, RunRecord
-from tools.report import write_report
+from tools.report import LABELS, build_figure, metric_label, write_report
 
 SUBSTEPS = 4
 BODY_R = 0.08
@@ -260,3 +268,75 @@ def test_robustness_absent_robot_ll_only_and_one_tick(tmp_path: pathlib.Path) ->
     one = make_single_robot(k_count=1)
     write_report(one, {}, tmp_path / "one.png")
     _check_png(tmp_path / "one.png")
+
+
+def make_long_field(length_m: float = 14.0) -> RunRecord:
+    """The column of `make_line_formation` stretched along a long, narrow field (the wide layout)."""
+    record = make_line_formation(k_count=120)
+    stretch = length_m / 4.0
+    for series in (record.pose, record.estimate, record.fine_pose):
+        series[..., 0] *= stretch
+    record.path = None
+    record.goal = (length_m, 0.0)
+    record.floor = (-0.5, -0.6, length_m + 0.5, 0.9)
+    return record
+
+
+def _band_boxes_in_figure(record: RunRecord, metrics: dict) -> list[str]:
+    """Render the report; assert every text of its band, box and all, lies inside the page, below every
+    panel and clear of the other boxes; return the band's texts."""
+    figure = build_figure(record, metrics)
+    canvas = FigureCanvasAgg(figure)
+    canvas.draw()
+    renderer = canvas.get_renderer()
+    page = figure.bbox
+    band = figure.subfigs[1]
+    panels_bottom = min(ax.get_tightbbox(renderer).y0 for ax in figure.axes)
+    boxes = []
+    for text in band.texts:
+        extent = text.get_window_extent(renderer)
+        patch = text.get_bbox_patch()
+        if patch is not None:
+            extent = patch.get_window_extent(renderer)
+        assert page.x0 - 0.5 <= extent.x0 and extent.x1 <= page.x1 + 0.5, (text.get_text()[:40], extent)
+        assert page.y0 - 0.5 <= extent.y0 and extent.y1 <= page.y1 + 0.5, (text.get_text()[:40], extent)
+        assert extent.y1 <= panels_bottom + 0.5, text.get_text()[:40]  # nothing of the band under a panel
+        boxes.append(extent)
+    for i, a in enumerate(boxes):
+        for b in boxes[:i]:
+            assert not a.overlaps(b), (a, b)
+    return [text.get_text() for text in band.texts]
+
+
+@pytest.mark.parametrize("name", ["one robot", "long field"])
+def test_the_metrics_box_is_never_clipped(name: str) -> None:
+    record = make_single_robot(k_count=50) if name == "one robot" else make_long_field()
+    metrics, _ = compute_metrics(record)
+    texts = "\n".join(_band_boxes_in_figure(record, metrics))
+    for key in metrics:  # every row is there, the collisions and wheel saturation among them
+        if key not in ("scenario", "robots", "duration_s", "segments"):
+            assert (LABELS.get(key) or metric_label(key)) in texts, key
+    assert "collisions" in texts and "wheel saturation fraction" in texts
+    # Many more rows and a long Missions table still fit: the band grows with them.
+    many = {**metrics, **{f"extra_{i}_m": 0.001 * i for i in range(30)}}
+    segment = {"number": 1, "t_s": 0.0, "formation": "line", "goal": [1.0, 2.0], "notes": ["moved 0.2 m"]}
+    many["segments"] = [{**segment, "number": n, "t_s": 10.0 * n} for n in range(1, 41)]
+    texts = "\n".join(_band_boxes_in_figure(record, many))
+    assert "extra 29" in texts and "#29" in texts and "... and 11 more" in texts
+
+
+def test_page_and_report_draw_the_same_safety_circle() -> None:
+    """The safety circle is delta about the centre (`safety_radius_m`), on report.png and on the page."""
+    record = make_line_formation(k_count=20)
+    (obstacle,) = record.obstacles
+    figure = build_figure(record, {})
+    dashed = [
+        p
+        for p in figure.axes[0].patches
+        if isinstance(p, Circle) and p.get_linestyle() == "--" and p.center == (obstacle.x, obstacle.y)
+    ]
+    assert [p.get_radius() for p in dashed] == [obstacle.safety_radius_m]
+    page = (pathlib.Path(__file__).resolve().parents[1] / "tools/dashboard/static/app.js").read_text()
+    drawn = page[page.index("function drawObstacle") :]
+    drawn = drawn[: drawn.index("\n  }\n")]
+    assert "circle(o.x, o.y, o.safety_radius_m)" in drawn and "o.radius_m + o.safety_radius_m" not in drawn

@@ -34,7 +34,20 @@ from runtime.net import NetOptions, local_endpoint
 from runtime.program import Program
 from shared.config import Scenario
 from shared.events import Operator
-from shared.protocol import EstopMsg, Keys, MissionMsg, ProtocolError, StateMsg, check_not_ahead, decode_robot
+from shared.geometry import RobotParams
+from shared.missions import Mission, check_mission
+from shared.protocol import (
+    EstopMsg,
+    Keys,
+    MissionMsg,
+    ObstaclesMsg,
+    ProtocolError,
+    StateMsg,
+    check_not_ahead,
+    decode,
+    decode_robot,
+    supersedes,
+)
 from tools.player import SessionPlayer, peer_name
 from tools.procs import Children
 
@@ -61,6 +74,8 @@ class Watch:
     first_state: dict[int, float] = field(default_factory=dict)  # monotonic time of each robot's first
     live: set[int] = field(default_factory=set)
     arrived_since: float | None = None
+    mission: MissionMsg | None = None  # the newest heard, whoever sent it (the session, the dashboard)
+    obstacles: ObstaclesMsg | None = None  # the newest floor map heard (the world's or the camera's)
 
 
 @dataclass(frozen=True, slots=True)
@@ -102,6 +117,8 @@ class _Observer:
         self.mission: MissionMsg | None = None
         s = program.session
         program.declare(s.declare_subscriber(keys.all_robots("state"), self._on_state))
+        program.declare(s.declare_subscriber(keys.mission, self._on_held))
+        program.declare(s.declare_subscriber(keys.obstacles, self._on_held))
         program.declare(s.liveliness().declare_subscriber(keys.all_alive, self._on_alive, history=True))
         program.declare(s.declare_queryable(keys.mission, self._serve_mission))
 
@@ -117,6 +134,21 @@ class _Observer:
             with self.lock:
                 self.watch.states[found[1]] = msg
                 self.watch.first_state.setdefault(found[1], time.monotonic())
+
+    def _on_held(self, sample: zenoh.Sample) -> None:
+        """The newest mission (by seq) and floor map (by time) on the bus, for the progress line."""
+        topic = str(sample.key_expr).rsplit("/", 1)[-1]
+        try:
+            msg = decode(topic, sample.payload.to_bytes())
+        except ProtocolError:
+            return
+        with self.lock:
+            if isinstance(msg, MissionMsg) and supersedes(msg, self.watch.mission):
+                self.watch.mission = msg
+            elif isinstance(msg, ObstaclesMsg) and (
+                self.watch.obstacles is None or msg.t > self.watch.obstacles.t
+            ):
+                self.watch.obstacles = msg
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         found = self.keys.topic_of(str(sample.key_expr))
@@ -227,7 +259,7 @@ def _run(
         )
         duration = math.inf
     crashes = Crashes(children, options.on_crash, lambda: send(EstopMsg(time.time(), True, "launcher")))
-    _watch_run(observer.watch, observer.lock, ids, player, duration, options, crashes)
+    _watch_run(observer.watch, observer.lock, ids, player, duration, options, crashes, scenario.agent.robot)
     return crashes.crashed
 
 
@@ -371,6 +403,17 @@ def _wait_ready(
     )
 
 
+def flown_goal(
+    mission: Mission, floor_map: ObstaclesMsg | None, robots: int, robot: RobotParams
+) -> tuple[float, float] | None:
+    """The goal the leader flies: the mission's, moved where the formation does not fit it among the
+    obstacles and on the floor it knows (`shared.missions.check_mission`); None when it is refused."""
+    obstacles = () if floor_map is None else floor_map.to_obstacles()
+    floor = None if floor_map is None else floor_map.floor
+    flown = check_mission(mission, obstacles, floor, min(robots, mission.formation.size), robot)
+    return None if flown.refused else flown.mission.goal
+
+
 def _watch_run(
     watch: Watch,
     lock: threading.Lock,
@@ -379,10 +422,13 @@ def _watch_run(
     duration: float,
     options: LaunchOptions,
     crashes: Crashes,
+    robot: RobotParams,
 ) -> None:
     start = time.monotonic()
     next_print = start
     tty = sys.stdout.isatty()
+    checked: tuple[object, ...] = ()
+    goal: tuple[float, float] | None = None
     while (elapsed := time.monotonic() - start) < duration:
         played = len(player.played)
         player.poll(time.time())
@@ -391,8 +437,12 @@ def _watch_run(
         with lock:
             states = dict(watch.states)
             alive = len(watch.live & set(ids))
+            heard, floor_map = watch.mission, watch.obstacles
         leader = next((s for s in states.values() if s.role == "leader"), None)
-        goal = player.state.mission.goal
+        if checked != (heard, floor_map, player.state.mission):  # the goal in force, wherever it came from
+            checked = (heard, floor_map, player.state.mission)
+            mission = player.state.mission if heard is None else heard.to_mission()
+            goal = flown_goal(mission, floor_map, len(ids), robot)
         if leader is not None and leader.mode == "arrived" and options.dashboard_port is None and player.done:
             watch.arrived_since = watch.arrived_since or time.monotonic()
             if time.monotonic() - watch.arrived_since >= options.settle_s:

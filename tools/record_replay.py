@@ -2,7 +2,10 @@
 
 `record` joins the Zenoh network like any tool (a peer of the mesh, or a client of a router) and writes
 every ``swarm/**`` sample it hears to an MCAP recording (tools.recording: one channel per key, a JSON
-schema per topic, flushed every 0.5 s so that a killed recorder leaves a readable file).
+schema per topic, flushed every 2 s so that a killed recorder leaves a readable file).  As it starts it
+asks, as a late-joining peer does, for what is published only on change or once a second (the mission,
+the estop and the obstacles), and records the newest answers first: a recording started mid-run knows
+what the robots were flying (`record_held`).
 
 `replay` publishes a recording's messages with their original spacing in time (scaled by `--speed`),
 so that the dashboard, the zenoh CLI or a peer watches it as if it were live.  By default every time
@@ -26,7 +29,20 @@ import zenoh
 from runtime.args import seconds, swarm_name
 from runtime.net import add_net_args, net_options
 from runtime.program import Program
-from shared.protocol import Keys, Message, time_fields
+from shared.protocol import (
+    EstopMsg,
+    Keys,
+    Message,
+    MissionMsg,
+    ObstaclesMsg,
+    ProtocolError,
+    decode,
+    latch_estop,
+    supersedes,
+    time_fields,
+    topic_of_key,
+)
+from shared.timing import Timing
 from tools.recording import Recorder, RecordingError, Sample, SampleTap, read_recording
 
 log = logging.getLogger(__name__)
@@ -82,6 +98,66 @@ def replay(
     return sent
 
 
+HELD_TOPICS = ("mission", "estop", "obstacles")
+"""What a swarm publishes only on change or once a second, and answers queries for (peers/inbox.py)."""
+
+
+def _newer(new: Message, held: Message | None) -> bool:
+    """Whether `new` replaces `held` as what is in force: the mission with the later seq, the estop
+    the peers would latch, the obstacles (the world's or the camera's) dated later."""
+    if held is None:
+        return True
+    if isinstance(new, MissionMsg) and isinstance(held, MissionMsg):
+        return supersedes(new, held)
+    if isinstance(new, EstopMsg) and isinstance(held, EstopMsg):
+        return latch_estop(held, new) is new
+    return isinstance(new, ObstaclesMsg) and isinstance(held, ObstaclesMsg) and new.t > held.t
+
+
+def record_held(
+    session: zenoh.Session, swarm: str | None, recorder: Recorder, timeout_s: float
+) -> dict[str, Message]:
+    """Ask the swarm (`swarm`, or every swarm) for its mission, estop and obstacles, as a late joiner
+    does, and record the newest answer for each key, dated now: before anything the recorder hears
+    from here on.  Every peer answers; the world and the launcher too.  Returns what was recorded."""
+    pattern = Keys(swarm).root if swarm else "swarm/*"
+    asked_ns = time.time_ns()
+    pending = [  # (all three asked at once: each waits for every answer, or the timeout)
+        session.get(f"{pattern}/{topic}", timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE)
+        for topic in HELD_TOPICS
+    ]
+    newest: dict[str, tuple[Message, bytes]] = {}
+    for replies in pending:
+        for reply in replies:
+            sample = reply.ok
+            found = None if sample is None else topic_of_key(str(sample.key_expr))
+            if sample is None or found is None or found[1] not in HELD_TOPICS:
+                continue
+            key, payload = str(sample.key_expr), sample.payload.to_bytes()
+            try:
+                message = decode(found[1], payload)
+            except ProtocolError:
+                continue
+            if _newer(message, newest.get(key, (None, b""))[0]):
+                newest[key] = (message, payload)
+    order = sorted(newest, key=lambda key: (HELD_TOPICS.index(key.rsplit("/", 1)[1]), key))
+    return {key: newest[key][0] for key in order if recorder.write(key, newest[key][1], asked_ns)}
+
+
+def _held_summary(held: dict[str, Message]) -> str:
+    """'mission #3, estop released, 2 obstacles' (what `record_held` recorded)."""
+    parts = []
+    for message in held.values():
+        if isinstance(message, MissionMsg):
+            parts.append(f"mission #{message.seq}")
+        elif isinstance(message, EstopMsg):
+            parts.append("estop pressed" if message.active else "estop released")
+        elif isinstance(message, ObstaclesMsg):
+            count = len(message.obstacles)
+            parts.append(f"{count} obstacle{'' if count == 1 else 's'}")
+    return ", ".join(parts) or "nothing (no peer answered: the mission comes with its next change)"
+
+
 def run_record(args: argparse.Namespace) -> int:
     """`swarm record OUT.mcap`: until Ctrl-C, SIGTERM or --duration."""
     out = Path(args.out)
@@ -105,7 +181,8 @@ def run_record(args: argparse.Namespace) -> int:
         tap = SampleTap(recorder)
         program.defer(tap.close)  # (before the recorder closes: the tap writes what it has queued)
         program.declare(program.session.declare_subscriber(key, tap))
-        print(f"recording {key} to {out} (Ctrl-C stops)", flush=True)
+        held = record_held(program.session, args.swarm, recorder, Timing().query_timeout_s)
+        print(f"recording {key} to {out} (Ctrl-C stops); in force: {_held_summary(held)}", flush=True)
         started = time.monotonic()
         while not program.stop.wait(min(REPORT_EVERY_S, args.duration or REPORT_EVERY_S)):
             elapsed = time.monotonic() - started

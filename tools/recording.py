@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple, TypeVar
 
 import numpy as np
-from mcap.records import Channel, Metadata
+from mcap.records import Channel, DataEnd, Metadata
 from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
@@ -461,9 +461,13 @@ def read_recording(path: str | Path) -> Iterator[Sample]:
     return _samples(path)
 
 
-def _samples(path: Path) -> Iterator[Sample]:
+Scanned = tuple[list[tuple[Channel, McapMessage]], str | None]
+"""The messages on swarm channels, and how the file broke off (None: it did not)."""
+
+
+def _samples(path: Path, scanned: Scanned | None = None) -> Iterator[Sample]:
     skipped = 0
-    for channel, record in _scan(path):
+    for channel, record in (_scan(path) if scanned is None else scanned)[0]:
         try:
             message = _message_of(channel.topic, record.data, decode_json)
         except ValueError:  # ProtocolError, bad JSON or bad UTF-8: some other writer's data
@@ -474,13 +478,17 @@ def _samples(path: Path) -> Iterator[Sample]:
         log.warning("%s: skipped %d invalid messages on swarm channels", path, skipped)
 
 
-def _scan(path: Path) -> list[tuple[Channel, McapMessage]]:
-    """The messages on swarm channels up to where the data ends or breaks off, sorted by log time.
+def _scan(path: Path) -> Scanned:
+    """The messages on swarm channels up to where the data ends or breaks off, sorted by log time, and
+    how it broke off: None when the data section reached its end (a file cut in its summary, after
+    the data, lost nothing).
 
     A recorder writes in arrival order, so the stable sort has little to do."""
     channels: dict[int, Channel] = {}
     found: list[tuple[int, int, Channel, McapMessage]] = []
+    cut: str | None = None
     with path.open("rb") as stream:
+        ended = False
         try:
             for record in StreamReader(stream, validate_crcs=True).records:
                 if isinstance(record, Channel):
@@ -489,19 +497,22 @@ def _scan(path: Path) -> list[tuple[Channel, McapMessage]]:
                     channel = channels[record.channel_id]
                     if _is_swarm(channel):
                         found.append((record.log_time, len(found), channel, record))
+                ended |= isinstance(record, DataEnd)
         except Exception as exc:  # the cut-off end of a killed recording, in any of its forms
-            log.warning(
-                "%s: cut off at byte %d (%s: a recorder that was killed, or a partial copy); using the %d "
-                "messages before the cut",
-                path,
-                stream.tell(),
-                type(exc).__name__,
-                len(found),
-            )
+            if not ended:
+                cut = (
+                    f"it broke off at byte {stream.tell()} ({type(exc).__name__}), before the end of its data"
+                )
+                log.warning(
+                    "%s: %s: a recorder that was killed, or a partial copy; using the %d messages before it",
+                    path,
+                    cut,
+                    len(found),
+                )
     if not any(_is_swarm(c) for c in channels.values()):
         raise RecordingError(f"{path}: has no zenoh-swarm channels (JSON messages on swarm/<name>/... keys)")
     found.sort(key=lambda item: item[:2])
-    return [(channel, record) for _, _, channel, record in found]
+    return [(channel, record) for _, _, channel, record in found], cut
 
 
 def read_metadata(path: str | Path) -> dict[str, str]:
@@ -794,30 +805,82 @@ def _nominal_path(mission: Mission, start: float, end: float) -> np.ndarray | No
     return sample_path(mission.path, start - mission.start_time_s, end - mission.start_time_s)
 
 
+UNKNOWN_MISSION_NOTE = "no mission known: the recording began under one it does not hold"
+
+
+@dataclass(frozen=True, slots=True)
+class _Session:
+    """What a recording says the swarm was asked: the state at the start (None: no mission known
+    then), the later events, and the phases (`shared.record.phases_of`), the first describing the
+    record's own fields."""
+
+    begin: Operator | None
+    events: list[Event]
+    phases: list[Phase]
+    first: Phase
+
+
+def _unknown_until(swarm: _Swarm, rows: list[tuple[float, list[StateMsg]]]) -> float | None:
+    """When the recording's first mission came, if the run began under another: a robot reported a
+    mission seq before it that is not its seq (a recorder started mid-run, that asked nobody for the
+    mission in force); None when the first mission is the run's."""
+    if not swarm.missions or swarm.missions[0][0] <= rows[0][0]:
+        return None
+    arrived, first = swarm.missions[0]
+    for pose_t, row in rows:
+        if pose_t >= arrived:
+            break
+        if any(s.mission_seq >= 0 and s.mission_seq != first.seq for s in row):
+            return arrived
+    return None
+
+
+def _session(swarm: _Swarm, rows: list[tuple[float, list[StateMsg]]], judged: Judged) -> _Session:
+    """The operator session of a recording, from its first tick (`session_of`).  A run that began
+    under a mission the recording does not hold has a first phase without one, up to the first
+    mission the recording holds; that and the later ones are numbered from 1."""
+    start = rows[0][0]
+    unknown = _unknown_until(swarm, rows)
+    if unknown is None:
+        begin, events = session_of(swarm, start)
+        if begin is None:
+            none = Phase.of(0.0, None, _in_force(swarm.obstacles, start) or (), judged)
+            return _Session(None, [], [], none)
+        first = Phase.of(0.0, begin.mission, begin.obstacles, judged)
+        return _Session(begin, events, phases_of(begin, events, judged), first)
+    known, later = session_of(swarm, unknown)
+    assert known is not None  # (the first mission is in force from its arrival)
+    shift = unknown - start
+    events = [replace(e, t_s=e.t_s + shift) for e in later]
+    phases = phases_of(known, events, judged) or [Phase.of(0.0, known.mission, known.obstacles, judged)]
+    phases = [replace(p, mission=p.mission + 1) for p in [replace(phases[0], t_s=shift), *phases[1:]]]
+    none = Phase.of(0.0, None, _in_force(swarm.obstacles, start) or (), judged)
+    none = replace(none, notes=(UNKNOWN_MISSION_NOTE,))
+    return _Session(None, events, [none, *phases], none)
+
+
 def record_from_recording(path: str | Path) -> RunRecord:
     """The RunRecord of a recording (live, lockstep or hardware), for metrics and reports.
 
     Times start at 0 at the first tick (see `_tick_rows` for what a tick is).  The formation, route,
     path and obstacles are those in force then; each later mission (a higher seq), change of the
     obstacles or press of the estop is an operator event that begins a phase (`session_of`).  A
-    recording without a mission gets no formation links or goal."""
+    recording without a mission gets no formation links or goal, and one that began under a mission
+    it does not hold is judged against none up to its first (`_session`).  A file that breaks off is
+    read up to the cut, and the record says so (`RunRecord.truncated`)."""
     path = Path(path)
     meta = read_metadata(path)
     settings = _settings(meta, path)
-    swarm = _collect(read_recording(path), meta.get("swarm"), path)
+    scanned = _scan(path)
+    swarm = _collect(_samples(path, scanned), meta.get("swarm"), path)
     ids = sorted(swarm.states)
     rows = _tick_rows(swarm.states, ids)
     ticks = np.array([t for t, _ in rows])
     cols = _columns(rows, settings.stale_s)
     pose, fine_t, fine_pose = _poses(swarm, ids, ticks, cols.estimate, settings.control_period_s)
-    begin, events = session_of(swarm, ticks[0])
     judged = Judged(len(ids), settings.robot, settings.inflate_cycles, _in_force(swarm.floors, ticks[0]))
-    if begin is None:
-        start = Phase.of(0.0, None, _in_force(swarm.obstacles, ticks[0]) or (), judged)
-        mission, phases = None, []
-    else:
-        start = Phase.of(0.0, begin.mission, begin.obstacles, judged)
-        mission, phases = begin.mission, phases_of(begin, events, judged)
+    session = _session(swarm, rows, judged)
+    start, mission = session.first, None if session.begin is None else session.begin.mission
     return RunRecord(
         scenario=settings.scenario,
         robot_ids=ids,
@@ -843,7 +906,8 @@ def record_from_recording(path: str | Path) -> RunRecord:
         latency=cols.latency,
         warning=cols.warning,
         floor=judged.floor,
-        start=begin,
-        events=events,
-        phases=phases,
+        start=session.begin,
+        events=session.events,
+        phases=session.phases,
+        truncated=scanned[1],
     )

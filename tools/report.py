@@ -1,9 +1,13 @@
 """One-page PNG report of a run, in the style of the paper's Figs. 17-25.
 
-The page shows the floor-plane trajectories with obstacles and formation snapshots, the leader's
-tracking errors, the formation link outputs against their desired values, the per-robot mode timeline,
-obstacle clearance, inter-robot separation and a box of key metrics. The trajectory panel is the left
-column for square or tall runs and a band across the top for wide ones (see `build_figure`).
+The page shows the floor-plane trajectories in the arena with obstacles and formation snapshots, the
+leader's tracking errors, the formation link outputs against their desired values, the per-robot mode
+timeline, obstacle clearance and inter-robot separation; each change of mission is a numbered line on
+every time plot and each mission's goal is marked on the map.  Under the plots, a text band as tall
+as its rows: warnings (a recording cut off, arena exits, a stretch under an unknown mission), every
+key metric, and the Missions table (one line per mission, `metrics["segments"]`).  The trajectory
+panel is the left column for square or tall runs and a band across the top for wide ones (see
+`build_figure`).
 
 Everything is drawn with the object-oriented matplotlib API on a private ``Figure`` (Agg canvas), so the
 module has no pyplot global state and is safe to call from worker threads or processes.
@@ -11,9 +15,11 @@ module has no pyplot global state and is safe to call from worker threads or pro
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 import pathlib
+import textwrap
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, TypeVar
 
@@ -23,17 +29,18 @@ matplotlib.use("Agg")
 
 import numpy as np
 from matplotlib.axes import Axes
+from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import LineCollection
 from matplotlib.colors import BoundaryNorm, ListedColormap, to_rgb
-from matplotlib.figure import Figure
+from matplotlib.figure import Figure, FigureBase, SubFigure
 from matplotlib.gridspec import GridSpec, SubplotSpec
 from matplotlib.lines import Line2D
-from matplotlib.patches import Circle, Patch
+from matplotlib.patches import Circle, Patch, Rectangle
 
-from shared.events import Event
 from shared.metrics import (
     FloatArray,
     IntArray,
+    arena_exits,
     goal_distance,
     link_outputs,
     nearest_neighbour_distance,
@@ -79,6 +86,8 @@ MODE_COLOURS: dict[str, str] = {
 OBSTACLE_BODY = "#7f7f7f"
 SAFETY_COLOUR = "#d62728"
 EVENT_COLOUR = "0.35"
+MISSION_COLOUR = "#6a3d9a"
+ARENA_COLOUR = "0.15"
 _T = TypeVar("_T")
 CYCLE_COLOUR = "#ff7f0e"
 LEADER_CYCLE_COLOUR = "#222222"
@@ -162,8 +171,12 @@ def metric_label(key: str) -> str:
     return key.replace("_", " ")
 
 
-def metrics_text(record: RunRecord, metrics: Mapping[str, object], max_lines: int = 18) -> str:
-    """The monospace text of the metrics box."""
+LABELS = {"truncated": "recording cut off", "segments": "missions"}
+
+
+def metric_rows(record: RunRecord, metrics: Mapping[str, object]) -> list[tuple[str, str]]:
+    """The rows of the metrics box: the run's robots, length and rate, then every metric but the
+    per-mission ones (the Missions table has those), none left out."""
     t = np.asarray(record.t, dtype=float)
     duration = float(t[-1] - t[0]) if t.size else 0.0
     rows: list[tuple[str, str]] = [
@@ -171,12 +184,15 @@ def metrics_text(record: RunRecord, metrics: Mapping[str, object], max_lines: in
         ("duration", f"{duration:.1f} s"),
         ("control ticks", f"{t.size} @ {record.control_period_s * 1000:.0f} ms"),
     ]
-    items = [(k, v) for k, v in metrics.items() if k not in ("scenario", "robots", "duration_s")]
-    shown = items[:max_lines]
-    rows += [(metric_label(str(k)), format_metric(str(k), v)) for k, v in shown]
-    if len(items) > len(shown):
-        rows.append(("...", f"{len(items) - len(shown)} more"))
-    width = max(len(name) for name, _ in rows)
+    for k, v in metrics.items():
+        if k in ("scenario", "robots", "duration_s", "segments"):
+            continue
+        rows.append((LABELS.get(str(k), metric_label(str(k))), format_metric(str(k), v)))
+    return rows
+
+
+def _rows_text(rows: Sequence[tuple[str, str]]) -> str:
+    width = max((len(name) for name, _ in rows), default=0)
     return "\n".join(f"{name:<{width}}  {value}" for name, value in rows)
 
 
@@ -190,12 +206,47 @@ def _text_panel(ax: Axes, title: str, message: str) -> None:
     ax.text(0.5, 0.5, message, ha="center", va="center", transform=ax.transAxes, color="0.45", fontsize=10)
 
 
+def mission_starts(record: RunRecord) -> list[tuple[int, float]]:
+    """(number from 1, time) of each mission after the first: where a new one came in force."""
+    out: list[tuple[int, float]] = []
+    for before, phase in itertools.pairwise(record.phases):
+        if phase.mission != before.mission:
+            out.append((phase.mission + 1, phase.t_s))
+    return out
+
+
+def _mark_changes(ax: Axes, record: RunRecord) -> None:
+    """A line at each change of mission, labelled with the new mission's number (the Missions table
+    says what it was), and a dotted one at each other operator event (an estop, an obstacle, a kill)."""
+    t = np.asarray(record.t, dtype=float)
+    starts = mission_starts(record)
+    for number, t_s in starts:
+        ax.axvline(t_s, color=MISSION_COLOUR, ls="-", lw=1.0, alpha=0.8, zorder=3)
+        if t.size and t[0] <= t_s <= t[-1]:
+            ax.text(
+                t_s,
+                0.985,
+                f" #{number}",
+                transform=ax.get_xaxis_transform(),
+                ha="left",
+                va="top",
+                fontsize=6,
+                color=MISSION_COLOUR,
+                zorder=4,
+            )
+    at = {t_s for _, t_s in starts}
+    for event in record.events:
+        if not any(abs(event.t_s - s) < 1e-9 for s in at):
+            ax.axvline(event.t_s, color=EVENT_COLOUR, ls=":", lw=0.9, zorder=2)
+
+
 def _time_axis(
-    ax: Axes, t: FloatArray, title: str, ylabel: str, xlabel: bool = True, events: Sequence[Event] = ()
+    ax: Axes, t: FloatArray, title: str, ylabel: str, xlabel: bool = True, record: RunRecord | None = None
 ) -> None:
-    """Common styling of a panel plotted against time, with a dotted line at each operator event."""
-    for event in events:
-        ax.axvline(event.t_s, color=EVENT_COLOUR, ls=":", lw=0.9, zorder=1)
+    """Common styling of a panel plotted against time, with the mission changes and other operator
+    events marked (`_mark_changes`)."""
+    if record is not None:
+        _mark_changes(ax, record)
     ax.set_title(title, fontsize=PANEL_TITLE_SIZE, loc="left")
     ax.set_ylabel(ylabel)
     if xlabel:
@@ -207,8 +258,8 @@ def _time_axis(
 
 
 def _label_events(ax: Axes, record: RunRecord) -> None:
-    """What each operator event was, along a dotted line at its time (those within the run: a label
-    far outside the axes would be rasterised there)."""
+    """What each operator event was, along a line at its time (those within the run: a label far
+    outside the axes would be rasterised there), over the mission changes (`_mark_changes`)."""
     t = np.asarray(record.t, dtype=float)
     for event in record.events:
         if not (t.size and t[0] <= event.t_s <= t[-1]):
@@ -226,6 +277,7 @@ def _label_events(ax: Axes, record: RunRecord) -> None:
             color="black",
             zorder=4,
         )
+    _mark_changes(ax, record)
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -323,16 +375,49 @@ def _draw_robot_paths(ax: Axes, record: RunRecord, leader_col: int) -> list[Any]
     return handles
 
 
+def _numbers(numbers: list[int]) -> str:
+    """'#1-3, #5' for [1, 2, 3, 5]."""
+    runs: list[list[int]] = []
+    for n in numbers:
+        if runs and n == runs[-1][-1] + 1:
+            runs[-1].append(n)
+        else:
+            runs.append([n])
+    return ", ".join(f"#{r[0]}" if len(r) == 1 else f"#{r[0]}-{r[-1]}" for r in runs)
+
+
+def mission_goals(record: RunRecord) -> list[tuple[tuple[float, float], list[int]]]:
+    """Each distinct goal the leader flew, with the numbers (from 1) of the missions that had it, in the
+    order they first did."""
+    goals: dict[tuple[float, float], list[int]] = {}
+    for n, (_, piece) in enumerate(record.missions(), start=1):
+        if piece.goal is not None:
+            goals.setdefault((float(piece.goal[0]), float(piece.goal[1])), []).append(n)
+    return list(goals.items())
+
+
 def _start_end_goal_handles(ax: Axes, record: RunRecord) -> list[Any]:
-    """Legend handles of the start and end markers; draws the goal star and adds its handle."""
+    """Legend handles of the start and end markers; draws each mission's goal star, labelled with the
+    missions that had it when there were several (the last one gold), and adds their handles."""
     handles: list[Any] = [
         Line2D([], [], marker="o", ms=7, mfc="white", mec="0.3", mew=1.4, ls="none", label="start"),
         Line2D([], [], marker="s", ms=6, mfc="0.5", mec="black", mew=0.6, ls="none", label="end"),
     ]
-    goals = _phase_items(record, lambda p: [p.goal] if p.goal is not None else [])
-    for goal, final in goals:
-        face = "gold" if final else "none"
+    goals = mission_goals(record)
+    several = len(record.missions()) > 1
+    for i, (goal, numbers) in enumerate(goals):
+        face = "gold" if i == len(goals) - 1 else "none"
         ax.plot(*goal, marker="*", ms=18, mfc=face, mec="black", mew=0.8, ls="none", zorder=7)
+        if several:
+            ax.annotate(
+                _numbers(numbers),
+                goal,
+                xytext=(7, -9),
+                textcoords="offset points",
+                fontsize=7,
+                color=MISSION_COLOUR,
+                zorder=8,
+            )
     if goals:
         handles.append(
             Line2D([], [], marker="*", ms=13, mfc="gold", mec="black", mew=0.8, ls="none", label="goal")
@@ -346,6 +431,25 @@ def _start_end_goal_handles(ax: Axes, record: RunRecord) -> list[Any]:
     return handles
 
 
+def _draw_arena(ax: Axes, record: RunRecord) -> list[Any]:
+    """The arena's edges (the floor the barriers keep the bodies on) and a cross where each arena exit
+    went farthest (`shared.metrics.arena_exits`); legend handles."""
+    if record.floor is None:
+        return []
+    xmin, ymin, xmax, ymax = record.floor
+    style = {"edgecolor": ARENA_COLOUR, "lw": 1.3, "ls": "-", "fill": False, "zorder": 2}
+    ax.add_patch(Rectangle((xmin, ymin), xmax - xmin, ymax - ymin, **style))
+    handles: list[Any] = [Line2D([], [], color=ARENA_COLOUR, lw=1.3, label="arena")]
+    exits = arena_exits(record) or []
+    for exit_ in exits:
+        ax.plot(exit_["x"], exit_["y"], marker="X", ms=9, mfc=SAFETY_COLOUR, mec="white", ls="none", zorder=9)
+    if exits:
+        handles.append(
+            Line2D([], [], marker="X", ms=9, mfc=SAFETY_COLOUR, mec="white", ls="none", label="arena exit")
+        )
+    return handles
+
+
 def _draw_snapshot_layer(ax: Axes, record: RunRecord) -> list[Any]:
     """Formation snapshots (bodies, headings, links, desired slots) if there are any; legend handles."""
     k_count, n_robots = np.shape(record.pose)[0:2]
@@ -355,9 +459,10 @@ def _draw_snapshot_layer(ax: Axes, record: RunRecord) -> list[Any]:
     handles: list[Any] = [
         Line2D([], [], marker="o", ms=8, mfc=(0.5, 0.5, 0.5, 0.25), mec="0.3", ls="none", label="snapshot"),
     ]
-    if record.links:
+    phases: list[RunRecord | Phase] = [record, *record.phases]
+    if any(p.links for p in phases):
         handles.append(Line2D([], [], color="0.25", lw=0.8, label="formation link"))
-    if len(record.offsets) > 1:
+    if any(len(p.offsets) > 1 for p in phases):
         handles.append(Line2D([], [], marker="x", ms=6, color="0.3", ls="none", label="desired slot"))
     return handles
 
@@ -393,7 +498,7 @@ def _draw_trajectories(ax: Axes, record: RunRecord, leader_col: int, wide: bool 
 
     `wide` puts the legend to the right of the panel (wide layout) instead of below it.
     """
-    scenery = _draw_obstacles(ax, record) + _draw_path_and_reference(ax, record)
+    scenery = _draw_arena(ax, record) + _draw_obstacles(ax, record) + _draw_path_and_reference(ax, record)
     robots = _draw_robot_paths(ax, record, leader_col)
     handles = robots + scenery + _start_end_goal_handles(ax, record) + _draw_snapshot_layer(ax, record)
     ax.set_aspect("equal", adjustable="datalim")
@@ -435,11 +540,18 @@ def _draw_bodies(ax: Axes, pose_k: FloatArray, r: float, headings: list[Segment]
             colours.append(colour)
 
 
-def _link_segments(record: RunRecord, cols: IntArray, k: int) -> list[Segment]:
-    """Centre-to-centre segments of the formation links held at tick k."""
+def _phase_at(record: RunRecord, t: float) -> RunRecord | Phase:
+    """The phase in force at time `t` (the record itself for a run of one phase)."""
+    return next((p for p in reversed(record.phases) if p.t_s <= t + 1e-9), record)
+
+
+def _link_segments(record: RunRecord, phase: RunRecord | Phase, cols: IntArray, k: int) -> list[Segment]:
+    """Centre-to-centre segments of the formation links of `phase` held at tick k."""
     pose = record.pose
     segments: list[Segment] = []
-    for link in record.links:
+    for link in phase.links:
+        if max(link.slot, *link.parents) >= cols.shape[1]:
+            continue
         child = cols[k, link.slot]
         if child < 0:
             continue
@@ -453,18 +565,20 @@ def _link_segments(record: RunRecord, cols: IntArray, k: int) -> list[Segment]:
     return segments
 
 
-def _draw_slot_targets(ax: Axes, record: RunRecord, cols: IntArray, k: int) -> None:
-    """Desired slot centres relative to the leader at tick k, in the colour of the robot holding each."""
+def _draw_slot_targets(ax: Axes, record: RunRecord, phase: RunRecord | Phase, cols: IntArray, k: int) -> None:
+    """Desired slot centres of `phase` relative to the leader at tick k, in the colour of the robot
+    holding each."""
     lead = cols[k, 0]
-    if lead < 0 or len(record.offsets) <= 1:
+    if lead < 0 or len(phase.offsets) <= 1:
         return
     lx, ly, lth = record.pose[k, lead]
     rot = np.array([[math.cos(lth), -math.sin(lth)], [math.sin(lth), math.cos(lth)]])
-    origin = np.asarray(record.offsets.get(0, (0.0, 0.0)), dtype=float)
-    for s, off in record.offsets.items():
+    origin = np.asarray(phase.offsets.get(0, (0.0, 0.0)), dtype=float)
+    for s, off in phase.offsets.items():
         if s == 0:
             continue
-        colour = robot_colour(int(cols[k, s])) if cols[k, s] >= 0 else "0.3"
+        held = cols[k, s] if s < cols.shape[1] else -1
+        colour = robot_colour(int(held)) if held >= 0 else "0.3"
         dx, dy = rot @ (np.asarray(off, dtype=float) - origin)
         ax.plot(lx + dx, ly + dy, marker="x", ms=5, mew=1.0, color=colour, alpha=0.8, zorder=6)
 
@@ -500,9 +614,10 @@ def _draw_snapshots(ax: Axes, record: RunRecord) -> None:
     heading_segments: list[Segment] = []
     heading_colours: list[str] = []
     for k in _distinct_snapshots(pose, _snapshot_ticks(pose.shape[0]), r):
+        phase = _phase_at(record, float(record.t[k]))
         _draw_bodies(ax, pose[k], r, heading_segments, heading_colours)
-        link_segments += _link_segments(record, cols, k)
-        _draw_slot_targets(ax, record, cols, k)
+        link_segments += _link_segments(record, phase, cols, k)
+        _draw_slot_targets(ax, record, phase, cols, k)
         _label_snapshot_time(ax, record, cols, k, r)
     if link_segments:
         ax.add_collection(LineCollection(link_segments, colors="0.25", linewidths=0.8, alpha=0.8, zorder=5))
@@ -547,13 +662,13 @@ def _draw_tracking(ax_xy: Axes, ax_th: Axes | None, record: RunRecord) -> None:
         "Leader error in its own frame (reference − leader)",
         "position error (m)",
         False,
-        record.events,
+        record,
     )
     ax_xy.legend(fontsize=LEGEND_SIZE, loc="best", ncol=2)
     if ax_th is not None:
         ax_th.axhline(0.0, color="0.3", lw=0.7)
         ax_th.plot(t, np.degrees(err[:, 2]), color="#9467bd", lw=1.3, label=r"$e_3 = \theta_r - \theta$")
-        _time_axis(ax_th, t, "Leader heading error", r"$e_3$ (deg)", events=record.events)
+        _time_axis(ax_th, t, "Leader heading error", r"$e_3$ (deg)", record=record)
         ax_th.legend(fontsize=LEGEND_SIZE, loc="best")
 
 
@@ -612,7 +727,7 @@ def _draw_links(ax_l: Axes, ax_psi: Axes | None, record: RunRecord) -> None:
             dist_handles += [h for h in dist if h.get_label() not in {d.get_label() for d in dist_handles}]
             psi_handles += [h for h in psi if h.get_label() not in {d.get_label() for d in psi_handles}]
     desired = Line2D([], [], color="0.3", ls="--", lw=1.0, label="desired")
-    _time_axis(ax_l, t, "Formation link distances |P − C|", "distance (m)", False, record.events)
+    _time_axis(ax_l, t, "Formation link distances |P − C|", "distance (m)", False, record)
     ax_l.legend(
         handles=[*dist_handles, desired],
         fontsize=LEGEND_SIZE,
@@ -620,21 +735,28 @@ def _draw_links(ax_l: Axes, ax_psi: Axes | None, record: RunRecord) -> None:
         ncol=2 if len(dist_handles) > 3 else 1,
     )
     if ax_psi is not None:
-        _time_axis(ax_psi, t, "Formation link bearings", "ψ (deg)", events=record.events)
+        _time_axis(ax_psi, t, "Formation link bearings", "ψ (deg)", record=record)
         ax_psi.legend(handles=[*psi_handles, desired], fontsize=LEGEND_SIZE, loc="best")
 
 
 def _draw_goal_distance(ax: Axes, record: RunRecord) -> None:
-    """Panel 3 for a single robot: the leader's distance to the goal, or a note."""
-    cols = slot_columns(record)
-    dist = goal_distance(record, cols)
-    if dist is None:
-        _text_panel(ax, "Formation", "no formation links (single robot, no goal)")
+    """Panel 3 without formation links: the leader's distance to each mission's goal, or a note."""
+    colour = robot_colour(max(majority_column(slot_columns(record)[:, 0]), 0))
+    drawn = False
+    for _, piece in record.missions():
+        dist = goal_distance(piece)
+        if dist is not None:
+            ax.plot(piece.t, dist, color=colour, lw=1.4)
+            drawn = True
+    if not drawn:
+        known = any(p.formation is not None for p, _ in record.missions()) or record.start is not None
+        robots = "single robot" if len(record.robot_ids) == 1 else f"{len(record.robot_ids)} robots"
+        why = f"{robots}, no goal" if known else f"{robots}; the recording holds no mission"
+        _text_panel(ax, "Formation", f"no formation links ({why})")
         return
     t = np.asarray(record.t, dtype=float)
-    ax.plot(t, dist, color=robot_colour(max(majority_column(cols[:, 0]), 0)), lw=1.4)
     ax.axhline(0.0, color="0.3", lw=0.7)
-    _time_axis(ax, t, "Leader distance to goal (no formation links)", "distance (m)")
+    _time_axis(ax, t, "Leader distance to goal (no formation links)", "distance (m)", record=record)
 
 
 def _draw_modes(ax: Axes, record: RunRecord) -> None:
@@ -672,7 +794,8 @@ def _draw_modes(ax: Axes, record: RunRecord) -> None:
         columnspacing=1.0,
         borderaxespad=0.2,
     )
-    ax.set_title("Mode timeline", fontsize=PANEL_TITLE_SIZE, loc="left", pad=14 if len(used) <= 3 else 26)
+    legend_rows = math.ceil(len(used) / 3)
+    ax.set_title("Mode timeline", fontsize=PANEL_TITLE_SIZE, loc="left", pad=2 + 12 * max(legend_rows, 1))
 
 
 def _draw_health(ax: Axes, record: RunRecord) -> None:
@@ -691,9 +814,7 @@ def _draw_health(ax: Axes, record: RunRecord) -> None:
     peak = float(np.percentile(finite, 99.5)) if finite.size else 0.0  # start-up outliers go off the top
     ax.set_ylim(0.0, max(1.0, 1.3 * peak))
     median = float(np.median(finite)) if finite.size else math.nan
-    _time_axis(
-        ax, t, f"Pose age at the control step (median {median:.1f} ms)", "age (ms)", events=record.events
-    )
+    _time_axis(ax, t, f"Pose age at the control step (median {median:.1f} ms)", "age (ms)", record=record)
     ax.legend(fontsize=LEGEND_SIZE, loc="upper right", ncol=min(len(record.robot_ids) + 1, 4))
 
 
@@ -721,7 +842,7 @@ def _draw_clearance(ax: Axes, record: RunRecord) -> None:
         ax.plot(fine_t, clearance[:, n], color=robot_colour(n), lw=1.3, label=f"R{rid}")
     ax.axhline(0.0, color=SAFETY_COLOUR, ls="--", lw=1.0, label="safety limit")
     title = r"Obstacle clearance  $|C-Q| - (\delta + r_r)$"
-    _time_axis(ax, _substep_span(record), title, "clearance (m)", events=record.events)
+    _time_axis(ax, _substep_span(record), title, "clearance (m)", record=record)
     ax.legend(fontsize=LEGEND_SIZE, loc="best", ncol=2 if len(record.robot_ids) > 3 else 1)
 
 
@@ -740,26 +861,222 @@ def _draw_separation(ax: Axes, record: RunRecord) -> None:
     ax.axhline(2.0 * record.body_radius_m, color="black", ls="--", lw=1.0, label="contact (2 r)")
     ax.set_ylim(bottom=0.0)
     _time_axis(
-        ax, _substep_span(record), "Distance to the nearest other robot", "distance (m)", events=record.events
+        ax, _substep_span(record), "Distance to the nearest other robot", "distance (m)", record=record
     )
     ax.legend(fontsize=LEGEND_SIZE, loc="best", ncol=2 if len(record.robot_ids) > 3 else 1)
 
 
-def _draw_metrics(ax: Axes, record: RunRecord, metrics: Mapping[str, object]) -> None:
-    """Panel 5: the key metrics as a monospace text box."""
-    ax.axis("off")
-    ax.set_title("Key metrics", fontsize=PANEL_TITLE_SIZE, loc="left")
-    ax.text(
-        0.01,
-        0.93,
-        metrics_text(record, metrics),
-        transform=ax.transAxes,
-        ha="left",
-        va="top",
-        family="monospace",
-        fontsize=8.8,
-        bbox={"boxstyle": "round,pad=0.6", "facecolor": "#f7f7f7", "edgecolor": "0.75"},
+# --------------------------------------------------------------------------------------------------------
+# The text band: warnings, the key metrics and the missions, sized from their rows (never clipped)
+# --------------------------------------------------------------------------------------------------------
+
+BAND_FONT = 8.5
+BOX_PAD = 0.6  # the boxes' padding, in font sizes
+BAND_MARGIN_IN = 0.12
+BAND_GAP_IN = 0.3  # between boxes side by side, and between rows of boxes
+BOX_TITLE_IN = 0.26  # a box's title above it
+MAX_MISSION_ROWS = 30
+MAX_EXITS_LISTED = 4
+WARNING_CHARS = 190  # a warning's line, in characters (the page holds about 220 at BAND_FONT)
+BOX_STYLE = {"boxstyle": f"round,pad={BOX_PAD}", "facecolor": "#f7f7f7", "edgecolor": "0.75"}
+
+
+def _millimetres_or_metres(value: float) -> str:
+    return f"{1000.0 * value:.0f} mm" if value < 1.0 else f"{value:.2f} m"
+
+
+def _mission_row(segment: Mapping[str, Any]) -> list[str]:
+    """One mission's cells: number, start, formation, goal, time to form, RMS, max, how the goal went."""
+    goal = segment.get("goal")
+    if goal is None:
+        outcome = "no goal"
+    elif segment.get("time_to_goal_s") is not None:
+        outcome = f"in {segment['time_to_goal_s']:.1f} s"
+    elif segment.get("goal_error_m") is not None:
+        outcome = f"{_millimetres_or_metres(float(segment['goal_error_m']))} off"
+    else:
+        outcome = "n/a"
+    notes = list(segment.get("notes") or [])
+    note = notes[0] if notes else ""
+    return [
+        f"#{segment['number']}",
+        f"{segment['t_s']:.1f} s",
+        segment.get("formation") or "unknown",
+        "none" if goal is None else f"({goal[0]:.2f}, {goal[1]:.2f})",
+        "n/a" if segment.get("time_to_form_s") is None else f"{segment['time_to_form_s']:.1f} s",
+        format_metric("x_m", segment.get("formation_rms_error_m")),
+        format_metric("x_m", segment.get("formation_max_error_m")),
+        outcome,
+        note if len(note) <= 44 else note[:41] + "...",
+    ]
+
+
+def missions_text(segments: Sequence[Mapping[str, Any]]) -> str:
+    """The Missions table: one line per mission (`metrics["segments"]`), the first MAX_MISSION_ROWS."""
+    header = ["#", "from", "formation", "goal", "formed in", "RMS", "max", "to goal", "note"]
+    shown = (
+        list(segments[:MAX_MISSION_ROWS])
+        if len(segments) <= MAX_MISSION_ROWS
+        else segments[: MAX_MISSION_ROWS - 1]
     )
+    rows = [header, *(_mission_row(s) for s in shown)]
+    if not any(row[-1] for row in rows[1:]):
+        rows = [row[:-1] for row in rows]
+    widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
+    right = {1, 4, 5, 6}
+    lines = [
+        "  ".join(
+            c.rjust(w) if i in right else c.ljust(w) for i, (c, w) in enumerate(zip(row, widths, strict=True))
+        ).rstrip()
+        for row in rows
+    ]
+    if len(shown) < len(segments):
+        lines.append(f'... and {len(segments) - len(shown)} more (metrics.json, "segments")')
+    return "\n".join(lines)
+
+
+def warnings_text(record: RunRecord) -> str:
+    """What a reader must know before trusting the page: a recording cut off, arena exits, a run begun
+    under a mission the recording does not hold ('' when none)."""
+    lines = []
+    t = np.asarray(record.t, dtype=float)
+    if record.truncated is not None:
+        end = float(t[-1]) if t.size else 0.0
+        lines.append(
+            f"Recording cut off: {record.truncated} (a recorder that was killed, or a partial copy). "
+            f"This page covers its first {end:.1f} s; the run may have gone on."
+        )
+    exits = arena_exits(record) or []
+    if exits:
+        listed = "; ".join(
+            f"R{e['robot']} {1000.0 * e['max_m']:.0f} mm beyond at {e['t_s']:.1f} s"
+            for e in exits[:MAX_EXITS_LISTED]
+        )
+        more = (
+            f"; and {len(exits) - MAX_EXITS_LISTED} more (details.json)"
+            if len(exits) > MAX_EXITS_LISTED
+            else ""
+        )
+        lines.append(f"{len(exits)} arena exit{'s' if len(exits) > 1 else ''}: {listed}{more}.")
+    if record.phases and record.phases[0].formation is None and len(record.phases) > 1:
+        lines.append(
+            f"No mission is known before {record.phases[1].t_s:.1f} s (the recording began under one it "
+            "does not hold): that stretch is judged against no formation or goal."
+        )
+    return "\n".join(textwrap.fill(line, WARNING_CHARS, subsequent_indent="  ") for line in lines)
+
+
+def _measure(texts: Sequence[str], monospace: bool = True) -> list[tuple[float, float]]:
+    """Width and height (in) of each text as the band draws it: monospace at BAND_FONT, or a title."""
+    scratch = Figure(dpi=DPI)
+    renderer = FigureCanvasAgg(scratch).get_renderer()
+    style = {"family": "monospace", "fontsize": BAND_FONT} if monospace else {"fontsize": PANEL_TITLE_SIZE}
+    sizes = []
+    for text in texts:
+        box = scratch.text(0, 0, text, **style).get_window_extent(renderer)
+        sizes.append((box.width / DPI, box.height / DPI))
+    return sizes
+
+
+def _pad_in() -> float:
+    return BOX_PAD * BAND_FONT / 72.0
+
+
+def _columns_of(rows: list[tuple[str, str]], count: int) -> list[str]:
+    per = max(1, math.ceil(len(rows) / count))
+    return [_rows_text(rows[i : i + per]) for i in range(0, len(rows), per)]
+
+
+Box = tuple[str, str, tuple[float, float]]
+"""One box of the band: its title, its text, and the room it takes (in): the box, or its title if wider."""
+MISSIONS_TITLE = "Missions (each from a purple line on the time plots)"
+
+
+def _band_boxes(rows: list[tuple[str, str]], missions: str, width_in: float) -> list[list[Box]]:
+    """The band's rows of boxes: the metrics in as many columns (1 to 4) as keep the band lowest
+    within `width_in`, the Missions table beside them, or on a row of its own when it does not fit."""
+    pad = 2.0 * _pad_in()
+    titles = dict(
+        zip(("Key metrics", MISSIONS_TITLE), _measure(["Key metrics", MISSIONS_TITLE], False), strict=True)
+    )
+    candidates: list[tuple[bool, float, list[list[Box]]]] = []
+    for count in range(1, 5):
+        texts = _columns_of(rows, count) + ([missions] if missions else [])
+        names = [
+            "Key metrics",
+            *([""] * (len(texts) - 1 - bool(missions))),
+            *([MISSIONS_TITLE] if missions else []),
+        ]
+        boxes = [
+            (name, text, (max(w + pad, titles[name][0] if name else 0.0), h + pad))
+            for name, text, (w, h) in zip(names, texts, _measure(texts), strict=True)
+        ]
+        layout = [boxes]
+        if missions and _row_width(boxes) > width_in:
+            layout = [boxes[:-1], boxes[-1:]]
+        widest = max(_row_width(row) for row in layout)
+        candidates.append((widest > width_in, _rows_height(layout), layout))
+    return min(candidates, key=lambda c: (c[0], c[1]))[2]
+
+
+def _row_width(row: Sequence[Box]) -> float:
+    return sum(w for _, _, (w, _) in row) + BAND_GAP_IN * (len(row) - 1)
+
+
+def _rows_height(layout: Sequence[Sequence[Box]]) -> float:
+    return sum(BOX_TITLE_IN + max(h for _, _, (_, h) in row) for row in layout) + BAND_GAP_IN * (
+        len(layout) - 1
+    )
+
+
+def band_height(warnings: str, layout: Sequence[Sequence[Box]]) -> float:
+    """Height (in) of the text band: its margins, the warnings and the rows of boxes."""
+    warned = _measure([warnings])[0][1] + 0.1 if warnings else 0.0
+    return 2.0 * BAND_MARGIN_IN + warned + _rows_height(layout)
+
+
+def _draw_band(
+    sub: SubFigure,
+    warnings: str,
+    layout: Sequence[Sequence[Box]],
+    size: tuple[float, float],
+) -> None:
+    """The band's texts, placed in inches from its top left corner."""
+    width, height = size
+    x0, y = BAND_MARGIN_IN, height - BAND_MARGIN_IN
+
+    def at(x_in: float, y_in: float) -> tuple[float, float]:
+        return x_in / width, y_in / height
+
+    if warnings:
+        sub.text(
+            *at(x0, y),
+            warnings,
+            ha="left",
+            va="top",
+            family="monospace",
+            fontsize=BAND_FONT,
+            color=SAFETY_COLOUR,
+            fontweight="bold",
+        )
+        y -= _measure([warnings])[0][1] + 0.1
+    pad = _pad_in()
+    for row in layout:
+        x = x0
+        for title, text, (w, _) in row:
+            if title:
+                sub.text(*at(x, y), title, ha="left", va="top", fontsize=PANEL_TITLE_SIZE)
+            sub.text(
+                *at(x + pad, y - BOX_TITLE_IN - pad),
+                text,
+                ha="left",
+                va="top",
+                family="monospace",
+                fontsize=BAND_FONT,
+                bbox=BOX_STYLE,
+            )
+            x += w + BAND_GAP_IN
+        y -= BOX_TITLE_IN + max(h for _, _, (_, h) in row) + BAND_GAP_IN
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -774,16 +1091,20 @@ def floor_extent(record: RunRecord) -> tuple[float, float]:
     xy = _trajectory_series(record)[:, :, 0:2].reshape(-1, 2)
     xs.append(xy[:, 0])
     ys.append(xy[:, 1])
-    for o in record.obstacles:
+    phases: list[RunRecord | Phase] = [record, *record.phases]
+    for o in (o for p in phases for o in p.obstacles):
         r = max(o.cycle_radius_m, o.safety_radius_m, o.radius_m)
         xs.append(np.array([o.x - r, o.x + r]))
         ys.append(np.array([o.y - r, o.y + r]))
-    for cx, cy, r in record.cycles:
+    for cx, cy, r in (c for p in phases for c in p.cycles):
         xs.append(np.array([cx - r, cx + r]))
         ys.append(np.array([cy - r, cy + r]))
-    if record.goal is not None:
-        xs.append(np.array([record.goal[0]]))
-        ys.append(np.array([record.goal[1]]))
+    for goal in (p.goal for p in phases if p.goal is not None):
+        xs.append(np.array([goal[0]]))
+        ys.append(np.array([goal[1]]))
+    if record.floor is not None:
+        xs.append(np.array([record.floor[0], record.floor[2]]))
+        ys.append(np.array([record.floor[1], record.floor[3]]))
     if record.path is not None and np.size(record.path) >= 2:
         path = np.asarray(record.path, dtype=float).reshape(-1, 2)
         xs.append(path[:, 0])
@@ -802,7 +1123,7 @@ WIDE_LAYOUT_ASPECT = 1.7
 """Floor extents wider than this (width / height) get the trajectory panel across the top of the page."""
 
 
-def _wide_cells(fig: Figure, has_ref: bool, has_psi: bool, right: list[str]) -> dict[str, SubplotSpec]:
+def _wide_cells(fig: FigureBase, has_ref: bool, has_psi: bool, right: list[str]) -> dict[str, SubplotSpec]:
     """Wide layout: trajectories across the top, tracking and links below, the rest along the bottom."""
     gs: GridSpec = fig.add_gridspec(3, 1, height_ratios=[1.45, 1.0, 1.0])
     row = gs[1, 0].subgridspec(1, 4)
@@ -818,7 +1139,7 @@ def _wide_cells(fig: Figure, has_ref: bool, has_psi: bool, right: list[str]) -> 
     return cells
 
 
-def _tall_cells(fig: Figure, has_ref: bool, has_psi: bool, right: list[str]) -> dict[str, SubplotSpec]:
+def _tall_cells(fig: FigureBase, has_ref: bool, has_psi: bool, right: list[str]) -> dict[str, SubplotSpec]:
     """Tall layout: trajectories as the left column, tracking and links in the middle, the rest right."""
     gs: GridSpec = fig.add_gridspec(1, 3, width_ratios=[1.55, 1.0, 1.0])
     middle = gs[0, 1].subgridspec(4, 1)
@@ -829,7 +1150,7 @@ def _tall_cells(fig: Figure, has_ref: bool, has_psi: bool, right: list[str]) -> 
         "links": middle[2, 0] if has_psi else middle[2:4, 0],
         "psi": middle[3, 0],
     }
-    ratios = {"modes": 0.75, "health": 0.85, "clearance": 1.0, "separation": 1.0, "metrics": 1.95}
+    ratios = {"modes": 0.75, "health": 0.85, "clearance": 1.0, "separation": 1.0}
     column = gs[0, 2].subgridspec(len(right), 1, height_ratios=[ratios[n] for n in right])
     cells.update({name: column[i, 0] for i, name in enumerate(right)})
     return cells
@@ -840,25 +1161,43 @@ def build_figure(record: RunRecord, metrics: Mapping[str, object]) -> Figure:
 
     Tall or square runs get the trajectory panel as the left column, with the time series in two columns
     on the right; wide runs (a long straight pass) get it across the top with the time series below.
+    Under the panels, a band as tall as its rows need: the warnings, the key metrics and the missions.
     """
-    fig = Figure(figsize=FIGSIZE_IN, dpi=DPI, layout="constrained")
+    width_in, panels_in = FIGSIZE_IN
+    segments = metrics.get("segments")
+    missions = missions_text(segments) if isinstance(segments, list) and len(segments) > 1 else ""
+    warnings = warnings_text(record)
+    layout = _band_boxes(metric_rows(record, metrics), missions, width_in - 2.0 * BAND_MARGIN_IN)
+    band_in = band_height(warnings, layout)
+    fig = Figure(figsize=(width_in, panels_in + band_in), dpi=DPI, layout="constrained")
+    top, band = fig.subfigures(2, 1, height_ratios=[panels_in, band_in], hspace=0.0)
+    _draw_panels(top, record)
+    _draw_band(band, warnings, layout, (width_in, band_in))
+    cut = "  (recording cut off)" if record.truncated is not None else ""
+    top.suptitle(record.scenario + cut, fontsize=15, fontweight="bold")
+    return fig
+
+
+def _draw_panels(fig: FigureBase, record: RunRecord) -> None:
+    """Every plot of the report, on `fig` (the page above the text band)."""
     leader_col = majority_column(slot_columns(record)[:, 0])
     width, height = floor_extent(record)
     wide = width / height > WIDE_LAYOUT_ASPECT
-
+    phases: list[RunRecord | Phase] = [record, *record.phases]
     ref = np.asarray(record.reference, dtype=float)
     has_ref = bool(ref.size > 0 and np.isfinite(ref[:, 0:3]).all(axis=1).any())
-    has_psi = any(link.kind == "lpsi" for link in record.links)
+    has_links = any(p.links for p in phases)
+    has_psi = any(link.kind == "lpsi" for p in phases for link in p.links)
 
     health = record.latency is not None and record.warning is not None  # known for recorded runs
-    right = ["modes", *(["health"] if health else []), "clearance", "separation", "metrics"]
+    right = ["modes", *(["health"] if health else []), "clearance", "separation"]
     cells = (_wide_cells if wide else _tall_cells)(fig, has_ref, has_psi, right)
 
     _draw_trajectories(fig.add_subplot(cells["traj"]), record, leader_col, wide=wide)
     _draw_tracking(
         fig.add_subplot(cells["track"]), fig.add_subplot(cells["theta"]) if has_ref else None, record
     )
-    if record.links:
+    if has_links:
         _draw_links(
             fig.add_subplot(cells["links"]), fig.add_subplot(cells["psi"]) if has_psi else None, record
         )
@@ -869,10 +1208,6 @@ def build_figure(record: RunRecord, metrics: Mapping[str, object]) -> Figure:
         _draw_health(fig.add_subplot(cells["health"]), record)
     _draw_clearance(fig.add_subplot(cells["clearance"]), record)
     _draw_separation(fig.add_subplot(cells["separation"]), record)
-    _draw_metrics(fig.add_subplot(cells["metrics"]), record, metrics)
-
-    fig.suptitle(record.scenario, fontsize=15, fontweight="bold")
-    return fig
 
 
 def write_report(record: RunRecord, metrics: dict[str, Any], path: str | pathlib.Path) -> None:

@@ -55,15 +55,34 @@ def summary(metrics: dict) -> str:
         f"  collisions {metrics['collisions']}, wheel saturation {metrics['wheel_saturation_fraction']:.1%}"
     )
     if metrics["leader_path_length_m"] is not None:
-        exit_m = metrics["max_arena_exit_m"]
+        exit_m, exits = metrics["max_arena_exit_m"], metrics.get("arena_exits")
         beyond = "" if exit_m is None else f", largest arena exit {_fmt_mm(exit_m)}"
+        beyond += f" ({exits} exits)" if exits else ""
         lines.append(
             f"  leader path {metrics['leader_path_length_m']:.2f} m"
             + ("" if metrics["detour_ratio"] is None else f" ({metrics['detour_ratio']:.2f} x the shortest)")
             + f"{beyond}, "
             f"robots held back {metrics['time_blocked_s']:.1f} s"
         )
+    lines += _session_lines(metrics)
     return "\n".join(lines)
+
+
+def _session_lines(metrics: dict) -> list[str]:
+    """The missions of a session, judged each on its own, and a recording that was cut off."""
+    lines = []
+    segments = metrics.get("segments") or []
+    if len(segments) > 1:
+        rms = [s["formation_rms_error_m"] for s in segments if s["formation_rms_error_m"] is not None]
+        goals = [s for s in segments if s["goal"] is not None]
+        each = f"formation RMS {_fmt_mm(min(rms))} to {_fmt_mm(max(rms))}, " if rms else ""
+        reached = sum(1 for s in goals if s["reached_goal"])
+        verdict = f"{reached} of {len(goals)} reached their goal"
+        lines.append(f"  {len(segments)} missions, each judged on its own: {each}{verdict}")
+    if metrics.get("truncated"):
+        end = metrics["duration_s"]
+        lines.append(f"  RECORDING CUT OFF after {end:.1f} s of the run: it may have gone on (details.json)")
+    return lines
 
 
 def write_trajectory(record: RunRecord, path: Path) -> None:

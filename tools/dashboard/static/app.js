@@ -219,7 +219,7 @@
     ctx.lineWidth = 1.2;
     ctx.strokeStyle = "rgba(251,146,60,0.55)";
     ctx.stroke();
-    circle(o.x, o.y, o.radius_m + o.safety_radius_m);
+    circle(o.x, o.y, o.safety_radius_m);  // delta, the safety circle about the centre (as report.png)
     ctx.setLineDash([8, 6]);
     ctx.lineWidth = 1.5;
     ctx.strokeStyle = "rgba(248,113,113,0.8)";

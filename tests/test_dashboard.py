@@ -325,6 +325,13 @@ def _check_the_live_swarm_is_shown(page: Page, rig: Rig) -> None:
     assert sorted(int(k) for k in after) == list(ids)
     assert all(d > 0.05 for d in moved.values()), f"robots did not move on the page: {moved}"
     assert page.locator("#health-body tr[data-robot-id]").count() == 3
+    # The last minute's plots: a slot error for each follower, the leader's tracking error, every speed.
+    points = page.evaluate("window.__dashboard.plotPoints()")
+    leader = next(
+        r["id"] for r in page.evaluate("window.__dashboard.ui.snap.robots") if r.get("role") == "leader"
+    )
+    assert points[str(leader)]["track"] > 10 and all(p["v"] > 10 for p in points.values()), points
+    assert all(p["slot"] > 10 for rid, p in points.items() if rid != str(leader)), points
     rate = page.evaluate("window.__dashboard.eventRate()")
     print(f"SSE snapshots at {rate:.1f} Hz in the browser")
     assert rate >= 10.0, f"the page updates at {rate:.1f} Hz"
@@ -360,7 +367,7 @@ def _click_a_goal_and_check_every_peer_holds_it(
     assert len(held) == 3, f"{len(held)} peers answered the mission query"
     for msg in held:
         assert (msg.seq, msg.formation["name"], msg.running) == (2, "line", True)
-        assert math.dist(msg.route[-1], goal) < 0.01, f"goal {msg.route[-1]}, clicked {goal}"
+        assert math.dist(msg.route[-1], goal) < 0.02, f"goal {msg.route[-1]}, clicked {goal}"  # (a pixel)
     # The banner says what the robots confirmed, not what was sent.
     page.wait_for_function(
         "document.querySelector('#banner-text').textContent.includes('Mission #2: ')",
@@ -732,7 +739,7 @@ def make_docs_screenshot(out: Path, port: int) -> None:
                     dashboard.wait_for(
                         lambda: rig.latest_states()[1].x > 5.0, 40.0, "the leader round the obstacle"
                     )
-                    page.screenshot(path=str(out))
+                    page.screenshot(path=str(out), full_page=True)
                     phone = browser.new_page(viewport={"width": 390, "height": 844}, bypass_csp=True)
                     phone.goto(dashboard.url + "/")
                     phone.wait_for_function("Object.keys(window.__dashboard.positions()).length === 3")

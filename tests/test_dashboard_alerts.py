@@ -34,7 +34,7 @@ def test_each_alert_fires_once_per_occurrence() -> None:
     alerts = Alerts(ARENA, 0.08)
     far = [row(1, 1.0, 1.0, role="leader"), row(2, 2.0, 1.0)]
     touching = [row(1, 1.0, 1.0, role="leader"), row(2, 1.139, 1.0)]
-    parting = [row(1, 1.0, 1.0, role="leader"), row(2, 1.19, 1.0)]  # within near-miss range as it parts
+    parting = [row(1, 1.0, 1.0, role="leader"), row(2, 1.165, 1.0)]  # within near-miss range as it parts
     for t, rows in enumerate([far, touching, touching, parting, far, far, touching]):
         alerts.update(rows, 100.0 + t)
     assert kinds(alerts) == ["collision", "collision"]  # twice: it parted and touched again
@@ -43,8 +43,11 @@ def test_each_alert_fires_once_per_occurrence() -> None:
     assert (first["x"], first["y"], first["t"]) == pytest.approx((1.0695, 1.0, 101.0))
 
     alerts = Alerts(ARENA, 0.08)
-    near = [row(1, 1.0, 1.0), row(2, 1.2, 1.0)]
+    near = [row(1, 1.0, 1.0), row(2, 1.165, 1.0)]
+    apart = [row(1, 1.0, 1.0), row(2, 1.18, 1.0)]  # 20 mm between the bodies: a formation, no alert
     for t in range(3):
+        alerts.update(apart, float(t))
+    for t in range(3, 6):
         alerts.update(near, float(t))
     assert kinds(alerts) == ["near miss"]
 

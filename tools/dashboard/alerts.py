@@ -24,8 +24,8 @@ from typing import Any
 
 from shared.config import Arena
 
-NEAR_M = 0.05
-"""A near miss: bodies closer than this, not touching."""
+NEAR_M = 0.01
+"""A near miss: bodies closer than this, not touching (formations fly bodies a few cm apart)."""
 CLEAR_M = 0.02
 """A pair (or a robot and the arena's edge) must part by this much before the same alert fires again."""
 KEEP = 200

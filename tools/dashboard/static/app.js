@@ -675,6 +675,101 @@
     $("not-live").textContent = reason ? `NOT LIVE · ${reason}` : "";
   }
 
+  // ---------------------------------------------------------------------------------------------
+  // The last minute's plots, from the snapshots: a follower's distance to its slot as the map draws
+  // it (the leader's pose and heading, the slot's offset), the leader's distance to its reference,
+  // and every robot's speed.  Only fresh robots add points: a stale one's line stops.
+
+  const PLOT_S = 60;
+  const PLOT_COLOURS = ["#f5a524", "#38bdf8", "#4ade80", "#c084fc", "#f87171", "#2dd4bf", "#facc15", "#fb923c"];
+  const plotColour = (id) => PLOT_COLOURS[(id - 1) % PLOT_COLOURS.length];
+  const series = new Map();  // robot id -> [{t, slot, track, v}]
+
+  function slotError(r, snap) {
+    const m = snap.mission, leader = leaderOf(snap);
+    if (!m || !leader || r.role !== "follower" || r.slot === undefined || r.slot < 1) return null;
+    const offset = m.formation.offsets[r.slot];
+    if (!offset) return null;
+    const c = Math.cos(leader.theta), s = Math.sin(leader.theta);
+    return Math.hypot(r.x - (leader.x + c * offset[0] - s * offset[1]), r.y - (leader.y + s * offset[0] + c * offset[1]));
+  }
+
+  function updateSeries(snap) {
+    for (const r of snap.robots) {
+      if (robotStale(r)) continue;
+      let points = series.get(r.id);
+      if (!points) series.set(r.id, (points = []));
+      const track = r.role === "leader" && r.reference ? Math.hypot(r.x - r.reference[0], r.y - r.reference[1]) : null;
+      points.push({ t: snap.t, slot: slotError(r, snap), track, v: r.v === undefined ? null : r.v });
+      while (points.length && snap.t - points[0].t > PLOT_S) points.shift();
+    }
+  }
+
+  function drawPlot(id, field, scale, t) {
+    const plot = $(id);
+    const dpr = window.devicePixelRatio || 1;
+    const w = plot.clientWidth, h = plot.clientHeight;
+    if (plot.width !== Math.round(w * dpr)) { plot.width = Math.round(w * dpr); plot.height = Math.round(h * dpr); }
+    const g = plot.getContext("2d");
+    g.setTransform(dpr, 0, 0, dpr, 0, 0);
+    g.clearRect(0, 0, w, h);
+    let top = 0;
+    for (const points of series.values()) for (const p of points) if (p[field] !== null) top = Math.max(top, Math.abs(p[field] * scale));
+    top = top > 0 ? niceTop(top) : 1;
+    const left = 34, bottom = h - 16;
+    g.strokeStyle = "#243042";
+    g.fillStyle = "#8391a7";
+    g.font = "10px ui-sans-serif, system-ui, sans-serif";
+    g.textAlign = "right";
+    g.textBaseline = "middle";
+    for (const frac of [0, 0.5, 1]) {
+      const y = bottom - frac * (bottom - 6);
+      g.beginPath(); g.moveTo(left, y); g.lineTo(w - 4, y); g.stroke();
+      g.fillText(String(+(top * frac).toPrecision(3)), left - 4, y);
+    }
+    g.textAlign = "center";
+    g.textBaseline = "top";
+    for (const ago of [60, 30, 0]) g.fillText(ago ? `-${ago} s` : "now", left + (1 - ago / PLOT_S) * (w - 4 - left), bottom + 3);
+    for (const [rid, points] of series) {
+      g.strokeStyle = plotColour(rid);
+      g.lineWidth = 1.5;
+      g.beginPath();
+      let open = false;
+      for (const p of points) {
+        if (p[field] === null) { open = false; continue; }
+        const x = left + (1 - (t - p.t) / PLOT_S) * (w - 4 - left);
+        const y = bottom - (Math.abs(p[field] * scale) / top) * (bottom - 6);
+        if (open) g.lineTo(x, y); else g.moveTo(x, y);
+        open = true;
+      }
+      g.stroke();
+    }
+  }
+
+  function niceTop(value) {
+    const step = 10 ** Math.floor(Math.log10(value));
+    return [1, 2, 5, 10].map((k) => k * step).find((v) => v >= value);
+  }
+
+  function drawPlots(snap) {
+    if (!snap) return;
+    drawPlot("plot-slot", "slot", 1000, snap.t);
+    drawPlot("plot-track", "track", 1000, snap.t);
+    drawPlot("plot-speed", "v", 100, snap.t);
+    const legend = $("plot-legend");
+    const ids = [...series.keys()].sort((a, b) => a - b).join(",");
+    if (legend.dataset.ids !== ids) {
+      legend.dataset.ids = ids;
+      legend.replaceChildren(...[...series.keys()].sort((a, b) => a - b).map((rid) => {
+        const span = document.createElement("span");
+        const swatch = document.createElement("i");
+        swatch.style.background = plotColour(rid);
+        span.append(swatch, document.createTextNode(`robot ${rid}`));
+        return span;
+      }));
+    }
+  }
+
   function render(snap) {
     renderStatus(snap);
     renderHealth(snap);
@@ -715,6 +810,7 @@
     ui.quiet = 0;
     ui.snap = snap;
     updateTrails(snap);
+    updateSeries(snap);
     const inForce = snap.mission ? snap.mission.formation.name : null;
     if (ui.info && (snap.robot_count !== ui.info.robot_count || inForce !== ui.info.current_formation)) {
       loadInfo();  // the choice of formations depends on both
@@ -997,6 +1093,7 @@
     if (ui.dirty) {
       ui.dirty = false;
       draw();
+      drawPlots(ui.snap);
     }
     requestAnimationFrame(frame);
   }
@@ -1016,6 +1113,12 @@
       return { x: rect.left + px, y: rect.top + py };
     },
     lastResult: null,
+    /** Robot id -> number of points in the last minute's plots, per plot. */
+    plotPoints: () => Object.fromEntries([...series].map(([rid, points]) => [rid, {
+      slot: points.filter((p) => p.slot !== null).length,
+      track: points.filter((p) => p.track !== null).length,
+      v: points.filter((p) => p.v !== null).length,
+    }])),
   };
 
   loadInfo().then(connect);

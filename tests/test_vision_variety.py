@@ -13,10 +13,17 @@ import cv2
 import numpy as np
 import pytest
 
-from camera_node.calib import Calibration, calibration_of, calibration_to_json, virtual_camera
+from camera_node.calib import (
+    Calibration,
+    CalibrationError,
+    calibration_of,
+    calibration_to_json,
+    virtual_camera,
+)
 from camera_node.detect import MarkerDetector, TagDetector, make_detector
 from camera_node.render import (
     FLOORS,
+    PRINTED_SRGB,
     Renderer,
     RenderOptions,
     close_pairs,
@@ -312,3 +319,39 @@ def test_defocus_kernel_and_bayer_mosaic():
     flat = np.zeros((8, 8, 3), np.uint8)
     flat[:] = (10, 120, 230)
     assert np.abs(demosaiced(flat).astype(int) - flat).max() <= 1
+
+
+# ---------------------------------------------------------------------------------------------------
+# Printed targets: `swarm targets`' colours through a printer's error, and plain named colours
+
+
+def printer(rgb: tuple[int, int, int], hue_error_deg: float) -> tuple[int, int, int]:
+    """What a printer makes of an sRGB colour: its hue off by `hue_error_deg`, 20 % less saturated."""
+    import colorsys
+
+    h, lightness, s = colorsys.rgb_to_hls(*(c / 255 for c in rgb))
+    r, g, b = colorsys.hls_to_rgb((h + hue_error_deg / 360) % 1.0, lightness, 0.8 * s)
+    return round(255 * r), round(255 * g), round(255 * b)
+
+
+def test_printed_targets_detect_before_and_after_calibrate_colors_and_named_colours_are_refused():
+    """The targets' colours (the middle of each hue range) printed 12 degrees off, neighbours in
+    opposite directions, 20 % paler: every robot found without `calibrate colors`, and after it.  CSS
+    named colours share hues (lime and green, violet and magenta): `calibrate colors` refuses them
+    rather than learn ranges that mix them up."""
+    from camera_node.calibrate import learn_colors
+    from camera_node.targets import tag_srgb
+
+    calib = CALIB[(1280, 720)]
+    printed = {h.name: printer(tag_srgb(h), 12.0 if k % 2 else -12.0) for k, h in enumerate(calib.tags.hues)}
+    shots = scenes(calib, "tags", 3, seed=5, tag_rgb=printed)
+    detected, false, wrong, _ = figures(make_detector("tags", calib), shots)
+    assert detected >= 0.995 and false == 0 and wrong == 0
+    learned = replace(calib, tags=replace(calib.tags, hues=learn_colors(shots[0][1], calib, "printed.png")))
+    detected, false, wrong, _ = figures(make_detector("tags", learned), shots[1:])
+    assert detected >= 0.995 and false == 0 and wrong == 0
+    named = scenes(calib, "tags", 1, seed=6, tag_rgb=PRINTED_SRGB)
+    detected, _, wrong, _ = figures(make_detector("tags", calib), named)
+    assert wrong > 0 or detected < 0.9  # what printing named colours costs
+    with pytest.raises(CalibrationError, match="do not form 9 separate groups"):
+        learn_colors(named[0][1], calib, "named.png")

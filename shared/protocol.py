@@ -112,6 +112,11 @@ class Keys:
         return f"{self.root}/alive/*"
 
     @property
+    def replaying(self) -> str:
+        """A liveliness token `swarm replay` holds while it plays a recording onto this swarm's keys."""
+        return f"{self.root}/replaying"
+
+    @property
     def obstacles(self) -> str:
         return f"{self.root}/obstacles"
 

@@ -662,6 +662,36 @@ def test_the_page_marks_what_is_stale_a_frozen_peer_camera_and_server(swarm: Rig
         assert dashboard.stop() == 0, dashboard.log()[-2000:]
 
 
+def test_a_replay_is_marked_and_its_mission_controls_are_off(swarm: Rig, tmp_path: Path) -> None:
+    """While `swarm replay`'s token is up on the swarm, the page says REPLAY, the formation and run
+    controls are off and a goal click is refused with the reason; the ESTOP stays.  When it goes, so
+    does the marking."""
+    dashboard = Dashboard(swarm, tmp_path)
+    token = swarm.session.liveliness().declare_token(swarm.keys.replaying)
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS)
+            try:
+                page, _ = _open_dashboard(browser, dashboard)
+                page.wait_for_selector("#replay-pill:not(.hidden)", timeout=10_000)
+                assert page.evaluate("document.body.classList.contains('replaying')")
+                assert page.is_disabled("#formation") and page.is_disabled("#start")
+                assert page.is_enabled("#estop")
+                inside = _floor_to_client(page, 4.0, 6.5)
+                page.mouse.click(inside["x"], inside["y"])
+                page.wait_for_function(
+                    "document.querySelector('#banner-text').textContent.includes('replayed')"
+                )
+                page.screenshot(path=str(tmp_path / "replay.png"))
+                token.undeclare()
+                page.wait_for_selector("#replay-pill.hidden", state="attached", timeout=5_000)
+                assert page.is_enabled("#formation")
+            finally:
+                browser.close()
+    finally:
+        assert dashboard.stop() == 0, dashboard.log()[-2000:]
+
+
 def _inside_viewport(page: Page, selector: str) -> bool:
     return page.evaluate(
         """(sel) => { const r = document.querySelector(sel).getBoundingClientRect();

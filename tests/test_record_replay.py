@@ -15,6 +15,7 @@ import signal
 import subprocess
 import sys
 import time
+import urllib.error
 import urllib.request
 from pathlib import Path
 from typing import Any
@@ -272,6 +273,8 @@ def test_the_dashboard_watches_a_replay_as_it_would_a_live_swarm(tmp_path: Path,
             stderr=subprocess.PIPE,
         )
         snaps = _snapshots(f"http://127.0.0.1:{http}", 30, 20.0)
+        _check_the_replay_is_marked(http, scenario.mission.formation.name, replay)
+        replay = None
     finally:
         if replay is not None:
             replay.send_signal(signal.SIGTERM)
@@ -280,6 +283,7 @@ def test_the_dashboard_watches_a_replay_as_it_would_a_live_swarm(tmp_path: Path,
         assert dashboard.wait(5.0) == 0
         log.close()
     assert len(snaps) == 30, f"only {len(snaps)} snapshots with robots"
+    assert all(snap["replay"] for snap in snaps)
     first, last = snaps[0], snaps[-1]
     assert last["robot_count"] == 3 and sorted(r["id"] for r in last["robots"]) == [1, 2, 3]
     assert last["mission"]["formation"]["name"] == scenario.mission.formation.name
@@ -290,6 +294,29 @@ def test_the_dashboard_watches_a_replay_as_it_would_a_live_swarm(tmp_path: Path,
     print(f"robots moved {[round(m, 3) for m in moved]} m over {last['t'] - first['t']:.2f} s of snapshots")
     assert all(m > 0.05 for m in moved), moved
     assert all(r["state_age_s"] < 0.5 for r in last["robots"])  # retimed: the replay looks live
+
+
+def _check_the_replay_is_marked(http: int, formation: str, replay: subprocess.Popen) -> None:
+    """A mission refused while the replay plays (it would reach only live robots), the estop not;
+    and once the replay ends, its token goes with it and the view is not marked."""
+    mission = _post(http, "/api/mission", {"formation": formation, "goal": [1.5, 1.5]})
+    assert mission[0] == 409 and "being replayed" in mission[1]["error"], mission
+    assert _post(http, "/api/estop", {"active": False})[0] == 200
+    replay.send_signal(signal.SIGTERM)
+    replay.communicate(timeout=5.0)
+    after = _snapshots(f"http://127.0.0.1:{http}", 30, 5.0)
+    assert after and not after[-1]["replay"]
+
+
+def _post(port: int, path: str, body: dict) -> tuple[int, dict]:
+    request = urllib.request.Request(
+        f"http://127.0.0.1:{port}{path}", json.dumps(body).encode(), {"Content-Type": "application/json"}
+    )
+    try:
+        with urllib.request.urlopen(request, timeout=5) as answer:
+            return answer.status, json.loads(answer.read())
+    except urllib.error.HTTPError as exc:
+        return exc.code, json.loads(exc.read())
 
 
 ROCK = "[[obstacles]]\nx = 1.6\ny = 1.8\nradius_m = 0.1\nsafety_radius_m = 0.15\n"

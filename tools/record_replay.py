@@ -208,6 +208,10 @@ def run_replay(args: argparse.Namespace) -> int:
                 pub = publishers[key] = program.declare(program.session.declare_publisher(key))
             pub.put(payload)
 
+        # While it plays, a token on each swarm it plays onto says so: a dashboard marks the view a
+        # replay, and refuses missions that would reach only live robots.
+        for swarm in sorted({found[0] for s in samples if (found := topic_of_key(s.key)) is not None}):
+            program.declare(program.session.liveliness().declare_token(Keys(swarm).replaying))
         again = " in a loop" if args.loop else ""
         print(f"replaying {path} at {args.speed:g}x{again} (Ctrl-C stops)", flush=True)
         retime = not args.original_times

@@ -199,6 +199,7 @@ class SwarmView:
         self._robots: dict[int, _Robot] = {}
         self._alive: set[int] = set()
         self._tokens_seen = False
+        self._replays = 0  # replay tokens up (`swarm replay` playing onto this swarm)
         self._mission: MissionMsg | None = None
         self._mission_rx = -math.inf
         self._max_state_seq = -1
@@ -222,6 +223,7 @@ class SwarmView:
         self._entities.callback(self.clock.close)
         declare(s.declare_subscriber(f"{k.root}/**", self._on_sample))
         declare(s.liveliness().declare_subscriber(k.all_alive, self._on_alive, history=True))
+        declare(s.liveliness().declare_subscriber(k.replaying, self._on_replay, history=True))
         for key in (k.mission, k.estop, k.obstacles):
             timeout = self.timing.query_timeout_s
             replies = s.get(key, timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE)
@@ -253,6 +255,16 @@ class SwarmView:
                 self._alive.add(found[1])
             else:
                 self._alive.discard(found[1])
+
+    def _on_replay(self, sample: zenoh.Sample) -> None:
+        with self._lock:
+            self._replays = max(0, self._replays + (1 if sample.kind == zenoh.SampleKind.PUT else -1))
+
+    @property
+    def replaying(self) -> bool:
+        """Whether a recording is being replayed onto this swarm: what the page shows is then recorded."""
+        with self._lock:
+            return self._replays > 0
 
     def ingest(self, message: Any, rx: float) -> None:
         """Keep `message` if it is the newest of its kind (also used for what the dashboard itself
@@ -400,6 +412,7 @@ class SwarmView:
         return {
             "t": t,
             "alerts": alerts,
+            "replay": self.replaying,
             "swarm": self.keys.swarm,
             "robot_count": _count(robots, alive if tokens_seen else None, now),
             "robots": [row for row in rows if row is not None],

@@ -232,7 +232,16 @@ class DashboardServer(ThreadingHTTPServer):
             self.view.alerts.add(Alert(self.view.clock.now(), "refused", f"goal refused: {exc}", x, y))
             raise
 
+    def _refuse_in_replay(self) -> None:
+        if self.view.replaying:
+            raise RequestError(
+                "a recording is being replayed on this swarm: the robots shown are recorded, and a mission "
+                "would reach only live ones; stop the replay first (the estop still works)",
+                409,
+            )
+
     def _mission(self, data: dict[str, Any]) -> dict[str, Any]:
+        self._refuse_in_replay()
         view = self.view
         with view.action_lock:
             catalog = self._catalog(view.robot_count())
@@ -257,6 +266,7 @@ class DashboardServer(ThreadingHTTPServer):
 
     def post_run(self, body: bytes) -> dict[str, Any]:
         running = actions.parse_flag(actions.parse_body(body, ("running",), ("running",)), "running")
+        self._refuse_in_replay()
         view = self.view
         with view.action_lock:
             message = actions.reissue(view.mission(), running, view.highest_seq(), view.clock.now())

@@ -620,9 +620,13 @@
     $("estop").classList.toggle("active", active);
     $("estop-sub").textContent = active ? `active (${snap.estop.source})` : "stop all robots";
     $("estop-release").classList.toggle("hidden", !active);
-    $("apply-formation").disabled = !m || !m.route.length || $("formation").value === m.formation.name;
-    $("start").disabled = !m || m.running;
-    $("stop").disabled = !m || !m.running;
+    const replay = Boolean(snap.replay);  // recorded robots: no mission may go out (the estop may)
+    document.body.classList.toggle("replaying", replay);
+    $("replay-pill").classList.toggle("hidden", !replay);
+    $("formation").disabled = replay;
+    $("apply-formation").disabled = replay || !m || !m.route.length || $("formation").value === m.formation.name;
+    $("start").disabled = replay || !m || m.running;
+    $("stop").disabled = replay || !m || !m.running;
 
     const alive = snap.robots.filter((r) => r.alive !== false).length;
     $("f-robots").textContent = `${snap.robot_count}` + (snap.robots.length !== alive ? ` (${snap.robots.length - alive} offline)` : "");

@@ -170,6 +170,18 @@ def _grid(paper: str, cell_w: float, cell_h: float) -> list[tuple[float, float]]
     return [(left + c * cell_w, top - (r + 1) * cell_h) for r in range(rows) for c in range(cols)]
 
 
+def _sheets(
+    paper: str, ids: list[int], slots: list[tuple[float, float]], title: str, sizes: str, label: str
+) -> Iterator[tuple[Figure, Axes, list[tuple[int, tuple[float, float]]]]]:
+    """As many pages as `ids` need, `len(slots)` robots to a page: each page framed, and its robots
+    with their slots."""
+    chunks = [ids[i : i + len(slots)] for i in range(0, len(ids), len(slots))]
+    for n, chunk in enumerate(chunks):
+        fig, ax = _page(paper)
+        _frame(ax, paper, f"{title}, robots {chunk[0]}-{chunk[-1]}", sizes, f"{label} {n + 1}/{len(chunks)}")
+        yield fig, ax, list(zip(chunk, slots, strict=False))
+
+
 def tag_pages(calib: Calibration, ids: list[int], paper: str) -> Iterator[Figure]:
     """The tag pairs of `ids`: a strip per robot, front disc at the top, an arrow to the front between
     them, cut along the dashed line and lay it on the robot's top, arrow forward, centred."""
@@ -181,11 +193,8 @@ def tag_pages(calib: Calibration, ids: list[int], paper: str) -> Iterator[Figure
         f"discs {d:g} mm across, {gap:g} mm apart centre to centre (tags.diameter_m, tags.spacing_m). "
         "Colours: the middle of each hue range; run `swarm calibrate colors` on a frame of them."
     )
-    chunks = [ids[i : i + len(slots)] for i in range(0, len(ids), len(slots))]
-    for n, chunk in enumerate(chunks):
-        fig, ax = _page(paper)
-        _frame(ax, paper, f"Colour tags, robots {chunk[0]}-{chunk[-1]}", sizes, f"tags {n + 1}/{len(chunks)}")
-        for rid, (x0, y0) in zip(chunk, slots, strict=False):
+    for fig, ax, placed in _sheets(paper, ids, slots, "Colour tags", sizes, "tags"):
+        for rid, (x0, y0) in placed:
             front, rear = tags.ids[rid]
             cx, fy = x0 + (d + 26.0) / 2, y0 + 10.0 + gap + d / 2
             for name, cy in ((front, fy), (rear, fy - gap)):
@@ -208,11 +217,8 @@ def marker_pages(calib: Calibration, ids: list[int], paper: str) -> Iterator[Fig
         f"{m.dictionary}, black square {side:g} mm wide (markers.size_m). Lay each on its robot's white top, "
         "centred, its top edge (the label's side) to the front."
     )
-    chunks = [ids[i : i + len(slots)] for i in range(0, len(ids), len(slots))]
-    for n, chunk in enumerate(chunks):
-        fig, ax = _page(paper)
-        _frame(ax, paper, f"Markers, robots {chunk[0]}-{chunk[-1]}", sizes, f"markers {n + 1}/{len(chunks)}")
-        for rid, (x0, y0) in zip(chunk, slots, strict=False):
+    for fig, ax, placed in _sheets(paper, ids, slots, "Markers", sizes, "markers"):
+        for rid, (x0, y0) in placed:
             x, y = x0 + 6.0, y0 + 8.0
             ax.add_patch(_marker_patch(m.dictionary, rid, x, y, side))
             ax.add_patch(Rectangle((x - 4, y - 4), side + 8, side + 8, fill=False, ls=(0, (2, 2)), lw=0.4,

@@ -15,6 +15,7 @@ import time
 import urllib.error
 import urllib.request
 from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -269,6 +270,17 @@ def _held_missions(rig: Rig) -> list[MissionMsg]:
             assert isinstance(msg, MissionMsg)
             held.append(msg)
     return held
+
+
+@contextmanager
+def chromium() -> Iterator[Browser]:
+    """Debian's Chromium through Playwright, closed however the test ends."""
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS)
+        try:
+            yield browser
+        finally:
+            browser.close()
 
 
 def _new_page(browser: Browser) -> Page:
@@ -550,20 +562,16 @@ def test_the_page_shows_the_live_swarm_sends_a_mission_refuses_bad_input_and_est
     missions, watch = _watch_missions(rig)
     dashboard = Dashboard(rig, tmp_path)
     try:
-        with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS)
-            try:
-                page, outside_requests = _open_dashboard(browser, dashboard)
-                _check_the_live_swarm_is_shown(page, rig)
-                held = _click_a_goal_and_check_every_peer_holds_it(page, rig, dashboard, tmp_path)
-                _stop_then_start(page, rig, dashboard, missions, held)
-                _check_bad_input_publishes_nothing(page, rig, dashboard, missions, tmp_path)
-                _check_a_moved_goal_says_why(page, rig, tmp_path)
-                _apply_a_formation_to_the_route_in_force(page, rig)
-                _estop_and_check_every_wheel_stops(page, rig, dashboard, tmp_path)
-                assert not outside_requests, f"the page asked outside hosts: {outside_requests}"
-            finally:
-                browser.close()
+        with chromium() as browser:
+            page, outside_requests = _open_dashboard(browser, dashboard)
+            _check_the_live_swarm_is_shown(page, rig)
+            held = _click_a_goal_and_check_every_peer_holds_it(page, rig, dashboard, tmp_path)
+            _stop_then_start(page, rig, dashboard, missions, held)
+            _check_bad_input_publishes_nothing(page, rig, dashboard, missions, tmp_path)
+            _check_a_moved_goal_says_why(page, rig, tmp_path)
+            _apply_a_formation_to_the_route_in_force(page, rig)
+            _estop_and_check_every_wheel_stops(page, rig, dashboard, tmp_path)
+            assert not outside_requests, f"the page asked outside hosts: {outside_requests}"
     finally:
         watch.undeclare()
         code = dashboard.stop()
@@ -579,25 +587,19 @@ def test_with_no_robots_the_estop_says_so_and_escape_in_a_menu_only_closes_it(
     estops: list[bytes] = []
     watch = swarm.session.declare_subscriber(swarm.keys.estop, lambda s: estops.append(s.payload.to_bytes()))
     try:
-        with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS)
-            try:
-                page, _ = _open_dashboard(browser, dashboard)
-                page.wait_for_function("window.__dashboard.eventRate() > 0", timeout=10_000)
-                page.focus("#formation")
-                page.keyboard.press("Escape")
-                time.sleep(0.5)
-                assert not estops, "Escape in the formation menu pressed the estop"
-                page.evaluate("document.activeElement.blur()")
-                page.keyboard.press("Escape")
-                page.wait_for_function(
-                    "document.querySelector('#banner-text').textContent.includes('no robots')"
-                )
-                text = _banner(page)[1]
-                assert text == "ESTOP: no robots: none is live on this swarm", text
-                assert len(estops) == 1
-            finally:
-                browser.close()
+        with chromium() as browser:
+            page, _ = _open_dashboard(browser, dashboard)
+            page.wait_for_function("window.__dashboard.eventRate() > 0", timeout=10_000)
+            page.focus("#formation")
+            page.keyboard.press("Escape")
+            time.sleep(0.5)
+            assert not estops, "Escape in the formation menu pressed the estop"
+            page.evaluate("document.activeElement.blur()")
+            page.keyboard.press("Escape")
+            page.wait_for_function("document.querySelector('#banner-text').textContent.includes('no robots')")
+            text = _banner(page)[1]
+            assert text == "ESTOP: no robots: none is live on this swarm", text
+            assert len(estops) == 1
     finally:
         watch.undeclare()
         assert dashboard.stop() == 0, dashboard.log()[-2000:]
@@ -614,49 +616,45 @@ def test_the_page_marks_what_is_stale_a_frozen_peer_camera_and_server(swarm: Rig
     rig.wait_driving(tuple(rig.scenario.robot_ids))
     dashboard = Dashboard(rig, tmp_path)
     try:
-        with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS)
-            try:
-                page, _ = _open_dashboard(browser, dashboard)
-                page.wait_for_function("window.__dashboard.eventRate() >= 10", timeout=10_000)
-                row = "#health-body tr[data-robot-id='3']"
-                page.wait_for_selector(f"{row}:not(.stale)", timeout=3000)  # live
-                rig.signal("peer 3", signal.SIGSTOP)
-                page.wait_for_selector(f"{row}.stale", timeout=3000)
-                assert page.locator(f"{row} .chip.good").count() == 0
-                assert page.inner_text(f"{row} td.mode").startswith("last: ")
-                assert "no state for" in page.inner_text(f"{row} td.warnings")
-                page.screenshot(path=str(tmp_path / "stale-peer.png"))
-                rig.signal("peer 3", signal.SIGCONT)
-                page.wait_for_function(f"!document.querySelector(\"{row}\").classList.contains('stale')")
+        with chromium() as browser:
+            page, _ = _open_dashboard(browser, dashboard)
+            page.wait_for_function("window.__dashboard.eventRate() >= 10", timeout=10_000)
+            row = "#health-body tr[data-robot-id='3']"
+            page.wait_for_selector(f"{row}:not(.stale)", timeout=3000)  # live
+            rig.signal("peer 3", signal.SIGSTOP)
+            page.wait_for_selector(f"{row}.stale", timeout=3000)
+            assert page.locator(f"{row} .chip.good").count() == 0
+            assert page.inner_text(f"{row} td.mode").startswith("last: ")
+            assert "no state for" in page.inner_text(f"{row} td.warnings")
+            page.screenshot(path=str(tmp_path / "stale-peer.png"))
+            rig.signal("peer 3", signal.SIGCONT)
+            page.wait_for_function(f"!document.querySelector(\"{row}\").classList.contains('stale')")
 
-                rig.signal("world", signal.SIGSTOP)
-                page.wait_for_function(
-                    "document.querySelector('#f-camera').textContent.startsWith('no fresh poses')",
-                    timeout=3000,
-                )
-                assert page.get_attribute("#f-camera", "class") == "bad"
-                rig.signal("world", signal.SIGCONT)
-                page.wait_for_function(
-                    "!document.querySelector('#f-camera').textContent.startsWith('no fresh poses')",
-                    timeout=5000,
-                )
+            rig.signal("world", signal.SIGSTOP)
+            page.wait_for_function(
+                "document.querySelector('#f-camera').textContent.startsWith('no fresh poses')",
+                timeout=3000,
+            )
+            assert page.get_attribute("#f-camera", "class") == "bad"
+            rig.signal("world", signal.SIGCONT)
+            page.wait_for_function(
+                "!document.querySelector('#f-camera').textContent.startsWith('no fresh poses')",
+                timeout=5000,
+            )
 
-                dashboard.proc.send_signal(signal.SIGSTOP)
-                page.wait_for_function(
-                    "document.querySelector('#not-live').textContent.includes('dashboard server')",
-                    timeout=4000,
-                )
-                assert page.evaluate("document.body.classList.contains('view-not-live')")
-                assert "NOT LIVE · no data from the dashboard server for" in page.inner_text("#not-live")
-                assert page.inner_text("#mi-state") == "NOT LIVE"
-                assert page.locator("#health-body .chip.good").count() == 0
-                page.screenshot(path=str(tmp_path / "not-live.png"))
-                dashboard.proc.send_signal(signal.SIGCONT)
-                page.wait_for_function("!document.body.classList.contains('view-not-live')", timeout=5000)
-                assert page.inner_text("#mi-state") == "RUNNING"
-            finally:
-                browser.close()
+            dashboard.proc.send_signal(signal.SIGSTOP)
+            page.wait_for_function(
+                "document.querySelector('#not-live').textContent.includes('dashboard server')",
+                timeout=4000,
+            )
+            assert page.evaluate("document.body.classList.contains('view-not-live')")
+            assert "NOT LIVE · no data from the dashboard server for" in page.inner_text("#not-live")
+            assert page.inner_text("#mi-state") == "NOT LIVE"
+            assert page.locator("#health-body .chip.good").count() == 0
+            page.screenshot(path=str(tmp_path / "not-live.png"))
+            dashboard.proc.send_signal(signal.SIGCONT)
+            page.wait_for_function("!document.body.classList.contains('view-not-live')", timeout=5000)
+            assert page.inner_text("#mi-state") == "RUNNING"
     finally:
         dashboard.proc.send_signal(signal.SIGCONT)
         assert dashboard.stop() == 0, dashboard.log()[-2000:]
@@ -669,25 +667,19 @@ def test_a_replay_is_marked_and_its_mission_controls_are_off(swarm: Rig, tmp_pat
     dashboard = Dashboard(swarm, tmp_path)
     token = swarm.session.liveliness().declare_token(swarm.keys.replaying)
     try:
-        with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS)
-            try:
-                page, _ = _open_dashboard(browser, dashboard)
-                page.wait_for_selector("#replay-pill:not(.hidden)", timeout=10_000)
-                assert page.evaluate("document.body.classList.contains('replaying')")
-                assert page.is_disabled("#formation") and page.is_disabled("#start")
-                assert page.is_enabled("#estop")
-                inside = _floor_to_client(page, 4.0, 6.5)
-                page.mouse.click(inside["x"], inside["y"])
-                page.wait_for_function(
-                    "document.querySelector('#banner-text').textContent.includes('replayed')"
-                )
-                page.screenshot(path=str(tmp_path / "replay.png"))
-                token.undeclare()
-                page.wait_for_selector("#replay-pill.hidden", state="attached", timeout=5_000)
-                assert page.is_enabled("#formation")
-            finally:
-                browser.close()
+        with chromium() as browser:
+            page, _ = _open_dashboard(browser, dashboard)
+            page.wait_for_selector("#replay-pill:not(.hidden)", timeout=10_000)
+            assert page.evaluate("document.body.classList.contains('replaying')")
+            assert page.is_disabled("#formation") and page.is_disabled("#start")
+            assert page.is_enabled("#estop")
+            inside = _floor_to_client(page, 4.0, 6.5)
+            page.mouse.click(inside["x"], inside["y"])
+            page.wait_for_function("document.querySelector('#banner-text').textContent.includes('replayed')")
+            page.screenshot(path=str(tmp_path / "replay.png"))
+            token.undeclare()
+            page.wait_for_selector("#replay-pill.hidden", state="attached", timeout=5_000)
+            assert page.is_enabled("#formation")
     finally:
         assert dashboard.stop() == 0, dashboard.log()[-2000:]
 
@@ -708,37 +700,33 @@ def test_the_layout_fits_a_phone_with_the_estop_always_in_view_and_uses_a_big_sc
     scrolled to the bottom.  1920x1080: the map takes the space."""
     dashboard = Dashboard(swarm, tmp_path)
     try:
-        with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS)
-            try:
-                phone = browser.new_page(viewport={"width": 390, "height": 844}, bypass_csp=True)
-                phone.goto(dashboard.url + "/")
-                phone.wait_for_function("window.__dashboard.eventRate() > 0", timeout=10_000)
-                width = phone.evaluate("document.documentElement.scrollWidth")
-                assert width <= 390, f"the page is {width} px wide on a 390 px phone"
-                assert _inside_viewport(phone, "#estop")
-                phone.screenshot(path=str(tmp_path / "phone.png"))
-                phone.evaluate("window.scrollTo(0, document.body.scrollHeight)")
-                assert _inside_viewport(phone, "#estop"), "the ESTOP scrolled out of view"
-                canvas = phone.evaluate(
-                    "(() => { const r = map.getBoundingClientRect(); return [r.width, r.height]; })()"
-                )
-                assert canvas[0] >= 0.88 * 390 and canvas[1] >= 0.5 * 844, canvas
-                phone.click("#estop")
-                phone.wait_for_function(
-                    "document.querySelector('#banner-text').textContent.includes('no robots')"
-                )
-                desk = browser.new_page(viewport={"width": 1920, "height": 1080}, bypass_csp=True)
-                desk.goto(dashboard.url + "/")
-                desk.wait_for_function("window.__dashboard.eventRate() > 0", timeout=10_000)
-                canvas = desk.evaluate(
-                    "(() => { const r = map.getBoundingClientRect(); return [r.width, r.height]; })()"
-                )
-                assert canvas[0] >= 1300 and canvas[1] >= 600, canvas
-                assert desk.evaluate("document.documentElement.scrollWidth") <= 1920
-                desk.screenshot(path=str(tmp_path / "desktop.png"))
-            finally:
-                browser.close()
+        with chromium() as browser:
+            phone = browser.new_page(viewport={"width": 390, "height": 844}, bypass_csp=True)
+            phone.goto(dashboard.url + "/")
+            phone.wait_for_function("window.__dashboard.eventRate() > 0", timeout=10_000)
+            width = phone.evaluate("document.documentElement.scrollWidth")
+            assert width <= 390, f"the page is {width} px wide on a 390 px phone"
+            assert _inside_viewport(phone, "#estop")
+            phone.screenshot(path=str(tmp_path / "phone.png"))
+            phone.evaluate("window.scrollTo(0, document.body.scrollHeight)")
+            assert _inside_viewport(phone, "#estop"), "the ESTOP scrolled out of view"
+            canvas = phone.evaluate(
+                "(() => { const r = map.getBoundingClientRect(); return [r.width, r.height]; })()"
+            )
+            assert canvas[0] >= 0.88 * 390 and canvas[1] >= 0.5 * 844, canvas
+            phone.click("#estop")
+            phone.wait_for_function(
+                "document.querySelector('#banner-text').textContent.includes('no robots')"
+            )
+            desk = browser.new_page(viewport={"width": 1920, "height": 1080}, bypass_csp=True)
+            desk.goto(dashboard.url + "/")
+            desk.wait_for_function("window.__dashboard.eventRate() > 0", timeout=10_000)
+            canvas = desk.evaluate(
+                "(() => { const r = map.getBoundingClientRect(); return [r.width, r.height]; })()"
+            )
+            assert canvas[0] >= 1300 and canvas[1] >= 600, canvas
+            assert desk.evaluate("document.documentElement.scrollWidth") <= 1920
+            desk.screenshot(path=str(tmp_path / "desktop.png"))
     finally:
         assert dashboard.stop() == 0, dashboard.log()[-2000:]
 
@@ -756,27 +744,23 @@ def make_docs_screenshot(out: Path, port: int) -> None:
             rig.start_all()
             rig.publish_mission(seq=1)
             dashboard = Dashboard(rig, Path(tmp))
-            with sync_playwright() as p:
-                browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS)
-                try:
-                    page = _new_page(browser)
-                    page.goto(dashboard.url + "/")
-                    page.wait_for_function("Object.keys(window.__dashboard.positions()).length === 3")
-                    centre = page.evaluate("window.__dashboard.floorToClient(4.5, 6.9)")
-                    page.mouse.move(centre["x"], centre["y"])
-                    page.mouse.wheel(0, -100)  # zoom in 1.16 times about the obstacle
-                    page.mouse.move(5, 5)
-                    dashboard.wait_for(
-                        lambda: rig.latest_states()[1].x > 5.0, 40.0, "the leader round the obstacle"
-                    )
-                    page.screenshot(path=str(out), full_page=True)
-                    phone = browser.new_page(viewport={"width": 390, "height": 844}, bypass_csp=True)
-                    phone.goto(dashboard.url + "/")
-                    phone.wait_for_function("Object.keys(window.__dashboard.positions()).length === 3")
-                    time.sleep(1.0)
-                    phone.screenshot(path=str(out.with_name(f"{out.stem}-phone{out.suffix}")))
-                finally:
-                    browser.close()
+            with chromium() as browser:
+                page = _new_page(browser)
+                page.goto(dashboard.url + "/")
+                page.wait_for_function("Object.keys(window.__dashboard.positions()).length === 3")
+                centre = page.evaluate("window.__dashboard.floorToClient(4.5, 6.9)")
+                page.mouse.move(centre["x"], centre["y"])
+                page.mouse.wheel(0, -100)  # zoom in 1.16 times about the obstacle
+                page.mouse.move(5, 5)
+                dashboard.wait_for(
+                    lambda: rig.latest_states()[1].x > 5.0, 40.0, "the leader round the obstacle"
+                )
+                page.screenshot(path=str(out), full_page=True)
+                phone = browser.new_page(viewport={"width": 390, "height": 844}, bypass_csp=True)
+                phone.goto(dashboard.url + "/")
+                phone.wait_for_function("Object.keys(window.__dashboard.positions()).length === 3")
+                time.sleep(1.0)
+                phone.screenshot(path=str(out.with_name(f"{out.stem}-phone{out.suffix}")))
         finally:
             if dashboard is not None:
                 dashboard.stop()

@@ -9,9 +9,8 @@ import time
 from pathlib import Path
 
 import pytest
-from playwright.sync_api import sync_playwright
 from rig import Rig
-from test_dashboard import CHROMIUM, CHROMIUM_FLAGS, Dashboard, swarm  # noqa: F401  (the fixture)
+from test_dashboard import Dashboard, chromium, swarm  # noqa: F401  (the fixture)
 
 from shared.config import Arena
 from shared.protocol import StateMsg
@@ -104,26 +103,22 @@ def test_the_page_lists_a_collision_an_arena_exit_and_a_refused_goal(swarm: Rig,
     feeder = threading.Thread(target=publish, daemon=True)
     feeder.start()
     try:
-        with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS)
-            try:
-                page = browser.new_page(viewport={"width": 1440, "height": 900}, bypass_csp=True)
-                page.goto(dashboard.url + "/")
-                page.wait_for_selector("#events li[data-kind='collision']", timeout=10_000)
-                page.wait_for_selector("#events li[data-kind='arena exit']", timeout=5_000)
-                log = page.inner_text("#events")
-                assert "collision: robots 7 and 8, 100 mm centre to centre" in log
-                assert "robot 9 left the arena (100 mm beyond its edge)" in log
-                outside = page.evaluate(
-                    "([x, y]) => window.__dashboard.floorToClient(x, y)", [arena.xmax + 0.3, arena.ymin + 0.5]
-                )
-                page.mouse.click(outside["x"], outside["y"])
-                page.wait_for_selector("#events li[data-kind='refused']", timeout=5_000)
-                assert "goal refused:" in page.inner_text("#events li[data-kind='refused']")
-                assert page.locator("#events li[data-kind='collision']").count() == 1  # once, not per frame
-                page.screenshot(path=str(tmp_path / "alerts.png"))
-            finally:
-                browser.close()
+        with chromium() as browser:
+            page = browser.new_page(viewport={"width": 1440, "height": 900}, bypass_csp=True)
+            page.goto(dashboard.url + "/")
+            page.wait_for_selector("#events li[data-kind='collision']", timeout=10_000)
+            page.wait_for_selector("#events li[data-kind='arena exit']", timeout=5_000)
+            log = page.inner_text("#events")
+            assert "collision: robots 7 and 8, 100 mm centre to centre" in log
+            assert "robot 9 left the arena (100 mm beyond its edge)" in log
+            outside = page.evaluate(
+                "([x, y]) => window.__dashboard.floorToClient(x, y)", [arena.xmax + 0.3, arena.ymin + 0.5]
+            )
+            page.mouse.click(outside["x"], outside["y"])
+            page.wait_for_selector("#events li[data-kind='refused']", timeout=5_000)
+            assert "goal refused:" in page.inner_text("#events li[data-kind='refused']")
+            assert page.locator("#events li[data-kind='collision']").count() == 1  # once, not per frame
+            page.screenshot(path=str(tmp_path / "alerts.png"))
     finally:
         stop.set()
         feeder.join()

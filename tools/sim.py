@@ -60,12 +60,15 @@ class _Wheels:
     plant: Plant = IDEAL_PLANT
     duty: tuple[float, float] = (0.0, 0.0)
     turning: tuple[float, float] = (0.0, 0.0)  # the speeds the wheels turn at (behind by the motor lag)
+    exact: bool = True  # ideal wheels and an ideal backend: the command is what the wheels turn at
 
-    @property
-    def exact(self) -> bool:
-        """Ideal wheels and an ideal backend: the command is what the wheels turn at."""
+    def __post_init__(self) -> None:
+        self.settle()
+
+    def settle(self) -> None:
+        """`exact` for the motors and plant in force (set once: the plant step reads it every period)."""
         m = self.motors
-        return self.plant.ideal and m.left.ideal and m.right.ideal and m.max_duty == 1.0
+        self.exact = self.plant.ideal and m.left.ideal and m.right.ideal and m.max_duty == 1.0
 
 
 class _Faults:
@@ -162,6 +165,7 @@ class Sim:
         self.wheels = {rid: _Wheels(motors=robot_config_of(scenario, rid).motors) for rid in self.ids}
         for rid, plant in wheel_plants(scenario, self.rng).items():
             self.wheels[rid].plant = plant
+            self.wheels[rid].settle()
         start = dict(scenario.robots)
         self.truth = [(p.x, p.y, p.theta) for p in (start[rid] for rid in self.ids)]
         self.camera = CameraModel(self.opts)

@@ -27,8 +27,15 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from peers.motors import BACKENDS, make_motors
+from runtime.args import seconds, swarm_name
+from runtime.files import load_robot_config
+from runtime.health import Rejections
+from runtime.net import add_net_args, net_options
+from runtime.program import Program
 from shared.config import MotorOptions, RobotConfig
 from shared.geometry import unicycle_step, wheels_to_body, wrap
+from shared.protocol import Keys, WheelsMsg
 from shared.wheels import MOVING_MPS, Plant, Run, WheelFit, arc_speeds, fit_wheels, relax
 
 log = logging.getLogger(__name__)
@@ -229,10 +236,6 @@ class LiveRig:
     motors only while commands come); a pose older than STALE_POSE_S, or outside the square, stops it."""
 
     def __init__(self, session: Any, swarm: str, rid: int, kind: str, config: RobotConfig) -> None:
-        from peers.motors import make_motors
-        from runtime.health import Rejections
-        from shared.protocol import Keys
-
         self.rid = rid
         self.square: Square | None = None  # where the robot must stay (None: unwatched, no camera)
         self.margin = config.agent.robot.body_radius_m
@@ -266,8 +269,6 @@ class LiveRig:
         )
 
     def _send(self, left: float, right: float) -> None:
-        from shared.protocol import WheelsMsg
-
         self.motors.set_duty(left, right)
         if self._wheels is not None:
             msg = WheelsMsg(self.rid, time.time(), left * self.vmax, right * self.vmax, "", (left, right))
@@ -367,9 +368,6 @@ def add_wheel_commands(
     calibrate: argparse._SubParsersAction[argparse.ArgumentParser],
 ) -> None:
     """`swarm calibrate wheels` and `swarm motors test`."""
-    from peers.motors import BACKENDS
-    from runtime.args import swarm_name
-    from runtime.net import add_net_args
 
     def common(parser: argparse.ArgumentParser) -> None:
         parser.add_argument("--id", type=_robot_id, required=True, help="the robot's id")
@@ -415,7 +413,6 @@ def _robot_id(text: str) -> int:
 
 
 def _side(text: str) -> float:
-    from runtime.args import seconds  # (a positive finite number, with its message)
 
     value = seconds(text)
     if not 0.3 <= value <= 20.0:
@@ -452,9 +449,6 @@ def _rig(args: argparse.Namespace, program: Any, config: RobotConfig) -> LiveRig
 
 
 def cmd_calibrate_wheels(args: argparse.Namespace) -> int:
-    from runtime.files import load_robot_config
-    from runtime.net import net_options
-    from runtime.program import Program
 
     config = load_robot_config(args.robot_config)
     with Program(net_options(args)) as program:
@@ -485,9 +479,6 @@ def cmd_calibrate_wheels(args: argparse.Namespace) -> int:
 def cmd_motors_test(args: argparse.Namespace) -> int:
     """Each wheel forwards alone for a second: the robot should turn clockwise for the left wheel and
     counter-clockwise for the right.  The camera, if it sees the robot, says which way it did turn."""
-    from runtime.files import load_robot_config
-    from runtime.net import net_options
-    from runtime.program import Program
 
     config = load_robot_config(args.robot_config)
     with Program(net_options(args)) as program:

@@ -30,7 +30,7 @@ from camera_node.calib import (
     save_calibration,
     virtual_camera,
 )
-from runtime.args import swarm_name
+from runtime.args import image_width, rate, swarm_name
 
 VIDEO_SUFFIXES = (".mkv", ".avi", ".mp4", ".mov", ".webm", ".mjpg", ".mjpeg")
 
@@ -341,6 +341,16 @@ def register(
     )
     camera.add_argument(
         "--robot-radius", type=float, help="robot radius for obstacles, m (default: calibration)"
+    )
+    camera.add_argument(
+        "--image-hz",
+        type=rate,
+        default=0.0,
+        help="publish the picture with its detections this often, for the dashboard and Foxglove "
+        "(default 0: off; about 30 KB each on the network)",
+    )
+    camera.add_argument(
+        "--image-width", type=image_width, default=640, help="the picture's width, px (default 640)"
     )
     camera.add_argument("--exposure", type=float, help="USB: lock the exposure at this driver value")
     camera.add_argument("--wb-kelvin", type=float, help="USB: lock the white balance at this temperature")

@@ -570,22 +570,45 @@ class BaselineDetector:
         return blobs
 
 
+HEADING_M = 0.08
+"""Length of a robot's heading mark on the floor, in overlays."""
+
+
+def robot_marks(detection: Detection, calib: Calibration) -> np.ndarray:
+    """Each robot's centre and heading tip in the frame's pixels, (N, 2, 2), at the tags' height."""
+    if not detection.robots:
+        return np.zeros((0, 2, 2))
+    rows = np.array([r[1:] for r in detection.robots], np.float64)
+    x, y, th = rows.T
+    z = np.full(len(rows), calib.tags.height_m)
+    centres = np.column_stack([x, y, z])
+    tips = np.column_stack([x + HEADING_M * np.cos(th), y + HEADING_M * np.sin(th), z])
+    return calib.camera.project(np.vstack([centres, tips])).reshape(2, -1, 2).transpose(1, 0, 2)
+
+
+def obstacle_marks(detection: Detection, calib: Calibration) -> np.ndarray:
+    """Each obstacle's centre and apparent radius in the frame's pixels, (N, 3)."""
+    if not detection.obstacles:
+        return np.zeros((0, 3))
+    rows = np.array(detection.obstacles, np.float64)
+    z = np.full(len(rows), calib.obstacles.height_m)
+    centres = calib.camera.project(np.column_stack([rows[:, 0], rows[:, 1], z]))
+    edges = calib.camera.project(np.column_stack([rows[:, 0] + rows[:, 2], rows[:, 1], z]))
+    return np.column_stack([centres, np.linalg.norm(edges - centres, axis=1)])
+
+
 def draw_overlay(frame: np.ndarray, detection: Detection, calib: Calibration) -> np.ndarray:
     """The frame with what was found: features, each robot's id and heading, each obstacle's outline."""
     out = frame.copy()
     cam = calib.camera
     for u, v in detection.features:
         cv2.circle(out, (round(u), round(v)), 4, (255, 255, 255), 1, cv2.LINE_AA)
-    for rid, x, y, theta in detection.robots:
-        z = calib.tags.height_m
-        a, b = cam.project(np.array([[x, y, z], [x + 0.08 * math.cos(theta), y + 0.08 * math.sin(theta), z]]))
-        cv2.arrowedLine(out, tuple(np.round(a).astype(int)), tuple(np.round(b).astype(int)), (0, 0, 255), 2)
-        cv2.putText(
-            out, str(rid), tuple(np.round(a).astype(int) + [6, -6]), 0, 0.5, (0, 0, 0), 2, cv2.LINE_AA
-        )
-        cv2.putText(
-            out, str(rid), tuple(np.round(a).astype(int) + [6, -6]), 0, 0.5, (255, 255, 255), 1, cv2.LINE_AA
-        )
+    for (rid, *_), (a, b) in zip(detection.robots, robot_marks(detection, calib), strict=True):
+        a, b = tuple(np.round(a).astype(int)), tuple(np.round(b).astype(int))
+        cv2.arrowedLine(out, a, b, (0, 0, 255), 2)
+        label = (a[0] + 6, a[1] - 6)
+        cv2.putText(out, str(rid), label, 0, 0.5, (0, 0, 0), 2, cv2.LINE_AA)
+        cv2.putText(out, str(rid), label, 0, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
     z = calib.obstacles.height_m
     for x, y, r in detection.obstacles:
         a = np.linspace(0, 2 * math.pi, 48)

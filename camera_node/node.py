@@ -4,7 +4,9 @@ Each new frame is detected once and published as one PoseMsg per robot found (``
 the frame's capture time and number) and one FrameMsg with every robot of that frame (what the peers
 read their neighbours from).  Obstacles are detected and published once a second, and the node's health
 (CameraMsg: fps, processing time, detections, dropped frames, errors) once a second and whenever the
-status changes.  The health names the robots it expects (the live set: their liveliness tokens) but
+status changes.  Asked to (`--image-hz`), it also publishes a small JPEG of a frame with where its
+detections are in it (`ImageMsg`, camera_node/picture.py) for the operator's eyes.
+The health names the robots it expects (the live set: their liveliness tokens) but
 has not found for a while, and how large the tags and marker cells look at the far corner of its
 floor; either makes the status "degraded".  A frame is published once or never: when the source
 fails the node publishes no poses (the source retries with back-off and the health says "retrying"),
@@ -27,6 +29,7 @@ import zenoh
 
 from camera_node.calib import VIEW_MARGIN, Calibration, Coverage, coverage, load_calibration
 from camera_node.detect import Detection, Detector, make_detector
+from camera_node.picture import Picture
 from camera_node.sources import Frame, FrameSource, open_source
 from runtime.clock import serve_clock
 from shared.control.limit_cycle import Obstacle
@@ -49,6 +52,8 @@ class NodeOptions:
     health_period_s: float = 1.0
     obstacle_period_s: float = 1.0
     missing_grace_s: float = MISSING_GRACE_S
+    image_hz: float = 0.0  # the operator's picture (ImageMsg) this often; 0: never
+    image_width: int = 640
 
 
 class CameraNode:
@@ -67,6 +72,13 @@ class CameraNode:
         self.keys = Keys(self.options.swarm)
         self._pose_pubs: dict[int, zenoh.Publisher] = {}
         self._frame_pub = session.declare_publisher(self.keys.frame)
+        o = self.options
+        self._picture = Picture(calib, source.name, o.image_width) if o.image_hz > 0 else None
+        # The picture is for eyes only: it yields to the poses on a busy link, and is dropped, not queued.
+        self._image_pub = session.declare_publisher(
+            self.keys.image, priority=zenoh.Priority.DATA_LOW, congestion_control=zenoh.CongestionControl.DROP
+        )
+        self._next_image = 0.0
         # The capture times are on this host's clock: the peers ask it (the swarm's time base).
         self._clock_server = serve_clock(session, self.keys, source.name)
         self._recent: deque[tuple[float, float]] = deque()  # (monotonic time, processing s) of last 1 s
@@ -170,6 +182,11 @@ class CameraNode:
             self._next_obstacles = now + self.options.obstacle_period_s
             self.last_obstacles = len(found.obstacles)
             self._publish_obstacles(found, frame.t)
+        if self._picture is not None and now >= self._next_image:
+            self._next_image = now + 1.0 / self.options.image_hz
+            picture = self._picture.message(frame, found)
+            if picture is not None:
+                self._image_pub.put(picture.encode())
         return found
 
     def _publish_obstacles(self, found: Detection, t: float) -> None:
@@ -277,6 +294,8 @@ def run_camera(args: argparse.Namespace) -> int:
             obstacles=args.obstacles == "publish",
             safety_margin_m=args.safety_margin,
             robot_radius_m=args.robot_radius,
+            image_hz=args.image_hz,
+            image_width=args.image_width,
         )
         node = CameraNode(program.session, source, detector, calib, options)
         program.defer(node.close)

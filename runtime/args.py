@@ -33,6 +33,17 @@ def seconds(text: str) -> float:
     return value
 
 
+def rate(text: str) -> float:
+    """A rate in Hz: 0 (off) or a positive, finite number up to 100."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a rate in Hz") from None
+    if not (math.isfinite(value) and 0.0 <= value <= 100.0):
+        raise argparse.ArgumentTypeError(f"{text!r}: give a rate of 0 (off) to 100 Hz")
+    return value
+
+
 def _whole(text: str, low: int, high: int, what: str) -> int:
     try:
         value = int(text)
@@ -51,6 +62,11 @@ def port(text: str) -> int:
 def positive_int(text: str) -> int:
     """A whole number of at least 1."""
     return _whole(text, 1, 2**63, "give 1 or more")
+
+
+def image_width(text: str) -> int:
+    """A picture's width, 64-4096 px."""
+    return _whole(text, 64, 4096, "a picture is 64-4096 px wide")
 
 
 def endpoint(text: str) -> str:

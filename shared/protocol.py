@@ -138,6 +138,11 @@ class Keys:
         return f"{self.root}/camera"
 
     @property
+    def image(self) -> str:
+        """The camera's picture with its detections (`ImageMsg`), when the camera node is asked for it."""
+        return f"{self.root}/image"
+
+    @property
     def clock(self) -> str:
         """The pose publisher's clock, answered to queries (`ClockMsg`): the swarm's time base."""
         return f"{self.root}/clock"
@@ -569,6 +574,42 @@ class CameraMsg(Message, frozen=True):
     ] = None
 
 
+ImagePx = Annotated[float, Meta(ge=-1e4, le=1e4)]
+"""A pixel coordinate of a camera picture (JPEG pixels; a mark just outside the picture is allowed)."""
+ImageRobotRow = tuple[RobotId, ImagePx, ImagePx, ImagePx, ImagePx, Coord, Coord, Angle]
+"""One robot drawn on a camera picture: [id, u, v, u_head, v_head, x, y, theta]: its centre and the tip of
+its heading in the picture's pixels, and the floor pose the camera measured."""
+MAX_JPEG_BYTES = 48 * 1024
+"""A picture's JPEG must leave room for its rows in one payload (MAX_PAYLOAD_BYTES)."""
+
+
+class ImageMsg(Message, frozen=True):
+    """The camera's picture with what it detected in it (``image``): a small JPEG a few times a second,
+    for an operator's eyes (the dashboard, Foxglove), never for control.  Off unless asked for
+    (`swarm camera --image-hz`): on a shared network it is most of a camera's traffic."""
+
+    TOPIC: ClassVar[str] = "image"
+    t: Annotated[Time, Doc("capture time of the frame, s since the epoch")]
+    frame: Annotated[Count, Doc("camera frame number")]
+    source: Annotated[Name, Doc("the frame source")]
+    width: Annotated[int, Meta(ge=1, le=4096, description="JPEG width, px")]
+    height: Annotated[int, Meta(ge=1, le=4096, description="JPEG height, px")]
+    scale: Annotated[float, Meta(ge=0.001, le=1.0, description="JPEG px per camera px")]
+    jpeg: Annotated[bytes, Meta(max_length=MAX_JPEG_BYTES, description="the picture, JPEG")]
+    robots: Annotated[
+        tuple[ImageRobotRow, ...],
+        Meta(max_length=256, description="rows [id, u, v, u_head, v_head, x m, y m, theta rad]"),
+    ] = ()
+    features: Annotated[
+        tuple[tuple[ImagePx, ImagePx], ...],
+        Meta(max_length=1024, description="the tags' or markers' centres found, [u, v] px"),
+    ] = ()
+    obstacles: Annotated[
+        tuple[tuple[ImagePx, ImagePx, Annotated[float, Meta(ge=0.0, le=1e4)]], ...],
+        Meta(max_length=256, description="obstacles found, [u, v, radius px]"),
+    ] = ()
+
+
 class ClockMsg(Message, frozen=True):
     """A pose publisher's answer to a query on ``clock``: its clock as it answered.  The peers time the
     exchange and estimate their offset to the swarm's time base from it (runtime/clock.py)."""
@@ -590,11 +631,12 @@ MESSAGES: dict[str, type[Message]] = {
         EstopMsg,
         FrameMsg,
         CameraMsg,
+        ImageMsg,
         ClockMsg,
     )
 }
 ROBOT_TOPICS = ("pose", "state", "wheels", "truth")
-SWARM_TOPICS = ("obstacles", "mission", "estop", "frame", "camera", "clock")
+SWARM_TOPICS = ("obstacles", "mission", "estop", "frame", "camera", "image", "clock")
 
 
 @functools.cache

@@ -143,17 +143,18 @@ class Rig:
         self.procs[name] = proc
         return proc
 
-    def start_world(self) -> None:
-        self.spawn(
-            "world",
-            [
-                "world",
-                self.scenario_path,
-                "--swarm",
-                self.keys.swarm,
-                *self._net(1),
-            ],
-        )
+    def start_world(self, camera: str = "truth") -> None:
+        """`swarm world`; with `camera` "none" it leaves the poses to a camera (`start_camera`)."""
+        argv = ["world", self.scenario_path, "--swarm", self.keys.swarm, "--camera", camera, *self._net(1)]
+        self.spawn("world", argv)
+
+    def start_camera(self, image_hz: float = 0.0) -> None:
+        """`swarm camera --source render` over the scenario's arena, as `swarm launch` starts it."""
+        from tools.launch import scenario_camera
+
+        calib = scenario_camera(self.scenario, self.tmp)
+        argv = ["camera", "--source", "render", "--calib", str(calib), "--obstacles", "off"]
+        self.spawn("camera", [*argv, "--image-hz", str(image_hz), "--swarm", self.keys.swarm, *self._net(15)])
 
     def start_peer(self, rid: int, *extra: str, via: int | None = None) -> subprocess.Popen[bytes]:
         """Robot `rid`'s peer; with `via`, a client of the router through 127.0.0.1:`via` (a relay)."""

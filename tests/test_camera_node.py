@@ -209,13 +209,14 @@ class Observer:
     def __init__(self, port: int, swarm_name: str) -> None:
         self.session = open_session(NetOptions("peer", listen=(local_endpoint(port),)))
         self.lock = threading.Lock()
-        self.seen: dict[str, list] = {"pose": [], "frame": [], "camera": [], "obstacles": []}
+        self.seen: dict[str, list] = {"pose": [], "frame": [], "camera": [], "obstacles": [], "image": []}
         keys = Keys(swarm_name)
         self.subs = [
             self.session.declare_subscriber(keys.all_robots("pose"), self._collect("pose")),
             self.session.declare_subscriber(keys.frame, self._collect("frame")),
             self.session.declare_subscriber(keys.camera, self._collect("camera")),
             self.session.declare_subscriber(keys.obstacles, self._collect("obstacles")),
+            self.session.declare_subscriber(keys.image, self._collect("image")),
         ]
 
     def _collect(self, topic: str):
@@ -272,10 +273,16 @@ def test_camera_publishes_poses_frames_and_health_with_frame_numbers(port_block,
     cal, paths = scene_files
     observer = Observer(port_block, "camtest")
     proc = start_camera(
-        port_block, "--source", f"images:{paths[0].parent}", "--calib", str(cal), "--fps", "10", "--loop"
-    )
+        port_block, "--source", f"images:{paths[0].parent}", "--calib", str(cal), "--fps", "10", "--loop",
+        "--image-hz", "5", "--image-width", "320",
+    )  # fmt: skip
     try:
-        got_all = observer.wait(lambda: len(observer.get("frame")) >= 6 and observer.get("camera"), 20.0)
+        got_all = observer.wait(
+            lambda: (
+                len(observer.get("frame")) >= 6 and observer.get("camera") and len(observer.get("image")) >= 3
+            ),
+            20.0,
+        )
         poses, frames, health = observer.get("pose"), observer.get("frame"), observer.get("camera")
         assert got_all, (len(frames), len(health), proc.stderr.read() if proc.poll() is not None else "")
     finally:
@@ -309,6 +316,29 @@ def test_camera_publishes_poses_frames_and_health_with_frame_numbers(port_block,
     camera = virtual_camera(BOUNDS, (640, 480)).camera
     assert floor is not None and floor == pytest.approx(camera.visible_floor(0.071, 0.015 * 640), abs=2e-3)
     assert floor[0] <= BOUNDS[0] and floor[1] <= BOUNDS[1] and floor[2] >= BOUNDS[2] and floor[3] >= BOUNDS[3]
+    _check_pictures(observer.get("image"), camera)
+
+
+def _check_pictures(pictures: list, camera) -> None:
+    """The operator's picture: a 320 px JPEG of the frame, and each robot's mark where its tags are."""
+    assert any(p.obstacles for p in pictures)  # (obstacles are detected once a second, and kept)
+    for picture in pictures:
+        assert picture.width == 320 and picture.height == 240 and picture.scale == 0.5
+        image = cv2.imdecode(np.frombuffer(picture.jpeg, np.uint8), cv2.IMREAD_COLOR)
+        assert image.shape == (240, 320, 3)
+        scene = {s[0]: s for s in SCENES[(picture.frame - 1) % len(SCENES)]}
+        assert sorted(r[0] for r in picture.robots) == sorted(scene)
+        for rid, u, v, hu, hv, x, y, theta in picture.robots:
+            _, tx, ty, tth = scene[rid]
+            (pu, pv), (qu, qv) = camera.project(np.array([[tx, ty, 0.071], [tx + 0.08 * math.cos(tth),
+                                                ty + 0.08 * math.sin(tth), 0.071]])) * 0.5  # fmt: skip
+            assert math.hypot(u - pu, v - pv) < 1.5 and math.hypot(hu - qu, hv - qv) < 1.5
+            assert math.hypot(x - tx, y - ty) < 0.004 and abs(wrap(theta - tth)) < 0.05
+        assert len(picture.features) >= 2 * len(scene)
+        if picture.obstacles:
+            u, v, r = picture.obstacles[0]
+            (ou, ov), (eu, ev) = camera.project(np.array([[1.25, 1.0, 0.0], [1.4, 1.0, 0.0]])) * 0.5
+            assert math.hypot(u - ou, v - ov) < 3.0 and abs(r - math.hypot(eu - ou, ev - ov)) < 3.0
 
 
 def test_the_visible_floor_is_the_rectangle_the_camera_sees_whole() -> None:

@@ -660,6 +660,39 @@ def test_the_page_marks_what_is_stale_a_frozen_peer_camera_and_server(swarm: Rig
         assert dashboard.stop() == 0, dashboard.log()[-2000:]
 
 
+def test_the_camera_picture_updates_with_its_detections_drawn_and_goes_grey_when_stale(
+    swarm: Rig, tmp_path: Path
+) -> None:
+    """Item 4: the render camera's picture at 5 Hz, each robot's id and floor pose drawn where its tags
+    are, new frames as they come; a frozen camera's picture is marked NOT LIVE with its age."""
+    rig = swarm
+    rig.start_world(camera="none")
+    rig.start_camera(image_hz=5.0)
+    dashboard = Dashboard(rig, tmp_path)
+    try:
+        with chromium() as browser:
+            page, _ = _open_dashboard(browser, dashboard)
+            page.wait_for_selector("#cam-view.has-picture", timeout=20_000)
+            first = page.evaluate("window.__dashboard.picture().frame")
+            page.wait_for_function(f"window.__dashboard.picture().frame > {first}", timeout=3000)
+            shown = page.evaluate("window.__dashboard.picture()")
+            assert page.evaluate("document.querySelector('#cam-img').naturalWidth") == shown["width"]
+            truth = {t.id: t for t in rig.latest_truth().values()}
+            assert sorted(r[0] for r in shown["robots"]) == sorted(rig.scenario.robot_ids)
+            for rid, u, v, _, _, x, y, _ in shown["robots"]:
+                assert 0 <= u <= shown["width"] and 0 <= v <= shown["height"]
+                assert math.hypot(x - truth[rid].x, y - truth[rid].y) < 0.01
+            assert page.locator("#cam-stale.hidden").count() == 1
+            assert f"{len(shown['robots'])} robots" in page.inner_text("#cam-caption")
+            page.locator(".camera-card").screenshot(path=str(tmp_path / "camera.png"))
+            rig.signal("camera", signal.SIGSTOP)
+            page.wait_for_selector("#cam-stale:not(.hidden)", timeout=5000)
+            assert page.inner_text("#cam-stale").startswith("NOT LIVE · picture ")
+            assert page.evaluate("document.querySelector('#cam-view').classList.contains('stale')")
+    finally:
+        assert dashboard.stop() == 0, dashboard.log()[-2000:]
+
+
 def test_a_replay_is_marked_and_its_mission_controls_are_off(swarm: Rig, tmp_path: Path) -> None:
     """While `swarm replay`'s token is up on the swarm, the page says REPLAY, the formation and run
     controls are off and a goal click is refused with the reason; the ESTOP stays.  When it goes, so

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import base64
 import json
 import math
 import typing
@@ -18,6 +19,7 @@ from shared.protocol import (
     ClockMsg,
     EstopMsg,
     FrameMsg,
+    ImageMsg,
     Keys,
     MissionMsg,
     ObstaclesMsg,
@@ -104,6 +106,10 @@ def samples() -> list[object]:
             T, "render", "degraded", 9, 30.0, 4.2, 6.9, 2, 0, 0, 0, "robots 4 not seen", 3, (4,), 5.2, 1.9
         ),
         ClockMsg(T, "world"),
+        ImageMsg(
+            T, 9, "render", 320, 240, 0.5, b"\xff\xd8jpeg", ((3, 10.5, 20.0, 14.0, 21.0, 1.0, 0.5, 0.1),)
+        ),
+        ImageMsg(T, 10, "usb:0", 64, 48, 0.1, b"", (), ((1.0, 2.0),), ((30.0, 20.0, 7.5),)),
     ]
 
 
@@ -126,6 +132,13 @@ def _mutations(wire: dict) -> list[tuple[str, dict]]:
     return out
 
 
+def _unbase64(text: str) -> bytes | None:
+    try:
+        return base64.b64decode(text, validate=True)
+    except ValueError:
+        return None
+
+
 def _schema_accepts(validator: jsonschema.protocols.Validator, data: dict) -> bool:
     return not any(True for _ in validator.iter_errors(data))
 
@@ -133,15 +146,24 @@ def _schema_accepts(validator: jsonschema.protocols.Validator, data: dict) -> bo
 @pytest.mark.parametrize("message", samples(), ids=lambda m: type(m).__name__)
 def test_the_decoder_decides_as_the_published_json_schema(message) -> None:
     """Every message validates against the JSON schema its recordings carry, and on odd values the
-    decoder and that schema agree, but where JSON Schema cannot say it: a float with an integral value
-    is an "integer" to JSON Schema and not to the decoder, and the cross-field checks (a mission's
-    formation and path, a frame's unique ids) are the decoder's own."""
+        decoder and that schema agree, but where JSON Schema cannot say it: a float with an integral value
+        is an "integer" to JSON Schema and not to the decoder, text that is not base64 in a bytes field (JSON
+    Schema does not assert a content encoding), and the cross-field checks (a mission's
+        formation and path, a frame's unique ids) are the decoder's own."""
     kind = type(message)
     validator = jsonschema.Draft202012Validator(kind.json_schema())
     assert _schema_accepts(validator, json.loads(message.encode_json()))
     accepted = refused = 0
-    for label, data in _mutations(json.loads(message.encode_json())):
-        payload = msgpack.packb(data, use_bin_type=True)
+    wire = json.loads(message.encode_json())
+    binary = {k: getattr(message, k) for k in wire if isinstance(getattr(message, k, None), bytes)}
+    for label, data in _mutations(wire):
+        # JSON carries bytes as base64 text and msgpack as bytes: text that is base64 goes as bytes
+        raw = {
+            k: _unbase64(data[k])
+            for k in binary
+            if isinstance(data.get(k), str) and _unbase64(data[k]) is not None
+        }
+        payload = msgpack.packb({**data, **raw}, use_bin_type=True)
         try:
             decode(kind.TOPIC, payload)
             decided = True
@@ -154,7 +176,10 @@ def test_the_decoder_decides_as_the_published_json_schema(message) -> None:
             refused += 1
             if _schema_accepts(validator, data):  # only what JSON Schema cannot express
                 integral = any(mark in label for mark in ("7.0", "=0", "=1", "=-1", "=[1.0"))
-                assert integral or kind in (MissionMsg, FrameMsg), f"{label}: refused, the schema accepts it"
+                not_base64 = label.split("=")[0] in binary  # JSON Schema does not assert contentEncoding
+                assert integral or not_base64 or kind in (MissionMsg, FrameMsg), (
+                    f"{label}: refused, the schema accepts it"
+                )
     assert accepted >= 2 and refused >= 10, (accepted, refused)  # the test can tell both outcomes
 
 

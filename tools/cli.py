@@ -38,7 +38,7 @@ from pathlib import Path
 from typing import TypeAlias
 
 from peers.motors import MotorError
-from runtime.args import port, positive_int, seconds, swarm_name
+from runtime.args import port, positive_int, rate, seconds, swarm_name
 from runtime.net import NetError
 from shared.config import ConfigError, Scenario
 from tools.launch import ON_CRASH, LaunchError
@@ -163,6 +163,7 @@ def _cmd_launch(args: argparse.Namespace) -> int:
         report=not args.no_report,
         dashboard_port=args.dashboard,
         camera=args.camera,
+        image_hz=args.image_hz,
         on_crash=args.on_crash,
         secure=args.secure,
     )
@@ -335,6 +336,12 @@ def _add_live_args(parser: argparse.ArgumentParser) -> None:
         default="render",
         help="render (default): the world's truth is drawn by a synthetic overhead camera and the robots "
         "are found by the tag detector; truth: the world publishes noisy poses itself (faster)",
+    )
+    parser.add_argument(
+        "--image-hz",
+        type=rate,
+        default=2.0,
+        help="the render camera's picture for the dashboard, per second (default 2; 0: off)",
     )
     parser.add_argument(
         "--secure",

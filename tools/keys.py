@@ -50,7 +50,13 @@ EVERYONE = [
 ]
 WRITES = ["put", "delete", "liveliness_token"]
 ROLE_KEYS = {
-    "camera": ["swarm/*/robot/*/pose", "swarm/*/frame", "swarm/*/obstacles", "swarm/*/camera"],
+    "camera": [
+        "swarm/*/robot/*/pose",
+        "swarm/*/frame",
+        "swarm/*/obstacles",
+        "swarm/*/camera",
+        "swarm/*/image",
+    ],
     "world": ["swarm/*/robot/*/pose", "swarm/*/robot/*/truth", "swarm/*/frame", "swarm/*/obstacles"],
     "operator": ["swarm/*/mission", "swarm/*/estop", "swarm/*/obstacles"],
 }

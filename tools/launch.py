@@ -89,6 +89,7 @@ class LaunchOptions:
     report: bool = True
     dashboard_port: int | None = None  # also serve `swarm dashboard`; the run then lasts until Ctrl-C
     camera: str = "render"  # "render": world truth -> synthetic camera -> tag detector; "truth": the world's
+    image_hz: float = 2.0  # the render camera's picture for the dashboard (`swarm camera --image-hz`)
     secure: bool = False  # mutual TLS and access control, keys made into the run folder (`site_keys`)
     on_crash: str = "stop"  # a child that dies unplanned: "stop" estops and ends the run, "continue" goes on
     # without it (a peer only: without the world or the camera nothing can run)
@@ -289,6 +290,8 @@ def _spawn(children: Children, scenario: Scenario, scenario_path: str, options: 
             "tags",
             "--obstacles",
             "off",
+            "--image-hz",
+            str(options.image_hz),
         ]
         children.spawn("camera", [*camera, *common, *listen(2 + len(ids) + 1, "camera")])
     for i, rid in enumerate(ids):

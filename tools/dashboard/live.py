@@ -36,6 +36,7 @@ from shared.protocol import (
     CameraMsg,
     EstopMsg,
     FrameMsg,
+    ImageMsg,
     Keys,
     MissionMsg,
     ObstaclesMsg,
@@ -157,6 +158,12 @@ def mission_confirmed(seq: int) -> Confirms:
 LINE_SPAN_S = 600.0
 
 
+def _picture_row(image: ImageMsg, age_s: float | None) -> dict[str, Any]:
+    """A picture's marks for the page; the page fetches the JPEG itself when `frame` changes."""
+    marks = {name: getattr(image, name) for name in image.__struct_fields__ if name != "jpeg"}
+    return {**marks, "age_s": age_s}
+
+
 def path_points(mission: MissionMsg) -> list[list[float]]:
     """Points along a time-parameterised path, for drawing only: one lap of a circle or figure eight,
     and ten minutes of a line (the map clips it)."""
@@ -209,6 +216,8 @@ class SwarmView:
         self._obstacles_rx = -math.inf
         self._camera: CameraMsg | None = None
         self._camera_rx = -math.inf
+        self._image: ImageMsg | None = None
+        self._image_rx = -math.inf
         self._catalogs: dict[int, dict[str, FormationFile]] = {}
         self._path_cache: tuple[int, list[list[float]]] | None = None
         self._entities = ExitStack()
@@ -329,6 +338,8 @@ class SwarmView:
             self._obstacles, self._obstacles_rx = message.to_obstacles(), rx
         elif isinstance(message, CameraMsg):
             self._camera, self._camera_rx = message, rx
+        elif isinstance(message, ImageMsg) and (self._image is None or message.t >= self._image.t):
+            self._image, self._image_rx = message, rx
 
     def _take_pose(self, pose: PoseMsg, rx: float) -> None:
         robot = self._robots.setdefault(pose.id, _Robot())
@@ -393,6 +404,7 @@ class SwarmView:
             estop, estop_rx = self._estop, self._estop_rx
             obstacles, obstacles_rx = self._obstacles, self._obstacles_rx
             camera, camera_rx = self._camera, self._camera_rx
+            image, image_rx = self._image, self._image_rx
         rows = [
             self._robot_row(
                 rid, r, (rid in alive) if tokens_seen else None, now, self.timing.leader_timeout_s
@@ -433,6 +445,7 @@ class SwarmView:
             if estop is None
             else {"active": estop.active, "source": estop.source, "age_s": _age(estop_rx, now)},
             "camera": None if camera is None else {**camera.to_wire(), "age_s": _age(camera_rx, now)},
+            "image": None if image is None else _picture_row(image, _age(image_rx, now)),
             "dropped": self.rejections.total,
             "last_dropped": self.rejections.last[:200],
         }
@@ -483,6 +496,11 @@ class SwarmView:
                 health={k: round(v, 4) if isinstance(v, float) else v for k, v in s.health.items()},
             )
         return row
+
+    def picture(self) -> ImageMsg | None:
+        """The newest camera picture heard (its JPEG is served on its own, not in every snapshot)."""
+        with self._lock:
+            return self._image
 
     def active_waypoint(self, mission: MissionMsg) -> int:
         """The route index the leader heads for, from its reference point (its pose without one)."""

@@ -3,6 +3,7 @@
 * ``GET /`` and ``/static/<file>``: the page, from the package (no CDN, no internet);
 * ``GET /api/info``: swarm, arena and the formations an operator may choose for the live robot count;
 * ``GET /events``: Server-Sent Events, one JSON snapshot of the swarm per event at `rate_hz`;
+* ``GET /api/image.jpg``: the camera's newest picture (its marks are in the snapshot's ``image``);
 * ``POST /api/mission``, ``/api/run``, ``/api/estop``: validated by `actions`, then one message on
   Zenoh, or HTTP 4xx ``{"error": ...}`` and nothing published.
 
@@ -428,8 +429,17 @@ class Handler(BaseHTTPRequestHandler):
                 self._error(exc.status, str(exc))
         elif path == "/events":
             self._events()
+        elif path == "/api/image.jpg":
+            self._picture()
         else:
             self._error(HTTPStatus.NOT_FOUND, f"no such page: {path[:100]}")
+
+    def _picture(self) -> None:
+        picture = self.server.view.picture()
+        if picture is None:
+            self._error(HTTPStatus.NOT_FOUND, "no camera picture yet (`swarm camera --image-hz N` sends one)")
+            return
+        self._send(HTTPStatus.OK, picture.jpeg, "image/jpeg")
 
     def _static(self, name: str) -> None:
         # Only the files that ship in the package: no path from the request reaches the file system.

@@ -774,7 +774,76 @@
     }
   }
 
+  // The camera's picture: fetched only when a new frame is announced, the marks drawn over it from
+  // the snapshot (in the picture's own pixels), greyed with its age once it is stale.
+  const PICTURE_STALE_S = 2.0;
+  const picture = { frame: null, shown: null, loading: false };
+
+  function renderPicture(snap) {
+    const img = snap.image, view = $("cam-view");
+    if (!img) {
+      view.classList.remove("has-picture");
+      return;
+    }
+    if (img.frame !== picture.frame && !picture.loading) {
+      picture.loading = true;
+      const next = new Image();
+      next.onload = () => {
+        $("cam-img").src = next.src;
+        picture.shown = img;
+        picture.loading = false;
+        view.classList.add("has-picture");
+        drawPictureMarks();
+      };
+      next.onerror = () => { picture.loading = false; };
+      next.src = `/api/image.jpg?frame=${img.frame}`;
+      picture.frame = img.frame;
+    }
+    const age = aged(img.age_s);
+    const stale = age === null || age > PICTURE_STALE_S;
+    view.classList.toggle("stale", stale);
+    $("cam-stale").classList.toggle("hidden", !stale);
+    $("cam-stale").textContent = stale ? `NOT LIVE · picture ${ageText(age)} old` : "";
+    const shown = picture.shown || img;
+    $("cam-caption").textContent =
+      `frame ${shown.frame} · ${shown.robots.length} robots · ${shown.obstacles.length} obstacles · ${shown.source}` +
+      ` · ${ageText(age)} ago`;
+    $("cam-poses").textContent = shown.robots
+      .map(([id, , , , , x, y, theta]) => `${id}: ${x.toFixed(3)}, ${y.toFixed(3)} m, ${Math.round((theta * 180) / Math.PI)}°`)
+      .join("   ");
+  }
+
+  function drawPictureMarks() {
+    const img = picture.shown, c = $("cam-marks");
+    if (!img) return;
+    const dpr = window.devicePixelRatio || 1, w = c.clientWidth, h = c.clientHeight;
+    c.width = Math.round(w * dpr);
+    c.height = Math.round(h * dpr);
+    const g = c.getContext("2d"), k = w / img.width;
+    g.setTransform(dpr * k, 0, 0, dpr * k, 0, 0);
+    g.lineWidth = 1.5 / k;
+    g.strokeStyle = "rgba(255,255,255,0.85)";
+    for (const [u, v] of img.features) {
+      g.beginPath(); g.arc(u, v, 3 / k, 0, 2 * Math.PI); g.stroke();
+    }
+    g.strokeStyle = "#facc15";
+    for (const [u, v, r] of img.obstacles) {
+      g.beginPath(); g.arc(u, v, r, 0, 2 * Math.PI); g.stroke();
+    }
+    // Ids beside the robots; their poses are listed under the picture (labels would overlap in a
+    // formation seen whole).
+    g.font = `bold ${11 / k}px system-ui, sans-serif`;
+    for (const [id, u, v, hu, hv] of img.robots) {
+      g.strokeStyle = "#f87171"; g.lineWidth = 2 / k;
+      g.beginPath(); g.moveTo(u, v); g.lineTo(hu, hv); g.stroke();
+      g.lineWidth = 3 / k; g.strokeStyle = "rgba(0,0,0,0.8)"; g.fillStyle = "#fff";
+      g.strokeText(String(id), u + 5 / k, v - 5 / k);
+      g.fillText(String(id), u + 5 / k, v - 5 / k);
+    }
+  }
+
   function render(snap) {
+    renderPicture(snap);
     renderStatus(snap);
     renderHealth(snap);
     renderEvents(snap);
@@ -1103,8 +1172,12 @@
   }
   new ResizeObserver(() => { ui.dirty = true; }).observe($("map-wrap"));
 
+  window.addEventListener("resize", drawPictureMarks);
+
   window.__dashboard = {
     ui,
+    /** The camera picture on screen: its frame and the marks drawn over it. */
+    picture: () => picture.shown,
     send,
     eventRate,
     /** Robot id -> [x, y, theta] of the latest snapshot. */

@@ -320,6 +320,20 @@ def register(
     sub: argparse._SubParsersAction[argparse.ArgumentParser],
 ) -> argparse._SubParsersAction[argparse.ArgumentParser]:
     """Add `camera`, `calibrate`, `detect`, `targets`; returns the calibration steps (for `wheels`)."""
+    _add_camera(sub)
+    steps = _add_calibrate(sub)
+    detect = sub.add_parser("detect", help="offline detection on images or videos, for debugging")
+    detect.add_argument("images", nargs="+", help="image files, or video files (every frame)")
+    detect.add_argument("--calib", required=True)
+    detect.add_argument("--detector", choices=("tags", "markers"), default="tags")
+    detect.add_argument("--json", action="store_true", help="print JSON")
+    detect.add_argument("--overlay", help="write an overlay image (OUT_0001.png, ... for several)")
+    detect.set_defaults(func=cmd_detect)
+    _add_targets(sub)
+    return steps
+
+
+def _add_camera(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     from runtime.net import add_net_args
 
     camera = sub.add_parser("camera", help="the camera node: frames -> robot poses and obstacles on Zenoh")
@@ -357,6 +371,10 @@ def register(
     add_net_args(camera)
     camera.set_defaults(func=cmd_camera, fast_exit=True)
 
+
+def _add_calibrate(
+    sub: argparse._SubParsersAction[argparse.ArgumentParser],
+) -> argparse._SubParsersAction[argparse.ArgumentParser]:
     calibrate = sub.add_parser("calibrate", help="camera calibration steps, saved in one file")
     steps = calibrate.add_subparsers(dest="step", required=True)
     intr = steps.add_parser("intrinsics", help="camera matrix and distortion from chessboard views")
@@ -376,15 +394,6 @@ def register(
     colors.add_argument("--calib", required=True)
     colors.add_argument("--out", help="write here instead of updating --calib")
     colors.set_defaults(func=cmd_colors)
-
-    detect = sub.add_parser("detect", help="offline detection on images or videos, for debugging")
-    detect.add_argument("images", nargs="+", help="image files, or video files (every frame)")
-    detect.add_argument("--calib", required=True)
-    detect.add_argument("--detector", choices=("tags", "markers"), default="tags")
-    detect.add_argument("--json", action="store_true", help="print JSON")
-    detect.add_argument("--overlay", help="write an overlay image (OUT_0001.png, ... for several)")
-    detect.set_defaults(func=cmd_detect)
-    _add_targets(sub)
     return steps
 
 

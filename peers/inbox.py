@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import zenoh
 
 from runtime.health import Rejections
+from runtime.net import ask_everyone
 from shared.control.limit_cycle import Obstacle
 from shared.geometry import Pose
 from shared.loop import Heard, Interest, Sighting, keep_rows
@@ -96,9 +97,8 @@ class Inbox:
             declare(s.declare_queryable(key, _server(key, held)))
         timeout = self.timing.query_timeout_s
         for key, handler, _ in shared:  # every peer answers: take all replies, the newest wins
-            for reply in s.get(key, timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE):
-                if reply.ok is not None:
-                    handler(reply.ok)
+            for sample in ask_everyone(s, key, timeout):
+                handler(sample)
 
     def close(self) -> None:
         for sub in [*self._state_subs.values(), *([self._pose_sub] if self._pose_sub else [])]:

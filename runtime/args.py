@@ -33,6 +33,17 @@ def seconds(text: str) -> float:
     return value
 
 
+def metres(text: str) -> float:
+    """A positive length up to 100 m."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a length in metres") from None
+    if not (math.isfinite(value) and 0.0 < value <= 100.0):
+        raise argparse.ArgumentTypeError(f"{text!r}: give a length of more than 0 and at most 100 m")
+    return value
+
+
 def rate(text: str) -> float:
     """A rate in Hz: 0 (off) or a positive, finite number up to 100."""
     try:

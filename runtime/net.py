@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+from collections.abc import Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -136,3 +137,11 @@ def open_session(opts: NetOptions) -> zenoh.Session:
 
 def local_endpoint(port: int, scheme: str = "tcp") -> str:
     return f"{scheme}/127.0.0.1:{port}"
+
+
+def ask_everyone(session: zenoh.Session, key: str, timeout_s: float) -> Iterator[zenoh.Sample]:
+    """Every answer to a query on `key`, as a late joiner asks for the mission, estop and obstacles:
+    each peer answers with what it holds, and the caller keeps the newest (no consolidation)."""
+    for reply in session.get(key, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE):
+        if reply.ok is not None:
+            yield reply.ok

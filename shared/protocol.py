@@ -117,6 +117,11 @@ class Keys:
         return f"{self.root}/replaying"
 
     @property
+    def replay_control(self) -> str:
+        """`swarm replay`'s queryable: JSON commands (pause, play, speed, seek) in, its status out."""
+        return f"{self.root}/replay"
+
+    @property
     def obstacles(self) -> str:
         return f"{self.root}/obstacles"
 

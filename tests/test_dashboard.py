@@ -250,6 +250,10 @@ class Dashboard:
         except urllib.error.HTTPError as exc:
             return exc.code, json.loads(exc.read())
 
+    def get_json(self, path: str) -> dict:
+        with urllib.request.urlopen(self.url + path, timeout=5) as response:
+            return json.loads(response.read())
+
     def stop(self) -> int:
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGTERM)
@@ -717,6 +721,64 @@ def test_a_replay_is_marked_and_its_mission_controls_are_off(swarm: Rig, tmp_pat
         assert dashboard.stop() == 0, dashboard.log()[-2000:]
 
 
+@pytest.mark.xdist_group("heavy")
+def test_the_replay_bar_pauses_seeks_and_speeds_up_swarm_replay(swarm: Rig, tmp_path: Path) -> None:
+    """Item 7: with `swarm replay` playing a lockstep run, the page's bar pauses it (the robots stop
+    where they are), seeks back to the start (the robots jump back) and sets its speed."""
+    from dataclasses import replace
+
+    from tools.recording import write_sim_recording
+    from tools.sim import run
+
+    scenario = replace(swarm.scenario, sim=replace(swarm.scenario.sim, duration_s=20.0))
+    recording = write_sim_recording(run(scenario), scenario, tmp_path / "sim.mcap", swarm=swarm.keys.swarm)
+    swarm.spawn("replay", ["replay", str(recording), "--connect", swarm.seed,
+                           "--listen", local_endpoint(swarm.port + 16)])  # fmt: skip
+    dashboard = Dashboard(swarm, tmp_path)
+    try:
+        with chromium() as browser:
+            page, _ = _open_dashboard(browser, dashboard)
+            page.wait_for_selector("#replay-bar:not(.hidden)", timeout=10_000)
+            page.wait_for_function("Object.keys(window.__dashboard.positions()).length === 3", timeout=5000)
+            page.wait_for_function("document.querySelector('#replay-time').textContent.includes('/ 20.0 s')")
+            time.sleep(2.0)  # (the robots move)
+            page.click("#replay-toggle")
+            page.wait_for_function("document.querySelector('#replay-toggle').textContent.includes('Play')")
+            paused_at = dashboard.get_json("/api/replay")["position_s"]
+            # (a robot's row falls back from its state to its truth once the state is stale: wait that out)
+            time.sleep(0.8)
+            held = page.evaluate("window.__dashboard.positions()")
+            time.sleep(0.8)
+            assert page.evaluate("window.__dashboard.positions()") == held  # paused: nothing new
+            assert dashboard.get_json("/api/replay")["position_s"] == paused_at
+            assert "paused" in page.inner_text("#replay-time")
+            at = float(page.inner_text("#replay-time").split(" / ")[0])
+            assert at > 1.5
+            page.evaluate(
+                "(() => { const s = document.querySelector('#replay-seek'); s.value = '0';"
+                " s.dispatchEvent(new Event('change')); })()"
+            )
+            page.wait_for_function("parseFloat(document.querySelector('#replay-time').textContent) < 0.5")
+            page.click("#replay-toggle")  # play from the start: the leader is back where it began
+            start = dict(scenario.robots)[1]
+            page.wait_for_function(
+                f"(() => {{ const p = window.__dashboard.positions()[1];"
+                f" return p && Math.hypot(p[0] - {start.x}, p[1] - {start.y}) < 0.1; }})()",
+                timeout=5000,
+            )
+            page.select_option("#replay-speed", "4")
+            page.wait_for_function("document.querySelector('#replay-time').textContent.length > 0")
+            status = dashboard.get_json("/api/replay")
+            assert status["speed"] == 4 and not status["paused"]
+            page.screenshot(path=str(tmp_path / "replay-bar.png"))
+            code, reply = dashboard.post(
+                "/api/replay", b'{"op": "speed", "value": 1000}', {"Content-Type": "application/json"}
+            )
+            assert code == 400 and "speed" in reply["error"]
+    finally:
+        assert dashboard.stop() == 0, dashboard.log()[-2000:]
+
+
 def _inside_viewport(page: Page, selector: str) -> bool:
     return page.evaluate(
         """(sel) => { const r = document.querySelector(sel).getBoundingClientRect();
@@ -765,8 +827,9 @@ def test_the_layout_fits_a_phone_with_the_estop_always_in_view_and_uses_a_big_sc
 
 
 def make_docs_screenshot(out: Path, port: int) -> None:
-    """docs/dashboard.png: the demo's scenario live (three peers, camera noise), mid-way round the
-    obstacle, with a trail behind every robot; and docs/dashboard-phone.png, the same on a phone."""
+    """docs/dashboard.png: the demo's scenario live (three peers, the render camera and its picture),
+    mid-way round the obstacle, with a trail behind every robot; and docs/dashboard-phone.png, the
+    same on a phone."""
     import tempfile
 
     name = "swarm_obstacle_noisy"
@@ -774,7 +837,11 @@ def make_docs_screenshot(out: Path, port: int) -> None:
         rig = Rig(Path(tmp), port, load_scenario(name), str(resolve(name)), swarm="demo")
         dashboard = None
         try:
-            rig.start_all()
+            rig.start_world(camera="none")  # the demo's own set-up: the render camera finds the robots
+            rig.start_camera(image_hz=2.0)
+            for rid in rig.scenario.robot_ids:
+                rig.start_peer(rid)
+            rig.wait_for(lambda: set(rig.scenario.robot_ids) <= rig.live(), 20.0, "every peer's token")
             rig.publish_mission(seq=1)
             dashboard = Dashboard(rig, Path(tmp))
             with chromium() as browser:

@@ -106,6 +106,12 @@ def samples() -> list[object]:
             T, "render", "degraded", 9, 30.0, 4.2, 6.9, 2, 0, 0, 0, "robots 4 not seen", 3, (4,), 5.2, 1.9
         ),
         ClockMsg(T, "world"),
+        *_pictures(),
+    ]
+
+
+def _pictures() -> list[object]:
+    return [
         ImageMsg(
             T, 9, "render", 320, 240, 0.5, b"\xff\xd8jpeg", ((3, 10.5, 20.0, 14.0, 21.0, 1.0, 0.5, 0.1),)
         ),

@@ -20,13 +20,14 @@ import urllib.request
 from pathlib import Path
 from typing import Any
 
+import pytest
 from rig import ROOT, Rig, short_scenario_file
 
 from runtime.files import load_scenario, resolve
 from runtime.net import local_endpoint
 from shared.formations import builtin
 from shared.metrics import compute_metrics
-from shared.protocol import EstopMsg, MissionMsg, ObstaclesMsg, StateMsg
+from shared.protocol import EstopMsg, MissionMsg, ObstaclesMsg, StateMsg, decode
 from tools.recording import read_recording, record_from_recording, write_sim_recording
 from tools.sim import run
 
@@ -364,3 +365,64 @@ def test_a_recorder_started_mid_run_asks_for_the_mission_estop_and_obstacles(
     metrics, _ = compute_metrics(record)
     assert [(s["number"], s["formation"]) for s in metrics["segments"]] == [(1, "line")]
     assert metrics["segments"][0]["goal"] == [2.2, 1.0]  # the line's goal, not "single robot, no goal"
+
+
+def test_playback_pauses_seeks_and_changes_speed_and_restates_what_is_in_force() -> None:
+    """The player under `swarm replay`'s controls: nothing goes out while paused; a seek first sends
+    the mission in force at the new position (dated now), then plays from there; a new speed spaces
+    what follows by it.  2 s of truths 10 ms apart, after a mission."""
+    import threading
+
+    from shared.protocol import TruthMsg
+    from tools.record_replay import Playback, replay
+    from tools.recording import Sample
+
+    t0 = 1.75e9
+    mission = MissionMsg.of(load_scenario(SCENARIO).mission, t0)
+    samples = [Sample("swarm/t/mission", mission, int(t0 * 1e9))]
+    samples += [
+        Sample(
+            "swarm/t/robot/1/truth",
+            TruthMsg(1, t0 + 0.01 * k, 0.01 * k, 0.0, 0.0),
+            int((t0 + 0.01 * k) * 1e9),
+        )
+        for k in range(1, 201)
+    ]
+    sent: list[tuple[float, str, object]] = []
+    play, stop = Playback(samples), threading.Event()
+
+    def publish(key: str, payload: bytes) -> None:
+        sent.append((time.monotonic(), key, decode(key.rsplit("/", 1)[1], payload)))
+
+    player = threading.Thread(target=replay, args=(samples, publish, stop), kwargs={"playback": play})
+    player.start()
+    try:
+        time.sleep(0.3)
+        assert play.control("pause")["paused"]
+        count = len(sent)
+        time.sleep(0.3)
+        assert len(sent) == count and 0.25 < play.position() < 0.4
+        play.control("seek", 1.5)
+        play.control("play")
+        deadline = time.monotonic() + 2.0
+        while len(sent) < count + 3 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        after = [m for _, _, m in sent[count:]]
+        assert isinstance(after[0], MissionMsg) and after[0].seq == mission.seq
+        assert abs(after[0].t - time.time()) < 0.5  # restated now, as in force now
+        assert isinstance(after[1], TruthMsg) and after[1].x == pytest.approx(1.5)
+        play.control("speed", 4.0)
+        mark = len(sent)
+        player.join(timeout=3.0)
+        assert not player.is_alive()
+        rest = [t for t, _, _ in sent[mark:]]
+        # ~0.45 s of recording left at 4x: about 0.11 s (1.0 s at 1x)
+        assert len(rest) > 30 and rest[-1] - rest[0] < 0.4
+        assert sent[-1][2].x == pytest.approx(2.0)
+    finally:
+        stop.set()
+        player.join(timeout=3.0)
+    with pytest.raises(ValueError, match="speed"):
+        play.control("speed", 0.0)
+    with pytest.raises(ValueError, match="seek"):
+        play.control("seek", 99.0)

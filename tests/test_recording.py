@@ -127,18 +127,22 @@ def test_every_message_type_round_trips_with_one_schema_per_topic(tmp_path: Path
     with path.open("rb") as handle:
         summary = make_reader(handle).get_summary()
     assert summary is not None
-    schemas = {s.id: s for s in summary.schemas.values()}
+    # (the Foxglove scene's channels beside them are tests/test_foxglove.py's)
+    schemas = {s.id: s for s in summary.schemas.values() if s.name.startswith("zenoh_swarm.")}
+    channels = [c for c in summary.channels.values() if c.schema_id in schemas]
     topics = {m.TOPIC for _, m in sent}
     assert sorted(s.name for s in schemas.values()) == sorted(f"zenoh_swarm.{t}" for t in topics)
-    for channel in summary.channels.values():
+    for channel in channels:
         schema = schemas[channel.schema_id]
         topic = schema.name.removeprefix("zenoh_swarm.")
         assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
         assert channel.topic.rsplit("/", 1)[-1] == topic
         assert json.loads(schema.data) == MESSAGES[topic].json_schema()
-    assert sorted(c.topic for c in summary.channels.values()) == sorted({k for k, _ in sent})
+    assert sorted(c.topic for c in channels) == sorted({k for k, _ in sent})
     with path.open("rb") as handle:
-        published = [m.publish_time for _, _, m in make_reader(handle).iter_messages()]
+        published = [
+            m.publish_time for _, c, m in make_reader(handle).iter_messages() if c.message_encoding == "json"
+        ]
     assert published == [round(m.t * 1e9) for _, m in sent][::-1]  # the message's own time
 
 

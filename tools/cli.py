@@ -13,6 +13,7 @@
     swarm doctor [--id N]                       a robot's or the camera host's checklist, with fixes
     swarm detect IMAGE... --calib F --json      offline detection, with an overlay
     swarm dashboard [--port 8080]               the operator's web page: live map, health, missions, estop
+    swarm foxglove [--port 8765]                the live swarm in Foxglove (3D scene, camera picture)
     swarm record OUT.mcap [--swarm NAME]        record every swarm sample on Zenoh
     swarm replay IN.mcap [--speed X] [--loop]   publish a recording on Zenoh, timed as recorded
     swarm report IN.mcap [--out DIR]            metrics.json and report.png of any recording
@@ -58,8 +59,9 @@ _Subparsers: TypeAlias = "argparse._SubParsersAction[argparse.ArgumentParser]"
 
 
 # What a command needs beyond the robot set, as (extra, module, ...), declared on its parser (`needs`).
-RECORDINGS = (("station", "mcap"),)
-REPORTS = (("station", "mcap", "matplotlib"),)
+RECORDINGS = (("station", "mcap", "foxglove"),)  # (a recording carries the Foxglove scene too)
+REPORTS = (("station", "mcap", "foxglove", "matplotlib"),)
+FOXGLOVE = (("station", "foxglove"),)
 KEYS = (("station", "cryptography"),)
 
 
@@ -256,6 +258,12 @@ def _cmd_record(args: argparse.Namespace) -> int:
     return run_record(args)
 
 
+def _cmd_foxglove(args: argparse.Namespace) -> int:
+    from tools.foxglove_server import run
+
+    return run(args)
+
+
 def _cmd_replay(args: argparse.Namespace) -> int:
     from tools.record_replay import run_replay
 
@@ -442,11 +450,13 @@ def _add_tool_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser])
     """bench, record, replay, report, scenarios."""
     from tools.relay import add_relay_args
 
-    if importlib.util.find_spec("mcap"):
+    if importlib.util.find_spec("mcap") and importlib.util.find_spec("foxglove"):
+        from tools.foxglove_server import add_args as add_foxglove_args
         from tools.record_replay import add_record_args, add_replay_args, add_report_args
         from tools.soak import add_soak_args
     else:  # no 'station' extra: these commands only say so
         add_record_args = add_replay_args = add_report_args = add_soak_args = _takes_anything
+        add_foxglove_args = _takes_anything
 
     bench = sub.add_parser("bench", help="benchmarks")
     bench_sub = bench.add_subparsers(dest="bench", required=True)
@@ -469,6 +479,9 @@ def _add_tool_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser])
     replay = sub.add_parser("replay", help="publish a recording on Zenoh with its original timing")
     add_replay_args(replay)
     replay.set_defaults(needs=RECORDINGS, func=_cmd_replay, fast_exit=True)
+    foxglove = sub.add_parser("foxglove", help="the live swarm in Foxglove: its WebSocket server (8765)")
+    add_foxglove_args(foxglove)
+    foxglove.set_defaults(needs=FOXGLOVE, func=_cmd_foxglove, fast_exit=True)
     report = sub.add_parser("report", help="metrics.json and report.png of any recording")
     add_report_args(report)
     report.set_defaults(needs=REPORTS, func=_cmd_report)

@@ -17,7 +17,10 @@ would call a pose with its original capture time stale.  `--original-times` send
 from __future__ import annotations
 
 import argparse
+import bisect
+import json
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -66,6 +69,100 @@ def load(path: Path) -> list[Sample]:
     return samples
 
 
+class Playback:
+    """Where a replay is in its recording, and how it plays: paused or not, how fast, and seeks.  The
+    player (`replay`) reads it; `control` (a query on ``swarm/<name>/replay``, from the dashboard)
+    changes it from another thread.  Positions are seconds from the recording's first message."""
+
+    SPEEDS = (0.1, 10.0)
+
+    def __init__(self, samples: list[Sample], speed: float = 1.0, loop: bool = False) -> None:
+        self.samples, self.loop = samples, loop
+        self._first = samples[0].log_time_ns
+        self.duration_s = (samples[-1].log_time_ns - self._first) * 1e-9
+        self._offsets = [(s.log_time_ns - self._first) * 1e-9 for s in samples]
+        self._changed = threading.Condition()
+        self.speed, self.paused = speed, False
+        self._anchor = (time.monotonic(), 0.0)  # (monotonic time, position then)
+        self._wall = time.time()  # the wall time at the anchor: a replayed message's times follow it
+        self.index = 0  # the next sample to publish
+        self.seeks = 0  # counts the seeks, so the player knows to publish what is in force there
+
+    def position(self, now: float | None = None) -> float:
+        with self._changed:
+            return self._position(time.monotonic() if now is None else now)
+
+    def _position(self, now: float) -> float:
+        at, pos = self._anchor
+        return pos if self.paused else min(self.duration_s, pos + (now - at) * self.speed)
+
+    def status(self) -> dict[str, object]:
+        with self._changed:
+            return {
+                "position_s": round(self._position(time.monotonic()), 3),
+                "duration_s": round(self.duration_s, 3),
+                "speed": self.speed,
+                "paused": self.paused,
+                "loop": self.loop,
+            }
+
+    def control(self, op: str, value: float | None = None) -> dict[str, object]:
+        """Apply one operator command: "pause", "play", "speed" (a factor) or "seek" (seconds); the
+        status after it.  ValueError names a command that cannot be applied."""
+        with self._changed:
+            now = time.monotonic()
+            pos = self._position(now)
+            if op == "pause":
+                self.paused = True
+            elif op == "play":
+                self.paused = False
+            elif op == "speed":
+                low, high = self.SPEEDS
+                if value is None or not low <= value <= high:
+                    raise ValueError(f"speed: give a factor of {low:g} to {high:g}")
+                self.speed = value
+            elif op == "seek":
+                if value is None or not 0.0 <= value <= self.duration_s:
+                    raise ValueError(f"seek: give a position of 0 to {self.duration_s:.1f} s")
+                pos = value
+                self.index = bisect.bisect_left(self._offsets, pos)
+                self.seeks += 1
+            elif op != "status":
+                raise ValueError(f"{op!r}: the commands are status, pause, play, speed and seek")
+            self._anchor, self._wall = (now, pos), time.time()
+            self._changed.notify_all()
+        return self.status()
+
+    def wait_due(self, stop: threading.Event) -> tuple[int, Callable[[float], float]] | None:
+        """Block until the next sample is due; its index and the map of recorded times to the present
+        (None at the end, or on `stop`).  A command wakes it, so a pause, a seek or a new speed takes
+        effect at once."""
+        with self._changed:
+            while not stop.is_set():
+                if self.index >= len(self.samples):
+                    if not self.loop:
+                        return None
+                    self.index, self._anchor, self._wall = 0, (time.monotonic(), 0.0), time.time()
+                    self.seeks += 1
+                now = time.monotonic()
+                ahead = self._offsets[self.index] - self._position(now)
+                if not self.paused and ahead <= 0.0:
+                    self.index += 1
+                    origin = self._wall - self._anchor[1] / self.speed + self._first * -1e-9 / self.speed
+                    return self.index - 1, lambda t, o=origin, k=1.0 / self.speed: o + t * k
+                self._changed.wait(0.1 if self.paused else min(0.1, ahead / self.speed))
+        return None
+
+    def held_before(self, index: int) -> list[Sample]:
+        """The newest mission, estop and obstacles of each key before sample `index`: what a viewer
+        needs after a seek, or they would show what was in force where the replay left."""
+        newest: dict[str, Sample] = {}
+        for sample in self.samples[:index]:
+            if isinstance(sample.message, MissionMsg | EstopMsg | ObstaclesMsg):
+                newest[sample.key] = sample
+        return sorted(newest.values(), key=lambda s: s.log_time_ns)
+
+
 def replay(
     samples: list[Sample],
     publish: Callable[[str, bytes], None],
@@ -74,28 +171,49 @@ def replay(
     speed: float = 1.0,
     loop: bool = False,
     retime: bool = True,
+    playback: Playback | None = None,
 ) -> int:
-    """Publish the recording's messages in log-time order, spaced as recorded divided by `speed`,
-    until the end (or, with `loop`, until `stop`).  Returns the number of messages sent."""
-    first_ns = samples[0].log_time_ns
-    sent = 0
-    while not stop.is_set():
-        start_wall = time.time()
-        start = time.monotonic()
-
-        def shift(t: float, origin: float = start_wall) -> float:
-            return origin + (t - first_ns * 1e-9) / speed
-
-        for key, message, log_time_ns in samples:
-            due = start + (log_time_ns - first_ns) * 1e-9 / speed
-            delay = due - time.monotonic()
-            if delay > 0 and stop.wait(delay):
-                return sent
-            publish(key, (_shifted(message, shift) if retime else message).encode())
-            sent += 1
-        if not loop:
-            break
+    """Publish the recording's messages in log-time order, spaced as recorded divided by the speed,
+    until the end (or, with `loop`, until `stop`), following `playback`'s pauses, speeds and seeks.
+    Retimed, a message recorded 2.0 s after the position played from goes out with times 2.0 s (at 1x)
+    after the moment it was played from: a consumer judges freshness by those times.  Returns the number
+    of messages sent."""
+    play = playback or Playback(samples, speed, loop)
+    sent, seeks = 0, 0
+    while (due := play.wait_due(stop)) is not None:
+        index, shift = due
+        if play.seeks != seeks:  # a seek, or a loop back to the start: first what is in force there
+            seeks = play.seeks
+            for key, message, log_ns in play.held_before(index):
+                now = time.time() - log_ns * 1e-9
+                publish(key, (_shifted(message, lambda t, d=now: t + d) if retime else message).encode())
+                sent += 1
+        key, message, _ = samples[index]
+        publish(key, (_shifted(message, shift) if retime else message).encode())
+        sent += 1
     return sent
+
+
+def _controls(playback: Playback) -> Callable[[zenoh.Query], None]:
+    """The control queryable: a JSON command {"op": ..., "value": ...} in, the status out as JSON
+    (with "error" when the command was refused, and nothing changed)."""
+
+    def on_query(query: zenoh.Query) -> None:
+        try:
+            raw = query.payload.to_bytes() if query.payload is not None else b"{}"
+            body = json.loads(raw or b"{}")
+            if not isinstance(body, dict):
+                raise ValueError('a command is a JSON object, e.g. {"op": "pause"}')
+            op, value = body.get("op", "status"), body.get("value")
+            number = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+            if not isinstance(op, str) or not (value is None or number):
+                raise ValueError("op is a string and value a finite number")
+            answer = {"ok": True, **playback.control(op, value)}
+        except (ValueError, RecursionError) as exc:  # (JSONDecodeError is a ValueError)
+            answer = {"ok": False, "error": str(exc)[:200], **playback.status()}
+        query.reply(query.key_expr, json.dumps(answer).encode())
+
+    return on_query
 
 
 HELD_TOPICS = ("mission", "estop", "obstacles")
@@ -210,12 +328,16 @@ def run_replay(args: argparse.Namespace) -> int:
 
         # While it plays, a token on each swarm it plays onto says so: a dashboard marks the view a
         # replay, and refuses missions that would reach only live robots.
+        # A query on its control key pauses, speeds up or seeks it (the dashboard's replay bar).
+        playback = Playback(samples, args.speed, args.loop)
         for swarm in sorted({found[0] for s in samples if (found := topic_of_key(s.key)) is not None}):
-            program.declare(program.session.liveliness().declare_token(Keys(swarm).replaying))
+            keys = Keys(swarm)
+            program.declare(program.session.liveliness().declare_token(keys.replaying))
+            program.declare(program.session.declare_queryable(keys.replay_control, _controls(playback)))
         again = " in a loop" if args.loop else ""
         print(f"replaying {path} at {args.speed:g}x{again} (Ctrl-C stops)", flush=True)
         retime = not args.original_times
-        sent = replay(samples, publish, program.stop, speed=args.speed, loop=args.loop, retime=retime)
+        sent = replay(samples, publish, program.stop, retime=retime, playback=playback)
     print(f"replayed {sent} messages", flush=True)
     return 0
 

@@ -1,7 +1,10 @@
 """Recordings: every swarm sample in an MCAP file, and the `RunRecord` a report is computed from.
 
 A recording has one channel per Zenoh key (``swarm/demo/robot/2/state``), JSON messages and one JSON
-schema per topic, so common robotics viewers open it as it is.  Live runs record what they hear on
+schema per topic, so common robotics viewers open it as it is.  Beside them it carries the Foxglove
+scene the same messages make (`tools.foxglove.Scene`: robots, frames, mission, obstacles and the camera
+picture, protobuf with the Foxglove SDK's schemas), so Foxglove's 3D and Image panels show it as they
+show `swarm foxglove` live.  Readers here take only the JSON channels.  Live runs record what they hear on
 Zenoh, the lockstep simulator converts its record into the same file (`write_sim_recording`), and
 `record_from_recording` turns either back into a `RunRecord`: one report judges both.
 
@@ -53,6 +56,8 @@ from shared.protocol import (
 )
 from shared.record import MODE_INDEX, MODES, Judged, Phase, RunRecord, phases_of
 from shared.timing import Timing
+from tools.foxglove import TOPICS as FOXGLOVE_TOPICS
+from tools.foxglove import Scene
 
 if TYPE_CHECKING:  # shared.config pulls in the estimators (filterpy, scipy): seconds a recorder need not wait
     import zenoh
@@ -111,6 +116,14 @@ def _message_of(key: Any, data: bytes, decoder: Callable[[str, bytes], Message] 
     return message if robot_id is None else check_robot(message, robot_id)
 
 
+def _number(text: str | None, default: float) -> float:
+    try:
+        value = float(text) if text is not None else default
+    except ValueError:
+        return default
+    return value if math.isfinite(value) and value > 0.0 else default
+
+
 def _ns(seconds: float) -> int:
     return round(seconds * 1e9)
 
@@ -141,6 +154,7 @@ class Recorder:
         self._closed = False
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
+        self._scene = Scene(body_radius_m=_number(metadata.get("body_radius_m"), 0.1))
         self._file = self.path.open("wb")
         self._writer = Writer(self._file)
         self._writer.start(profile="", library=LIBRARY)
@@ -212,7 +226,23 @@ class Recorder:
             channel = self._channel(key, message.TOPIC)
             self._writer.add_message(channel, log_time_ns, data, publish_ns)
             self.written += 1
+            for topic, scene in self._scene.take(message):
+                self._writer.add_message(
+                    self._foxglove_channel(topic), log_time_ns, scene.encode(), publish_ns
+                )
         return True
+
+    def _foxglove_channel(self, topic: str) -> int:
+        channel = self._channels.get(topic)
+        if channel is None:
+            schema = FOXGLOVE_TOPICS[topic].get_schema()
+            known = self._schemas.get(schema.name)
+            if known is None:
+                known = self._schemas[schema.name] = self._writer.register_schema(
+                    schema.name, schema.encoding, schema.data
+                )
+            channel = self._channels[topic] = self._writer.register_channel(topic, schema.encoding, known)
+        return channel
 
     def _channel(self, key: str, topic: str) -> int:
         """The channel of `key`, registered on first use with its topic's shared schema."""

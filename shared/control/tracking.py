@@ -180,6 +180,19 @@ def sample_path(path: TimedReference, start_s: float, end_s: float, samples: int
     return np.array([(r.x, r.y) for r in (path.at(float(t)) for t in times)])
 
 
+DRAWN_LINE_S = 600.0
+DRAWN_SAMPLES = 160
+
+
+def drawn_path(path: TimedReference) -> np.ndarray:
+    """Points along a path, for drawing only: one lap of a circle or figure eight, and ten minutes of
+    a line (a viewer clips it)."""
+    lap = lap_s(path)
+    return sample_path(
+        path, 0.0, DRAWN_LINE_S if lap is None else lap, 2 if lap is None else DRAWN_SAMPLES + 1
+    )
+
+
 # ---------------------------------------------------------------------------------------------------
 # Goal and waypoint reference with limit-cycle avoidance
 

@@ -129,11 +129,10 @@ def _remote(args: argparse.Namespace) -> Remote | None:
     return remote
 
 
-def _net(args: argparse.Namespace) -> NetOptions:
-    """Without a config file, the dashboard joins the demo's mesh (`swarm demo` seeds on port 7447) and
-    listens on a port the kernel picks: the bundled peer config listens on 7447 itself, which the
-    demo's seed already holds."""
-    opts = net_options(args)
+def join_demo(opts: NetOptions) -> NetOptions:
+    """Without a config file, an operator's tool joins the demo's mesh (`swarm demo` seeds on port
+    7447) and listens on a port the kernel picks: the bundled peer config listens on 7447 itself,
+    which the demo's seed already holds."""
     if opts.config_file is not None:
         return opts
     listen = () if opts.mode == "client" else (DEFAULT_LISTEN,)  # a client only dials out
@@ -152,7 +151,7 @@ def run(args: argparse.Namespace) -> int:
     remote = _remote(args)
     scenario = load_scenario(args.scenario)
     arena = _arena(args, scenario.arena)
-    with Program(_net(args)) as program:
+    with Program(join_demo(net_options(args))) as program:
         robot, cruise = scenario.agent.robot, scenario.mission.cruise_speed_mps
         view = SwarmView(program.session, keys, robot, cruise, scenario.timing)
         view.catalog(len(scenario.robots))  # a broken formation file fails here, not on a click

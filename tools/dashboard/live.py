@@ -13,6 +13,7 @@ are fresh.
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import threading
@@ -27,9 +28,10 @@ import zenoh
 from runtime.clock import SwarmClock
 from runtime.files import formation_catalog
 from runtime.health import Rejections
+from runtime.net import ask_everyone
 from shared.config import FormationFile
 from shared.control.limit_cycle import Obstacle
-from shared.control.tracking import lap_s, sample_path
+from shared.control.tracking import drawn_path
 from shared.geometry import RobotParams
 from shared.missions import seq_after
 from shared.protocol import (
@@ -57,7 +59,6 @@ FORGET_S = 30.0
 """A robot without a token that has sent nothing for this long leaves the map."""
 PRESENT_S = 2.0
 """Without liveliness tokens, a robot counts as present while its last state is this recent."""
-PATH_SAMPLES = 160
 
 
 @dataclass(slots=True)
@@ -155,9 +156,6 @@ def mission_confirmed(seq: int) -> Confirms:
     return check
 
 
-LINE_SPAN_S = 600.0
-
-
 def _picture_row(image: ImageMsg, age_s: float | None) -> dict[str, Any]:
     """A picture's marks for the page; the page fetches the JPEG itself when `frame` changes."""
     marks = {name: getattr(image, name) for name in image.__struct_fields__ if name != "jpeg"}
@@ -165,16 +163,11 @@ def _picture_row(image: ImageMsg, age_s: float | None) -> dict[str, Any]:
 
 
 def path_points(mission: MissionMsg) -> list[list[float]]:
-    """Points along a time-parameterised path, for drawing only: one lap of a circle or figure eight,
-    and ten minutes of a line (the map clips it)."""
+    """Points along a time-parameterised path, for the map (`drawn_path`)."""
     path = mission.to_mission().path
     if path is None:
         return []
-    lap = lap_s(path)
-    points = sample_path(
-        path, 0.0, LINE_SPAN_S if lap is None else lap, 2 if lap is None else PATH_SAMPLES + 1
-    )
-    return [[round(x, 4), round(y, 4)] for x, y in points.tolist()]
+    return [[round(x, 4), round(y, 4)] for x, y in drawn_path(path).tolist()]
 
 
 class SwarmView:
@@ -234,11 +227,8 @@ class SwarmView:
         declare(s.liveliness().declare_subscriber(k.all_alive, self._on_alive, history=True))
         declare(s.liveliness().declare_subscriber(k.replaying, self._on_replay, history=True))
         for key in (k.mission, k.estop, k.obstacles):
-            timeout = self.timing.query_timeout_s
-            replies = s.get(key, timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE)
-            for reply in replies:
-                if reply.ok is not None:
-                    self._on_sample(reply.ok)
+            for sample in ask_everyone(s, key, self.timing.query_timeout_s):
+                self._on_sample(sample)
 
     def close(self) -> None:
         self._entities.close()
@@ -496,6 +486,26 @@ class SwarmView:
                 health={k: round(v, 4) if isinstance(v, float) else v for k, v in s.health.items()},
             )
         return row
+
+    def replay_command(self, op: str, value: float | None = None) -> dict[str, Any] | None:
+        """Send `swarm replay` a command (or ask its status); its answer, or None if none answered.
+        After a seek, what is held (mission, estop, obstacles) is forgotten: the replay publishes
+        what is in force at its new position, which may be an older mission than the one shown."""
+        body = json.dumps({"op": op, "value": value}).encode()
+        for reply in self.session.get(self.keys.replay_control, payload=body, timeout=1.0):
+            if reply.ok is None:
+                continue
+            try:
+                answer = json.loads(reply.ok.payload.to_bytes())
+            except ValueError:
+                continue
+            if isinstance(answer, dict):
+                if op == "seek" and answer.get("ok"):
+                    with self._lock:
+                        self._mission, self._estop, self._max_state_seq = None, None, -1
+                        self._mission_rx = self._estop_rx = -math.inf
+                return answer
+        return None
 
     def picture(self) -> ImageMsg | None:
         """The newest camera picture heard (its JPEG is served on its own, not in every snapshot)."""

@@ -4,6 +4,8 @@
 * ``GET /api/info``: swarm, arena and the formations an operator may choose for the live robot count;
 * ``GET /events``: Server-Sent Events, one JSON snapshot of the swarm per event at `rate_hz`;
 * ``GET /api/image.jpg``: the camera's newest picture (its marks are in the snapshot's ``image``);
+* ``GET /api/replay``, ``POST /api/replay`` ``{"op": "pause"|"play"|"speed"|"seek", "value": x}``: the
+  status of `swarm replay`, and its controls (404 when no replay answers);
 * ``POST /api/mission``, ``/api/run``, ``/api/estop``: validated by `actions`, then one message on
   Zenoh, or HTTP 4xx ``{"error": ...}`` and nothing published.
 
@@ -64,6 +66,7 @@ SECURITY_HEADERS = {
 
 
 TOKEN_COOKIE = "swarm_token"
+REPLAY_OPS = ("pause", "play", "speed", "seek")
 
 
 @dataclass(frozen=True, slots=True)
@@ -275,6 +278,24 @@ class DashboardServer(ThreadingHTTPServer):
             view.publish(view.keys.mission, message)
         return self._published(message, sent)
 
+    def post_replay(self, body: bytes) -> dict[str, Any]:
+        """Pause, play, speed or seek the replay (`swarm replay`'s control queryable)."""
+        data = actions.parse_body(body, ("op", "value"), ("op",))
+        op, value = data["op"], data.get("value")
+        if op not in REPLAY_OPS:
+            raise RequestError(f"op: {str(op)[:40]!r} is not one of {', '.join(REPLAY_OPS)}")
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int | float)):
+            raise RequestError("value: give a number")
+        return self.replay_status(op, value)
+
+    def replay_status(self, op: str = "status", value: float | None = None) -> dict[str, Any]:
+        status = self.view.replay_command(op, value)
+        if status is None:
+            raise RequestError("no replay answers on this swarm (is `swarm replay` running?)", 404)
+        if not status.get("ok"):
+            raise RequestError(str(status.get("error", "the replay refused the command")))
+        return status
+
     def post_estop(self, body: bytes) -> dict[str, Any]:
         """Publish at once; then (the lock released, so that a second press is never held up) wait for
         what the robots confirm: each one's next state or wheels message, stopped by the estop."""
@@ -431,6 +452,11 @@ class Handler(BaseHTTPRequestHandler):
             self._events()
         elif path == "/api/image.jpg":
             self._picture()
+        elif path == "/api/replay":
+            try:
+                self._json(HTTPStatus.OK, self.server.replay_status())
+            except RequestError as exc:
+                self._error(exc.status, str(exc))
         else:
             self._error(HTTPStatus.NOT_FOUND, f"no such page: {path[:100]}")
 
@@ -485,6 +511,7 @@ class Handler(BaseHTTPRequestHandler):
             "/api/mission": self.server.post_mission,
             "/api/run": self.server.post_run,
             "/api/estop": self.server.post_estop,
+            "/api/replay": self.server.post_replay,
         }
         action = routes.get(self.path)
         if action is None:

@@ -623,6 +623,8 @@
     const replay = Boolean(snap.replay);  // recorded robots: no mission may go out (the estop may)
     document.body.classList.toggle("replaying", replay);
     $("replay-pill").classList.toggle("hidden", !replay);
+    $("replay-bar").classList.toggle("hidden", !replay);
+    if (replay && !replayState.polling) pollReplay();
     $("formation").disabled = replay;
     $("apply-formation").disabled = replay || !m || !m.route.length || $("formation").value === m.formation.name;
     $("start").disabled = replay || !m || m.running;
@@ -840,6 +842,38 @@
       g.strokeText(String(id), u + 5 / k, v - 5 / k);
       g.fillText(String(id), u + 5 / k, v - 5 / k);
     }
+  }
+
+  // The replay bar: `swarm replay`'s status polled twice a second while a replay plays, and its
+  // pause, speed and seek sent through the server.  The slider is left alone while it is dragged.
+  const replayState = { polling: false, status: null, dragging: false };
+
+  async function pollReplay() {
+    replayState.polling = true;
+    while (ui.snap && ui.snap.replay) {
+      try {
+        const response = await fetch("/api/replay");
+        if (response.ok) showReplay(await response.json());
+      } catch (err) { /* the server is down: the view says so */ }
+      await new Promise((resolve) => setTimeout(resolve, 500));
+    }
+    replayState.polling = false;
+  }
+
+  function showReplay(status) {
+    replayState.status = status;
+    $("replay-toggle").textContent = status.paused ? "▶ Play" : "❚❚ Pause";
+    const seek = $("replay-seek");
+    seek.max = String(status.duration_s);
+    if (!replayState.dragging) seek.value = String(status.position_s);
+    if (document.activeElement !== $("replay-speed")) $("replay-speed").value = String(status.speed);
+    $("replay-time").textContent =
+      `${status.position_s.toFixed(1)} / ${status.duration_s.toFixed(1)} s` + (status.paused ? " · paused" : "");
+  }
+
+  async function replayCommand(op, value) {
+    const reply = await post("/api/replay", value === undefined ? { op } : { op, value });
+    if (reply) showReplay(reply);
   }
 
   function render(snap) {
@@ -1173,6 +1207,16 @@
   new ResizeObserver(() => { ui.dirty = true; }).observe($("map-wrap"));
 
   window.addEventListener("resize", drawPictureMarks);
+  $("replay-toggle").addEventListener("click", () => {
+    replayCommand(replayState.status && replayState.status.paused ? "play" : "pause");
+  });
+  $("replay-speed").addEventListener("change", () => replayCommand("speed", Number($("replay-speed").value)));
+  $("replay-seek").addEventListener("input", () => { replayState.dragging = true; });
+  $("replay-seek").addEventListener("change", () => {
+    replayState.dragging = false;
+    ui.trails.clear();  // the robots jump: their trails would draw a line across the arena
+    replayCommand("seek", Number($("replay-seek").value));
+  });
 
   window.__dashboard = {
     ui,

@@ -46,7 +46,7 @@ from shared.control.tracking import (
 )
 from shared.formations import Formation, Link, Roles, assign_roles
 from shared.geometry import Pose, RobotParams, rotate, saturate, slot_init, wrap
-from shared.missions import Mission, MissionCheck, check_mission, plan_route
+from shared.missions import Mission, MissionCheck, check_mission, plan_route, with_approach
 
 STATIC_SPEED_MPS = 1e-3
 STATIC_TURN_RPS = 1e-2
@@ -54,6 +54,14 @@ STATIC_TURN_RPS = 1e-2
 PARK_M, PARK_LEAVE_M = 0.0005, 0.02
 """The leader's reference has stopped at the goal: the leader parks (exactly zero command, so followers
 may dock) once it is this close, and drives again only if pushed this far away."""
+HEADING_RAD, HEADING_LEAVE_RAD = math.radians(2.0), math.radians(6.0)
+"""With a goal heading, the leader parks once it faces it this closely, and turns again only past the
+second (a camera's heading noise, about 1 degree, must not set it turning back and forth)."""
+HEADING_GAIN = 1.5
+"""1/s: the turn to the goal heading, omega = gain x error (then the tail cap and S-3 saturation)."""
+HEADING_SLOT_MPS = 0.02
+"""The turn to the goal heading swings the farthest slot round at most this fast: the followers then
+follow their slots round the leader instead of cutting across to them through its body."""
 DOCK_ENTER_M = 0.02
 DOCK_EXIT_M = 0.10
 DOCK_HOLD_M, DOCK_HOLD_RAD = 0.002, math.radians(0.5)
@@ -67,8 +75,8 @@ this long (the own-pose watchdog's limit, beyond which the robot has stood still
 waited with it)."""
 
 
-CyclesKey = tuple[tuple[Obstacle, ...], float, tuple[float, float] | None]
-"""What the leader's limit cycles were built from: the obstacles, the inflation radius and the goal."""
+CyclesKey = tuple[tuple[Obstacle, ...], float, tuple[tuple[float, float], ...]]
+"""What the leader's limit cycles were built from: the obstacles, the inflation radius and the route."""
 FlownKey = tuple[Mission, tuple[Obstacle, ...], "tuple[float, float, float, float] | None", int]
 """What the leader's mission was checked against: the mission, the obstacles, the floor, the robots."""
 ARRIVED_M = 0.01
@@ -420,7 +428,10 @@ def _flown(
     same = key is not None and key[0] is mission and key[2] == floor and key[3] == robots
     if same and key is not None and (key[1] is obstacles or _signature(key[1]) == _signature(obstacles)):
         return memory, False
-    flown = check_mission(mission, obstacles, floor, robots, config.robot)
+    approached = with_approach(
+        mission, robots, (me.x, me.y), obstacles, floor, config.robot
+    )  # (a goal heading)
+    flown = check_mission(approached, obstacles, floor, robots, config.robot)
     if config.avoidance == "route" and not flown.refused and flown.mission.route:
         planned = plan_route(flown.mission, (me.x, me.y), obstacles, floor, robots, config.robot)
         if planned is not None:
@@ -448,11 +459,11 @@ def _route_reference(
     flies): the reference of this tick, its mode, and the reference state, time, cycles and cycles key
     to remember."""
     radius = memory.formation_radius_m if config.inflate_cycles else 0.0
-    key: CyclesKey = (round_obstacles, radius, mission.goal)
+    key: CyclesKey = (round_obstacles, radius, mission.route)
     if memory.cycles_key == key:  # (the remembered key, so that the memory can stay the same object)
         cycles_key, cycles = memory.cycles_key, memory.cycles
     else:
-        cycles_key, cycles = key, build_cycles(round_obstacles, radius, mission.goal)
+        cycles_key, cycles = key, build_cycles(round_obstacles, radius, mission.route)
     clock = view.t if view.frame_t is None else view.frame_t
     state, state_t = memory.reference, memory.reference_t
     if fresh or state is None:
@@ -496,14 +507,18 @@ def _leader_step(
         held = _leader_memory(memory, mission.seq, parked, state, state_t, cycles_key, cycles)
         return _stop(held, "hold", "", role="leader", leader_id=roles.leader, slot=0)
     arrived = mode == "arrived" and mission.goal is not None
+    gap, turn = 0.0, None  # (how far from the goal, and the turn to its heading still to make)
     if arrived:
-        assert mission.goal is not None
-        gap = math.hypot(mission.goal[0] - me.x, mission.goal[1] - me.y)
-        parked = gap < (PARK_LEAVE_M if parked else PARK_M)
+        parked, gap, turn = _arrival(mission, me, parked)
     memory = _leader_memory(memory, mission.seq, parked, state, state_t, cycles_key, cycles)
     if arrived and parked:
         return _stop(memory, "arrived", "", reference=ref, role="leader", leader_id=roles.leader, slot=0)
-    if arrived and gap >= ARRIVED_M:
+    if turn is not None:
+        # At the goal, facing the wrong way: turn on the spot (C stays put) to the goal heading; the
+        # followers' links swing the formation round with it.
+        slowest = HEADING_SLOT_MPS / max(memory.formation_radius_m, config.robot.body_radius_m)
+        mode, v, omega = "goal", 0.0, max(-slowest, min(slowest, HEADING_GAIN * turn))
+    elif arrived and gap >= ARRIVED_M:
         # Its reference has arrived and the leader is still on its way: the tracking law cannot take
         # out a sideways error with the reference at rest, so the posture law (S-25) brings it in.
         assert mission.goal is not None
@@ -514,7 +529,9 @@ def _leader_step(
     if mission.path is None and config.avoidance == "route":  # (the paper's runs keep their figures)
         v, omega = _turn_for_the_tail(v, omega, mission.cruise_speed_mps, memory.formation_radius_m)
     active, holder = False, ""
-    if config.safety_filter:  # safety filter on P (S-24, S-27), then saturation (S-3)
+    # (A turn on the spot sweeps no floor: the body is a disc about C, which stays put.  Filtering P,
+    # which swings round C, would only push C off the goal towards the followers about it.)
+    if config.safety_filter and turn is None:  # safety filter on P (S-24, S-27), then saturation (S-3)
         d = config.robot.off_axis_m
         pdx, pdy = unicycle_to_point(v, omega, me.theta, d)
         fx, fy, active, holder = _guard(pdx, pdy, me, view, config, roles, "yield")
@@ -525,6 +542,22 @@ def _leader_step(
         mode = "blocked"
     reason = f"held back by {holder}" if holder else ""
     return AgentOutput(v, omega, mode, saturated, memory, "leader", roles.leader, 0, ref, active, reason)
+
+
+def _arrival(mission: Mission, me: Pose, parked: bool) -> tuple[bool, float, float | None]:
+    """With the leader's reference at the goal: whether it parks, its distance to the goal, and the
+    turn to the goal heading it still has to make (None: none), each with its hysteresis."""
+    assert mission.goal is not None
+    gap = math.hypot(mission.goal[0] - me.x, mission.goal[1] - me.y)
+    if mission.goal_heading is None:
+        return gap < (PARK_LEAVE_M if parked else PARK_M), gap, None
+    # With a heading it parks within the goal tolerance: the turn on the spot leaves C a millimetre
+    # or so off (the safety filter acts on P), which the tracking law at rest could not take out.
+    if gap >= (PARK_LEAVE_M if parked else ARRIVED_M):
+        return False, gap, None
+    error = wrap(mission.goal_heading - me.theta)
+    turn = error if abs(error) >= (HEADING_LEAVE_RAD if parked else HEADING_RAD) else None
+    return turn is None, gap, turn
 
 
 def _turn_for_the_tail(v: float, omega: float, cruise_mps: float, radius_m: float) -> tuple[float, float]:
@@ -552,9 +585,11 @@ def _dock(
     DOCK_ENTER_M of the slot's P and keeps docking within DOCK_EXIT_M of the slot's centre; a docked
     follower holds still inside the hold band and docks again outside the resume band."""
     holding_still = mission.path is None and not mission.route
+    # (a goal heading asks for the formation to face it: each follower's heading too, which only docking
+    # sets; the formation laws place P alone)
     if not (
         config.docking
-        and (config.dock_at_goal or holding_still)
+        and (config.dock_at_goal or holding_still or mission.goal_heading is not None)
         and abs(leader_command[0]) < STATIC_SPEED_MPS
         and abs(leader_command[1]) < STATIC_TURN_RPS
     ):
@@ -564,7 +599,9 @@ def _dock(
     cx, cy = leader.x + rx, leader.y + ry
     gap = math.hypot(cx - me.x, cy - me.y)
     if memory.docking:
-        if gap >= DOCK_EXIT_M:
+        # (it docks from where its P meets the slot's P; facing away, its centre is then 2d off the
+        # slot's, and the posture law turns it round: leaving at DOCK_EXIT_M would undo that)
+        if gap >= DOCK_EXIT_M + 2.0 * d:
             return None
     else:
         px, py = me.off_axis_point(d)

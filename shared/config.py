@@ -429,7 +429,7 @@ def _path(t: _Table) -> TimedReference:
 
 
 def _mission(t: _Table, formation: Formation) -> Mission:
-    _expect(t, "goal", "waypoints", "cruise_speed_mps", "path")
+    _expect(t, "goal", "waypoints", "cruise_speed_mps", "path", "goal_heading_deg")
     if t.has("path") and (t.has("goal") or t.has("waypoints")):
         raise t.error(
             "path", "conflicts with goal/waypoints", "give either a path or a goal (with waypoints)"
@@ -446,8 +446,13 @@ def _mission(t: _Table, formation: Formation) -> Mission:
     if t.has("goal"):
         route.append(t.point("goal"))
     cruise = t.number("cruise_speed_mps", 0.1, positive=True)
+    if t.has("goal_heading_deg") and not route:
+        raise t.error("goal_heading_deg", "needs a goal", "add the goal the heading is for")
+    heading = _heading(t)
     t.done()
-    return Mission(formation=formation, route=tuple(route), path=path, cruise_speed_mps=cruise)
+    return Mission(
+        formation=formation, route=tuple(route), path=path, cruise_speed_mps=cruise, goal_heading=heading
+    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -595,7 +600,7 @@ def _sim(t: _Table, ids: set[int]) -> SimOptions:
 
 
 _EVENT_KEYS = (
-    *("t_s", "kind", "formation", "goal", "waypoints", "robot", "for_s", "index"),
+    *("t_s", "kind", "formation", "goal", "waypoints", "goal_heading_deg", "robot", "for_s", "index"),
     *("x", "y", "radius_m", "safety_radius_m", "robot_radius_m"),
 )
 
@@ -629,6 +634,13 @@ def _event_formation(t: _Table, ctx: _EventContext) -> Formation:
             "formation", f"{name!r} has {found.size} slots for {len(ctx.ids)} robots", "pick another"
         )
     return found
+
+
+def _heading(t: _Table) -> float | None:
+    """`goal_heading_deg` (-360..360), in rad; None when not given."""
+    if not t.has("goal_heading_deg"):
+        return None
+    return math.radians(t.number("goal_heading_deg", low=-360.0, high=360.0))
 
 
 def _event_route(t: _Table, kind: str) -> tuple[tuple[float, float], ...]:
@@ -672,7 +684,7 @@ def _event(t: _Table, ctx: _EventContext, state: Operator) -> Event:
     if kind == "formation":
         event = replace(event, formation=_event_formation(t, ctx))
     elif kind in ("goal", "route"):
-        event = replace(event, route=_event_route(t, kind))
+        event = replace(event, route=_event_route(t, kind), heading=_heading(t))
     elif kind in ("obstacle_add", "obstacle_move", "obstacle_remove"):
         index, obstacle = _event_obstacle(t, kind, ctx, state)
         event = replace(event, index=index, obstacle=obstacle)
@@ -856,7 +868,7 @@ def _swept_discs(
     discs += [(x, y, reach) for x, y in [(start.x, start.y), *mission.route]]
     if mission.route:
         radius = formation if agent.inflate_cycles else 0.0
-        discs += [(c.x, c.y, c.radius_m + reach) for c in build_cycles(obstacles, radius, mission.goal)]
+        discs += [(c.x, c.y, c.radius_m + reach) for c in build_cycles(obstacles, radius, mission.route)]
     return discs
 
 

@@ -81,7 +81,7 @@ def _cycle_warnings(
     agent = scenario.agent
     extent = formation_extent_m(Mission(scenario.mission.formation, route=route), robots)
     radius = extent if agent.inflate_cycles else 0.0
-    cycles = build_cycles(obstacles, radius, route[-1])
+    cycles = build_cycles(obstacles, radius, tuple(route))
     out, legs = [], list(zip((start, *route[:-1]), route, strict=True))
     for c in cycles:
         if not any(point_segment_distance(c.x, c.y, *a, *b)[0] < c.radius_m for a, b in legs):

@@ -36,7 +36,8 @@ class Event:
     """One operator action at `t_s`.  Which fields it uses depends on `kind`:
 
     * ``formation``: `formation` (the route and the running flag stay);
-    * ``goal`` and ``route``: `route`, waypoints then the goal (the mission runs);
+    * ``goal`` and ``route``: `route`, waypoints then the goal (the mission runs), and `heading`, the
+      heading to turn to there (rad; None: none);
     * ``stop``, ``start``, ``estop``, ``release``: nothing else;
     * ``obstacle_add``: `obstacle`; ``obstacle_move``: `index` and `obstacle` (its new place and size);
       ``obstacle_remove``: `index`.  Obstacles are numbered from 0 in the order of the scenario's
@@ -52,6 +53,7 @@ class Event:
     index: int = -1
     robot: int = 0
     for_s: float = math.inf
+    heading: float | None = None
 
     def describe(self) -> str:
         """A short line for logs and reports, e.g. 'formation wide_line' or 'kill robot 1 for 5 s'."""
@@ -62,7 +64,8 @@ class Event:
         if kind in ("goal", "route"):
             x, y = self.route[-1]
             via = f" via {len(self.route) - 1} waypoints" if len(self.route) > 1 else ""
-            return f"goal ({x:.2f}, {y:.2f}){via}"
+            facing = "" if self.heading is None else f" facing {math.degrees(self.heading):.0f} deg"
+            return f"goal ({x:.2f}, {y:.2f}){facing}{via}"
         if kind in PROGRAM_KINDS:
             span = "" if math.isinf(self.for_s) else f" for {self.for_s:g} s"
             return f"{kind} robot {self.robot}{span}"
@@ -115,7 +118,14 @@ class Operator:
                 assert event.formation is not None
                 changed = replace(mission, formation=event.formation)
             elif kind in ("goal", "route"):
-                changed = replace(mission, route=event.route, path=None, running=True, start_time_s=event.t_s)
+                changed = replace(
+                    mission,
+                    route=event.route,
+                    goal_heading=event.heading,
+                    path=None,
+                    running=True,
+                    start_time_s=event.t_s,
+                )
             else:
                 changed = replace(mission, running=kind == "start")
             return replace(self, mission=replace(changed, seq=next_seq(mission.seq)))
@@ -150,8 +160,9 @@ def mission_events(t_s: float, old: Mission, new: Mission) -> list[Event]:
     out = []
     if new.formation != old.formation:
         out.append(Event(t_s, "formation", formation=new.formation))
-    if new.route != old.route and new.route:
-        out.append(Event(t_s, "route" if len(new.route) > 1 else "goal", route=new.route))
+    if (new.route, new.goal_heading) != (old.route, old.goal_heading) and new.route:
+        kind = "route" if len(new.route) > 1 else "goal"
+        out.append(Event(t_s, kind, route=new.route, heading=new.goal_heading))
     state = Operator(old, ())
     for event in out:
         state = state.apply(event)

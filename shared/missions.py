@@ -21,7 +21,7 @@ from shared.control.limit_cycle import Obstacle
 from shared.control.route import Circle, shortest_route
 from shared.control.tracking import TimedReference
 from shared.formations import Formation
-from shared.geometry import RobotParams
+from shared.geometry import RobotParams, wrap
 
 MARGIN_M = 0.02
 """Beyond the footprint: the barrier's own margin, so that the formation parks clear of every barrier."""
@@ -39,7 +39,9 @@ comes 0, so no mission, forged or not, can leave the operators without a newer n
 @dataclass(frozen=True, slots=True)
 class Mission:
     """What the swarm is asked to do.  `route` is a list of waypoints ending at the goal; `path` a
-    time-parameterised reference started at `start_time_s`.  With neither, the leader holds still."""
+    time-parameterised reference started at `start_time_s`.  With neither, the leader holds still.
+    `goal_heading` (rad, with a route only) is the heading the leader turns to once at the goal, and
+    the formation with it; None: it stays as it arrived."""
 
     formation: Formation
     route: tuple[tuple[float, float], ...] = ()
@@ -48,6 +50,7 @@ class Mission:
     running: bool = True
     seq: int = 0
     start_time_s: float = 0.0
+    goal_heading: float | None = None
 
     @property
     def goal(self) -> tuple[float, float] | None:
@@ -150,6 +153,20 @@ def place(
     return ((x, y), first) if _fits(x, y, body, obstacles, floor) else (None, first)
 
 
+APPROACH_M = 0.5
+"""With a goal heading, the route's last leg comes in along it from this far beyond the formation's
+reach: the formation then arrives trailing the leader as it will stand, and the leader's turn on the
+spot at the goal is small.  Turning a whole formation round on the spot does not work: each
+follower's law places its P behind a leader that does not move, and the slots swing through bodies."""
+APPROACH_SHORT_M = 0.1
+"""An approach cut shorter than this by the floor or an obstacle is worth a note to the operator."""
+APPROACH_TRIES = 10
+"""The approach point is tried at 10/10, 9/10, ... of the full leg behind the goal."""
+BEND_RAD = math.radians(45.0)
+BEND_MIN_M = 0.3
+"""The approach's arc turns at most this much per waypoint, at a radius of at least this."""
+
+
 def check_mission(
     mission: Mission, obstacles: tuple[Obstacle, ...], floor: Floor | None, robots: int, robot: RobotParams
 ) -> MissionCheck:
@@ -175,9 +192,72 @@ def check_mission(
             )
             point = found
         route.append(point)
+    notes += _approach_notes(replace(mission, route=tuple(route)), obstacles, floor, robots, robot)
     if not notes:
         return MissionCheck(mission)
     return MissionCheck(replace(mission, route=tuple(route)), tuple(notes))
+
+
+def _approach_notes(
+    mission: Mission, obstacles: tuple[Obstacle, ...], floor: Floor | None, robots: int, robot: RobotParams
+) -> list[str]:
+    """What an operator should know of a goal heading's approach (`with_approach`): where the floor or
+    an obstacle leaves less room behind the goal than the last leg needs, the formation comes in short
+    and the leader turns the rest on the spot, which a formation follows only for small turns."""
+    if mission.goal_heading is None or mission.goal is None:
+        return []
+    reach = APPROACH_M + formation_extent_m(mission, robots)
+    (gx, gy), h = mission.goal, mission.goal_heading
+    want = (gx - reach * math.cos(h), gy - reach * math.sin(h))
+    found, _ = place(want, _Body(formation_extent_m(mission, robots), robot.body_radius_m), obstacles, floor)
+    room = 0.0 if found is None else math.hypot(found[0] - gx, found[1] - gy)
+    if room >= reach - APPROACH_SHORT_M:
+        return []
+    return [
+        f"only {room:.2f} m of the {reach:.2f} m the formation needs behind the goal to come in facing "
+        f"{math.degrees(h):.0f} deg: it may arrive turned, and the leader turns the rest on the spot"
+    ]
+
+
+def with_approach(
+    mission: Mission,
+    robots: int,
+    start: tuple[float, float],
+    obstacles: tuple[Obstacle, ...] = (),
+    floor: Floor | None = None,
+    robot: RobotParams | None = None,
+) -> Mission:
+    """The mission the leader flies from `start` for a goal heading: the route's last leg comes in along
+    the heading from the approach point behind the goal.  Where reaching that point would turn the
+    route by more than `BEND_RAD`, the corner becomes an arc ending along the heading, twice as wide
+    as the formation (at least `BEND_MIN_M`), in steps of at most `BEND_RAD`: a formation turned round
+    a sharp corner ends with its followers beside or before the leader, each holding the other back.
+    Every point must fit the whole formation, as the goal does: the approach point moves in along the
+    heading until it fits (the leg is then shorter), and an arc point to the nearest place it fits."""
+    if mission.goal_heading is None or mission.goal is None:
+        return mission
+    body = _Body(formation_extent_m(mission, robots), (robot or RobotParams()).body_radius_m)
+    reach = APPROACH_M + body.extent
+    (gx, gy), h = mission.goal, mission.goal_heading
+    for k in range(APPROACH_TRIES, 0, -1):  # (the longest leg that fits)
+        ax, ay = gx - reach * k / APPROACH_TRIES * math.cos(h), gy - reach * k / APPROACH_TRIES * math.sin(h)
+        if _fits(ax, ay, body, obstacles, floor):
+            break
+    else:
+        return mission  # no room behind the goal at all: the leader turns on the spot there
+    px, py = mission.route[-2] if len(mission.route) >= 2 else start
+    turn = wrap(h - math.atan2(ay - py, ax - px))
+    steps = math.ceil(abs(turn) / BEND_RAD - 1e-9)
+    points = []
+    if steps > 1:
+        sign = 1.0 if turn > 0.0 else -1.0  # (left or right)
+        r = min(reach, max(BEND_MIN_M, 2.0 * lateral_extent_m(mission, robots)))
+        cx, cy = ax - sign * r * math.sin(h), ay + sign * r * math.cos(h)
+        for j in range(steps):
+            psi = h - turn * (1.0 - j / steps)  # the arc's tangent at this point
+            points.append((cx + sign * r * math.sin(psi), cy - sign * r * math.cos(psi)))
+    points = [found for p in points if (found := place(p, body, obstacles, floor)[0]) is not None]
+    return replace(mission, route=(*mission.route[:-1], *points, (ax, ay), mission.route[-1]))
 
 
 def lateral_extent_m(mission: Mission, robots: int, turn_radius_m: float | None = None) -> float:

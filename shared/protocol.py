@@ -441,6 +441,9 @@ class MissionMsg(Message, frozen=True):
     path: Annotated[PathWire | None, Doc("time-parameterised reference (kind and its parameters), or null")]
     cruise_speed_mps: Annotated[float, Meta(ge=0.001, le=MAX_SPEED_MPS)]
     start_time_s: Annotated[Time, Doc("time origin of the path")]
+    goal_heading: Annotated[
+        Angle | None, Doc("rad: the leader turns to this heading at the goal (with a route); null: none")
+    ] = None
 
     def __post_init__(self) -> None:
         self.to_mission()  # the cross-field checks
@@ -462,6 +465,7 @@ class MissionMsg(Message, frozen=True):
             path=path,
             cruise_speed_mps=mission.cruise_speed_mps,
             start_time_s=mission.start_time_s,
+            goal_heading=mission.goal_heading,
         )
 
     def to_mission(self) -> Mission:
@@ -473,6 +477,8 @@ class MissionMsg(Message, frozen=True):
             )
         except FormationError as exc:
             raise ProtocolError(f"formation: {exc}") from None
+        if self.goal_heading is not None and not self.route:
+            raise ProtocolError("goal_heading: a heading at the goal needs a route (a goal)")
         return Mission(
             formation=formation,
             route=self.route,
@@ -481,6 +487,7 @@ class MissionMsg(Message, frozen=True):
             running=self.running,
             seq=self.seq,
             start_time_s=self.start_time_s,
+            goal_heading=self.goal_heading,
         )
 
     def _path(self) -> TimedReference | None:

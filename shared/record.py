@@ -100,16 +100,16 @@ class Phase:
         formation = mission.formation
         occupied = min(ctx.robots, formation.size)
         flown = check_mission(mission, obstacles, ctx.floor, occupied, ctx.robot)
-        goal = flown.mission.goal if not flown.refused else None
+        route = flown.mission.route if not flown.refused else ()
         radius = formation.radius_m(occupied) if ctx.inflate_cycles else 0.0
-        cycles = build_cycles(obstacles, radius, goal) if mission.route else ()
+        cycles = build_cycles(obstacles, radius, route) if mission.route else ()
         d = ctx.robot.off_axis_m
         return cls(
             t_s,
             {s: formation.offsets[s] for s in range(occupied)},
             [LinkInfo(k.slot, k.kind, k.parents, k.desired) for k in formation.links(occupied, d)],
             infos,
-            goal,
+            route[-1] if route else None,
             [(c.x, c.y, c.radius_m) for c in cycles],
             (*flown.notes, *((f"refused: {flown.refused}",) if flown.refused else ())),
             number,

@@ -125,13 +125,13 @@ def test_disturbing_test_uses_the_segment_and_sign_rule_picks_the_side():
 
 def test_overlapping_cycles_merge_and_a_goal_inside_shrinks_its_cycle():
     obstacles = (Obstacle(0, 0, 0.2, 0.3, 0.1), Obstacle(0.9, 0, 0.2, 0.3, 0.1))
-    merged = build_cycles(obstacles, 0.0, None)
+    merged = build_cycles(obstacles, 0.0, ())
     assert len(merged) == 1
     for o in obstacles:
         assert (
             math.hypot(o.x - merged[0].x, o.y - merged[0].y) + o.cycle_radius_m <= merged[0].radius_m + 1e-12
         )
-    shrunk = build_cycles((Obstacle(0, 0, 0.2, 0.5, 0.1),), 0.0, (0.5, 0.0))
+    shrunk = build_cycles((Obstacle(0, 0, 0.2, 0.5, 0.1),), 0.0, ((0.5, 0.0),))
     assert shrunk[0].radius_m == pytest.approx(0.48)
 
 

@@ -54,15 +54,21 @@ CATALOG = formation_catalog(3)
 # Validation: pure functions, no network
 
 
-def _mission(body: str) -> tuple[str, tuple[tuple[float, float], ...]]:
-    data = actions.parse_body(body.encode(), ("formation", "goal", "waypoints"), ("formation",))
+def _mission(body: str) -> tuple[str, tuple[tuple[float, float], ...] | None]:
+    data = actions.parse_body(body.encode(), actions.MISSION_KEYS, ("formation",))
     entry, route = actions.parse_mission_request(data, ARENA, CATALOG)
+    actions.parse_heading(data)
     return entry.name, route
 
 
 def test_a_valid_goal_or_path_becomes_a_route_ending_at_the_goal() -> None:
     assert _mission('{"formation": "line", "goal": [1, 2.5]}') == ("line", ((1.0, 2.5),))
     assert _mission('{"formation": "line"}') == ("line", None)  # (a formation on the route in force)
+    data = actions.parse_body(
+        b'{"formation": "line", "goal": [1, 1], "heading_deg": -90}', actions.MISSION_KEYS
+    )
+    assert actions.parse_heading(data) == pytest.approx(-math.pi / 2)
+    assert actions.parse_heading({"goal": [1, 1], "heading_deg": None}) is None
     assert _mission('{"formation": "wedge", "waypoints": [[0.5, 0.5], [4, 3]]}') == (
         "wedge",
         ((0.5, 0.5), (4.0, 3.0)),
@@ -91,6 +97,10 @@ def test_a_valid_goal_or_path_becomes_a_route_ending_at_the_goal() -> None:
         ('{"formation": "line", "formation": "wedge", "goal": [1, 1]}', "appears twice"),
         ('{"formation": "line", "goal": ', "not JSON"),
         ('[["line", 1, 1]]', "must be a JSON object, got list"),
+        ('{"formation": "line", "goal": [1, 1], "heading_deg": "north"}', "heading_deg must be a number"),
+        ('{"formation": "line", "goal": [1, 1], "heading_deg": true}', "heading_deg must be a number"),
+        ('{"formation": "line", "goal": [1, 1], "heading_deg": 400}', "outside -360..360"),
+        ('{"formation": "line", "heading_deg": 90}', "give it with goal or waypoints"),
     ],
 )
 def test_a_bad_mission_request_is_refused_naming_the_problem(body: str, problem: str) -> None:
@@ -491,6 +501,7 @@ def _check_a_moved_goal_says_why(page: Page, rig: Rig, tmp_path: Path) -> None:
     rock = rig.scenario.obstacles[0]
     inside_circle = _floor_to_client(page, rock.x, rock.y + 0.9 * rock.safety_radius_m)
     page.select_option("#formation", index=0)  # (the refusals left an unknown formation chosen)
+    page.fill("#goal-heading", "90")  # (and a heading to arrive in: item 8)
     before = _banner(page)[1]
     page.mouse.click(inside_circle["x"], inside_circle["y"])
     page.wait_for_function(
@@ -499,6 +510,7 @@ def _check_a_moved_goal_says_why(page: Page, rig: Rig, tmp_path: Path) -> None:
     kind, text = _banner(page)
     assert "warn" in kind, (kind, text)
     assert "moved" in text and "too near obstacle 0's safety circle for the formation" in text, (kind, text)
+    assert "facing 90°" in text
     page.screenshot(path=str(tmp_path / "dashboard-moved.png"))
 
 
@@ -521,6 +533,8 @@ def _apply_a_formation_to_the_route_in_force(page: Page, rig: Rig) -> None:
     held = _held_missions(rig)
     assert {m.formation["name"] for m in held} == {other}
     assert all(math.dist(m.route[-1], current.route[-1]) < 1e-6 for m in held)  # the same goal
+    assert current.goal_heading == pytest.approx(math.pi / 2)  # (the click before set one)
+    assert all(m.goal_heading == current.goal_heading for m in held)  # and the same heading there
     page.wait_for_function(
         "document.querySelector('#banner-text').textContent.includes('the route in force')"
     )

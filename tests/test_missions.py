@@ -102,3 +102,87 @@ def test_a_mission_that_cannot_be_flown_stops_the_leader_with_the_reason(tmp_pat
     assert sim.last[1].mode == "stopped" and sim.last[1].reason.startswith(
         "mission refused: no place for the formation"
     )
+
+
+def _slot_errors(sim: Sim, record) -> list[float]:
+    """Each follower's distance from its slot about the leader's final pose, m."""
+    leader = record.pose[-1, 0]
+    c, s = math.cos(leader[2]), math.sin(leader[2])
+    out = []
+    for k, rid in enumerate(record.robot_ids[1:], start=1):
+        ox, oy = record.offsets[sim.last[rid].slot]
+        me = record.pose[-1, k]
+        out.append(math.hypot(me[0] - (leader[0] + c * ox - s * oy), me[1] - (leader[1] + s * ox + c * oy)))
+    return out
+
+
+@pytest.mark.parametrize(
+    ("name", "heading_deg"),
+    # (`swarm bench heading` runs 8 headings on 6 scenarios; 180 here has no room: the arena's edge)
+    [("swarm_obstacle_noisy", h) for h in (135.0, -90.0, 20.0)]
+    + [("swarm_obstacle", h) for h in (180.0, -90.0)],
+)
+def test_a_goal_heading_brings_the_formation_in_facing_it(name: str, heading_deg: float) -> None:
+    """Item 8 of issue 13: with a goal heading, the last leg comes in along it (round an arc where the
+    heading points back the way the swarm comes), the leader parks at the goal facing it and each
+    follower docks in its slot about that heading.  With the route planner and with the paper's
+    limit cycles; headings on every side of the way in."""
+    scenario = load_scenario(name)
+    heading = math.radians(heading_deg)
+    flown = replace(
+        scenario,
+        mission=replace(scenario.mission, goal_heading=heading),
+        sim=replace(scenario.sim, duration_s=scenario.sim.duration_s + 30.0),  # (the longer way in)
+    )
+    sim = Sim(flown)
+    record = sim.run()
+    metrics, _ = compute_metrics(record)
+    leader = record.pose[-1, 0]
+    gx, gy = scenario.mission.goal  # type: ignore[misc]
+    assert math.hypot(leader[0] - gx, leader[1] - gy) < 0.01
+    assert abs(math.remainder(leader[2] - heading, 2 * math.pi)) < math.radians(6.0)
+    assert sim.last[1].mode == "arrived" and metrics["collisions"] == 0
+    assert max(_slot_errors(sim, record)) < 0.01
+    assert {sim.last[rid].mode for rid in record.robot_ids[1:]} == {"docking"}
+
+
+def test_without_a_goal_heading_the_swarm_arrives_as_it_came() -> None:
+    record = Sim(load_scenario("swarm_obstacle_noisy")).run()
+    assert abs(math.degrees(math.remainder(record.pose[-1, 0, 2] - math.radians(-90.0), 2 * math.pi))) > 60.0
+
+
+def test_a_goal_heading_with_no_room_behind_the_goal_says_so() -> None:
+    scenario = load_scenario("swarm_obstacle_noisy")
+    _, ymin, xmax, ymax = scenario.arena.bounds
+    goal = (xmax - 0.4, 0.5 * (ymin + ymax))
+    mission = replace(scenario.mission, route=(goal,), goal_heading=math.pi)  # facing away from the wall
+    checked = check_mission(mission, (), scenario.arena.bounds, 3, scenario.agent.robot)
+    assert not checked.refused and any("behind the goal" in note for note in checked.notes)
+    facing_wall = replace(mission, goal_heading=0.0)
+    assert not check_mission(facing_wall, (), scenario.arena.bounds, 3, scenario.agent.robot).notes
+
+
+def test_a_waypoint_inside_a_limit_cycle_is_reached_not_orbited() -> None:
+    """The paper's limit cycles with a route: a cycle holding a waypoint shrinks to leave it outside, as
+    S-16 (iii) does for the goal; before, the reference orbited such a cycle for ever."""
+    scenario = load_scenario("swarm_obstacle")  # (obstacle at (4.4, 7.2); its cycle reaches 1.2 m)
+    waypoint = (5.3, 8.0)
+    flown = replace(scenario, mission=replace(scenario.mission, route=(waypoint, scenario.mission.route[-1])))
+    record = Sim(flown).run()
+    leader = record.pose[:, 0]
+    assert min(math.hypot(p[0] - waypoint[0], p[1] - waypoint[1]) for p in leader) < 0.05
+    gx, gy = scenario.mission.route[-1]
+    assert math.hypot(leader[-1][0] - gx, leader[-1][1] - gy) < 0.01
+
+
+def test_a_goal_heading_is_read_from_a_scenario_and_its_events(tmp_path: Path) -> None:
+    path = tmp_path / "heading.toml"
+    text = DEMO.replace("[mission]\n", "[mission]\ngoal_heading_deg = 90\n", 1)
+    text += "\n[[events]]\nt_s = 5\nkind = 'goal'\ngoal = [5.0, 7.9]\ngoal_heading_deg = -45\n"
+    text += "\n[[events]]\nt_s = 9\nkind = 'goal'\ngoal = [5.2, 7.9]\n"
+    path.write_text(text, encoding="utf-8")
+    scenario = load_scenario(path)
+    assert scenario.mission.goal_heading == pytest.approx(math.pi / 2)
+    first, second = scenario.events
+    assert first.heading == pytest.approx(-math.pi / 4) and second.heading is None
+    assert "facing -45 deg" in first.describe()

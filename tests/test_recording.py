@@ -427,7 +427,7 @@ def test_truth_between_frames_is_interpolated_and_bounds_the_fine_samples(tmp_pa
     assert [(o.x, o.y, o.cycle_radius_m) for o in record.obstacles] == [
         (2.0, 1.0, obstacles[0].cycle_radius_m)
     ]
-    assert record.cycles == [(c.x, c.y, c.radius_m) for c in build_cycles(obstacles, 0.0, (5.0, 1.0))]
+    assert record.cycles == [(c.x, c.y, c.radius_m) for c in build_cycles(obstacles, 0.0, ((5.0, 1.0),))]
 
 
 @pytest.mark.parametrize("inflate", [True, False])

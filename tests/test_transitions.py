@@ -107,7 +107,7 @@ def test_a_fitted_arena_holds_the_floor_the_leader_takes_the_formation_over() ->
     radius = mission.formation.radius_m(n)
     reach = radius + scenario.agent.robot.body_radius_m
     arena = scenario.arena
-    for c in build_cycles(scenario.obstacles, radius, mission.goal):
+    for c in build_cycles(scenario.obstacles, radius, mission.route):
         assert arena.xmin <= c.x - c.radius_m - reach and c.x + c.radius_m + reach <= arena.xmax
         assert arena.ymin <= c.y - c.radius_m - reach and c.y + c.radius_m + reach <= arena.ymax
     assert math.isfinite(arena.xmin)

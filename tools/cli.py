@@ -21,6 +21,7 @@
     swarm bench latency | scale [OPTIONS]       pose-to-state latency; peers per core, mesh and router
     swarm bench vision [--json]                 camera-node speed and accuracy on rendered frames
     swarm bench plant                           wheel calibration on virtual plants; formation error after
+    swarm bench heading                         formations arriving facing a goal heading, in lockstep
     swarm scenarios                             list the bundled scenarios
 
 Errors in scenario files print one line naming the file, the key and the fix, and exit with code 2.
@@ -458,20 +459,7 @@ def _add_tool_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser])
         add_record_args = add_replay_args = add_report_args = add_soak_args = _takes_anything
         add_foxglove_args = _takes_anything
 
-    bench = sub.add_parser("bench", help="benchmarks")
-    bench_sub = bench.add_subparsers(dest="bench", required=True)
-    bench_sim = bench_sub.add_parser("sim", help="lockstep simulator speed for several swarm sizes")
-    bench_sim.add_argument("--robots", type=int, nargs="+", default=[3, 10, 30, 100])
-    bench_sim.add_argument("--seconds", type=float, default=20.0, help="simulated seconds per size")
-    bench_sim.set_defaults(func=_cmd_bench)
-    for name, text in (
-        ("latency", "pose put to state put through a real peer, against the raw Zenoh round trip"),
-        ("scale", "CPU per peer, delivery and overruns for swarms in a mesh and behind a router"),
-        ("vision", "camera-node detection speed and accuracy on rendered frames, against a baseline"),
-        ("plant", "wheel calibration on random virtual plants, and the formation error it gets back"),
-    ):
-        live = bench_sub.add_parser(name, help=text, add_help=False)
-        live.set_defaults(func=_cmd_bench_live)
+    _add_bench_command(sub)
 
     record = sub.add_parser("record", help="record every swarm sample on Zenoh to an MCAP file")
     add_record_args(record)
@@ -506,6 +494,25 @@ def _add_tool_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser])
 
     scenarios = sub.add_parser("scenarios", help="list the bundled scenarios")
     scenarios.set_defaults(func=_cmd_scenarios)
+
+
+def _add_bench_command(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """swarm bench sim | latency | scale | vision | plant | heading."""
+    bench = sub.add_parser("bench", help="benchmarks")
+    bench_sub = bench.add_subparsers(dest="bench", required=True)
+    bench_sim = bench_sub.add_parser("sim", help="lockstep simulator speed for several swarm sizes")
+    bench_sim.add_argument("--robots", type=int, nargs="+", default=[3, 10, 30, 100])
+    bench_sim.add_argument("--seconds", type=float, default=20.0, help="simulated seconds per size")
+    bench_sim.set_defaults(func=_cmd_bench)
+    for name, text in (
+        ("latency", "pose put to state put through a real peer, against the raw Zenoh round trip"),
+        ("scale", "CPU per peer, delivery and overruns for swarms in a mesh and behind a router"),
+        ("vision", "camera-node detection speed and accuracy on rendered frames, against a baseline"),
+        ("plant", "wheel calibration on random virtual plants, and the formation error it gets back"),
+        ("heading", "formations arriving facing goal headings in lockstep, against arriving as they came"),
+    ):
+        live = bench_sub.add_parser(name, help=text, add_help=False)
+        live.set_defaults(func=_cmd_bench_live)
 
 
 def _add_keys_command(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:

@@ -72,7 +72,12 @@ def _colour(rgb: tuple[float, float, float], a: float = 1.0) -> fm.Color:
     return fm.Color(r=rgb[0], g=rgb[1], b=rgb[2], a=a)
 
 
+MAX_STAMP_S = 2**32 - 1
+"""Foxglove's Timestamp counts seconds in 32 bits (to 2106); the protocol's times go further."""
+
+
 def _stamp(t: float) -> fm.Timestamp:
+    t = min(max(t, 0.0), float(MAX_STAMP_S))
     sec = math.floor(t)
     return fm.Timestamp(sec, min(999_999_999, round((t - sec) * 1e9)))
 
@@ -239,6 +244,21 @@ class Scene:
             lines.append(_polyline(route, ROUTE_RGB))
         spheres = [] if goal is None else [_sphere(goal[0], goal[1], 0.06, ROUTE_RGB)]
         texts = [] if goal is None else [_label(f"goal · mission {mission.seq}", 0.12, goal[0], goal[1])]
+        arrows = []
+        if goal is not None and mission.goal_heading is not None:  # the heading to arrive in
+            pose = fm.Pose(
+                position=fm.Vector3(x=goal[0], y=goal[1], z=0.01), orientation=_yaw(mission.goal_heading)
+            )
+            arrows.append(
+                fm.ArrowPrimitive(
+                    pose=pose,
+                    shaft_length=0.2,
+                    shaft_diameter=0.015,
+                    head_length=0.06,
+                    head_diameter=0.045,
+                    color=_colour(ROUTE_RGB),
+                )
+            )
         entities.append(
             fm.SceneEntity(
                 timestamp=_stamp(t),
@@ -247,6 +267,7 @@ class Scene:
                 lines=lines,
                 spheres=spheres,
                 texts=texts,
+                arrows=arrows,
             )
         )
         leader = self._leader

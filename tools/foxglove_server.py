@@ -25,7 +25,7 @@ import foxglove.channels
 import zenoh
 
 from runtime.clock import SwarmClock
-from runtime.health import Rejections
+from runtime.health import Failures, Rejections
 from runtime.net import ask_everyone
 from shared.protocol import MESSAGES, Keys, Message
 from shared.timing import Timing
@@ -53,6 +53,7 @@ class Bridge:
             name=f"zenoh-swarm {keys.swarm}", host=host, port=port, context=self.context
         )
         self._scene = Scene(body_radius_m=body_radius_m)
+        self._failures = Failures(log)
         self._channels: dict[str, foxglove.Channel] = {}
         self._lock = threading.Lock()  # (Zenoh calls back from several threads; the scene has one feeder)
         self._subscriber: zenoh.Subscriber | None = None
@@ -88,7 +89,12 @@ class Bridge:
         """Log one message on its JSON channel, and whatever it changes in the scene."""
         with self._lock:
             self._json_channel(key, message.TOPIC).log(message.encode_json(), log_time=log_time_ns)
-            for topic, scene in self._scene.take(message):
+            try:
+                scenes = self._scene.take(message)
+            except Exception as exc:  # (a bug in the scene costs the scene, never the bridge)
+                self._failures.report(f"the Foxglove scene failed on a {message.TOPIC}", exc)
+                return
+            for topic, scene in scenes:
                 self._scene_channel(topic, type(scene)).log(scene, log_time=log_time_ns)
 
     def _json_channel(self, key: str, topic: str) -> foxglove.Channel:

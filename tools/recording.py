@@ -155,6 +155,7 @@ class Recorder:
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._scene = Scene(body_radius_m=_number(metadata.get("body_radius_m"), 0.1))
+        self._scene_failed = False
         self._file = self.path.open("wb")
         self._writer = Writer(self._file)
         self._writer.start(profile="", library=LIBRARY)
@@ -226,11 +227,24 @@ class Recorder:
             channel = self._channel(key, message.TOPIC)
             self._writer.add_message(channel, log_time_ns, data, publish_ns)
             self.written += 1
-            for topic, scene in self._scene.take(message):
+            for topic, scene in self._foxglove(message):
                 self._writer.add_message(
                     self._foxglove_channel(topic), log_time_ns, scene.encode(), publish_ns
                 )
         return True
+
+    def _foxglove(self, message: Message) -> list[tuple[str, Any]]:
+        """The Foxglove scene's messages for `message`; none, and one log line, if the translation fails:
+        the recording of the message itself must never be lost to it."""
+        try:
+            return self._scene.take(message)
+        except Exception:  # (a bug there costs the scene, not the recording)
+            if not self._scene_failed:
+                self._scene_failed = True
+                log.exception(
+                    "recording: the Foxglove scene failed on a %s; recording goes on", message.TOPIC
+                )
+            return []
 
     def _foxglove_channel(self, topic: str) -> int:
         channel = self._channels.get(topic)

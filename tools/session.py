@@ -87,6 +87,8 @@ def _mission(mission: Mission) -> list[str]:
         fields["goal"] = route[-1]
         if len(route) > 1:
             fields["waypoints"] = route[:-1]
+        if mission.goal_heading is not None:
+            fields["goal_heading_deg"] = math.degrees(mission.goal_heading)
     lines = _table("[mission]", fields)
     if mission.path is not None:
         lines += _table("[mission.path]", _path(mission.path))
@@ -112,6 +114,8 @@ def _event(event: Event, robots: int, catalog: Mapping[str, Formation]) -> dict[
         fields["goal"] = list(event.route[-1])
         if event.kind == "route":
             fields["waypoints"] = [list(p) for p in event.route[:-1]]
+        if event.heading is not None:
+            fields["goal_heading_deg"] = math.degrees(event.heading)
     elif event.kind in ("obstacle_move", "obstacle_remove"):
         fields["index"] = event.index
     if event.obstacle is not None:

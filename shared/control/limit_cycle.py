@@ -62,10 +62,11 @@ def enclosing_circle(a: Cycle, b: Cycle) -> Cycle:
 def build_cycles(
     obstacles: tuple[Obstacle, ...],
     formation_radius_m: float,
-    goal: tuple[float, float] | None,
+    targets: tuple[tuple[float, float], ...],
 ) -> tuple[Cycle, ...]:
     """The leader's cycles: inflated by the formation radius (S-23), merged while they overlap (S-16 i),
-    and shrunk where one holds the goal (S-16 iii)."""
+    and shrunk where one holds the goal (S-16 iii) or a waypoint of the route, `targets`: a reference
+    that must reach a point inside a cycle would orbit it for ever."""
     cycles = [Cycle(o.x, o.y, o.cycle_radius_m + formation_radius_m) for o in obstacles]
     merged = True
     while merged:
@@ -80,12 +81,12 @@ def build_cycles(
                     break
             if merged:
                 break
-    if goal is not None:
-        floor = min((o.robot_radius_m + o.radius_m for o in obstacles), default=0.0)
+    floor = min((o.robot_radius_m + o.radius_m for o in obstacles), default=0.0)
+    for gx, gy in targets:
         for i, c in enumerate(cycles):
-            goal_distance = math.hypot(goal[0] - c.x, goal[1] - c.y)
-            if goal_distance <= c.radius_m:
-                cycles[i] = Cycle(c.x, c.y, max(floor, goal_distance - GOAL_MARGIN_M))
+            distance = math.hypot(gx - c.x, gy - c.y)
+            if distance <= c.radius_m:
+                cycles[i] = Cycle(c.x, c.y, max(floor, distance - GOAL_MARGIN_M))
     return tuple(cycles)
 
 

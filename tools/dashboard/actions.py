@@ -142,12 +142,30 @@ def active_waypoint(
     return index
 
 
+MISSION_KEYS = ("formation", "goal", "waypoints", "heading_deg")
+"""What a mission request may hold (`parse_mission_request`, `parse_heading`)."""
+
+
+def parse_heading(data: Mapping[str, Any]) -> float | None:
+    """`heading_deg` (-360..360, or null/absent: none) of a new route, in rad."""
+    value = data.get("heading_deg")
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise RequestError(f"heading_deg must be a number of degrees, got {json.dumps(value)[:40]}")
+    if not -360.0 <= value <= 360.0:
+        raise RequestError(f"heading_deg {value:g} is outside -360..360")
+    if "goal" not in data and "waypoints" not in data:
+        raise RequestError("heading_deg is the heading at a new goal: give it with goal or waypoints")
+    return math.radians(value)
+
+
 def parse_mission_request(
     data: Mapping[str, Any], arena: Arena, catalog: Mapping[str, FormationFile]
 ) -> tuple[FormationFile, tuple[tuple[float, float], ...] | None]:
     """`{"formation": name, "goal": [x, y]}` or `{"formation": name, "waypoints": [[x, y], ...]}` (the
     body already went through `parse_body`): the catalog entry and the route, goal last.  A formation
-    alone (`{"formation": name}`) keeps the route in force: None."""
+    alone (`{"formation": name}`) keeps the route in force: None.  (`heading_deg`: `parse_heading`.)"""
     name = data.get("formation")
     if not isinstance(name, str):
         raise RequestError(f"formation must be a name, got {json.dumps(name)[:40]}")
@@ -186,6 +204,7 @@ def new_mission(
     highest_seq: int,
     now: float,
     ground: Ground,
+    heading: float | None = None,
 ) -> tuple[MissionMsg, tuple[str, ...]]:
     """A running mission that supersedes every one seen (`seq` the next, `next_seq`), timed from `now`, as the
     leader will fly it on `ground` (`shared.missions.check_mission`: a goal the formation does not fit
@@ -197,6 +216,7 @@ def new_mission(
         running=True,
         seq=next_seq(highest_seq),
         start_time_s=now,
+        goal_heading=heading,
     )
     checked = check_mission(mission, ground.obstacles, ground.floor, ground.robots, ground.robot)
     if checked.refused:

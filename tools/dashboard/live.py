@@ -535,6 +535,7 @@ class SwarmView:
             "formation": {"name": mission.formation["name"], "offsets": mission.formation["offsets"]},
             "route": mission.route,
             "active_waypoint": self.active_waypoint(mission) if mission.route else None,
+            "goal_heading": mission.goal_heading,
             "path_kind": None if mission.path is None else mission.path["kind"],
             "path_points": cached[1],
             "cruise_speed_mps": mission.cruise_speed_mps,

@@ -221,7 +221,7 @@ class DashboardServer(ThreadingHTTPServer):
 
     def post_mission(self, body: bytes) -> dict[str, Any]:
         """A new mission; a refused one is also an alert, where the goal was (when it is a point)."""
-        data = actions.parse_body(body, ("formation", "goal", "waypoints"), ("formation",))
+        data = actions.parse_body(body, actions.MISSION_KEYS, ("formation",))
         try:
             return self._mission(data)
         except RequestError as exc:
@@ -251,11 +251,14 @@ class DashboardServer(ThreadingHTTPServer):
             catalog = self._catalog(view.robot_count())
             obstacles = view.obstacles()
             entry, route = actions.parse_mission_request(data, self.arena, catalog)
+            heading = actions.parse_heading(data)
             if route is None:  # a new formation on the route in force, from the waypoint it heads for
                 route = self._remaining_route()
+                held = view.mission()
+                heading = None if held is None else held.goal_heading
             ground = actions.Ground(obstacles, self.arena.bounds, max(view.robot_count(), 1), view.robot)
             message, notes = actions.new_mission(
-                entry, route, view.cruise_speed_mps(), view.highest_seq(), view.clock.now(), ground
+                entry, route, view.cruise_speed_mps(), view.highest_seq(), view.clock.now(), ground, heading
             )
             sent = time.monotonic()
             view.publish(view.keys.mission, message)

@@ -292,7 +292,18 @@
     ctx.beginPath();
     ctx.arc(px, py, 2.5, 0, 2 * Math.PI);
     ctx.fill();
-    label(`goal (${gx.toFixed(2)}, ${gy.toFixed(2)})`, px + 17, py - 12, colour);
+    const facing = m.goal_heading === null || m.goal_heading === undefined ? "" : ` facing ${Math.round((m.goal_heading * 180) / Math.PI)}°`;
+    if (facing) {  // the heading to arrive in: an arrow out of the goal ring
+      const hx = Math.cos(m.goal_heading), hy = -Math.sin(m.goal_heading);
+      ctx.beginPath();
+      ctx.moveTo(px + 13 * hx, py + 13 * hy);
+      ctx.lineTo(px + 34 * hx, py + 34 * hy);
+      ctx.lineTo(px + 28 * hx - 5 * hy, py + 28 * hy + 5 * hx);
+      ctx.moveTo(px + 34 * hx, py + 34 * hy);
+      ctx.lineTo(px + 28 * hx + 5 * hy, py + 28 * hy - 5 * hx);
+      ctx.stroke();
+    }
+    label(`goal (${gx.toFixed(2)}, ${gy.toFixed(2)})${facing}`, px + 17, py - 12, colour);
   }
 
   function waypointDot(x, y, n, colour) {
@@ -1044,8 +1055,17 @@
   const post = (path, data) => send(path, JSON.stringify(data));
   const round3 = (v) => Math.round(v * 1000) / 1000;
 
+  // The goal heading field: blank for none; sent with a new goal or route only.
+  function headingField() {
+    const text = $("goal-heading").value.trim();
+    return text === "" ? {} : { heading_deg: Number(text) };
+  }
+
   async function sendMission(body, what) {
-    const reply = await post("/api/mission", { formation: $("formation").value, ...body });
+    const route = "goal" in body || "waypoints" in body;
+    const heading = route ? headingField() : {};
+    if (heading.heading_deg !== undefined) what += ` facing ${heading.heading_deg}°`;
+    const reply = await post("/api/mission", { formation: $("formation").value, ...body, ...heading });
     if (reply) {
       // The swarm checks every mission (shared/missions.py): a goal the formation does not fit is moved.
       const notes = reply.notes && reply.notes.length ? ` (${reply.notes.join("; ")})` : "";

@@ -361,7 +361,7 @@ def _add_camera(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
         type=rate,
         default=0.0,
         help="publish the picture with its detections this often, for the dashboard and Foxglove "
-        "(default 0: off; about 30 KB each on the network)",
+        "(default 0: off; about 12 KB each at 640 px)",
     )
     camera.add_argument(
         "--image-width", type=image_width, default=640, help="the picture's width, px (default 640)"

@@ -2,9 +2,9 @@
 
 `swarm camera --image-hz N` publishes one `ImageMsg` N times a second.  The dashboard and Foxglove draw
 the marks themselves (ids, headings, the features, obstacle outlines), so the JPEG stays the camera's
-picture and the marks stay sharp at any zoom.  It costs the camera loop a resize and an encode, about
-2 ms for a 1280x720 frame, a few times a second; the poses never wait on a picture (they are published
-first).
+picture and the marks stay sharp at any zoom.  It costs the camera loop a resize and an encode a few
+times a second (0.9 ms from a 1280x720 frame, 3.9 ms from 1920x1080); the poses never wait on a picture
+(they are published first).
 """
 
 from __future__ import annotations
@@ -19,8 +19,8 @@ from shared.geometry import wrap
 from shared.protocol import MAX_JPEG_BYTES, ImageMsg
 
 QUALITIES = (70, 55, 40, 25)
-"""JPEG qualities tried in turn until the picture fits MAX_JPEG_BYTES (a busy floor at 640 px wide needs
-about 30 KB at 70)."""
+"""JPEG qualities tried in turn until the picture fits MAX_JPEG_BYTES (a rendered floor at 640 px wide
+takes about 12 KB at 70; a real, textured one more)."""
 
 
 class Picture:

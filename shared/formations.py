@@ -270,13 +270,55 @@ def assign_roles(live_ids: Iterable[int], formation: Formation, order: Sequence[
     return Roles(ordered[0], slot_of, {s: r for r, s in slot_of.items()})
 
 
+UNCROSS_M2 = 0.05
+"""m^2: how much more squared travel an uncrossing swap may cost: 5 mm of camera noise on two metre-long
+paths moves their squared sum by up to about 0.03 (and uncrossed paths are worth a little travel)."""
+
+
+def _crosses(
+    a: tuple[float, float], b: tuple[float, float], c: tuple[float, float], d: tuple[float, float]
+) -> bool:
+    """Whether segments a-b and c-d cross (properly: touching ends do not count)."""
+
+    def side(p: tuple[float, float], q: tuple[float, float], r: tuple[float, float]) -> float:
+        return (q[0] - p[0]) * (r[1] - p[1]) - (q[1] - p[1]) * (r[0] - p[0])
+
+    return side(a, b, c) * side(a, b, d) < 0.0 and side(c, d, a) * side(c, d, b) < 0.0
+
+
+def _uncross(
+    slots: dict[int, int],
+    starts: list[tuple[float, float]],
+    targets: list[tuple[float, float]],
+    cost: list[list[float]],
+) -> None:
+    """Swap, in place, the slots of any two robots whose straight paths cross, where the swap costs at
+    most UNCROSS_M2 more (a bounded number of passes: each swap strictly shortens the total length)."""
+    rows = sorted(slots)
+    for _ in range(len(rows) ** 2):
+        swapped = False
+        for k, i in enumerate(rows):
+            for j in rows[k + 1 :]:
+                si, sj = slots[i], slots[j]
+                if not _crosses(starts[i], targets[si], starts[j], targets[sj]):
+                    continue
+                if cost[i][sj] + cost[j][si] <= cost[i][si] + cost[j][sj] + UNCROSS_M2:
+                    slots[i], slots[j] = sj, si
+                    swapped = True
+        if not swapped:
+            return
+
+
 def slot_order(
     leader: Pose, formation: Formation, positions: Mapping[int, tuple[float, float]]
 ) -> tuple[int, ...]:
     """The followers (`positions`: id -> centre) in the order that puts them in slots 1, 2, ... with the
     least total squared travel from where they are to where the slots are about the leader now (a
-    linear assignment).  Squared distances make the straight paths to the slots cross as little as
-    they can: an assignment whose paths cross can always be uncrossed for less.  Robots left without
+    linear assignment).  Squared distances favour even travel, but they tie: a line switching to a
+    column (3 followers beside the leader, 3 slots behind it) has two assignments of the same cost,
+    and camera noise picked the one whose paths cross, two robots then holding each other back head
+    to head for good.  So paths that still cross are swapped (`_uncross`) where that costs at most
+    UNCROSS_M2 more: within a camera's noise of a tie.  Robots left without
     a slot (more followers than slots) come last, in id order.  Only the first slots are filled, as
     `assign_roles` fills them."""
     ids = sorted(positions)
@@ -287,6 +329,8 @@ def slot_order(
     targets = [(leader.x + c * ox - s * oy, leader.y + s * ox + c * oy) for ox, oy in used]
     cost = [[(positions[r][0] - tx) ** 2 + (positions[r][1] - ty) ** 2 for tx, ty in targets] for r in ids]
     rows, cols = linear_sum_assignment(cost)
-    placed = sorted(zip(cols.tolist(), rows.tolist(), strict=True))
+    slots = dict(zip(rows.tolist(), cols.tolist(), strict=True))
+    _uncross(slots, [positions[r] for r in ids], targets, cost)
+    placed = sorted((col, row) for row, col in slots.items())
     order = [ids[row] for _, row in placed]
     return tuple(order + [r for r in ids if r not in set(order)])

@@ -399,3 +399,26 @@ def test_the_scale_free_field_is_used_only_on_small_cycles() -> None:
     assert field(big, 2.5, 0.3, 1, True) == field(big, 2.5, 0.3, 1, False)
     edge = Cycle(0.0, 0.0, SCALE_FREE_MAX_RADIUS_M)
     assert field(edge, 1.3, 0.4, -1, True) == pytest.approx(field(edge, 1.3, 0.4, -1, False))
+
+
+def test_slots_are_assigned_so_that_no_two_paths_cross_even_when_the_costs_tie() -> None:
+    """A line of 4 switching to a column: two assignments of the same squared travel, one of them with
+    crossing paths (two robots then hold each other back head to head).  Under camera-sized noise the
+    leader's order never crosses."""
+    from shared.formations import _crosses, builtin, slot_order
+    from shared.geometry import Pose
+
+    column = builtin("column", 4, 0.4)
+    leader = Pose(2.0, 1.8, 0.0)
+    line = {2: (2.0, 1.4), 3: (2.0, 2.2), 4: (2.0, 1.0)}
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        noisy = {r: (x + rng.normal(0, 0.005), y + rng.normal(0, 0.005)) for r, (x, y) in line.items()}
+        order = slot_order(leader, column, noisy)
+        ends = {
+            rid: (leader.x + column.offsets[k + 1][0], leader.y + column.offsets[k + 1][1])
+            for k, rid in enumerate(order)
+        }
+        for a in order:
+            for b in order:
+                assert a == b or not _crosses(noisy[a], ends[a], noisy[b], ends[b]), (order, a, b)

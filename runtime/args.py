@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import math
 import re
+from collections.abc import Callable
 
 from shared.protocol import Keys
 
@@ -22,37 +23,32 @@ def swarm_name(text: str) -> str:
     return text
 
 
-def seconds(text: str) -> float:
-    """A positive, finite number of seconds."""
+def _real(text: str, what: str, ok: Callable[[float], bool], give: str) -> float:
+    """A finite number that `ok` accepts; otherwise the error says it is not `what`, or to `give`."""
     try:
         value = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
-    if not (math.isfinite(value) and value > 0.0):
-        raise argparse.ArgumentTypeError(f"{text!r}: give a positive, finite number of seconds")
+        raise argparse.ArgumentTypeError(f"{text!r} is not {what}") from None
+    if not (math.isfinite(value) and ok(value)):
+        raise argparse.ArgumentTypeError(f"{text!r}: give {give}")
     return value
+
+
+def seconds(text: str) -> float:
+    """A positive, finite number of seconds."""
+    return _real(text, "a number of seconds", lambda v: v > 0.0, "a positive, finite number of seconds")
 
 
 def metres(text: str) -> float:
     """A positive length up to 100 m."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a length in metres") from None
-    if not (math.isfinite(value) and 0.0 < value <= 100.0):
-        raise argparse.ArgumentTypeError(f"{text!r}: give a length of more than 0 and at most 100 m")
-    return value
+    return _real(
+        text, "a length in metres", lambda v: 0.0 < v <= 100.0, "a length of more than 0 and at most 100 m"
+    )
 
 
 def rate(text: str) -> float:
     """A rate in Hz: 0 (off) or a positive, finite number up to 100."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a rate in Hz") from None
-    if not (math.isfinite(value) and 0.0 <= value <= 100.0):
-        raise argparse.ArgumentTypeError(f"{text!r}: give a rate of 0 (off) to 100 Hz")
-    return value
+    return _real(text, "a rate in Hz", lambda v: 0.0 <= v <= 100.0, "a rate of 0 (off) to 100 Hz")
 
 
 def _whole(text: str, low: int, high: int, what: str) -> int:

@@ -428,9 +428,7 @@ def _flown(
     same = key is not None and key[0] is mission and key[2] == floor and key[3] == robots
     if same and key is not None and (key[1] is obstacles or _signature(key[1]) == _signature(obstacles)):
         return memory, False
-    approached = with_approach(
-        mission, robots, (me.x, me.y), obstacles, floor, config.robot
-    )  # (a goal heading)
+    approached = with_approach(mission, robots, (me.x, me.y), obstacles, floor, config.robot)
     flown = check_mission(approached, obstacles, floor, robots, config.robot)
     if config.avoidance == "route" and not flown.refused and flown.mission.route:
         planned = plan_route(flown.mission, (me.x, me.y), obstacles, floor, robots, config.robot)

@@ -314,11 +314,10 @@ def slot_order(
 ) -> tuple[int, ...]:
     """The followers (`positions`: id -> centre) in the order that puts them in slots 1, 2, ... with the
     least total squared travel from where they are to where the slots are about the leader now (a
-    linear assignment).  Squared distances favour even travel, but they tie: a line switching to a
-    column (3 followers beside the leader, 3 slots behind it) has two assignments of the same cost,
-    and camera noise picked the one whose paths cross, two robots then holding each other back head
-    to head for good.  So paths that still cross are swapped (`_uncross`) where that costs at most
-    UNCROSS_M2 more: within a camera's noise of a tie.  Robots left without
+    linear assignment).  Squared distances favour even travel, but they can tie (a line switching to a
+    column has two assignments of the same cost), and among tied ones some paths cross: two robots on
+    crossing paths hold each other back head to head.  So paths that still cross are swapped
+    (`_uncross`) where that costs at most UNCROSS_M2 more, a camera's noise from a tie.  Robots left without
     a slot (more followers than slots) come last, in id order.  Only the first slots are filled, as
     `assign_roles` fills them."""
     ids = sorted(positions)

@@ -206,17 +206,36 @@ def _approach_notes(
     and the leader turns the rest on the spot, which a formation follows only for small turns."""
     if mission.goal_heading is None or mission.goal is None:
         return []
-    reach = APPROACH_M + formation_extent_m(mission, robots)
-    (gx, gy), h = mission.goal, mission.goal_heading
-    want = (gx - reach * math.cos(h), gy - reach * math.sin(h))
-    found, _ = place(want, _Body(formation_extent_m(mission, robots), robot.body_radius_m), obstacles, floor)
-    room = 0.0 if found is None else math.hypot(found[0] - gx, found[1] - gy)
+    body = _Body(formation_extent_m(mission, robots), robot.body_radius_m)
+    reach = APPROACH_M + body.extent
+    found = _approach_point(mission.goal, mission.goal_heading, reach, body, obstacles, floor)
+    room = 0.0 if found is None else math.dist(found, mission.goal)
     if room >= reach - APPROACH_SHORT_M:
         return []
     return [
         f"only {room:.2f} m of the {reach:.2f} m the formation needs behind the goal to come in facing "
-        f"{math.degrees(h):.0f} deg: it may arrive turned, and the leader turns the rest on the spot"
+        f"{math.degrees(mission.goal_heading):.0f} deg: it may arrive turned, and the leader turns the rest "
+        "on the spot"
     ]
+
+
+def _approach_point(
+    goal: tuple[float, float],
+    heading: float,
+    reach: float,
+    body: _Body,
+    obstacles: tuple[Obstacle, ...],
+    floor: Floor | None,
+) -> tuple[float, float] | None:
+    """The start of the last leg to `goal` along `heading`: the farthest point up to `reach` behind the
+    goal where `body` fits, tried at APPROACH_TRIES steps; None when none does."""
+    gx, gy = goal
+    for k in range(APPROACH_TRIES, 0, -1):
+        back = reach * k / APPROACH_TRIES
+        ax, ay = gx - back * math.cos(heading), gy - back * math.sin(heading)
+        if _fits(ax, ay, body, obstacles, floor):
+            return ax, ay
+    return None
 
 
 def with_approach(
@@ -237,14 +256,11 @@ def with_approach(
     if mission.goal_heading is None or mission.goal is None:
         return mission
     body = _Body(formation_extent_m(mission, robots), (robot or RobotParams()).body_radius_m)
-    reach = APPROACH_M + body.extent
-    (gx, gy), h = mission.goal, mission.goal_heading
-    for k in range(APPROACH_TRIES, 0, -1):  # (the longest leg that fits)
-        ax, ay = gx - reach * k / APPROACH_TRIES * math.cos(h), gy - reach * k / APPROACH_TRIES * math.sin(h)
-        if _fits(ax, ay, body, obstacles, floor):
-            break
-    else:
+    reach, h = APPROACH_M + body.extent, mission.goal_heading
+    found = _approach_point(mission.goal, h, reach, body, obstacles, floor)
+    if found is None:
         return mission  # no room behind the goal at all: the leader turns on the spot there
+    ax, ay = found
     px, py = mission.route[-2] if len(mission.route) >= 2 else start
     turn = wrap(h - math.atan2(ay - py, ax - px))
     steps = math.ceil(abs(turn) / BEND_RAD - 1e-9)

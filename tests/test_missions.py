@@ -18,6 +18,7 @@ from shared.geometry import RobotParams
 from shared.metrics import compute_metrics
 from shared.missions import MARGIN_M, Mission, check_mission
 from shared.record import MODES
+from tools.bench.heading import slot_errors
 from tools.sim import Sim
 
 ROBOT = RobotParams()
@@ -104,18 +105,6 @@ def test_a_mission_that_cannot_be_flown_stops_the_leader_with_the_reason(tmp_pat
     )
 
 
-def _slot_errors(sim: Sim, record) -> list[float]:
-    """Each follower's distance from its slot about the leader's final pose, m."""
-    leader = record.pose[-1, 0]
-    c, s = math.cos(leader[2]), math.sin(leader[2])
-    out = []
-    for k, rid in enumerate(record.robot_ids[1:], start=1):
-        ox, oy = record.offsets[sim.last[rid].slot]
-        me = record.pose[-1, k]
-        out.append(math.hypot(me[0] - (leader[0] + c * ox - s * oy), me[1] - (leader[1] + s * ox + c * oy)))
-    return out
-
-
 @pytest.mark.parametrize(
     ("name", "heading_deg"),
     # (`swarm bench heading` runs 8 headings on 6 scenarios; 180 here has no room: the arena's edge)
@@ -142,7 +131,7 @@ def test_a_goal_heading_brings_the_formation_in_facing_it(name: str, heading_deg
     assert math.hypot(leader[0] - gx, leader[1] - gy) < 0.01
     assert abs(math.remainder(leader[2] - heading, 2 * math.pi)) < math.radians(6.0)
     assert sim.last[1].mode == "arrived" and metrics["collisions"] == 0
-    assert max(_slot_errors(sim, record)) < 0.01
+    assert max(slot_errors(sim, record)) < 0.01
     assert {sim.last[rid].mode for rid in record.robot_ids[1:]} == {"docking"}
 
 

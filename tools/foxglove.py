@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 import foxglove.messages as fm
 
 from shared.control.tracking import drawn_path
+from shared.geometry import rotate
 from shared.protocol import ImageMsg, Message, MissionMsg, ObstaclesMsg, StateMsg
 
 FLOOR_FRAME = "floor"
@@ -272,10 +273,9 @@ class Scene:
         )
         leader = self._leader
         if leader is not None and mission.running:
-            c, s = math.cos(leader.theta), math.sin(leader.theta)
             slots = [
-                _sphere(leader.x + c * dx - s * dy, leader.y + s * dx + c * dy, 0.05, SLOT_RGB)
-                for dx, dy in mission.formation["offsets"][1:]
+                _sphere(leader.x + rx, leader.y + ry, 0.05, SLOT_RGB)
+                for rx, ry in (rotate(dx, dy, leader.theta) for dx, dy in mission.formation["offsets"][1:])
             ]
             entities.append(
                 fm.SceneEntity(timestamp=_stamp(t), frame_id=FLOOR_FRAME, id="slots", spheres=slots)

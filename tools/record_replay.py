@@ -109,6 +109,8 @@ class Playback:
     def control(self, op: str, value: float | None = None) -> dict[str, object]:
         """Apply one operator command: "pause", "play", "speed" (a factor) or "seek" (seconds); the
         status after it.  ValueError names a command that cannot be applied."""
+        if op == "status":
+            return self.status()
         with self._changed:
             now = time.monotonic()
             pos = self._position(now)
@@ -127,7 +129,7 @@ class Playback:
                 pos = value
                 self.index = bisect.bisect_left(self._offsets, pos)
                 self.seeks += 1
-            elif op != "status":
+            else:
                 raise ValueError(f"{op!r}: the commands are status, pause, play, speed and seek")
             self._anchor, self._wall = (now, pos), time.time()
             self._changed.notify_all()

@@ -14,7 +14,9 @@ import time
 from dataclasses import dataclass, replace
 
 from shared.config import Scenario
+from shared.geometry import rotate
 from shared.metrics import compute_metrics
+from shared.record import RunRecord
 from tools.sim import Sim
 
 SCENARIOS = (
@@ -45,6 +47,17 @@ class Arrival:
         )
 
 
+def slot_errors(sim: Sim, record: RunRecord) -> list[float]:
+    """Each follower's distance from its slot about the leader's final pose (robot 1's column), m."""
+    leader = record.pose[-1, 0]
+    out = []
+    for k, rid in enumerate(record.robot_ids[1:], start=1):
+        rx, ry = rotate(*record.offsets[sim.last[rid].slot], leader[2])
+        me = record.pose[-1, k]
+        out.append(math.hypot(me[0] - (leader[0] + rx), me[1] - (leader[1] + ry)))
+    return out
+
+
 def arrive(scenario: Scenario, heading: float | None, extra_s: float = 30.0) -> tuple[Arrival, float]:
     """Run `scenario` with goal heading `heading` (rad, or None); the arrival, and the final heading."""
     assert scenario.mission.goal is not None
@@ -57,12 +70,7 @@ def arrive(scenario: Scenario, heading: float | None, extra_s: float = 30.0) -> 
     record = sim.run()
     metrics, _ = compute_metrics(record)
     leader = record.pose[-1, 0]
-    c, s = math.cos(leader[2]), math.sin(leader[2])
-    slots = [0.0]
-    for k, rid in enumerate(record.robot_ids[1:], start=1):
-        ox, oy = record.offsets[sim.last[rid].slot]
-        me = record.pose[-1, k]
-        slots.append(math.hypot(me[0] - (leader[0] + c * ox - s * oy), me[1] - (leader[1] + s * ox + c * oy)))
+    slots = [0.0, *slot_errors(sim, record)]
     gx, gy = scenario.mission.goal
     error = 0.0 if heading is None else abs(math.degrees(math.remainder(leader[2] - heading, 2 * math.pi)))
     arrival = Arrival(

@@ -95,10 +95,9 @@ class Inbox:
         for key, handler, held in shared:
             declare(s.declare_subscriber(key, handler))
             declare(s.declare_queryable(key, _server(key, held)))
-        timeout = self.timing.query_timeout_s
-        for key, handler, _ in shared:  # every peer answers: take all replies, the newest wins
-            for sample in ask_everyone(s, key, timeout):
-                handler(sample)
+        handlers = {key: handler for key, handler, _ in shared}
+        for sample in ask_everyone(s, list(handlers), self.timing.query_timeout_s, self.timing.join_wait_s):
+            handlers[str(sample.key_expr)](sample)  # (every peer answers: the newest wins)
 
     def close(self) -> None:
         for sub in [*self._state_subs.values(), *([self._pose_sub] if self._pose_sub else [])]:

@@ -7,9 +7,11 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-from collections.abc import Iterator
+import time
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import zenoh
 
@@ -20,6 +22,7 @@ log = logging.getLogger(__name__)
 ZENOH_CONFIG_DIR = Path(__file__).resolve().parent / "configs" / "zenoh"  # (configs/zenoh in a checkout)
 DEFAULT_PORT = 7447
 MODES = ("peer", "client", "router")
+MATCH_POLL_S = 0.005  # (how often a late joiner looks for the others' queryables)
 
 
 class NetError(RuntimeError):
@@ -139,9 +142,39 @@ def local_endpoint(port: int, scheme: str = "tcp") -> str:
     return f"{scheme}/127.0.0.1:{port}"
 
 
-def ask_everyone(session: zenoh.Session, key: str, timeout_s: float) -> Iterator[zenoh.Sample]:
-    """Every answer to a query on `key`, as a late joiner asks for the mission, estop and obstacles:
-    each peer answers with what it holds, and the caller keeps the newest (no consolidation)."""
-    for reply in session.get(key, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE):
-        if reply.ok is not None:
-            yield reply.ok
+def ask_everyone(
+    session: zenoh.Session, keys: Sequence[str], timeout_s: float, join_wait_s: float
+) -> list[zenoh.Sample]:
+    """Every answer to a query on each of `keys`, as a late joiner asks for the mission, estop and
+    obstacles: each process that serves a key answers with what it holds, and the caller keeps the
+    newest (no consolidation; its own session is not asked).
+
+    A session that has just opened knows nobody yet: its links and the others' declarations come 5-35 ms
+    later (more on a loaded machine), and a query sent before then returns at once with no answer.
+    Measured: 6 of 10 late joiners on a 3-peer swarm heard nothing.  So first wait, at most `join_wait_s`,
+    until every key has a server somewhere: a robot that missed a pressed estop would drive."""
+    queriers = [
+        session.declare_querier(
+            key,
+            target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=timeout_s,
+            allowed_destination=zenoh.Locality.REMOTE,
+        )
+        for key in keys
+    ]
+    try:
+        deadline = time.monotonic() + join_wait_s
+        while not all(map(_served, queriers)) and time.monotonic() < deadline:
+            time.sleep(MATCH_POLL_S)
+        pending = [querier.get() for querier in queriers]  # (all asked at once; each waits for all answers)
+        return [reply.ok for replies in pending for reply in replies if reply.ok is not None]
+    finally:
+        for querier in queriers:
+            querier.undeclare()
+
+
+def _served(querier: zenoh.Querier) -> bool:
+    """Whether some other process serves the querier's key."""
+    status: Any = querier.matching_status  # (a MatchingStatus, although eclipse-zenoh 1.10's stub says bool)
+    return bool(status.matching)

@@ -59,6 +59,8 @@ MAX_AHEAD_S = 0.5
 """A message dated more than this ahead of its receiver's clock is refused (`check_not_ahead`): kept as
 "newest", it would outrank every real message until its time came."""
 ROLES = ("leader", "follower", "none")
+HELD_TOPICS = ("mission", "estop", "obstacles")
+"""What a swarm publishes only on change or once a second, and serves to a late joiner's query."""
 _NAME = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 
 
@@ -120,6 +122,11 @@ class Keys:
     def replay_control(self) -> str:
         """`swarm replay`'s queryable: JSON commands (pause, play, speed, seek) in, its status out."""
         return f"{self.root}/replay"
+
+    @property
+    def held(self) -> tuple[str, ...]:
+        """The keys of `HELD_TOPICS`: the mission, estop and obstacles in force."""
+        return tuple(f"{self.root}/{topic}" for topic in HELD_TOPICS)
 
     @property
     def obstacles(self) -> str:

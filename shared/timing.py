@@ -34,6 +34,9 @@ class Timing:
     whose commands its formation law feeds forward (parents before children, ALGORITHMS.md 4.6)."""
     query_timeout_s: float = 0.5
     """A late joiner waits this long for the others' answers (mission, estop, obstacles)."""
+    join_wait_s: float = 1.0
+    """... and before it asks, this long at most for a server of each of them to be known: a session
+    just opened has no routes to the others yet (runtime.net.ask_everyone)."""
     state_stale_s: float = 1.0
     """A state not heard for this long is listed in the peer's health as stale."""
 

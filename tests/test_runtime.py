@@ -483,3 +483,40 @@ def test_sigterm_taken_by_a_zenoh_thread_still_stops_the_router(tmp_path: Path, 
     print(f"router exited {took * 1000:.0f} ms after a SIGTERM to thread {others[0]}")
     assert code == 0
     assert took <= 0.5, f"the router took {took:.2f} s to exit"
+
+
+def test_a_late_joiner_asking_the_moment_it_opens_hears_every_server(port_block: int) -> None:
+    """A session's links and the others' declarations come after `open`: asked at once, 6 of 10 late
+    joiners heard nothing.  `ask_everyone` waits until each key is served, so every joiner hears all
+    three servers; and with nobody serving it gives up after the join wait, with no answer."""
+    from runtime.net import NetOptions, ask_everyone, local_endpoint, open_session
+
+    keys = ("swarm/t/mission", "swarm/t/estop")
+    seed = local_endpoint(port_block)
+    sessions = [open_session(NetOptions("peer", listen=(seed,)))]  # (a seed that serves nothing)
+    try:
+        for n in range(3):
+            s = open_session(
+                NetOptions("peer", listen=(local_endpoint(port_block + 1 + n),), connect=(seed,))
+            )
+            sessions.append(s)
+            for key in keys:
+                s.declare_queryable(key, lambda q, n=n: q.reply(q.key_expr, str(n).encode()))
+        heard = []
+        for n in range(6):
+            joiner = open_session(
+                NetOptions("peer", listen=(local_endpoint(port_block + 10 + n),), connect=(seed,))
+            )
+            try:
+                samples = ask_everyone(joiner, keys, timeout_s=1.0, join_wait_s=5.0)
+            finally:
+                joiner.close()
+            heard.append(sorted((str(s.key_expr), s.payload.to_bytes()) for s in samples))
+        expected = sorted((key, str(n).encode()) for key in keys for n in range(3))
+        assert heard == [expected] * 6
+        started = time.monotonic()
+        assert ask_everyone(sessions[0], ["swarm/t/nobody"], timeout_s=0.2, join_wait_s=0.3) == []
+        assert 0.3 <= time.monotonic() - started < 2.0
+    finally:
+        for s in sessions:
+            s.close()

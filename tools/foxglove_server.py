@@ -62,13 +62,13 @@ class Bridge:
     def port(self) -> int:
         return self.server.port
 
-    def start(self, timeout_s: float = Timing().query_timeout_s) -> None:
+    def start(self) -> None:
         """Listen, then ask for what is held (mission, estop, obstacles) as a late joiner does."""
+        timing = Timing()
         self.clock.start()
         self._subscriber = self.session.declare_subscriber(self.keys.everything, self._on_sample)
-        for key in (self.keys.mission, self.keys.estop, self.keys.obstacles):
-            for sample in ask_everyone(self.session, key, timeout_s):
-                self._on_sample(sample)
+        for sample in ask_everyone(self.session, self.keys.held, timing.query_timeout_s, timing.join_wait_s):
+            self._on_sample(sample)
 
     def close(self) -> None:
         if self._subscriber is not None:

@@ -30,9 +30,10 @@ import msgspec
 import zenoh
 
 from runtime.args import seconds, swarm_name
-from runtime.net import add_net_args, net_options
+from runtime.net import add_net_args, ask_everyone, net_options
 from runtime.program import Program
 from shared.protocol import (
+    HELD_TOPICS,
     EstopMsg,
     Keys,
     Message,
@@ -218,10 +219,6 @@ def _controls(playback: Playback) -> Callable[[zenoh.Query], None]:
     return on_query
 
 
-HELD_TOPICS = ("mission", "estop", "obstacles")
-"""What a swarm publishes only on change or once a second, and answers queries for (peers/inbox.py)."""
-
-
 def _newer(new: Message, held: Message | None) -> bool:
     """Whether `new` replaces `held` as what is in force: the mission with the later seq, the estop
     the peers would latch, the obstacles (the world's or the camera's) dated later."""
@@ -234,32 +231,26 @@ def _newer(new: Message, held: Message | None) -> bool:
     return isinstance(new, ObstaclesMsg) and isinstance(held, ObstaclesMsg) and new.t > held.t
 
 
-def record_held(
-    session: zenoh.Session, swarm: str | None, recorder: Recorder, timeout_s: float
-) -> dict[str, Message]:
+def record_held(session: zenoh.Session, swarm: str | None, recorder: Recorder) -> dict[str, Message]:
     """Ask the swarm (`swarm`, or every swarm) for its mission, estop and obstacles, as a late joiner
     does, and record the newest answer for each key, dated now: before anything the recorder hears
     from here on.  Every peer answers; the world and the launcher too.  Returns what was recorded."""
     pattern = Keys(swarm).root if swarm else "swarm/*"
     asked_ns = time.time_ns()
-    pending = [  # (all three asked at once: each waits for every answer, or the timeout)
-        session.get(f"{pattern}/{topic}", timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE)
-        for topic in HELD_TOPICS
-    ]
+    timing = Timing()
+    keys = [f"{pattern}/{topic}" for topic in HELD_TOPICS]
     newest: dict[str, tuple[Message, bytes]] = {}
-    for replies in pending:
-        for reply in replies:
-            sample = reply.ok
-            found = None if sample is None else topic_of_key(str(sample.key_expr))
-            if sample is None or found is None or found[1] not in HELD_TOPICS:
-                continue
-            key, payload = str(sample.key_expr), sample.payload.to_bytes()
-            try:
-                message = decode(found[1], payload)
-            except ProtocolError:
-                continue
-            if _newer(message, newest.get(key, (None, b""))[0]):
-                newest[key] = (message, payload)
+    for sample in ask_everyone(session, keys, timing.query_timeout_s, timing.join_wait_s):
+        key, payload = str(sample.key_expr), sample.payload.to_bytes()
+        found = topic_of_key(key)
+        if found is None or found[1] not in HELD_TOPICS:
+            continue
+        try:
+            message = decode(found[1], payload)
+        except ProtocolError:
+            continue
+        if _newer(message, newest.get(key, (None, b""))[0]):
+            newest[key] = (message, payload)
     order = sorted(newest, key=lambda key: (HELD_TOPICS.index(key.rsplit("/", 1)[1]), key))
     return {key: newest[key][0] for key in order if recorder.write(key, newest[key][1], asked_ns)}
 
@@ -301,7 +292,7 @@ def run_record(args: argparse.Namespace) -> int:
         tap = SampleTap(recorder)
         program.defer(tap.close)  # (before the recorder closes: the tap writes what it has queued)
         program.declare(program.session.declare_subscriber(key, tap))
-        held = record_held(program.session, args.swarm, recorder, Timing().query_timeout_s)
+        held = record_held(program.session, args.swarm, recorder)
         print(f"recording {key} to {out} (Ctrl-C stops); in force: {_held_summary(held)}", flush=True)
         started = time.monotonic()
         while not program.stop.wait(min(REPORT_EVERY_S, args.duration or REPORT_EVERY_S)):

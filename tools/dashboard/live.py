@@ -226,9 +226,8 @@ class SwarmView:
         declare(s.declare_subscriber(f"{k.root}/**", self._on_sample))
         declare(s.liveliness().declare_subscriber(k.all_alive, self._on_alive, history=True))
         declare(s.liveliness().declare_subscriber(k.replaying, self._on_replay, history=True))
-        for key in (k.mission, k.estop, k.obstacles):
-            for sample in ask_everyone(s, key, self.timing.query_timeout_s):
-                self._on_sample(sample)
+        for sample in ask_everyone(s, k.held, self.timing.query_timeout_s, self.timing.join_wait_s):
+            self._on_sample(sample)
 
     def close(self) -> None:
         self._entities.close()

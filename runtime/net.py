@@ -177,4 +177,4 @@ def ask_everyone(
 def _served(querier: zenoh.Querier) -> bool:
     """Whether some other process serves the querier's key."""
     status: Any = querier.matching_status  # (a MatchingStatus, although eclipse-zenoh 1.10's stub says bool)
-    return bool(status.matching)
+    return bool(getattr(status, "matching", status))

@@ -16,6 +16,8 @@ from collections.abc import Collection, Iterable, Mapping
 from dataclasses import dataclass, field, replace
 
 from shared.control.formation import (
+    DOCK_FINE_LEAVE_M,
+    DOCK_FINE_M,
     FORMED_M,
     FORMED_RAD,
     FormationGains,
@@ -145,6 +147,7 @@ class AgentMemory:
     formed: bool = False  # the follower reported `formation` last tick
     flown_key: FlownKey | None = None  # what `flown` was checked against
     flown: MissionCheck | None = None  # the mission the leader flies (`shared.missions`)
+    dock_fine: bool = False  # the docking follower came within DOCK_FINE_M of its slot (S-25's hysteresis)
 
 
 @slot_init
@@ -650,16 +653,20 @@ def _follower_step(
     mission = view.mission
     dock = _dock(memory, mission, config, me, leader, commands.get(robot_in[0], _STILL), slot)
     docked, hold = dock is not None, dock is not None and dock[2]
+    fine_m = DOCK_FINE_LEAVE_M if memory.dock_fine else DOCK_FINE_M
+    fine = dock is not None and math.hypot(dock[0] - me.x, dock[1] - me.y) < fine_m
     if (
         memory.was_leader
         or memory.mission_seq != mission.seq
-        or memory.docking != docked
-        or memory.dock_hold != hold
+        or (memory.docking, memory.dock_hold, memory.dock_fine) != (docked, hold, fine)
     ):
-        memory = replace(memory, was_leader=False, mission_seq=mission.seq, docking=docked, dock_hold=hold)
+        memory = replace(
+            memory, was_leader=False, mission_seq=mission.seq, docking=docked, dock_hold=hold, dock_fine=fine
+        )
     px, py = me.off_axis_point(d)
     if dock is not None:
-        v, omega = (0.0, 0.0) if hold else docking(me, dock[0], dock[1], leader.theta, config.formation)
+        law = docking(me, dock[0], dock[1], leader.theta, config.formation, fine_m)
+        v, omega = (0.0, 0.0) if hold else law
         pdx, pdy = unicycle_to_point(v, omega, me.theta, d)
         mode, in_formation = "docking", config.safety_filter and _holds_link(link, parents, me, d)
     else:

@@ -84,6 +84,25 @@ def test_static_formations_form_within_20s_and_dock(name):
     assert m["collisions"] == 0
 
 
+@pytest.mark.parametrize("name", ["exp_horizontal", "exp_triangle"])
+def test_docked_followers_hold_still_facing_the_leader_in_camera_noise(name):
+    """With 5 mm / 1 degree of pose noise the slot's centre jitters by millimetres, and the polar
+    posture law spun followers docked 4-6 mm off it (exp_triangle: 23 degrees off, 173 degrees of
+    turning in the last 5 s).  Once within DOCK_FINE_M a follower only turns to the heading until it
+    is DOCK_FINE_LEAVE_M off (S-25's hysteresis)."""
+    base = load_scenario(name)
+    sim = dataclasses.replace(base.sim, position_sigma_m=0.005, heading_sigma_rad=math.radians(1.0))
+    record = run(dataclasses.replace(base, sim=sim))
+    tail = record.pose[-round(5.0 / record.control_period_s) :]  # the last 5 s
+    off = np.degrees(np.abs(np.remainder(tail[:, 1:, 2] - tail[:, :1, 2] + np.pi, 2 * np.pi) - np.pi))
+    turning = np.degrees(np.abs(np.diff(np.unwrap(tail[:, 1:, 2], axis=0), axis=0)).sum(axis=0))
+    print(f"{name}: followers' heading at most {off.max():.1f} deg off, turned {turning.max():.0f} deg")
+    assert off.max() < 3.0
+    assert turning.max() < 20.0
+    metrics, _ = compute_metrics(record)
+    assert metrics["formation_shape_error_m"] <= 0.01
+
+
 @pytest.mark.parametrize("name", ["exp_horizontal", "exp_vertical", "exp_triangle"])
 def test_random_initial_headings_never_bring_two_robots_closer_than_016m(name):
     base = load_scenario(name)

@@ -131,20 +131,31 @@ def unicycle_to_point(v: float, omega: float, theta: float, d: float) -> tuple[f
 
 DOCK_FINE_M = 0.004
 """Below this distance the docking law stops steering at the target point (section 6, S-25 note)."""
+DOCK_FINE_LEAVE_M = 0.03
+"""... and a follower that came that close steers at it again only beyond this: with a camera's noise
+(5 mm, 1 degree) the slot's centre, rotated by the leader's heading, jitters by several millimetres,
+and the polar law at rho ~ 5 mm spun docked followers (exp_triangle: 23 degrees off, 173 degrees of
+turning in 5 s; tests/test_paper_scenarios.py)."""
 
 
 def docking(
-    follower: Pose, target_x: float, target_y: float, target_theta: float, gains: FormationGains
+    follower: Pose,
+    target_x: float,
+    target_y: float,
+    target_theta: float,
+    gains: FormationGains,
+    fine_m: float = DOCK_FINE_M,
 ) -> tuple[float, float]:
     """S-25: polar posture law towards (C^d, theta^d), driving backwards when the target is behind.
 
     The polar law is singular at rho = 0: its bearing alpha is the direction of a vanishing vector, so
-    with real (noisy) poses it spins the robot.  Within DOCK_FINE_M the law therefore only closes the
-    along-heading gap and turns to theta^d; the polar phase has already brought the lateral gap near zero.
+    with real (noisy) poses it spins the robot.  Within `fine_m` (DOCK_FINE_M, or DOCK_FINE_LEAVE_M for
+    a robot that was within DOCK_FINE_M) the law therefore only closes the along-heading gap and turns
+    to theta^d; the polar phase has already brought the lateral gap near zero.
     """
     dx, dy = target_x - follower.x, target_y - follower.y
     rho = math.hypot(dx, dy)
-    if rho < DOCK_FINE_M:
+    if rho < fine_m:
         along = math.cos(follower.theta) * dx + math.sin(follower.theta) * dy
         return gains.k_rho * along, gains.k_alpha * wrap(target_theta - follower.theta)
     bearing = math.atan2(dy, dx)

@@ -167,11 +167,25 @@ def ask_everyone(
         deadline = time.monotonic() + join_wait_s
         while not all(map(_served, queriers)) and time.monotonic() < deadline:
             time.sleep(MATCH_POLL_S)
-        pending = [querier.get() for querier in queriers]  # (all asked at once; each waits for all answers)
-        return [reply.ok for replies in pending for reply in replies if reply.ok is not None]
+        pending = [(q.key_expr, q.get()) for q in queriers]  # (all asked at once; each waits for all answers)
+        answers = []
+        for asked, replies in pending:
+            answers += [r.ok for r in replies if r.ok is not None and _answers(asked, r.ok)]
+        return answers
     finally:
         for querier in queriers:
             querier.undeclare()
+
+
+def _answers(asked: zenoh.KeyExpr, sample: zenoh.Sample) -> bool:
+    """Whether `sample` answers the question on `asked`: a reply on one key that the question covers.
+    Zenoh lets a reply on `swarm/t/*` through to a question on `swarm/t/mission` (the keys intersect),
+    and no caller could tell which key that answer held."""
+    key = str(sample.key_expr)
+    if "*" in key or "$" in key or not asked.includes(sample.key_expr):
+        log.warning("a reply on %s to the question on %s was dropped: not one key it asked for", key, asked)
+        return False
+    return True
 
 
 def _served(querier: zenoh.Querier) -> bool:

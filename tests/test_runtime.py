@@ -488,7 +488,7 @@ def test_sigterm_taken_by_a_zenoh_thread_still_stops_the_router(tmp_path: Path, 
 def test_a_late_joiner_asking_the_moment_it_opens_hears_every_server(port_block: int) -> None:
     """A session's links and the others' declarations come after `open`: asked at once, 6 of 10 late
     joiners heard nothing.  `ask_everyone` waits until each key is served, so every joiner hears all
-    three servers; and with nobody serving it gives up after the join wait, with no answer."""
+    three servers and not the liar; and with nobody serving it gives up after the join wait."""
     from runtime.net import NetOptions, ask_everyone, local_endpoint, open_session
 
     keys = ("swarm/t/mission", "swarm/t/estop")
@@ -502,6 +502,12 @@ def test_a_late_joiner_asking_the_moment_it_opens_hears_every_server(port_block:
             sessions.append(s)
             for key in keys:
                 s.declare_queryable(key, lambda q, n=n: q.reply(q.key_expr, str(n).encode()))
+        # A liar answers on a wildcard, which Zenoh lets through (it intersects): dropped, as no caller
+        # could tell which key it held (the peer's inbox looks its handler up by the reply's key).
+        liar = open_session(NetOptions("peer", listen=(local_endpoint(port_block + 9),), connect=(seed,)))
+        sessions.append(liar)
+        for key in keys:
+            liar.declare_queryable(key, lambda q: q.reply("swarm/t/*", b"lie"))
         heard = []
         for n in range(6):
             joiner = open_session(

@@ -1,19 +1,24 @@
 """`swarm stress`: random arenas and operator sessions in lockstep (issue 12's acceptance).  The suite
 runs 200 sessions as a user would, in a real process on every core, and holds every one to the
 promises: no collision, no body in a safety circle, no robot off the arena, every infeasible goal
-refused or moved, no false `arrived`.  The judge is shown to catch a swarm that breaks them."""
+refused or moved, no false `arrived` (at the goal, and facing its heading).  The judge is shown to
+catch a swarm that breaks them."""
 
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 import tomllib
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
-from tools.stress import judge, session
+from runtime.files import load_scenario
+from tools.sim import Sim
+from tools.stress import _arrivals, judge, session
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -42,9 +47,9 @@ def test_two_hundred_random_operator_sessions_keep_every_promise(tmp_path: Path)
 
 
 def test_the_judge_catches_a_swarm_without_its_barrier() -> None:
-    text, infeasible = session(1, (6, 8))
+    text, infeasible = session(6, (6, 8))
     unguarded = text.replace("[arena]", "[control]\nsafety_filter = false\n\n[arena]", 1)
-    outcome = judge(1, unguarded, infeasible)
+    outcome = judge(6, unguarded, infeasible)
     assert outcome.collisions > 0 and outcome.min_gap_m < 0.16
     assert any("collisions" in p for p in outcome.problems)
     assert any("inside a safety circle" in p for p in outcome.problems)
@@ -56,6 +61,22 @@ def test_the_judge_catches_a_goal_that_should_have_been_refused() -> None:
     fine = tuple(data["mission"]["goal"])  # a goal in the open, claimed infeasible: it is not refused
     outcome = judge(2, text, [(0.0, fine, "claimed to be infeasible")])
     assert outcome.problems[-1].endswith("claimed to be infeasible, was accepted as it was")
+
+
+def test_the_judge_catches_an_arrival_facing_away_from_the_goal_heading() -> None:
+    """The run flies a heading of 90 degrees and parks facing it; judged as if 0 had been asked, its
+    `arrived` is a false claim, and judged against what it flew, none."""
+    flown = load_scenario("swarm_obstacle")
+    flown = replace(flown, mission=replace(flown.mission, goal_heading=math.radians(90.0)))
+    record = Sim(replace(flown, sim=replace(flown.sim, duration_s=flown.sim.duration_s + 30.0))).run()
+    assert _arrivals(record, flown) == []
+    asked = replace(flown, mission=replace(flown.mission, goal_heading=0.0))
+    problems = _arrivals(record, asked)
+    assert (
+        problems
+        and problems[0].startswith("robot 1 reported arrived 9")
+        and "off its goal heading" in problems[0]
+    )
 
 
 def test_a_session_is_drawn_from_its_seed_alone() -> None:

@@ -3,12 +3,13 @@
 Each session is a scenario file written from one seed: an arena of 3-8 m by 3-6 m, 2 to 10 robots
 (in formation or in a loose grid), 0 to 8 obstacles (single ones, overlapping clusters and pairs with
 a gap between them), a formation from the catalogue, and an operator who switches the formation every
-5 to 20 s, sends goals (some inside a safety circle or off the arena on purpose), routes along the
-edges, stops and starts, presses the estop and releases it, and kills or freezes the leader or a
-follower and starts it again.  `swarm sim` runs it; the session fails on a collision, a body inside a
-safety circle, a robot outside the arena, an infeasible goal that was neither refused nor moved, or a
-leader that reported `arrived` away from its goal.  The worst sessions are written out as scenario
-files, so `swarm sim FILE` reproduces each (the seed is in the file).
+5 to 20 s, sends goals (some inside a safety circle or off the arena on purpose, half of them with
+a heading to arrive facing), routes along the edges, stops and starts, presses the estop and
+releases it, and kills or freezes the leader or a follower and starts it again.  `swarm sim` runs
+it; the session fails on a collision, a body inside a safety circle, a robot outside the arena, an
+infeasible goal that was neither refused nor moved, or a leader that reported `arrived` away from
+its goal or its goal heading.  The worst sessions are written out as scenario files, so `swarm sim
+FILE` reproduces each (the seed is in the file).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from typing import Any
 from runtime.files import formation_catalog, load_scenario
 from shared.control.limit_cycle import Obstacle
 from shared.events import Operator
-from shared.geometry import Pose, RobotParams
+from shared.geometry import Pose, RobotParams, wrap
 from shared.metrics import compute_metrics
 from shared.missions import check_mission
 from shared.record import MODES, RunRecord
@@ -40,6 +41,8 @@ CONTACT_M = 2.0 * BODY_M
 """Centres closer than this are a collision (ALGORITHMS.md section 8)."""
 ARRIVED_M = 0.0105
 """A leader reporting `arrived` is within the 1 cm goal tolerance of the goal it flies (and rounding)."""
+ARRIVED_DEG = 6.05
+"""... and, asked for a goal heading, within the 6 degrees it parks in (and rounding)."""
 WORST_SHOWN = 10
 
 
@@ -175,11 +178,12 @@ def _events(draft: _Draft, duration: float, count: int, names: list[str]) -> lis
         roll = rng.random()
         if roll < 0.35:
             gx, gy = _goal(draft, t)
-            actions.append((t, f'kind = "goal"\ngoal = [{gx:.3f}, {gy:.3f}]'))
+            actions.append((t, f'kind = "goal"\ngoal = [{gx:.3f}, {gy:.3f}]{_heading(rng)}'))
         elif roll < 0.5:
             points = ", ".join(f"[{x:.3f}, {y:.3f}]" for x, y in _edge_route(draft))
             gx, gy = draft.point(0.5)
-            actions.append((t, f'kind = "route"\nwaypoints = [{points}]\ngoal = [{gx:.3f}, {gy:.3f}]'))
+            goal = f"goal = [{gx:.3f}, {gy:.3f}]{_heading(rng)}"
+            actions.append((t, f'kind = "route"\nwaypoints = [{points}]\n{goal}'))
         elif roll < 0.7:
             on, off = ("stop", "start") if roll < 0.6 else ("estop", "release")
             actions += [(t, f'kind = "{on}"'), (t + round(rng.uniform(1.0, 6.0), 2), f'kind = "{off}"')]
@@ -193,6 +197,11 @@ def _events(draft: _Draft, duration: float, count: int, names: list[str]) -> lis
             actions.append((t, f'kind = "{what}"\nrobot = {robot}\nfor_s = {for_s}'))
     actions.sort(key=lambda a: a[0])
     return [f"[[events]]\nt_s = {t:.2f}\n{body}\n" for t, body in actions]
+
+
+def _heading(rng: random.Random) -> str:
+    """Half the goals ask for a heading to arrive facing (any, in whole degrees)."""
+    return f"\ngoal_heading_deg = {rng.randint(-180, 179)}" if rng.random() < 0.5 else ""
 
 
 def session(
@@ -299,11 +308,16 @@ def _arrivals(record: RunRecord, scenario: Any) -> list[str]:
                 strays = stray_obstacles(seen, live, robot)
                 near = _flown_goals(operator, floor, n, robot, strays)
                 gap = min((math.hypot(x - gx, y - gy) for gx, gy in near), default=gap)
-            rid = record.robot_ids[col]
-            if gap > ARRIVED_M and (not problems or not problems[-1].startswith(f"robot {rid}")):
-                problems.append(
-                    f"robot {rid} reported arrived {gap * 1000:.0f} mm from its goal at {t:.1f} s"
-                )
+            rid, heading = record.robot_ids[col], operator.mission.goal_heading
+            off = 0.0 if heading is None else abs(math.degrees(wrap(record.pose[k, col, 2] - heading)))
+            if gap > ARRIVED_M:
+                said_wrong = f"{gap * 1000:.0f} mm from its goal"
+            elif off > ARRIVED_DEG:
+                said_wrong = f"{off:.0f} deg off its goal heading"
+            else:
+                continue
+            if not problems or not problems[-1].startswith(f"robot {rid}"):
+                problems.append(f"robot {rid} reported arrived {said_wrong} at {t:.1f} s")
     return problems[:3]
 
 

@@ -149,10 +149,10 @@ def ask_everyone(
     obstacles: each process that serves a key answers with what it holds, and the caller keeps the
     newest (no consolidation; its own session is not asked).
 
-    A session that has just opened knows nobody yet: its links and the others' declarations come 5-35 ms
-    later (more on a loaded machine), and a query sent before then returns at once with no answer.
-    Measured: 6 of 10 late joiners on a 3-peer swarm heard nothing.  So first wait, at most `join_wait_s`,
-    until every key has a server somewhere: a robot that missed a pressed estop would drive."""
+    A session that has just opened knows nobody yet: its links and the others' declarations come
+    milliseconds later, and a query sent before then returns at once with no answer (docs/PROTOCOL.md,
+    Late joiners).  So first wait, at most `join_wait_s`, until every key has a server somewhere: a
+    robot that missed a pressed estop would drive."""
     queriers = [
         session.declare_querier(
             key,

@@ -665,8 +665,9 @@ def _follower_step(
         )
     px, py = me.off_axis_point(d)
     if dock is not None:
-        law = docking(me, dock[0], dock[1], leader.theta, config.formation, fine_m)
-        v, omega = (0.0, 0.0) if hold else law
+        v, omega = 0.0, 0.0
+        if not hold:
+            v, omega = docking(me, dock[0], dock[1], leader.theta, config.formation, fine_m)
         pdx, pdy = unicycle_to_point(v, omega, me.theta, d)
         mode, in_formation = "docking", config.safety_filter and _holds_link(link, parents, me, d)
     else:

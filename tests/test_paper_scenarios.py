@@ -12,7 +12,7 @@ import pytest
 from conftest import simulated
 
 from runtime.files import bundled_scenarios, load_scenario
-from shared.metrics import METRIC_KEYS, compute_metrics
+from shared.metrics import METRIC_KEYS, compute_metrics, wrap_array
 from tools.sim import run
 
 
@@ -94,7 +94,7 @@ def test_docked_followers_hold_still_facing_the_leader_in_camera_noise(name):
     sim = dataclasses.replace(base.sim, position_sigma_m=0.005, heading_sigma_rad=math.radians(1.0))
     record = run(dataclasses.replace(base, sim=sim))
     tail = record.pose[-round(5.0 / record.control_period_s) :]  # the last 5 s
-    off = np.degrees(np.abs(np.remainder(tail[:, 1:, 2] - tail[:, :1, 2] + np.pi, 2 * np.pi) - np.pi))
+    off = np.degrees(np.abs(wrap_array(tail[:, 1:, 2] - tail[:, :1, 2])))
     turning = np.degrees(np.abs(np.diff(np.unwrap(tail[:, 1:, 2], axis=0), axis=0)).sum(axis=0))
     print(f"{name}: followers' heading at most {off.max():.1f} deg off, turned {turning.max():.0f} deg")
     assert off.max() < 3.0

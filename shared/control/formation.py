@@ -132,10 +132,9 @@ def unicycle_to_point(v: float, omega: float, theta: float, d: float) -> tuple[f
 DOCK_FINE_M = 0.004
 """Below this distance the docking law stops steering at the target point (section 6, S-25 note)."""
 DOCK_FINE_LEAVE_M = 0.03
-"""... and a follower that came that close steers at it again only beyond this: with a camera's noise
-(5 mm, 1 degree) the slot's centre, rotated by the leader's heading, jitters by several millimetres,
-and the polar law at rho ~ 5 mm spun docked followers (exp_triangle: 23 degrees off, 173 degrees of
-turning in 5 s; tests/test_paper_scenarios.py)."""
+"""... and a follower that came that close steers at it again only beyond this: under a camera's
+noise the slot's centre, rotated by the leader's heading, jitters by several millimetres, and the
+polar law just outside DOCK_FINE_M turns a docked follower back and forth after that noise."""
 
 
 def docking(

@@ -18,7 +18,7 @@ import numpy as np
 
 from shared.config import Scenario
 from shared.geometry import rotate
-from shared.metrics import compute_metrics
+from shared.metrics import compute_metrics, wrap_array
 from shared.record import RunRecord
 from tools.sim import Sim
 
@@ -80,7 +80,7 @@ def arrive(scenario: Scenario, heading: float | None, extra_s: float = 30.0) -> 
     gx, gy = scenario.mission.goal
     error = 0.0 if heading is None else abs(math.degrees(math.remainder(leader[2] - heading, 2 * math.pi)))
     tail = record.pose[-round(FACING_S / record.control_period_s) :]
-    facing = np.abs(np.remainder(tail[:, 1:, 2] - tail[:, :1, 2] + np.pi, 2 * np.pi) - np.pi)
+    facing = np.abs(wrap_array(tail[:, 1:, 2] - tail[:, :1, 2]))
     arrival = Arrival(
         math.hypot(leader[0] - gx, leader[1] - gy),
         error,

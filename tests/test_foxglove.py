@@ -128,7 +128,9 @@ class FoxgloveClient:
         deadline = time.monotonic() + timeout_s
         while not until(got):
             left = deadline - time.monotonic()
-            assert left > 0, f"timed out; got {sorted({c['topic'] for c, _, _ in got})}"
+            advertised = sorted(c["topic"] for c in self.channels.values())
+            came = sorted({c["topic"] for c, _, _ in got})
+            assert left > 0, f"timed out; got {came}, advertised {advertised}"
             try:
                 frame = self.ws.recv(timeout=left)
             except TimeoutError:

@@ -5,8 +5,12 @@ the whole distorted view), with sub-pixel anti-aliased polygons projected throug
 at its own height: robot bodies (a cylinder: hull of bottom and top discs), tags or markers on top,
 obstacles.  Then the lens distortion is applied with a precomputed remap, and the sensor effects: uneven
 light or colour casts, defocus and motion blur, noise, and JPEG.  The ground truth is the input, so
-detection accuracy is measurable.  Everything per-camera (maps, light fields, the floor with its
-obstacles) is computed once, which keeps a frame at 1280x720 near 10 ms.
+detection accuracy is measurable.  Everything per-camera (maps, light fields) is computed once, and the
+still scene (the floor and what lies on it) once per change, through the optics too: a frame takes the
+optics again only in a patch about each robot, as far as the blurs carry it, so it costs the sensor
+effects and a few patches, and is the same image, bit for bit, as the whole frame through the optics
+(`Renderer.ideal`).  The live synthetic camera renders and detects 30 frames a second beside the
+swarm it films (docs/CAMERA.md).
 """
 
 from __future__ import annotations
@@ -52,7 +56,26 @@ SHIFT = 4  # fixed-point bits for sub-pixel polygon vertices
 _ONE = 1 << SHIFT
 _NOISE_PAD = 64
 
+_BOX_MARGIN_PX = 3
+"""How far beyond a robot's outline its drawing reaches in the frame: anti-aliasing and the remap's
+interpolation take 2 px (tests/test_vision.py: barrel and pincushion lenses), and one is spare."""
 Row = tuple[int, float, float, float]
+_SceneKey = tuple[
+    tuple[Obstacle, ...],
+    tuple[tuple[float, float, float, tuple[int, ...]], ...],
+    tuple[tuple[int, float, float], ...],
+    float,
+    str,
+]
+
+
+@dataclass(frozen=True, slots=True)
+class _Scene:
+    """The still scene of `key`: its ideal canvas, and that canvas through the optics."""
+
+    key: _SceneKey
+    ideal: np.ndarray
+    optics: np.ndarray
 
 
 @dataclass(frozen=True, slots=True)
@@ -130,7 +153,7 @@ class Renderer:
         for name, (r, g, b) in (self.options.tag_rgb or {}).items():
             self._tag_bgr[name] = (b, g, r)
         self._gain: dict[str, np.ndarray] = {}
-        self._floor_cache: tuple[tuple[Obstacle, ...], np.ndarray] | None = None
+        self._scene: _Scene | None = None
         self._markers: dict[int, np.ndarray] = {}
         self._noise: np.ndarray | None = None
         self._marker_dict = cv2.aruco.getPredefinedDictionary(MARKER_DICTIONARIES[calib.markers.dictionary])
@@ -158,10 +181,12 @@ class Renderer:
 
     # -- scene -----------------------------------------------------------------------------------------
 
-    def _floor(self, obstacles: tuple[Obstacle, ...]) -> np.ndarray:
-        """The floor with its obstacles (cached: obstacles rarely change)."""
-        if self._floor_cache is not None and self._floor_cache[0] == obstacles:
-            return self._floor_cache[1]
+    def _scene_of(self, key: _SceneKey) -> _Scene:
+        """The still part of the scene (floor, obstacles, floor objects and markers) as the ideal canvas
+        and through the optics, cached: it changes far less often than the robots move."""
+        if self._scene is not None and self._scene.key == key:
+            return self._scene
+        obstacles, floor_objects, floor_markers, marker_size_m, light = key
         w, h = self._canvas_size
         img = np.empty((h, w, 3), np.uint8)
         img[:] = self.options.floor_bgr
@@ -172,8 +197,39 @@ class Renderer:
         z = self.calib.obstacles.height_m
         for ob in obstacles:
             self._fill(img, self._disc(ob.x, ob.y, z, ob.radius_m), OBSTACLE_BGR)
-        self._floor_cache = (obstacles, img)
-        return img
+        for ox, oy, radius, bgr in floor_objects:
+            self._fill(img, self._disc(ox, oy, 0.0, radius), bgr)
+        for marker_id, mx, my in floor_markers:
+            self._draw_marker(img, marker_id, mx, my, 0.0, math.pi / 2, marker_size_m)
+        self._scene = _Scene(key, img, self._optics(img, light))
+        return self._scene
+
+    def _robot_box(self, row: Row, velocity: tuple[float, float, float] | None) -> tuple[int, int, int, int]:
+        """The output pixels (x0, y0, x1, y1) that a robot's drawing can reach once distorted: the
+        bounding box of the cylinder about it that holds its body, tags or marker (at both ends of the
+        exposure when it moves), with a margin for anti-aliasing, interpolation and the polygons'
+        chords."""
+        cal = self.calib
+        reach = max(
+            cal.robots.body_radius_m,
+            (cal.tags.spacing_m + cal.tags.diameter_m) / 2,
+            cal.markers.size_m / math.sqrt(2.0),
+        )
+        top = max(cal.robots.height_m, cal.tags.height_m, cal.markers.height_m)
+        _, x, y, _ = row
+        ends = [(x, y)]
+        if velocity is not None and self.options.exposure_s > 0:
+            half_t = self.options.exposure_s / 2
+            ends = [(x + k * velocity[0] * half_t, y + k * velocity[1] * half_t) for k in (-1, 1)]
+        a = np.linspace(0.0, 2 * math.pi, 48, endpoint=False)
+        ring = np.column_stack([np.cos(a), np.sin(a)]) * reach
+        pts = np.vstack(
+            [np.column_stack([ring + end, np.full(len(a), z)]) for end in ends for z in (0.0, top)]
+        )
+        px = self.calib.camera.project(pts)
+        x0, y0 = np.floor(px.min(axis=0)).astype(int) - _BOX_MARGIN_PX
+        x1, y1 = np.ceil(px.max(axis=0)).astype(int) + _BOX_MARGIN_PX + 1
+        return int(x0), int(y0), int(x1), int(y1)
 
     def _draw_robot(
         self, img: np.ndarray, rid: int, x: float, y: float, theta: float, origin=(0.0, 0.0), part="all"
@@ -326,13 +382,34 @@ class Renderer:
 
     def finish(self, ideal: np.ndarray, rng: np.random.Generator, light: str | None = None) -> np.ndarray:
         """Ideal canvas -> camera frame: distortion, light, blur, noise, JPEG."""
+        return self._sensor(self._optics(ideal, light or self.options.light), rng)
+
+    def _filter_reach_px(self) -> int:
+        """How far the blurs carry a pixel's value (their kernels' radius, summed)."""
         opt = self.options
-        frame = cv2.remap(ideal, self._map1, self._map2, cv2.INTER_LINEAR)
+        reach = 0
+        if opt.motion_blur_px > 0:
+            reach += max(round(opt.motion_blur_px), 1) // 2
+        if opt.defocus_px > 0:
+            reach += math.ceil(opt.defocus_px + 0.5)
+        if opt.blur_sigma_px > 0:
+            reach += math.ceil(4.0 * opt.blur_sigma_px) + 1  # (OpenCV's kernel for 8 bits: 3 sigma)
+        return reach
+
+    def _optics(
+        self, ideal: np.ndarray, light: str, box: tuple[int, int, int, int] | None = None
+    ) -> np.ndarray:
+        """The lens and the light: distortion, colour crosstalk, light and blur, of the output pixels in
+        `box` (x0, y0, x1, y1; None: the whole frame).  The blurs treat the box's edge as the frame's, so
+        only its pixels farther than `_filter_reach_px` from an edge inside the frame are exact."""
+        opt = self.options
+        x0, y0, x1, y1 = (0, 0, self.width, self.height) if box is None else box
+        frame = cv2.remap(ideal, self._map1[y0:y1, x0:x1], self._map2[y0:y1, x0:x1], cv2.INTER_LINEAR)
         if opt.crosstalk > 0:
             c = opt.crosstalk
             mix = np.full((3, 3), c, np.float32) + np.eye(3, dtype=np.float32) * (1.0 - 3.0 * c)
             frame = cv2.transform(frame, mix)
-        frame = cv2.multiply(frame, self._light_gain(light or opt.light), scale=1.0 / 128.0)
+        frame = cv2.multiply(frame, self._light_gain(light)[y0:y1, x0:x1], scale=1.0 / 128.0)
         if opt.motion_blur_px > 0:
             n = max(round(opt.motion_blur_px), 1)
             kernel = np.zeros((n, n), np.float32)
@@ -342,6 +419,11 @@ class Renderer:
             frame = cv2.filter2D(frame, -1, disc_kernel(opt.defocus_px))
         if opt.blur_sigma_px > 0:
             frame = cv2.GaussianBlur(frame, (0, 0), opt.blur_sigma_px)
+        return frame
+
+    def _sensor(self, frame: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """The sensor and the encoder: noise, Bayer mosaic, JPEG."""
+        opt = self.options
         if opt.noise_sigma > 0:
             # A random window of a fixed noise bank: drawing fresh Gaussian noise every frame is slow.
             dx, dy = rng.integers(0, _NOISE_PAD, 2)
@@ -353,6 +435,26 @@ class Renderer:
             _, data = cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, opt.jpeg_quality])
             frame = cv2.imdecode(data, cv2.IMREAD_COLOR)
         return frame
+
+    def _redo(self, frame: np.ndarray, ideal: np.ndarray, box: tuple[int, int, int, int], light: str) -> None:
+        """Put into `frame` (the still scene through the optics) what the optics make of `ideal` in
+        `box`, as far as the blurs carry it: a frame that differs from the still one only there costs
+        the optics of a few robot-sized patches, not of the whole frame."""
+        reach = self._filter_reach_px()
+        w, h = self.width, self.height
+        x0, y0, x1, y1 = box
+        paste = (max(x0 - reach, 0), max(y0 - reach, 0), min(x1 + reach, w), min(y1 + reach, h))
+        if paste[2] <= paste[0] or paste[3] <= paste[1]:
+            return  # (off the frame)
+        read = (
+            max(x0 - 2 * reach, 0),
+            max(y0 - 2 * reach, 0),
+            min(x1 + 2 * reach, w),
+            min(y1 + 2 * reach, h),
+        )
+        patch = self._optics(ideal, light, read)
+        px0, py0, px1, py1 = paste
+        frame[py0:py1, px0:px1] = patch[py0 - read[1] : py1 - read[1], px0 - read[0] : px1 - read[0]]
 
     def render(
         self,
@@ -373,11 +475,52 @@ class Renderer:
         mid-exposure).  `floor_objects` (x, y, radius m, BGR) are coloured discs lying on the floor:
         distractors such as toys, tape or paper."""
         rng = rng if rng is not None else np.random.default_rng()
-        ideal = self._floor(tuple(obstacles)).copy()
-        for ox, oy, radius, bgr in floor_objects:
-            self._fill(ideal, self._disc(ox, oy, 0.0, radius), bgr)
-        for marker_id, mx, my in floor_markers:
-            self._draw_marker(ideal, marker_id, mx, my, 0.0, math.pi / 2, floor_marker_size_m)
+        light = light or self.options.light
+        scene, ideal, boxes = self._draw(
+            truth, obstacles, floor_markers, floor_marker_size_m, velocities, floor_objects, light
+        )
+        frame = scene.optics.copy()
+        for box in boxes:
+            self._redo(frame, ideal, box, light)
+        return self._sensor(frame, rng)
+
+    def ideal(
+        self,
+        truth: Mapping[int, Pose] | Iterable[Row],
+        obstacles: Sequence[Obstacle] = (),
+        *,
+        floor_markers: Sequence[tuple[int, float, float]] = (),
+        floor_marker_size_m: float = 0.1,
+        velocities: Mapping[int, tuple[float, float, float]] | None = None,
+        floor_objects: Sequence[tuple[float, float, float, tuple[int, int, int]]] = (),
+    ) -> np.ndarray:
+        """The ideal pinhole canvas of the scene that `render` takes through the optics and the sensor
+        (`render(...)` equals `finish(ideal(...), rng)`)."""
+        light = self.options.light
+        return self._draw(
+            truth, obstacles, floor_markers, floor_marker_size_m, velocities, floor_objects, light
+        )[1]
+
+    def _draw(
+        self,
+        truth: Mapping[int, Pose] | Iterable[Row],
+        obstacles: Sequence[Obstacle],
+        floor_markers: Sequence[tuple[int, float, float]],
+        floor_marker_size_m: float,
+        velocities: Mapping[int, tuple[float, float, float]] | None,
+        floor_objects: Sequence[tuple[float, float, float, tuple[int, int, int]]],
+        light: str,
+    ) -> tuple[_Scene, np.ndarray, list[tuple[int, int, int, int]]]:
+        """The still scene, the ideal canvas with the robots drawn over it, and each robot's box."""
+        key: _SceneKey = (
+            tuple(obstacles),
+            tuple((float(x), float(y), float(r), tuple(map(int, bgr))) for x, y, r, bgr in floor_objects),
+            tuple((int(i), float(x), float(y)) for i, x, y in floor_markers),
+            float(floor_marker_size_m),
+            light,
+        )
+        scene = self._scene_of(key)
+        ideal = scene.ideal.copy()
         moving = velocities or {}
         rows = rows_of(truth)
         for part in ("side", "top"):
@@ -386,7 +529,7 @@ class Renderer:
                     self._draw_moving_robot(ideal, row, moving[row[0]], self.options.exposure_s, part)
                 else:
                     self._draw_robot(ideal, *row, part=part)
-        return self.finish(ideal, rng, light)
+        return scene, ideal, [self._robot_box(row, moving.get(row[0])) for row in rows]
 
     def render_board(
         self,

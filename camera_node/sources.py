@@ -285,7 +285,7 @@ class RenderSource(FrameSource):
     ) -> None:
         self._renderer = Renderer(calib, options or RenderOptions(jpeg_quality=None))
         self._rng = np.random.default_rng(seed)
-        self._lock = threading.Lock()
+        self._cond = threading.Condition()  # (new truth wakes the capture thread)
         self._truth: dict[int, tuple[float, Pose]] = {}
         self._obstacles: tuple[Obstacle, ...] = ()
         self._rendered_t = -math.inf
@@ -304,37 +304,41 @@ class RenderSource(FrameSource):
             return
         msg = self.rejections.decode(sample, "truth", found[1])
         if msg is not None:
-            with self._lock:
+            with self._cond:
                 # (no later than now: a truth dated ahead would hold off every real one until then)
                 self._truth[msg.id] = (min(msg.t, self.rejections.clock()), Pose(msg.x, msg.y, msg.theta))
+                self._cond.notify()
 
     def _on_obstacles(self, sample: zenoh.Sample) -> None:
         msg = self.rejections.decode(sample, "obstacles")
         if msg is not None:
-            with self._lock:
+            with self._cond:
                 self._obstacles = msg.to_obstacles()
 
     def _grab(self) -> tuple[float, np.ndarray] | None:
         first_seen = -math.inf  # when the newest frame's first robot arrived (monotonic)
-        while not self._stop.is_set():
-            with self._lock:
+        with self._cond:
+            while True:
+                if self._stop.is_set():
+                    return None
                 newest = max((t for t, _ in self._truth.values()), default=-math.inf)
                 # robots whose truth stopped (gone from the world) are not drawn
                 truth = {rid: (t, p) for rid, (t, p) in self._truth.items() if t > newest - 0.5}
-                obstacles = self._obstacles
-            if newest > self._rendered_t:
+                if newest <= self._rendered_t:
+                    self._cond.wait(0.1)  # (and look at the stop flag again)
+                    continue
                 now = time.monotonic()
                 if first_seen == -math.inf:
                     first_seen = now
                 # The world sends a frame's truth one robot at a time: wait (briefly) for all of them, or a
                 # robot still at the previous frame's pose would be drawn 1/30 s out of place.
-                complete = all(t == newest for t, _ in truth.values())
-                if complete or now - first_seen > TRUTH_GATHER_S:
-                    self._rendered_t = newest
-                    poses = {rid: p for rid, (_, p) in truth.items()}
-                    return newest, self._renderer.render(poses, obstacles, self._rng)
-            self._stop.wait(0.001)
-        return None
+                if all(t == newest for t, _ in truth.values()) or now - first_seen > TRUTH_GATHER_S:
+                    break
+                self._cond.wait(first_seen + TRUTH_GATHER_S - now + 1e-4)
+            self._rendered_t = newest
+            obstacles = self._obstacles
+        poses = {rid: p for rid, (_, p) in truth.items()}
+        return newest, self._renderer.render(poses, obstacles, self._rng)
 
     def _release(self) -> None:
         for sub in self._subs:

@@ -215,3 +215,46 @@ def test_two_robots_that_do_not_touch_are_both_found(tmp_path, radius):
         if found != [1, 2]:
             misses.append((k, found))
     assert not misses, misses
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        RenderOptions(jpeg_quality=None),
+        RenderOptions(),
+        RenderOptions(light="gradient", defocus_px=2.0, motion_blur_px=3.0, crosstalk=0.15, bayer=True),
+        RenderOptions(target="markers", blur_sigma_px=1.5, light="tungsten"),
+        RenderOptions(blur_sigma_px=0.0, noise_sigma=0.0, jpeg_quality=None),
+    ],
+    ids=["live", "jpeg", "every-effect", "markers", "sharp"],
+)
+@pytest.mark.parametrize(
+    "dist", [(-0.12, 0.03, 0.0004, -0.0003, 0.0), (0.35, 0.1, 0.0, 0.0, 0.0)], ids=["barrel", "pincushion"]
+)
+def test_a_frame_that_takes_the_optics_about_its_robots_only_is_the_whole_frame_bit_for_bit(options, dist):
+    """The renderer takes only a patch about each robot through the optics and pastes it over the still
+    scene; robots moving, overlapping, at the frame's edge or off it, and the scene changing between
+    frames, give the image that the whole frame through the optics gives."""
+    calib = virtual_camera(BOUNDS, (640, 480), dist=dist)
+    renderer = Renderer(calib, options)
+    rng = np.random.default_rng(5)
+    ids = sorted(calib.tags.ids) if options.target == "tags" else list(range(1, 50))
+    drawn = 0
+    for k in range(12):
+        truth = random_scene(rng, 6, BOUNDS, list(rng.permutation(ids)[:6]), obstacles=OBSTACLES)
+        truth += [(ids[-1], -0.05, 1.0, 0.3), (ids[-2], 1.2, 2.6, 0.0)]  # across the edge, and off it
+        truth.append((truth[0][0], truth[0][1] + 0.05, truth[0][2], truth[0][3]))  # overlapping
+        velocities = {truth[1][0]: (0.4, -0.2, 1.5)} if k % 2 else None
+        obstacles = OBSTACLES if k < 8 else (Obstacle(0.6, 0.5, 0.2, 0.1, 0.1),)
+        objects = [(2.0, 0.3, 0.04, (40, 40, 200))] if k % 3 == 0 else []
+        fast = renderer.render(
+            truth, obstacles, np.random.default_rng(k), velocities=velocities, floor_objects=objects
+        )
+        ideal = renderer.ideal(truth, obstacles, velocities=velocities, floor_objects=objects)
+        whole = renderer.finish(ideal, np.random.default_rng(k))
+        assert fast.shape == whole.shape and np.array_equal(fast, whole), (k, np.argwhere(fast != whole)[:5])
+        still = renderer.finish(
+            renderer.ideal([], obstacles, floor_objects=objects), np.random.default_rng(k)
+        )
+        drawn += int(np.count_nonzero(whole != still))
+    assert drawn > 12 * 6 * 500  # (the robots were drawn: there was something to get wrong)

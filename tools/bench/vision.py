@@ -3,7 +3,8 @@ rendered frames with ground truth (docs/CAMERA.md).
 
 For 3, 10 and 30 robots at 640x480, 1280x720 and 1920x1080 it times, on one core and on the same frames,
 the colour-tag detector, the marker detector and a baseline (cvtColor, one inRange per hue, connected
-components: the paper's pipeline without mapping or pairing).  The per-frame figures leave out obstacle
+components: the paper's pipeline without mapping or pairing), and the synthetic camera's renderer against
+taking the whole frame through its optics.  The per-frame figures leave out obstacle
 detection, which the node runs once a second.  Accuracy is measured on the 30-robot frames, and tag and
 marker detection under the issue's light conditions at 1280x720.  Then renderer variety, so that the
 figures are not only those of the renderer the detector was tuned on: each robot blurred along its own
@@ -55,6 +56,24 @@ def _frames(calib, kind: str, robots: int, count: int, light: str, seed: int):
         truth = random_scene(rng, robots, BOUNDS, list(rng.permutation(ids)[:robots]), obstacles=OBSTACLES)
         out.append((truth, renderer.render(truth, OBSTACLES, rng)))
     return out
+
+
+def _render_times(calib, frames) -> tuple[list[float], list[float]]:
+    """ms per frame of the live camera's renderer (no JPEG) on `frames`' scenes: as it renders (the still
+    scene cached, the optics again only about each robot) and, the baseline, the whole frame through the
+    optics each time."""
+    renderer = Renderer(calib, RenderOptions(jpeg_quality=None))
+    rng = np.random.default_rng(0)
+    renderer.render(frames[0][0], OBSTACLES, rng)  # (the still scene, once per camera and scene)
+    fast, whole = [], []
+    for truth, _ in frames:
+        started = time.perf_counter()
+        renderer.render(truth, OBSTACLES, rng)
+        fast.append((time.perf_counter() - started) * 1000.0)
+        started = time.perf_counter()
+        renderer.finish(renderer.ideal(truth, OBSTACLES), rng)
+        whole.append((time.perf_counter() - started) * 1000.0)
+    return fast, whole
 
 
 def _timed(func, frames) -> tuple[list[float], list]:
@@ -112,6 +131,7 @@ def run(frames: int, light_frames: int) -> dict:
             t_markers, found_markers = _timed(
                 functools.partial(markers.detect, obstacles=False), marker_frames
             )
+            t_render, t_whole = _render_times(calib, tag_frames)
             speed.append(
                 {
                     "resolution": f"{res[0]}x{res[1]}",
@@ -119,6 +139,8 @@ def run(frames: int, light_frames: int) -> dict:
                     "tags": _stats(t_tags),
                     "markers": _stats(t_markers),
                     "baseline": _stats(t_base),
+                    "render": _stats(t_render),
+                    "render_whole": _stats(t_whole),
                 }
             )
             if robots == 30:
@@ -287,11 +309,13 @@ def main(argv: list[str]) -> int:
         print(json.dumps(result, indent=1))
         return 0
     print(f"per-frame detection, ms on one core (median / p95), {frames} frames each; obstacles excluded")
-    print(f"{'resolution':>10s} {'robots':>6s} {'tags':>13s} {'markers':>13s} {'baseline':>13s}")
+    print("(render: the live camera's synthetic frames, no JPEG; whole: the whole frame through the optics)")
+    columns = ("tags", "markers", "baseline", "render", "render_whole")
+    print(
+        f"{'resolution':>10s} {'robots':>6s} " + " ".join(f"{c.replace('render_', ''):>13s}" for c in columns)
+    )
     for s in result["speed"]:
-        cells = " ".join(
-            f"{s[k]['median_ms']:6.2f}/{s[k]['p95_ms']:6.2f}" for k in ("tags", "markers", "baseline")
-        )
+        cells = " ".join(f"{s[k]['median_ms']:6.2f}/{s[k]['p95_ms']:6.2f}" for k in columns)
         print(f"{s['resolution']:>10s} {s['robots']:6d} {cells}")
     print("\naccuracy, 30 robots")
     print(

@@ -10,11 +10,13 @@ import sys
 from collections import Counter
 from pathlib import Path
 
+import numpy as np
 import pytest
 from conftest import simulated
 from rig import ROOT
 
 from runtime.files import load_scenario
+from shared.agent import REFERENCE_CATCHUP_S
 from shared.record import MODES
 from tools.recording import read_recording, record_from_recording
 
@@ -58,10 +60,14 @@ def test_live_swarm_obstacle_with_noise_meets_the_acceptance(
     assert metrics["reached_goal"] and metrics["goal_error_m"] <= 0.01
     assert metrics["formation_rms_error_m"] <= 0.005
     # The leader's reference keeps to the clock, frames dropped or not, and the run's time starts with
-    # the mission: the live run takes as long as the lockstep one (a reference that kept to the frames
-    # instead would lose seconds on a loaded machine; 1.5 s was seen once beside the suite).
+    # the mission: the live run takes as long as the lockstep one, but for the time the reference waited
+    # for a leader that had no fresh pose (a camera starved on a loaded machine delivers its poses over
+    # the pose timeout late, and the watchdog stops the robot; a reference that kept to the frames instead
+    # would lose time on every dropped frame).
     lockstep = simulated("swarm_obstacle_noisy")[1]["time_to_goal_s"]
-    assert abs(metrics["time_to_goal_s"] - lockstep) < 2.0, (metrics["time_to_goal_s"], lockstep)
+    waited = reference_waits(out / "recording.mcap", leader=1)
+    took = (metrics["time_to_goal_s"], lockstep, waited)
+    assert abs(metrics["time_to_goal_s"] - lockstep - waited) < 1.0, took
     # The camera found every robot in (nearly) every frame it published, the formation's closest
     # approach (0.17 m) included.
     frames, seen = 0, Counter()
@@ -74,6 +80,22 @@ def test_live_swarm_obstacle_with_noise_meets_the_acceptance(
     assert (out / "report.png").stat().st_size > 10_000
     assert (out / "recording.mcap").stat().st_size > 10_000
     assert "goal reached" in proc.stdout
+
+
+def reference_waits(recording: Path, leader: int) -> float:
+    """Seconds the leader's goal reference stood still: it catches up on the periods between two control
+    steps up to `REFERENCE_CATCHUP_S` and waits out a longer gap (the watchdog stopped the robot, or
+    the peer stalled), all but the one period it then steps."""
+    steps = sorted(
+        s.message.pose_t
+        for s in read_recording(recording)
+        if s.key.endswith(f"/{leader}/state")
+        and s.message.mission_seq >= 0
+        and not s.message.reason.startswith("own pose stale")
+    )
+    period = load_scenario("swarm_obstacle_noisy").agent.control_period_s
+    gaps = np.diff(steps) - period
+    return float(gaps[gaps > REFERENCE_CATCHUP_S].sum())
 
 
 SESSION = """

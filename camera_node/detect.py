@@ -195,9 +195,9 @@ class TagDetector:
         boxes = boxes[np.all((sizes >= lo_px) & (sizes <= hi_px), axis=1)]
         # Neutral is measured against the frame's white (the saturation of its brightest pixels): zero
         # when balanced; with `white_balance: none` under a cast, the cast's (the tops are as tinted).
-        sample = hsv[::4, ::4].reshape(-1, 3)
-        bright = sample[:, 2] >= np.percentile(sample[:, 2], 97)
-        self.white_saturation = float(np.median(sample[bright, 1])) if bright.any() else 0.0
+        value, saturation = hsv[::4, ::4, 2], hsv[::4, ::4, 1]  # (views: a copy of the sample costs more)
+        bright = value >= np.percentile(value, 97)
+        self.white_saturation = float(np.median(saturation[bright])) if bright.any() else 0.0
         boxes = boxes[self._on_neutral(hsv[:, :, 1], boxes)]
         points: list[tuple[float, float]] = []
         classes: list[int] = []
@@ -349,7 +349,8 @@ class TagDetector:
         # On a floor as white as the tops nothing can stand out: there a white top is all it can check.
         # (The frame's white: its brightest pixels, which are the robots' tops, or the floor.)
         small = frame[::7, ::7].reshape(-1, 3).astype(np.float64) * g
-        white = float(np.percentile(small.max(axis=1), 99.5))
+        brightest = np.maximum(np.maximum(small[:, 0], small[:, 1]), small[:, 2])  # (max(axis=1): 15x slower)
+        white = float(np.percentile(brightest, 99.5))
         white_top = level_v >= 0.8 * white
         white_floor = np.median(out_v.reshape(n, 8), axis=1) >= 0.9 * level_v
         return neutral & ((stands_out.sum(axis=1) >= 3) | (white_top & white_floor))

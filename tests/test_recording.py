@@ -536,3 +536,34 @@ def test_write_run_leaves_a_recording_that_reports_the_same(tmp_path: Path) -> N
     )
     write_run(record, tmp_path / "plain", report=False)  # without a scenario: no recording, as before
     assert not (tmp_path / "plain" / "recording.mcap").exists()
+
+
+@pytest.mark.parametrize("asked_after_capture_s", [0.0, 0.01])
+def test_a_late_recorders_held_estop_is_in_force_from_the_first_tick(
+    tmp_path: Path, asked_after_capture_s: float
+) -> None:
+    """`swarm record` started mid-run asks for what is held and writes it, dated when it asked, before
+    anything it hears later.  The first frame it then records may have been captured a few milliseconds
+    before it asked: the estop still held the swarm at that tick (and pressing it later is an event)."""
+    mission = Mission(builtin("line", 2), route=((2.0, 1.0),), seq=1)
+    for late in (False, True):
+        path = tmp_path / f"late-{late}.mcap"
+        first_frame = T0 + 0.01
+        asked = first_frame + asked_after_capture_s
+        with Recorder(path, {}) as recorder:
+            if not late:
+                recorder.write_message(KEYS.mission, MissionMsg.of(mission, asked), int(asked * 1e9))
+                recorder.write_message(KEYS.estop, EstopMsg(asked, True, "cli"), int(asked * 1e9))
+            for f in range(30):
+                pose_t = first_frame + f * FRAME_S
+                heard = int((pose_t + 0.02) * 1e9)  # (the states arrive after the ask was answered)
+                recorder.write_message(KEYS.state(1), _state(1, pose_t, reason="estop (cli)"), heard)
+                recorder.write_message(KEYS.state(2), _state(2, pose_t, slot=1, reason="estop (cli)"), heard)
+            if late:  # (pressed half a second into the recording, by then at the 15th frame)
+                pressed = first_frame + 0.5
+                recorder.write_message(KEYS.mission, MissionMsg.of(mission, T0), int(T0 * 1e9))
+                recorder.write_message(KEYS.estop, EstopMsg(pressed, True, "cli"), int(pressed * 1e9))
+        record = record_from_recording(path)
+        assert record.start is not None and record.start.mission.seq == 1
+        assert record.start.estop is not late, late
+        assert [e.kind for e in record.events] == (["estop"] if late else [])

@@ -641,6 +641,9 @@ class _Swarm:
     obstacles: list[tuple[float, tuple[Obstacle, ...]]] = field(default_factory=list)
     floors: list[tuple[float, tuple[float, float, float, float]]] = field(default_factory=list)
     estops: list[tuple[float, bool]] = field(default_factory=list)
+    first_state_at: float = math.inf
+    """The log time of the first state: what the recorder held before it (a recorder started mid-run
+    asks the swarm first) was in force when the run's first tick was recorded."""
 
     def take(self, message: Message, at: float, offset: float) -> bool:
         """Keep `message`, logged at `at`; False for a state or truth whose time is over MISDATED_S
@@ -650,6 +653,7 @@ class _Swarm:
             return False
         if isinstance(message, StateMsg):
             self.states[message.id].append(message)
+            self.first_state_at = min(self.first_state_at, at)
         elif isinstance(message, TruthMsg):
             self.truth[message.id].append(message)
         elif isinstance(message, MissionMsg):
@@ -821,7 +825,11 @@ def session_of(swarm: _Swarm, start: float) -> tuple[Operator | None, list[Event
     if mission is None:
         return None, []
     initial = Operator.start(mission, _in_force(swarm.obstacles, start) or ())
-    state = initial = replace(initial, estop=bool(_in_force(swarm.estops, start, early=False)))
+    # An estop is in force at the start if it came before the first tick's capture, or before the recorder
+    # heard any state at all: the first tick's frame may be captured a few milliseconds before a late
+    # recorder asked for what is held, and recorded after it had the answer.
+    pressed = _in_force(swarm.estops, max(start, swarm.first_state_at), early=False)
+    state = initial = replace(initial, estop=bool(pressed))
     later: list[tuple[float, int, Mission | tuple[Obstacle, ...] | bool]] = [
         *((t, 0, m) for t, m in swarm.missions if t > start),
         *((t, 1, o) for t, o in swarm.obstacles if t > start),  # (a republished map changes nothing)

@@ -129,11 +129,21 @@ def test_estop_stops_every_wheel_until_cleared(rig: Rig) -> None:
     rig.signal("peer 3", signal.SIGTERM)
     rig.procs["peer 3"].wait(2.0)
     rig.forget("peer 3")
+    restarted = time.monotonic()
     rig.start_peer(3)
     rig.wait_for(
         lambda: (s := rig.latest_states().get(3)) is not None and "estop" in s.reason and s.mission_seq == 1,
         10,
         "the late joiner to know mission and estop",
+    )
+    # The release is one sample: it reaches the new peer once this session knows its subscribers.  The
+    # peer declares them before its liveliness token, so its token heard here means they are known (its
+    # states arriving mean only that it knows this session's subscriber: once, in CI, it had not learnt
+    # of the release 3 s later).
+    rig.wait_for(
+        lambda: any(t > restarted and kind == "put" and rid == 3 for t, kind, rid in list(rig.alive_events)),
+        10,
+        "the late joiner's token",
     )
     rig.estop(False)
     rig.wait_driving((1, 2, 3), 3.0, "driving again")

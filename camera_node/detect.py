@@ -349,7 +349,7 @@ class TagDetector:
         # On a floor as white as the tops nothing can stand out: there a white top is all it can check.
         # (The frame's white: its brightest pixels, which are the robots' tops, or the floor.)
         small = frame[::7, ::7].reshape(-1, 3).astype(np.float64) * g
-        brightest = np.maximum(np.maximum(small[:, 0], small[:, 1]), small[:, 2])  # (max(axis=1): 15x slower)
+        brightest = np.maximum(np.maximum(small[:, 0], small[:, 1]), small[:, 2])  # (not max(axis=1): slower)
         white = float(np.percentile(brightest, 99.5))
         white_top = level_v >= 0.8 * white
         white_floor = np.median(out_v.reshape(n, 8), axis=1) >= 0.9 * level_v

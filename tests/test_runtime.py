@@ -136,10 +136,9 @@ def test_estop_stops_every_wheel_until_cleared(rig: Rig) -> None:
         10,
         "the late joiner to know mission and estop",
     )
-    # The release is one sample: it reaches the new peer once this session knows its subscribers.  The
-    # peer declares them before its liveliness token, so its token heard here means they are known (its
-    # states arriving mean only that it knows this session's subscriber: once, in CI, it had not learnt
-    # of the release 3 s later).
+    # The release is one sample: it reaches the new peer only once this session knows its subscribers.
+    # The peer declares them before its liveliness token, so its token heard here means they are known
+    # (its states arriving mean only that it knows this session's subscriber).
     rig.wait_for(
         lambda: any(t > restarted and kind == "put" and rid == 3 for t, kind, rid in list(rig.alive_events)),
         10,
@@ -499,9 +498,8 @@ def test_a_late_joiner_asking_the_moment_it_opens_hears_every_server(port_block:
     """A session's links and the others' declarations come after `open`: asked at once, 6 of 10 late
     joiners heard nothing.  `ask_everyone` waits until each key is served, so every joiner hears a server
     of each key, and never the liar; and with nobody serving it gives up after the join wait.  (It asks
-    once the first server of each key is known: a link to another that comes up later, as one did beside
-    a loaded machine's other tests, is not waited for.  Every peer holds what the swarm is asked, so one
-    answer is enough.)"""
+    once the first server of each key is known and does not wait for links to the others: every peer
+    holds what the swarm is asked, so one answer is enough.)"""
     from runtime.net import NetOptions, ask_everyone, local_endpoint, open_session
 
     keys = ("swarm/t/mission", "swarm/t/estop")
